@@ -1,0 +1,46 @@
+"""Box format conversions and IoU, vectorised over boxes."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def xyxy_to_xyah(boxes: np.ndarray) -> np.ndarray:
+    """``[N, 4]`` x1, y1, x2, y2 -> ``[N, 4] float64`` centre x, centre y, aspect w/h, height h."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    w = b[:, 2] - b[:, 0]
+    h = b[:, 3] - b[:, 1]
+    return np.stack([b[:, 0] + w / 2.0, b[:, 1] + h / 2.0, w / h, h], axis=1)
+
+
+def xyah_to_xyxy(xyah: np.ndarray) -> np.ndarray:
+    """``[N, 4]`` centre x, centre y, aspect w/h, height h -> ``[N, 4] float64`` x1, y1, x2, y2."""
+    s = np.asarray(xyah, dtype=np.float64).reshape(-1, 4)
+    w = s[:, 2] * s[:, 3]
+    h = s[:, 3]
+    x1 = s[:, 0] - w / 2.0
+    y1 = s[:, 1] - h / 2.0
+    return np.stack([x1, y1, x1 + w, y1 + h], axis=1)
+
+
+def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise intersection over union.
+
+    Args:
+        a: ``[N, 4]`` x1, y1, x2, y2.
+        b: ``[M, 4]`` x1, y1, x2, y2 (same units as ``a``).
+
+    Returns:
+        ``[N, M] float64`` in [0, 1]; continuous areas (no +1 pixel convention); 0 where the union is empty.
+    """
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    ix1 = np.maximum(a[:, None, 0], b[None, :, 0])
+    iy1 = np.maximum(a[:, None, 1], b[None, :, 1])
+    ix2 = np.minimum(a[:, None, 2], b[None, :, 2])
+    iy2 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(ix2 - ix1, 0.0, None) * np.clip(iy2 - iy1, 0.0, None)
+    area_a = np.clip(a[:, 2] - a[:, 0], 0.0, None) * np.clip(a[:, 3] - a[:, 1], 0.0, None)
+    area_b = np.clip(b[:, 2] - b[:, 0], 0.0, None) * np.clip(b[:, 3] - b[:, 1], 0.0, None)
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0.0)

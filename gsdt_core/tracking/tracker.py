@@ -1,0 +1,313 @@
+"""The online tracker of one stream: FairMOT/GSDT association (paper Section III-E)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from gsdt_core.tracking import kalman, state_codec
+from gsdt_core.tracking.boxes import xyah_to_xyxy, xyxy_to_xyah
+from gsdt_core.tracking.config import TrackerConfig
+from gsdt_core.tracking.matching import embedding_distance, fuse_motion, iou_distance, linear_assignment
+from gsdt_core.tracking.track import Track, normalise
+from gsdt_core.tracking.track_output import TrackOutput
+from gsdt_core.tracking.track_state import TrackState
+
+
+class Tracker:
+    """Turns per-frame detections of one stream into tracks with ids that stay stable.
+
+    Per frame (:meth:`update`):
+      0. drop detections with ``score <= det_thresh`` (or an empty box); Kalman-predict every track
+         (a lost track's height velocity is zeroed first);
+      1. tracked + lost tracks vs detections: embedding cosine distance fused with Kalman gating,
+         Hungarian assignment, threshold ``embedding_thresh``; matched lost tracks are re-found;
+      2. remaining tracked tracks vs remaining detections: ``1 - IoU``, threshold ``iou_thresh``;
+         tracked tracks still unmatched become lost;
+      3. tentative tracks vs remaining detections: ``1 - IoU``, threshold ``tentative_iou_thresh``;
+         matched ones are confirmed, unmatched ones removed;
+      4. remaining detections with ``score >= new_track_thresh`` start tracks (confirmed at once on the
+         stream's first frame, tentative otherwise);
+      5. lost tracks unmatched for more than :attr:`max_lost_frames` are removed; duplicates between
+         tracked/tentative and lost tracks (``1 - IoU < duplicate_iou_dist``) lose the shorter history;
+         removed tracks are forgotten, so memory is bounded however long the stream runs.
+
+    Ids are numbered from 1 per instance. Tracks are kept in id order, which fixes every tie-break.
+    """
+
+    def __init__(self, config: TrackerConfig | None = None, frame_rate: float = 30.0) -> None:
+        """
+        Args:
+            config: thresholds and weights (defaults of the released FairMOT/GSDT code).
+            frame_rate: frames per second of the stream (> 0); scales how long lost tracks are kept.
+        """
+        if config is None:
+            config = TrackerConfig()
+        if not isinstance(config, TrackerConfig):
+            raise TypeError(f"Tracker: expected a TrackerConfig, got {type(config).__name__}")
+        if isinstance(frame_rate, bool) or not isinstance(frame_rate, (int, float)) \
+                or not math.isfinite(frame_rate) or frame_rate <= 0:
+            raise ValueError(f"Tracker: expected a finite frame_rate > 0, got {frame_rate!r}")
+        self._config = config
+        self._frame_rate = float(frame_rate)
+        self._max_lost_frames = int(self._frame_rate / 30.0 * config.track_buffer)
+        self._frame_id = 0
+        self._next_id = 1
+        self._tracks: list[Track] = []  # live tracks (never REMOVED after update returns), ids ascending
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def config(self) -> TrackerConfig:
+        return self._config
+
+    @property
+    def frame_rate(self) -> float:
+        return self._frame_rate
+
+    @property
+    def frame_id(self) -> int:
+        """Number of frames processed so far (the latest frame's 1-based index; 0 before any)."""
+        return self._frame_id
+
+    @property
+    def max_lost_frames(self) -> int:
+        """Frames a lost track is kept: ``int(frame_rate / 30 * config.track_buffer)``."""
+        return self._max_lost_frames
+
+    @property
+    def next_track_id(self) -> int:
+        """The id the next new track will get."""
+        return self._next_id
+
+    @property
+    def num_tracks(self) -> int:
+        """Number of tracks held in memory (tentative + tracked + lost)."""
+        return len(self._tracks)
+
+    @property
+    def state_counts(self) -> dict[TrackState, int]:
+        """Tracks held per state (REMOVED is always 0: removed tracks are forgotten)."""
+        counts = {state: 0 for state in TrackState}
+        for t in self._tracks:
+            counts[t.state] += 1
+        return counts
+
+    # ------------------------------------------------------------------ per frame
+    def update(self, boxes: np.ndarray, scores: np.ndarray, embeddings: np.ndarray) -> list[TrackOutput]:
+        """Associate one frame's detections and advance the tracks.
+
+        Args:
+            boxes: ``[N, 4] float32`` x1, y1, x2, y2 in original image pixels.
+            scores: ``[N] float32`` detection scores in [0, 1].
+            embeddings: ``[N, D] float32`` identity embeddings (re-normalised here to unit L2 norm).
+
+        Returns:
+            The confirmed tracks matched in this frame, in id order, without boxes of area
+            ``<= min_box_area`` or with ``w / h > max_aspect_ratio`` (that filter affects output only).
+        """
+        boxes, scores, embeddings = self._validate(boxes, scores, embeddings)
+        cfg = self._config
+        self._frame_id += 1
+        frame = self._frame_id
+
+        w = boxes[:, 2] - boxes[:, 0]
+        h = boxes[:, 3] - boxes[:, 1]
+        keep = (scores > cfg.det_thresh) & (w > 0) & (h > 0)
+        boxes, scores, embeddings = boxes[keep], scores[keep], normalise(embeddings[keep])
+        det_xyah = xyxy_to_xyah(boxes)
+
+        self._predict_all()
+
+        # Stage 1: appearance + motion gate, confirmed tracks (tracked and lost).
+        pool = [t for t in self._tracks if t.state in (TrackState.TRACKED, TrackState.LOST)]
+        remaining = np.arange(boxes.shape[0], dtype=np.int64)
+        if pool and remaining.size:
+            cost = embedding_distance(np.stack([t.embedding for t in pool]), embeddings)
+            cost = fuse_motion(cost, np.stack([t.mean for t in pool]), np.stack([t.covariance for t in pool]),
+                               det_xyah, cfg.gating_threshold, cfg.embedding_weight)
+            first = linear_assignment(cost, cfg.embedding_thresh)
+            self._apply_matches([pool[i] for i in first.matches[:, 0]], first.matches[:, 1],
+                                det_xyah, embeddings, scores)
+            unmatched_pool = [pool[i] for i in first.unmatched_rows]
+            remaining = remaining[first.unmatched_cols]
+        else:
+            unmatched_pool = pool
+
+        # Stage 2: IoU, tracked (not lost) tracks left over from stage 1.
+        r_tracked = [t for t in unmatched_pool if t.state is TrackState.TRACKED]
+        second = linear_assignment(iou_distance(self._boxes(r_tracked), boxes[remaining]), cfg.iou_thresh)
+        self._apply_matches([r_tracked[i] for i in second.matches[:, 0]], remaining[second.matches[:, 1]],
+                            det_xyah, embeddings, scores)
+        for i in second.unmatched_rows:
+            r_tracked[i].mark_lost()
+        remaining = remaining[second.unmatched_cols]
+
+        # Stage 3: IoU, tentative tracks (one hit so far); unmatched ones are removed.
+        tentative = [t for t in self._tracks if t.state is TrackState.TENTATIVE]
+        third = linear_assignment(iou_distance(self._boxes(tentative), boxes[remaining]),
+                                  cfg.tentative_iou_thresh)
+        self._apply_matches([tentative[i] for i in third.matches[:, 0]], remaining[third.matches[:, 1]],
+                            det_xyah, embeddings, scores)
+        for i in third.unmatched_rows:
+            tentative[i].mark_removed()
+        remaining = remaining[third.unmatched_cols]
+
+        # Stage 4: new tracks.
+        self._start_tracks(remaining[scores[remaining] >= cfg.new_track_thresh], det_xyah, embeddings, scores)
+
+        # Stage 5: expire lost tracks, remove duplicates, forget removed tracks.
+        for t in self._tracks:
+            if t.state is TrackState.LOST and frame - t.end_frame > self._max_lost_frames:
+                t.mark_removed()
+        self._remove_duplicates()
+        self._tracks = [t for t in self._tracks if t.state is not TrackState.REMOVED]
+        return self._outputs()
+
+    def node_tracks(self) -> tuple[np.ndarray, np.ndarray]:
+        """Tracks matched or started in the latest frame (TRACKED or TENTATIVE), in id order.
+
+        These are the graph's tracklet nodes for the next frame.
+
+        Returns:
+            ids ``[T] int64`` and boxes ``[T, 4] float32`` x1, y1, x2, y2 in original image pixels (Kalman
+            state after this frame's correction).
+        """
+        chosen = [t for t in self._tracks
+                  if t.state in (TrackState.TRACKED, TrackState.TENTATIVE) and t.end_frame == self._frame_id]
+        ids = np.array([t.track_id for t in chosen], dtype=np.int64)
+        return ids, self._boxes(chosen).astype(np.float32)
+
+    # ------------------------------------------------------------------ serialisation
+    def to_bytes(self) -> bytes:
+        """msgpack bytes of the complete state; :meth:`from_bytes` restores it bit-exactly."""
+        state: dict[str, Any] = {
+            "config": self._config.to_dict(),
+            "frame_rate": self._frame_rate,
+            "frame_id": self._frame_id,
+            "next_id": self._next_id,
+            "tracks": [t.to_dict() for t in self._tracks],
+        }
+        return state_codec.dumps(state)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Tracker:
+        """Restore a tracker written by :meth:`to_bytes`; raises ``ValueError`` on malformed input."""
+        state = state_codec.loads(data)
+        expected = {"config", "frame_rate", "frame_id", "next_id", "tracks"}
+        if set(state) != expected:
+            raise ValueError(f"tracker state: expected keys {sorted(expected)}, got {sorted(state)}")
+        if not isinstance(state["config"], dict):
+            raise ValueError(f"tracker state: expected config as a map, got {type(state['config']).__name__}")
+        tracker = cls(TrackerConfig.from_dict(state["config"]), frame_rate=state["frame_rate"])
+        frame_id, next_id, tracks = state["frame_id"], state["next_id"], state["tracks"]
+        if not isinstance(frame_id, int) or frame_id < 0:
+            raise ValueError(f"tracker state: expected frame_id as an int >= 0, got {frame_id!r}")
+        if not isinstance(next_id, int) or next_id < 1:
+            raise ValueError(f"tracker state: expected next_id as an int >= 1, got {next_id!r}")
+        if not isinstance(tracks, list):
+            raise ValueError(f"tracker state: expected tracks as a list, got {type(tracks).__name__}")
+        restored = [Track.from_dict(t) for t in tracks]
+        ids = [t.track_id for t in restored]
+        if ids != sorted(set(ids)) or (ids and ids[-1] >= next_id):
+            raise ValueError(f"tracker state: expected unique ascending track ids below next_id {next_id}, got {ids}")
+        dims = {t.embedding.shape[0] for t in restored}
+        if len(dims) > 1:
+            raise ValueError(f"tracker state: expected one embedding size for all tracks, got {sorted(dims)}")
+        tracker._frame_id = frame_id
+        tracker._next_id = next_id
+        tracker._tracks = restored
+        return tracker
+
+    # ------------------------------------------------------------------ helpers
+    def _validate(self, boxes: np.ndarray, scores: np.ndarray,
+                  embeddings: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        boxes = np.asarray(boxes, dtype=np.float64)
+        scores = np.asarray(scores, dtype=np.float64)
+        embeddings = np.asarray(embeddings, dtype=np.float32)
+        if boxes.size == 0 and boxes.ndim <= 2:
+            boxes = boxes.reshape(0, 4)
+        if boxes.ndim != 2 or boxes.shape[1] != 4:
+            raise ValueError(f"Tracker.update: expected boxes of shape [N, 4] (x1, y1, x2, y2), "
+                             f"got {list(boxes.shape)}")
+        n = boxes.shape[0]
+        if scores.shape != (n,):
+            raise ValueError(f"Tracker.update: expected scores of shape [{n}], got {list(scores.shape)}")
+        if n == 0 and embeddings.size == 0:
+            dim = self._tracks[0].embedding.shape[0] if self._tracks else 0
+            embeddings = embeddings.reshape(0, embeddings.shape[-1] if embeddings.ndim == 2 else dim)
+        if embeddings.ndim != 2 or embeddings.shape[0] != n:
+            raise ValueError(f"Tracker.update: expected embeddings of shape [{n}, D], got {list(embeddings.shape)}")
+        if self._tracks and n and embeddings.shape[1] != self._tracks[0].embedding.shape[0]:
+            raise ValueError(f"Tracker.update: expected embeddings of size D={self._tracks[0].embedding.shape[0]} "
+                             f"(as this stream's tracks), got D={embeddings.shape[1]}")
+        for name, arr in (("boxes", boxes), ("scores", scores), ("embeddings", embeddings)):
+            if not np.isfinite(arr).all():
+                raise ValueError(f"Tracker.update: expected finite {name}, got NaN or inf")
+        return boxes, scores, embeddings
+
+    @staticmethod
+    def _boxes(tracks: list[Track]) -> np.ndarray:
+        """``[T, 4] float64`` x1, y1, x2, y2 of the tracks' Kalman states."""
+        if not tracks:
+            return np.zeros((0, 4))
+        return xyah_to_xyxy(np.stack([t.mean[:4] for t in tracks]))
+
+    def _predict_all(self) -> None:
+        if not self._tracks:
+            return
+        mean = np.stack([t.mean for t in self._tracks])
+        cov = np.stack([t.covariance for t in self._tracks])
+        lost = np.array([t.state is TrackState.LOST for t in self._tracks])
+        mean[lost, 7] = 0.0  # a lost track keeps its height (FairMOT multi_predict)
+        mean, cov = kalman.predict(mean, cov)
+        for i, t in enumerate(self._tracks):
+            t.set_prediction(mean[i], cov[i])
+
+    def _apply_matches(self, tracks: list[Track], det_idx: np.ndarray, det_xyah: np.ndarray,
+                       embeddings: np.ndarray, scores: np.ndarray) -> None:
+        if not tracks:
+            return
+        mean, cov = kalman.update(np.stack([t.mean for t in tracks]), np.stack([t.covariance for t in tracks]),
+                                  det_xyah[det_idx])
+        momentum = self._config.embedding_momentum
+        for i, (t, d) in enumerate(zip(tracks, det_idx)):
+            t.mark_matched(mean[i], cov[i], embeddings[d], float(scores[d]), self._frame_id, momentum)
+
+    def _start_tracks(self, det_idx: np.ndarray, det_xyah: np.ndarray, embeddings: np.ndarray,
+                      scores: np.ndarray) -> None:
+        if det_idx.size == 0:
+            return
+        mean, cov = kalman.initiate(det_xyah[det_idx])
+        confirmed = self._frame_id == 1
+        for i, d in enumerate(det_idx):
+            self._tracks.append(Track.start(self._next_id, mean[i], cov[i], embeddings[d], float(scores[d]),
+                                            self._frame_id, confirmed))
+            self._next_id += 1
+
+    def _remove_duplicates(self) -> None:
+        active = [t for t in self._tracks if t.state in (TrackState.TRACKED, TrackState.TENTATIVE)]
+        lost = [t for t in self._tracks if t.state is TrackState.LOST]
+        if not active or not lost:
+            return
+        rows, cols = np.nonzero(iou_distance(self._boxes(active), self._boxes(lost))
+                                < self._config.duplicate_iou_dist)
+        doomed: dict[int, Track] = {}
+        for p, q in zip(rows, cols):
+            a, b = active[p], lost[q]
+            loser = b if a.history_length > b.history_length else a
+            doomed[id(loser)] = loser
+        for t in doomed.values():
+            t.mark_removed()
+
+    def _outputs(self) -> list[TrackOutput]:
+        cfg = self._config
+        chosen = [t for t in self._tracks if t.state is TrackState.TRACKED and t.end_frame == self._frame_id]
+        boxes = self._boxes(chosen)
+        w = boxes[:, 2] - boxes[:, 0]
+        h = boxes[:, 3] - boxes[:, 1]
+        ratio = np.divide(w, h, out=np.full_like(w, np.inf), where=h > 0)
+        show = (w * h > cfg.min_box_area) & (ratio <= cfg.max_aspect_ratio)
+        return [TrackOutput(t.track_id, (float(b[0]), float(b[1]), float(b[2]), float(b[3])), t.score, t.state)
+                for t, b, s in zip(chosen, boxes, show) if s]
