@@ -1,0 +1,35 @@
+"""Parameter and FLOP counts of a network at a given input size."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
+
+from gsdt_core.models.gsdt import GSDT, TrackletBatch
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def count_flops(model: GSDT, width: int, height: int, num_tracklets: int = 0,
+                head_layers: list[int] | None = None) -> int:
+    """FLOPs (multiply and add counted apart) of one inference forward on one ``width x height`` frame.
+
+    Counted by PyTorch's operator-level counter (convolutions, matrix products), so the plain-PyTorch
+    deformable convolutions and the GNN's linear layers are included; element-wise work is not.
+    """
+    device = next(model.parameters()).device
+    x = torch.zeros(1, 3, height, width, device=device)
+    tracklets = None
+    if num_tracklets:
+        boxes = torch.tensor([[width * 0.4, height * 0.3, width * 0.5, height * 0.7]] * num_tracklets,
+                             device=device)
+        tracklets = TrackletBatch(torch.zeros(num_tracklets, model.channels, device=device), boxes,
+                                  torch.zeros(num_tracklets, dtype=torch.long, device=device))
+    layers = [model.num_layers] if head_layers is None else head_layers
+    counter = FlopCounterMode(display=False)
+    with torch.inference_mode(), counter:
+        model(x, tracklets, head_layers=layers)
+    return int(counter.get_total_flops())

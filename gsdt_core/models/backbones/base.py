@@ -1,0 +1,27 @@
+"""The one small interface every backbone follows."""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+from torch import Tensor, nn
+
+
+@runtime_checkable
+class Backbone(Protocol):
+    """A feature extractor for the GSDT graph.
+
+    ``forward(x)`` takes ``[N, 3, H, W]`` float RGB in [0, 1] (H, W multiples of 32, letterbox padding 0.5) and
+    returns the shared stride-4 map ``[N, out_channels, H / 4, W / 4]``.
+    """
+
+    out_channels: int
+
+    def __call__(self, x: Tensor) -> Tensor: ...
+
+    def modules(self): ...  # noqa: D102 - nn.Module provides it
+
+
+def is_backbone(module: nn.Module) -> bool:
+    """True when ``module`` declares the backbone interface (an ``out_channels`` attribute)."""
+    return isinstance(getattr(module, "out_channels", None), int)

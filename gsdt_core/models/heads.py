@@ -1,0 +1,44 @@
+"""CenterNet detection heads and the identity-embedding head, one set per GNN layer."""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+HEAD_NAMES = ("hm", "wh", "id", "reg")
+HEATMAP_BIAS = -2.19  # sigmoid(-2.19) ~ 0.1: the focal-loss prior of CenterNet
+
+
+def _head(in_channels: int, hidden: int, out_channels: int, bias_fill: float | None) -> nn.Sequential:
+    """3x3 conv -> ReLU -> 1x1 conv; index names 0 and 2 match the released checkpoints."""
+    head = nn.Sequential(
+        nn.Conv2d(in_channels, hidden, 3, padding=1, bias=True),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(hidden, out_channels, 1, bias=True),
+    )
+    for m in head.modules():
+        if isinstance(m, nn.Conv2d) and m.bias is not None:
+            nn.init.zeros_(m.bias)
+    if bias_fill is not None:
+        nn.init.constant_(head[2].bias, bias_fill)
+    return head
+
+
+class HeadSet(nn.Module):
+    """The four heads on one feature map ``[N, C, h, w]``.
+
+    Outputs (all at stride 4):
+        hm: ``[N, 1, h, w]`` centre heatmap logits (sigmoid gives the score).
+        wh: ``[N, 2, h, w]`` box width and height in feature-map pixels.
+        reg: ``[N, 2, h, w]`` sub-pixel centre offset.
+        id: ``[N, D, h, w]`` identity embedding (not normalised).
+    """
+
+    def __init__(self, in_channels: int, hidden: int, emb_dim: int) -> None:
+        super().__init__()
+        self.hm = _head(in_channels, hidden, 1, HEATMAP_BIAS)
+        self.wh = _head(in_channels, hidden, 2, None)
+        self.id = _head(in_channels, hidden, emb_dim, None)
+        self.reg = _head(in_channels, hidden, 2, None)
+
+    def forward(self, feat: Tensor) -> dict[str, Tensor]:
+        return {name: getattr(self, name)(feat) for name in HEAD_NAMES}

@@ -1,0 +1,317 @@
+"""The per-stream step (paper Section III-E), batched over streams.
+
+For every frame t of a stream: letterbox -> backbone -> graph with the stream's cached tracklet node features
+(cropped from frame t-1's map) -> GNN -> heads of the chosen layer -> decode -> associate -> update tracks ->
+crop and cache the new tracklet node features from frame t's map. Nothing else of frame t-1 is kept: no second
+backbone pass, no stored feature map. The model holds no stream state and is shared by every stream; a
+``StreamState`` holds all that a stream needs and serialises to bytes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import torch
+
+from gsdt_core.config import ModelConfig
+from gsdt_core.decode import decode
+from gsdt_core.letterbox import Letterbox, letterbox_image
+from gsdt_core.models.checkpoint import load_checkpoint
+from gsdt_core.models.factory import build_model
+from gsdt_core.models.gsdt import GSDT, TrackletBatch
+from gsdt_core.precision import Precision, autocast_context, resolve_precision
+from gsdt_core.tracking import Tracker, TrackerConfig, TrackState
+from gsdt_core.weights import default_weights_path
+
+STATE_FORMAT = "gsdt-stream-v1"
+
+
+@dataclass(frozen=True)
+class StreamOptions:
+    """Per-stream settings.
+
+    Attributes:
+        fps: the stream's frame rate (scales how long a lost track is kept).
+        layer: heads of which layer to read (None: the last GNN layer; 0: the pre-GNN heads).
+        det_thresh: detections at or below this score are dropped; new tracks need more than this.
+        embedding_thresh: stage-1 (embedding + motion) match threshold.
+        iou_thresh: stage-2 IoU-distance match threshold.
+        max_lost_seconds: how long a lost track is kept (default: 30 frames at 30 fps = 1 s).
+        top_k: peaks decoded per frame.
+    """
+
+    fps: float = 30.0
+    layer: int | None = None
+    det_thresh: float = 0.4
+    embedding_thresh: float = 0.7
+    iou_thresh: float = 0.5
+    max_lost_seconds: float | None = None
+    top_k: int = 128
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.fps <= 1000.0):
+            raise ValueError(f"fps must be in (0, 1000], got {self.fps}")
+        if self.max_lost_seconds is not None and not 0 <= self.max_lost_seconds <= 3600:
+            raise ValueError(f"max_lost_seconds must be in [0, 3600], got {self.max_lost_seconds}")
+        if not 1 <= self.top_k <= 1024:
+            raise ValueError(f"top_k must be in 1..1024, got {self.top_k}")
+
+    def tracker_config(self) -> TrackerConfig:
+        buffer = 30 if self.max_lost_seconds is None else int(round(self.max_lost_seconds * 30))
+        return TrackerConfig(
+            det_thresh=self.det_thresh,
+            new_track_thresh=self.det_thresh,
+            embedding_thresh=self.embedding_thresh,
+            iou_thresh=self.iou_thresh,
+            track_buffer=buffer,
+        )
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """One output track: ``box`` is x1, y1, x2, y2 in original image pixels."""
+
+    track_id: int
+    box: tuple[float, float, float, float]
+    score: float
+    state: str
+
+
+@dataclass
+class FrameResult:
+    """The result of one frame of one stream (frames numbered from 1)."""
+
+    frame_index: int
+    tracks: list[TrackResult]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class StreamState:
+    """Everything one stream carries from frame t-1 to frame t.
+
+    Attributes:
+        options: the stream's settings.
+        tracker: ids, Kalman states, embeddings and lifecycle of the stream's tracks.
+        node_ids: ``[T]`` int64 ids of the tracks used as graph nodes in the next frame.
+        node_boxes: ``[T, 4]`` float32 x1, y1, x2, y2 original pixels of those tracks in the last frame.
+        node_features: ``[T, C]`` float32 RoIAlign crops of the last frame's backbone map at those boxes.
+    """
+
+    def __init__(self, options: StreamOptions, tracker: Tracker, channels: int) -> None:
+        self.options = options
+        self.tracker = tracker
+        self.node_ids = np.zeros((0,), dtype=np.int64)
+        self.node_boxes = np.zeros((0, 4), dtype=np.float32)
+        self.node_features = np.zeros((0, channels), dtype=np.float32)
+
+    @property
+    def frame_index(self) -> int:
+        """Frames processed so far (0 before the first)."""
+        return self.tracker.frame_id
+
+    @property
+    def num_live_tracks(self) -> int:
+        return self.tracker.num_tracks
+
+    def to_bytes(self) -> bytes:
+        def arr(a: np.ndarray) -> dict:
+            return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+        return msgpack.packb({
+            "format": STATE_FORMAT,
+            "options": asdict(self.options),
+            "tracker": self.tracker.to_bytes(),
+            "node_ids": arr(self.node_ids),
+            "node_boxes": arr(self.node_boxes),
+            "node_features": arr(self.node_features),
+        }, use_bin_type=True)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> "StreamState":
+        blob = msgpack.unpackb(data, raw=False)
+        if not isinstance(blob, dict) or blob.get("format") != STATE_FORMAT:
+            raise ValueError(f"not a serialised stream state (expected format {STATE_FORMAT!r})")
+
+        def arr(d: dict) -> np.ndarray:
+            return np.frombuffer(d["data"], dtype=np.dtype(d["dtype"])).reshape(d["shape"]).copy()
+
+        features = arr(blob["node_features"])
+        state = cls(StreamOptions(**blob["options"]), Tracker.from_bytes(blob["tracker"]), features.shape[1])
+        state.node_ids = arr(blob["node_ids"])
+        state.node_boxes = arr(blob["node_boxes"])
+        state.node_features = features
+        return state
+
+
+class Engine:
+    """A loaded network shared by every stream, and the batched per-frame step.
+
+    Args:
+        model: the network (moved to ``device`` and put in eval mode here).
+        device: ``"cpu"`` or ``"cuda"``.
+        precision: ``"fp32"``, ``"bf16"``, ``"fp16"`` or ``"auto"`` (bf16 where the hardware runs it fast).
+        weights_description: what was loaded, for logs and ``/readyz``.
+    """
+
+    def __init__(self, model: GSDT, device: str = "cpu", precision: str = "fp32",
+                 weights_description: str = "random initialisation") -> None:
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.precision: Precision = resolve_precision(precision, self.device)
+        self.weights_description = weights_description
+
+    @property
+    def config(self) -> ModelConfig:
+        return self.model.config
+
+    @classmethod
+    def from_config(cls, config: ModelConfig, device: str = "cpu", precision: str = "fp32",
+                    seed: int = 0) -> "Engine":
+        """A randomly initialised network (reproducible with ``seed``): for tests and benchmarks."""
+        torch.manual_seed(seed)
+        return cls(build_model(config), device, precision, f"random initialisation of '{config.name}' (seed {seed})")
+
+    @classmethod
+    def load(cls, weights: str | Path | None = None, device: str = "cpu",
+             input_size: tuple[int, int] | None = None, precision: str = "fp32") -> "Engine":
+        """Load a checkpoint (ours or a released GSDT one); ``None`` loads the bundled default model."""
+        path = Path(weights) if weights is not None else default_weights_path()
+        model, report = load_checkpoint(path, map_location="cpu")
+        if input_size is not None:
+            model.config = model.config.replace(input_width=input_size[0], input_height=input_size[1])
+        desc = f"{path} ({report.source_format}, config '{report.config.name}')"
+        return cls(model, device, precision, desc)
+
+    def new_stream(self, options: StreamOptions | None = None) -> StreamState:
+        options = options or StreamOptions()
+        if options.layer is not None and not 0 <= options.layer <= self.model.num_layers:
+            raise ValueError(f"layer must be in 0..{self.model.num_layers}, got {options.layer}")
+        tracker = Tracker(options.tracker_config(), frame_rate=options.fps)
+        return StreamState(options, tracker, self.model.channels)
+
+    def step(self, state: StreamState, image: np.ndarray) -> FrameResult:
+        return self.step_batch([state], [image])[0]
+
+    def _layer_of(self, state: StreamState) -> int:
+        return self.model.num_layers if state.options.layer is None else state.options.layer
+
+    @torch.inference_mode()
+    def step_batch(self, states: Sequence[StreamState], images: Sequence[np.ndarray]) -> list[FrameResult]:
+        """One frame for each stream, with one batched network forward; each state advances by one frame.
+
+        Args:
+            states: distinct streams (never the same stream twice in one batch).
+            images: one BGR uint8 ``[H, W, 3]`` frame per stream, of any size.
+        """
+        if len(states) != len(images):
+            raise ValueError(f"got {len(states)} streams and {len(images)} images")
+        if len({id(s) for s in states}) != len(states):
+            raise ValueError("a batch must not hold two frames of the same stream")
+        if not states:
+            return []
+        t0 = time.perf_counter()
+        cfg = self.config
+        inputs, boxes_lb = [], []
+        for img in images:
+            chw, lb = letterbox_image(img, cfg.input_width, cfg.input_height)
+            inputs.append(chw)
+            boxes_lb.append(lb)
+        batch = torch.from_numpy(np.stack(inputs)).to(self.device, non_blocking=True)
+        if self.precision.channels_last:
+            batch = batch.contiguous(memory_format=torch.channels_last)
+        t1 = time.perf_counter()
+
+        tracklets = self._tracklets(states, boxes_lb)
+        layers = sorted({self._layer_of(s) for s in states})
+        with autocast_context(self.precision, self.device):
+            features = self.model.backbone(batch)  # [B, C, h, w]
+            t2 = self._sync_time()
+            out = self.model.forward_features(features, tracklets, head_layers=layers)
+            t3 = self._sync_time()
+        decoded = {l: decode(out.layers[l], k=max(s.options.top_k for s in states),
+                             down_ratio=cfg.down_ratio) for l in layers}
+        per_layer = {l: (d.scores.cpu().numpy(), d.boxes.cpu().numpy(), d.embeddings.cpu().numpy())
+                     for l, d in decoded.items()}
+        t4 = time.perf_counter()
+
+        results: list[FrameResult] = []
+        for b, (state, lb) in enumerate(zip(states, boxes_lb)):
+            scores, boxes, embs = per_layer[self._layer_of(state)]
+            k = state.options.top_k
+            sc, bx, em = scores[b, :k], boxes[b, :k], embs[b, :k]
+            keep = sc > state.options.det_thresh
+            outputs = state.tracker.update(lb.to_original(bx[keep]), sc[keep], em[keep])
+            results.append(FrameResult(
+                frame_index=state.tracker.frame_id,
+                tracks=[TrackResult(o.track_id, tuple(float(v) for v in o.box), float(o.score),
+                                    _state_name(o.state)) for o in outputs],
+            ))
+        t5 = time.perf_counter()
+        self._cache_nodes(states, boxes_lb, features)
+        t6 = time.perf_counter()
+        timings = {
+            "letterbox": (t1 - t0) * 1e3,
+            "backbone": (t2 - t1) * 1e3,
+            "gnn_heads": (t3 - t2) * 1e3,
+            "decode": (t4 - t3) * 1e3,
+            "association": (t5 - t4) * 1e3,
+            "node_cache": (t6 - t5) * 1e3,
+            "total": (t6 - t0) * 1e3,
+            "batch_size": float(len(states)),
+        }
+        for r in results:
+            r.timings_ms = dict(timings)
+        return results
+
+    def _sync_time(self) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
+
+    def _tracklets(self, states: Sequence[StreamState], lbs: Sequence[Letterbox]) -> TrackletBatch:
+        feats, boxes, index = [], [], []
+        for b, (s, lb) in enumerate(zip(states, lbs)):
+            if len(s.node_ids) == 0:
+                continue
+            feats.append(s.node_features)
+            boxes.append(lb.to_input(s.node_boxes))
+            index.append(np.full(len(s.node_ids), b, dtype=np.int64))
+        if not feats:
+            return TrackletBatch.empty(self.model.channels, self.device)
+        return TrackletBatch(
+            features=torch.from_numpy(np.concatenate(feats)).to(self.device),
+            boxes=torch.from_numpy(np.concatenate(boxes)).to(self.device),
+            batch_index=torch.from_numpy(np.concatenate(index)).to(self.device),
+        )
+
+    def _cache_nodes(self, states: Sequence[StreamState], lbs: Sequence[Letterbox],
+                     features: torch.Tensor) -> None:
+        """Crop frame t's backbone map at the boxes of the tracks matched in frame t, for frame t+1."""
+        ids, boxes, index = [], [], []
+        for b, (s, lb) in enumerate(zip(states, lbs)):
+            node_ids, node_boxes = s.tracker.node_tracks()
+            ids.append(node_ids)
+            boxes.append(node_boxes.astype(np.float32))
+            index.append(np.full(len(node_ids), b, dtype=np.int64))
+        all_boxes = np.concatenate([lb.to_input(bx) for bx, lb in zip(boxes, lbs)]) if boxes else np.zeros((0, 4))
+        crops = self.model.crop_tracklets(
+            features.float(),
+            torch.from_numpy(all_boxes.astype(np.float32)).to(self.device),
+            torch.from_numpy(np.concatenate(index)).to(self.device),
+        ).cpu().numpy().astype(np.float32)
+        start = 0
+        for s, node_ids, node_boxes in zip(states, ids, boxes):
+            n = len(node_ids)
+            s.node_ids = node_ids.astype(np.int64)
+            s.node_boxes = node_boxes
+            s.node_features = crops[start:start + n]
+            start += n
+
+
+def _state_name(state: TrackState) -> str:
+    return state.name.lower()
