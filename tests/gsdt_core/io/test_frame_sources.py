@@ -1,0 +1,184 @@
+"""Frame sources over a real MOT17 sequence folder, an image folder and a video written here."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from gsdt_core.io.seqinfo import SequenceInfo, read_seqinfo, write_seqinfo
+from gsdt_core.io.sources import (
+    ImageFolderSource,
+    MotSequenceSource,
+    VideoFileSource,
+    open_source,
+)
+
+DATA = Path(__file__).resolve().parents[2] / "data"
+MOT17_05 = DATA / "MOT17-05-FRCNN"
+
+
+def _copy_sequence(tmp_path: Path) -> Path:
+    target = tmp_path / "MOT17-05-FRCNN"
+    shutil.copytree(MOT17_05, target)
+    for path in target.rglob("*"):
+        path.chmod(0o755 if path.is_dir() else 0o644)
+    return target
+
+
+def test_mot_sequence_folder_yields_every_frame_with_its_seqinfo() -> None:
+    source = open_source(MOT17_05)
+    assert isinstance(source, MotSequenceSource)
+    assert source.name == "MOT17-05-FRCNN"
+    assert source.fps == 14.0
+    assert source.num_frames == 6
+    with source:
+        frames = list(source)
+    assert [index for index, _ in frames] == [1, 2, 3, 4, 5, 6]
+    for index, image in frames:
+        assert image.shape == (480, 640, 3) and image.dtype == np.uint8
+        assert np.array_equal(image, cv2.imread(str(MOT17_05 / "img1" / f"{index:06d}.jpg")))
+    assert not np.array_equal(frames[0][1], frames[5][1])
+
+
+def test_seqinfo_fields() -> None:
+    info = read_seqinfo(MOT17_05)
+    assert info == SequenceInfo(
+        name="MOT17-05-FRCNN", im_dir="img1", frame_rate=14.0, seq_length=6, im_width=640, im_height=480, im_ext=".jpg"
+    )
+
+
+def test_seqinfo_round_trip(tmp_path: Path) -> None:
+    info = SequenceInfo(name="clip", im_dir="frames", frame_rate=12.5, seq_length=3, im_width=64, im_height=48)
+    write_seqinfo(tmp_path, info)
+    assert read_seqinfo(tmp_path / "seqinfo.ini") == info
+
+
+def test_seqinfo_with_bad_number_is_rejected(tmp_path: Path) -> None:
+    (tmp_path / "seqinfo.ini").write_text("[Sequence]\nname=x\nseqLength=six\n")
+    with pytest.raises(ValueError, match="seqLength"):
+        read_seqinfo(tmp_path)
+    (tmp_path / "seqinfo.ini").write_text("[Other]\nname=x\n")
+    with pytest.raises(ValueError, match=r"\[Sequence\]"):
+        read_seqinfo(tmp_path)
+
+
+def test_sequence_with_a_missing_frame_names_it(tmp_path: Path) -> None:
+    folder = _copy_sequence(tmp_path)
+    (folder / "img1" / "000003.jpg").unlink()
+    with pytest.raises(FileNotFoundError, match="000003.jpg"):
+        open_source(folder)
+
+
+def test_sequence_without_image_folder_is_rejected(tmp_path: Path) -> None:
+    folder = _copy_sequence(tmp_path)
+    shutil.rmtree(folder / "img1")
+    with pytest.raises(FileNotFoundError, match="img1"):
+        MotSequenceSource(folder)
+
+
+def test_sequence_image_size_must_match_seqinfo(tmp_path: Path) -> None:
+    folder = _copy_sequence(tmp_path)
+    ini = folder / "seqinfo.ini"
+    ini.write_text(ini.read_text().replace("imWidth=640", "imWidth=1920"))
+    with open_source(folder) as source, pytest.raises(ValueError, match="1920x480"):
+        list(source)
+
+
+def test_sequence_without_seq_length_lists_its_images(tmp_path: Path) -> None:
+    folder = _copy_sequence(tmp_path)
+    ini = folder / "seqinfo.ini"
+    ini.write_text(ini.read_text().replace("seqLength=6\n", "").replace("frameRate=14\n", ""))
+    source = open_source(folder)
+    assert source.num_frames == 6 and source.fps is None
+    assert [index for index, _ in source] == [1, 2, 3, 4, 5, 6]
+
+
+def test_image_folder_in_natural_order(tmp_path: Path) -> None:
+    images = {}
+    for name, value in (("frame10.png", 200), ("frame2.bmp", 100), ("frame1.jpg", 50)):
+        image = np.full((48, 64, 3), value, dtype=np.uint8)
+        image[:, :8] = (255, 0, 0)  # a blue band keeps BGR order checkable
+        assert cv2.imwrite(str(tmp_path / name), image)
+        images[name] = image
+    gray = np.tile(np.arange(64, dtype=np.uint8), (48, 1))
+    assert cv2.imwrite(str(tmp_path / "frame3.png"), gray)
+    (tmp_path / "notes.txt").write_text("not an image")
+
+    source = open_source(tmp_path)
+    assert isinstance(source, ImageFolderSource)
+    assert source.num_frames == 4 and source.fps is None and source.name == tmp_path.name
+    frames = list(source)
+    assert [index for index, _ in frames] == [1, 2, 3, 4]
+    assert [f.name for f in source.files] == ["frame1.jpg", "frame2.bmp", "frame3.png", "frame10.png"]
+    assert np.array_equal(frames[1][1], images["frame2.bmp"])  # lossless formats decode exactly
+    assert np.array_equal(frames[3][1], images["frame10.png"])
+    jpeg = frames[0][1].astype(int)  # jpeg is lossy: compare the flat area and the band's mean colour
+    assert np.abs(jpeg[:, 16:] - 50).max() <= 4
+    assert np.abs(jpeg[:, :6].reshape(-1, 3).mean(axis=0) - (255, 0, 0)).max() < 12
+    assert frames[2][1].shape == (48, 64, 3) and np.array_equal(frames[2][1][:, :, 1], gray)
+    assert all(image.dtype == np.uint8 for _, image in frames)
+
+
+def test_image_folder_without_images_is_rejected(tmp_path: Path) -> None:
+    (tmp_path / "readme.txt").write_text("nothing here")
+    with pytest.raises(ValueError, match="jpg"):
+        open_source(tmp_path)
+
+
+def test_unreadable_image_is_named(tmp_path: Path) -> None:
+    (tmp_path / "000001.jpg").write_text("this is not a jpeg")
+    source = ImageFolderSource(tmp_path)
+    with pytest.raises(ValueError, match="000001.jpg"):
+        list(source)
+
+
+def _write_video(path: Path, num_frames: int, fps: float) -> list[np.ndarray]:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (64, 48))
+    assert writer.isOpened()
+    frames = []
+    for k in range(num_frames):
+        image = np.zeros((48, 64, 3), dtype=np.uint8)
+        image[:, :, 0] = 20 + 25 * k  # blue ramps up over time
+        image[:, :, 2] = 220 - 25 * k  # red ramps down
+        writer.write(image)
+        frames.append(image)
+    writer.release()
+    return frames
+
+
+def test_video_file_yields_its_frames(tmp_path: Path) -> None:
+    path = tmp_path / "clip.mp4"
+    written = _write_video(path, num_frames=8, fps=10.0)
+    source = open_source(path)
+    assert isinstance(source, VideoFileSource)
+    assert source.name == "clip" and source.fps == pytest.approx(10.0) and source.num_frames == 8
+    frames = list(source)
+    assert [index for index, _ in frames] == list(range(1, 9))
+    for (_, image), original in zip(frames, written):
+        assert image.shape == (48, 64, 3) and image.dtype == np.uint8
+        # mp4v is lossy: compare the mean of each channel
+        assert np.abs(image.reshape(-1, 3).mean(axis=0) - original.reshape(-1, 3).mean(axis=0)).max() < 8
+    again = [index for index, _ in source]  # a second pass starts from the first frame again
+    assert again == list(range(1, 9))
+    source.close()
+    source.close()
+    with pytest.raises(ValueError, match="closed"):
+        list(source)
+
+
+def test_file_that_is_not_a_video_is_rejected(tmp_path: Path) -> None:
+    path = tmp_path / "clip.mp4"
+    path.write_bytes(b"\x00 definitely not a video " * 40)
+    with pytest.raises(ValueError, match="clip.mp4"):
+        open_source(path)
+
+
+def test_missing_path_is_named(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        open_source(tmp_path / "nowhere")
+    with pytest.raises(FileNotFoundError, match="nowhere.mp4"):
+        VideoFileSource(tmp_path / "nowhere.mp4")
