@@ -98,7 +98,7 @@ def roi_align(
     wx = (ix.view(1, 1, -1) < gw.view(r, 1, 1)).float()
     yy = ys.view(r, output_size, 1, g_max_h, 1).expand(r, output_size, output_size, g_max_h, g_max_w)
     xx = xs.view(r, 1, output_size, 1, g_max_w).expand(r, output_size, output_size, g_max_h, g_max_w)
-    weight = (wy.view(r, output_size, 1, g_max_h, 1) * wx.view(r, 1, output_size, 1, g_max_w)).expand_as(yy)
+    weight = (wy.view(r, 1, 1, g_max_h, 1) * wx.view(r, 1, 1, 1, g_max_w)).expand_as(yy)
     vals = _bilinear_gather(feat, batch_idx, yy.reshape(r, -1), xx.reshape(r, -1))  # [R, P, C]
     vals = vals.view(r, output_size, output_size, g_max_h * g_max_w, c)
     weight = weight.reshape(r, output_size, output_size, g_max_h * g_max_w, 1).to(vals.dtype)

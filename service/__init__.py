@@ -1,0 +1,1 @@
+"""The GSDT tracking service: FastAPI app, inference worker, command-line tools and client."""

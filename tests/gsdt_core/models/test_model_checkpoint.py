@@ -1,0 +1,70 @@
+from pathlib import Path
+
+import pytest
+import torch
+
+from gsdt_core.config import official_config
+from gsdt_core.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from gsdt_core.models.factory import build_model
+
+from model_helpers import official_key_shapes
+
+
+def _fabricated(prefix: str) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    out = {}
+    for key, shape in official_key_shapes().items():
+        if key.endswith("num_batches_tracked"):
+            out[prefix + key] = torch.tensor(7, dtype=torch.int64)
+        else:
+            out[prefix + key] = torch.randn(shape, generator=g) if shape else torch.randn((), generator=g)
+    return out
+
+
+@pytest.mark.parametrize("prefix", ["module.model.", "model.", ""])
+def test_released_checkpoint_from_the_key_list_loads_strictly(tmp_path: Path, prefix: str) -> None:
+    state = _fabricated(prefix)
+    # The two known leftovers of the released training code are skipped and reported.
+    state[prefix + "base.fc.weight"] = torch.randn(1000, 512, 1, 1)
+    state[prefix + "base.fc.bias"] = torch.randn(1000)
+    state["loss.s_det"] = torch.randn(1)
+    state["loss.classifier.weight"] = torch.randn(10, 512)
+    path = tmp_path / "gsdt.pth"
+    torch.save({"epoch": 30, "state_dict": state}, path)
+    model, report = load_checkpoint(path)
+    assert report.source_format == "released-gsdt" and report.config.name == "gsdt-official"
+    assert report.skipped == ["base.fc.bias", "base.fc.weight", "loss.classifier.weight", "loss.s_det"]
+    sd = model.state_dict()
+    torch.testing.assert_close(sd["backbone.base.base_layer.0.weight"], state[prefix + "base.base_layer.0.weight"])
+    torch.testing.assert_close(sd["heads.0.hm.2.bias"], state[prefix + "hm_0.2.bias"])
+    torch.testing.assert_close(sd["heads.1.id.2.weight"], state[prefix + "id.2.weight"])
+    torch.testing.assert_close(sd["gnn.0.beta"], state[prefix + "gnn.0.beta"])
+    assert len(sd) == len(official_key_shapes())
+
+
+def test_missing_key_wrong_shape_and_unknown_key_fail_naming_them(tmp_path: Path) -> None:
+    state = _fabricated("module.model.")
+    del state["module.model.ida_up.node_2.conv.bias"]
+    state["module.model.wh.2.weight"] = torch.randn(4, 256, 1, 1)
+    torch.save({"epoch": 1, "state_dict": state}, tmp_path / "bad.pth")
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(tmp_path / "bad.pth")
+    msg = str(err.value)
+    assert "backbone.ida_up.node_2.conv.bias" in msg and "missing" in msg
+    assert "heads.1.wh.2.weight (checkpoint 4x256x1x1, model 2x256x1x1)" in msg
+
+    state = _fabricated("")
+    state["gnn.0.lin_rel.weight"] = torch.randn(64, 64)
+    torch.save({"epoch": 1, "state_dict": state}, tmp_path / "extra.pth")
+    with pytest.raises(CheckpointError, match=r"unexpected keys \(1\): gnn.0.lin_rel.weight"):
+        load_checkpoint(tmp_path / "extra.pth")
+
+
+def test_our_checkpoint_carries_its_configuration(tmp_path: Path) -> None:
+    cfg = official_config().replace(neck="conv", num_gnn_layers=2, gnn_type="GraphConv", name="mine")
+    model = build_model(cfg)
+    save_checkpoint(model, tmp_path / "ours.pt")
+    loaded, report = load_checkpoint(tmp_path / "ours.pt")
+    assert report.config == cfg and loaded.config == cfg
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k])
