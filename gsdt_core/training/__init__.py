@@ -1,0 +1,1 @@
+"""Training: datasets, training pairs, augmentation, CenterNet targets and batching."""
