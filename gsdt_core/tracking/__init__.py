@@ -8,7 +8,7 @@ Typical use, one :class:`Tracker` per stream::
     blob = tracker.to_bytes(); tracker = Tracker.from_bytes(blob)
 """
 
-from gsdt_core.tracking import kalman
+from gsdt_core.tracking import kalman, state_codec
 from gsdt_core.tracking.boxes import iou_matrix, xyah_to_xyxy, xyxy_to_xyah
 from gsdt_core.tracking.config import CHI2_95_4DOF, TrackerConfig
 from gsdt_core.tracking.matching import (
@@ -37,6 +37,7 @@ __all__ = [
     "iou_matrix",
     "kalman",
     "linear_assignment",
+    "state_codec",
     "xyah_to_xyxy",
     "xyxy_to_xyah",
 ]

@@ -8,19 +8,27 @@ import numpy as np
 def xyxy_to_xyah(boxes: np.ndarray) -> np.ndarray:
     """``[N, 4]`` x1, y1, x2, y2 -> ``[N, 4] float64`` centre x, centre y, aspect w/h, height h."""
     b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    out = np.empty_like(b)
     w = b[:, 2] - b[:, 0]
     h = b[:, 3] - b[:, 1]
-    return np.stack([b[:, 0] + w / 2.0, b[:, 1] + h / 2.0, w / h, h], axis=1)
+    out[:, 0] = b[:, 0] + w / 2.0
+    out[:, 1] = b[:, 1] + h / 2.0
+    out[:, 2] = w / h
+    out[:, 3] = h
+    return out
 
 
 def xyah_to_xyxy(xyah: np.ndarray) -> np.ndarray:
     """``[N, 4]`` centre x, centre y, aspect w/h, height h -> ``[N, 4] float64`` x1, y1, x2, y2."""
     s = np.asarray(xyah, dtype=np.float64).reshape(-1, 4)
+    out = np.empty_like(s)
     w = s[:, 2] * s[:, 3]
     h = s[:, 3]
-    x1 = s[:, 0] - w / 2.0
-    y1 = s[:, 1] - h / 2.0
-    return np.stack([x1, y1, x1 + w, y1 + h], axis=1)
+    out[:, 0] = s[:, 0] - w / 2.0
+    out[:, 1] = s[:, 1] - h / 2.0
+    out[:, 2] = out[:, 0] + w
+    out[:, 3] = out[:, 1] + h
+    return out
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -35,12 +43,14 @@ def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 4)
+    if a.shape[0] == 0 or b.shape[0] == 0:
+        return np.zeros((a.shape[0], b.shape[0]))
     ix1 = np.maximum(a[:, None, 0], b[None, :, 0])
     iy1 = np.maximum(a[:, None, 1], b[None, :, 1])
     ix2 = np.minimum(a[:, None, 2], b[None, :, 2])
     iy2 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(ix2 - ix1, 0.0, None) * np.clip(iy2 - iy1, 0.0, None)
-    area_a = np.clip(a[:, 2] - a[:, 0], 0.0, None) * np.clip(a[:, 3] - a[:, 1], 0.0, None)
-    area_b = np.clip(b[:, 2] - b[:, 0], 0.0, None) * np.clip(b[:, 3] - b[:, 1], 0.0, None)
+    inter = np.maximum(ix2 - ix1, 0.0) * np.maximum(iy2 - iy1, 0.0)
+    area_a = np.maximum(a[:, 2] - a[:, 0], 0.0) * np.maximum(a[:, 3] - a[:, 1], 0.0)
+    area_b = np.maximum(b[:, 2] - b[:, 0], 0.0) * np.maximum(b[:, 3] - b[:, 1], 0.0)
     union = area_a[:, None] + area_b[None, :] - inter
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0.0)

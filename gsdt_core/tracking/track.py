@@ -14,8 +14,19 @@ from gsdt_core.tracking.track_state import ALLOWED_TRANSITIONS, TrackState
 def normalise(embedding: np.ndarray) -> np.ndarray:
     """``[D]`` or ``[N, D]`` -> float32 rows of unit L2 norm (all-zero rows stay zero)."""
     e = np.asarray(embedding, dtype=np.float32)
-    norm = np.linalg.norm(e, axis=-1, keepdims=True)
+    norm = np.sqrt(np.einsum("...d,...d->...", e, e))[..., None]
     return e / np.maximum(norm, np.float32(1e-12))
+
+
+def smooth_embeddings(track_embeddings: np.ndarray, det_embeddings: np.ndarray, momentum: float) -> np.ndarray:
+    """Exponential moving average of embeddings, re-normalised, vectorised over K matched pairs.
+
+    ``e = normalise(momentum * e_track + (1 - momentum) * e_det)``; both inputs ``[K, D]`` unit norm,
+    output ``[K, D] float32``.
+    """
+    t = np.asarray(track_embeddings, dtype=np.float32)
+    d = np.asarray(det_embeddings, dtype=np.float32)
+    return normalise(np.float32(momentum) * t + np.float32(1.0 - momentum) * d)
 
 
 class Track:
@@ -88,26 +99,26 @@ class Track:
         self.mean = mean
         self.covariance = covariance
 
-    def mark_matched(self, mean: np.ndarray, covariance: np.ndarray, det_embedding: np.ndarray,
-                     score: float, frame_id: int, momentum: float) -> None:
-        """Take a matched detection: Kalman-corrected state, embedding moving average, score.
+    def mark_matched(self, mean: np.ndarray, covariance: np.ndarray, embedding: np.ndarray,
+                     score: float, frame_id: int) -> None:
+        """Take a matched detection: Kalman-corrected state, smoothed embedding, score.
 
         TENTATIVE -> TRACKED (second hit), TRACKED -> TRACKED, LOST -> TRACKED (re-found, same id).
 
         Args:
             mean: ``[8]`` and covariance: ``[8, 8]`` after the Kalman update with the detection.
-            det_embedding: ``[D]`` the detection's unit-norm embedding.
-            momentum: alpha of ``e = alpha * e + (1 - alpha) * e_det`` (then re-normalised).
+            embedding: ``[D]`` the new smoothed embedding (:func:`smooth_embeddings` of the old one and
+                the detection's).
+            score: the detection's score. frame_id: the current frame.
         """
-        det_embedding = np.asarray(det_embedding, dtype=np.float32)
-        if det_embedding.shape != self.embedding.shape:
-            raise ValueError(f"Track {self.track_id}: expected a detection embedding of shape "
-                             f"{list(self.embedding.shape)}, got {list(det_embedding.shape)}")
+        embedding = np.asarray(embedding, dtype=np.float32)
+        if embedding.shape != self.embedding.shape:
+            raise ValueError(f"Track {self.track_id}: expected an embedding of shape "
+                             f"{list(self.embedding.shape)}, got {list(embedding.shape)}")
         self._transition(TrackState.TRACKED)
         self.mean = mean
         self.covariance = covariance
-        self.embedding = normalise(np.float32(momentum) * self.embedding
-                                   + np.float32(1.0 - momentum) * det_embedding)
+        self.embedding = embedding
         self.score = float(score)
         self.end_frame = int(frame_id)
         self.hits += 1

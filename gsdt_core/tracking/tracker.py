@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -11,7 +12,7 @@ from gsdt_core.tracking import kalman, state_codec
 from gsdt_core.tracking.boxes import xyah_to_xyxy, xyxy_to_xyah
 from gsdt_core.tracking.config import TrackerConfig
 from gsdt_core.tracking.matching import embedding_distance, fuse_motion, iou_distance, linear_assignment
-from gsdt_core.tracking.track import Track, normalise
+from gsdt_core.tracking.track import Track, normalise, smooth_embeddings
 from gsdt_core.tracking.track_output import TrackOutput
 from gsdt_core.tracking.track_state import TrackState
 
@@ -124,8 +125,8 @@ class Tracker:
         pool = [t for t in self._tracks if t.state in (TrackState.TRACKED, TrackState.LOST)]
         remaining = np.arange(boxes.shape[0], dtype=np.int64)
         if pool and remaining.size:
-            cost = embedding_distance(np.stack([t.embedding for t in pool]), embeddings)
-            cost = fuse_motion(cost, np.stack([t.mean for t in pool]), np.stack([t.covariance for t in pool]),
+            cost = embedding_distance(np.array([t.embedding for t in pool]), embeddings)
+            cost = fuse_motion(cost, np.array([t.mean for t in pool]), np.array([t.covariance for t in pool]),
                                det_xyah, cfg.gating_threshold, cfg.embedding_weight)
             first = linear_assignment(cost, cfg.embedding_thresh)
             self._apply_matches([pool[i] for i in first.matches[:, 0]], first.matches[:, 1],
@@ -135,24 +136,15 @@ class Tracker:
         else:
             unmatched_pool = pool
 
-        # Stage 2: IoU, tracked (not lost) tracks left over from stage 1.
+        # Stage 2: IoU, tracked (not lost) tracks left over from stage 1; still unmatched -> lost.
         r_tracked = [t for t in unmatched_pool if t.state is TrackState.TRACKED]
-        second = linear_assignment(iou_distance(self._boxes(r_tracked), boxes[remaining]), cfg.iou_thresh)
-        self._apply_matches([r_tracked[i] for i in second.matches[:, 0]], remaining[second.matches[:, 1]],
-                            det_xyah, embeddings, scores)
-        for i in second.unmatched_rows:
-            r_tracked[i].mark_lost()
-        remaining = remaining[second.unmatched_cols]
+        remaining = self._iou_stage(r_tracked, remaining, cfg.iou_thresh, boxes, det_xyah, embeddings, scores,
+                                    on_unmatched=Track.mark_lost)
 
         # Stage 3: IoU, tentative tracks (one hit so far); unmatched ones are removed.
         tentative = [t for t in self._tracks if t.state is TrackState.TENTATIVE]
-        third = linear_assignment(iou_distance(self._boxes(tentative), boxes[remaining]),
-                                  cfg.tentative_iou_thresh)
-        self._apply_matches([tentative[i] for i in third.matches[:, 0]], remaining[third.matches[:, 1]],
-                            det_xyah, embeddings, scores)
-        for i in third.unmatched_rows:
-            tentative[i].mark_removed()
-        remaining = remaining[third.unmatched_cols]
+        remaining = self._iou_stage(tentative, remaining, cfg.tentative_iou_thresh, boxes, det_xyah, embeddings,
+                                    scores, on_unmatched=Track.mark_removed)
 
         # Stage 4: new tracks.
         self._start_tracks(remaining[scores[remaining] >= cfg.new_track_thresh], det_xyah, embeddings, scores)
@@ -252,28 +244,45 @@ class Tracker:
         """``[T, 4] float64`` x1, y1, x2, y2 of the tracks' Kalman states."""
         if not tracks:
             return np.zeros((0, 4))
-        return xyah_to_xyxy(np.stack([t.mean[:4] for t in tracks]))
+        return xyah_to_xyxy(np.array([t.mean[:4] for t in tracks]))
 
     def _predict_all(self) -> None:
         if not self._tracks:
             return
-        mean = np.stack([t.mean for t in self._tracks])
-        cov = np.stack([t.covariance for t in self._tracks])
+        mean = np.array([t.mean for t in self._tracks])
+        cov = np.array([t.covariance for t in self._tracks])
         lost = np.array([t.state is TrackState.LOST for t in self._tracks])
         mean[lost, 7] = 0.0  # a lost track keeps its height (FairMOT multi_predict)
         mean, cov = kalman.predict(mean, cov)
         for i, t in enumerate(self._tracks):
             t.set_prediction(mean[i], cov[i])
 
+    def _iou_stage(self, tracks: list[Track], remaining: np.ndarray, thresh: float, boxes: np.ndarray,
+                   det_xyah: np.ndarray, embeddings: np.ndarray, scores: np.ndarray,
+                   on_unmatched: Callable[[Track], None]) -> np.ndarray:
+        """Match ``tracks`` to detections ``remaining`` (indices) by ``1 - IoU <= thresh``.
+
+        Applies the matches, calls ``on_unmatched`` on each unmatched track, returns the detections left.
+        """
+        if not tracks:
+            return remaining
+        result = linear_assignment(iou_distance(self._boxes(tracks), boxes[remaining]), thresh)
+        self._apply_matches([tracks[i] for i in result.matches[:, 0]], remaining[result.matches[:, 1]],
+                            det_xyah, embeddings, scores)
+        for i in result.unmatched_rows:
+            on_unmatched(tracks[i])
+        return remaining[result.unmatched_cols]
+
     def _apply_matches(self, tracks: list[Track], det_idx: np.ndarray, det_xyah: np.ndarray,
                        embeddings: np.ndarray, scores: np.ndarray) -> None:
         if not tracks:
             return
-        mean, cov = kalman.update(np.stack([t.mean for t in tracks]), np.stack([t.covariance for t in tracks]),
+        mean, cov = kalman.update(np.array([t.mean for t in tracks]), np.array([t.covariance for t in tracks]),
                                   det_xyah[det_idx])
-        momentum = self._config.embedding_momentum
+        smoothed = smooth_embeddings(np.array([t.embedding for t in tracks]), embeddings[det_idx],
+                                     self._config.embedding_momentum)
         for i, (t, d) in enumerate(zip(tracks, det_idx)):
-            t.mark_matched(mean[i], cov[i], embeddings[d], float(scores[d]), self._frame_id, momentum)
+            t.mark_matched(mean[i], cov[i], smoothed[i], float(scores[d]), self._frame_id)
 
     def _start_tracks(self, det_idx: np.ndarray, det_xyah: np.ndarray, embeddings: np.ndarray,
                       scores: np.ndarray) -> None:
