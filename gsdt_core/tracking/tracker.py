@@ -302,11 +302,11 @@ class Tracker:
             return
         rows, cols = np.nonzero(iou_distance(self._boxes(active), self._boxes(lost))
                                 < self._config.duplicate_iou_dist)
-        doomed: dict[int, Track] = {}
+        doomed: dict[int, Track] = {}  # by track id: a track can lose several pairs
         for p, q in zip(rows, cols):
             a, b = active[p], lost[q]
             loser = b if a.history_length > b.history_length else a
-            doomed[id(loser)] = loser
+            doomed[loser.track_id] = loser
         for t in doomed.values():
             t.mark_removed()
 
