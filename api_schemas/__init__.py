@@ -1,0 +1,48 @@
+"""Wire models of the GSDT tracking service (pydantic + msgpack only).
+
+Import these from any application that talks to the service; they carry no torch, numpy or web framework.
+"""
+
+from api_schemas.codec import (
+    JSON_MEDIA_TYPE,
+    MSGPACK_MEDIA_TYPE,
+    MsgpackDecodeError,
+    pack,
+    to_json,
+    to_msgpack,
+    unpack,
+)
+from api_schemas.enums import ChannelOrder, ErrorKind, ResultFormat, StreamMessageType, TrackState
+from api_schemas.errors import ErrorBody
+from api_schemas.frames import Box, FrameEnvelope, FrameResponse, TrackOut
+from api_schemas.health import Health, Readiness
+from api_schemas.sessions import SessionInfo, SessionList, SessionOptions
+from api_schemas.stream import EndControl, StreamEnd, StreamError
+
+__all__ = [
+    "JSON_MEDIA_TYPE",
+    "MSGPACK_MEDIA_TYPE",
+    "Box",
+    "ChannelOrder",
+    "EndControl",
+    "ErrorBody",
+    "ErrorKind",
+    "FrameEnvelope",
+    "FrameResponse",
+    "Health",
+    "MsgpackDecodeError",
+    "Readiness",
+    "ResultFormat",
+    "SessionInfo",
+    "SessionList",
+    "SessionOptions",
+    "StreamEnd",
+    "StreamError",
+    "StreamMessageType",
+    "TrackOut",
+    "TrackState",
+    "pack",
+    "to_json",
+    "to_msgpack",
+    "unpack",
+]

@@ -1,0 +1,60 @@
+"""Enumerations shared by the service and its clients."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+
+class TrackState(str, Enum):
+    """Life-cycle state of a returned track."""
+
+    TRACKED = "tracked"
+    TENTATIVE = "tentative"
+
+
+class ResultFormat(str, Enum):
+    """Encoding of results: JSON text or msgpack binary."""
+
+    JSON = "json"
+    MSGPACK = "msgpack"
+
+
+class ChannelOrder(str, Enum):
+    """Channel order of a raw 3- or 4-channel array sent in a msgpack envelope."""
+
+    BGR = "bgr"
+    RGB = "rgb"
+
+
+class ErrorKind(str, Enum):
+    """Machine-readable error codes carried by every error body and WebSocket error message."""
+
+    UNAUTHORIZED = "unauthorized"
+    SESSION_NOT_FOUND = "session_not_found"
+    TOO_MANY_SESSIONS = "too_many_sessions"
+    SESSION_BUSY = "session_busy"
+    FRAME_ORDER = "frame_order"
+    UNSUPPORTED_MEDIA_TYPE = "unsupported_media_type"
+    EMPTY_BODY = "empty_body"
+    INVALID_IMAGE = "invalid_image"
+    TRUNCATED_IMAGE = "truncated_image"
+    IMAGE_TOO_LARGE = "image_too_large"
+    MALFORMED_MSGPACK = "malformed_msgpack"
+    INVALID_ENVELOPE = "invalid_envelope"
+    INVALID_REQUEST = "invalid_request"
+    NOT_FOUND = "not_found"
+    METHOD_NOT_ALLOWED = "method_not_allowed"
+    MESSAGE_TOO_LARGE = "message_too_large"
+    BAD_CONTROL_MESSAGE = "bad_control_message"
+    CLIENT_DISCONNECTED = "client_disconnected"
+    NOT_READY = "not_ready"
+    ENGINE_ERROR = "engine_error"
+    INTERNAL = "internal"
+
+
+class StreamMessageType(str, Enum):
+    """The ``type`` field of WebSocket messages."""
+
+    RESULT = "result"
+    ERROR = "error"
+    END = "end"

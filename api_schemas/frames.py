@@ -1,0 +1,78 @@
+"""Frame envelopes (requests) and frame results (responses)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from api_schemas.enums import ChannelOrder, StreamMessageType, TrackState
+
+Box = tuple[float, float, float, float]
+
+
+class TrackOut(BaseModel):
+    """One tracked object in one frame."""
+
+    track_id: int
+    box: Box = Field(description="x1, y1, x2, y2 in original image pixels")
+    score: float
+    state: TrackState
+
+
+class FrameResponse(BaseModel):
+    """The tracker's output for one frame."""
+
+    type: StreamMessageType = StreamMessageType.RESULT
+    session_id: str
+    frame_index: int = Field(description="1-based index of this frame in the session")
+    tracks: list[TrackOut]
+    timings_ms: dict[str, float] = Field(description="per-stage latency in milliseconds")
+    batch_size: int = Field(description="frames (of distinct sessions) that shared this forward pass")
+    replayed: bool = Field(default=False, description="true when this is the cached result of a repeat")
+    dropped_frames: list[int] = Field(
+        default_factory=list,
+        description="WebSocket only: indices dropped (oldest first) since the previous result "
+        "because the session's queue was full",
+    )
+    timestamp: float | None = Field(default=None, description="the timestamp sent with the frame, echoed")
+
+
+class FrameEnvelope(BaseModel):
+    """A msgpack frame: encoded image bytes, or a raw uint8 array with its shape.
+
+    Sent as a msgpack map, e.g. ``{"image": <jpeg bytes>, "frame_index": 3}`` or
+    ``{"array": <bytes>, "shape": [480, 640, 3], "channel_order": "bgr"}``.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    image: bytes | None = Field(default=None, description="an encoded JPEG or PNG image")
+    array: bytes | None = Field(default=None, description="raw uint8 pixels, C-contiguous")
+    shape: list[int] | None = Field(
+        default=None, min_length=2, max_length=3, description="[H, W] or [H, W, C] with C in 1, 3, 4"
+    )
+    dtype: str = Field(default="uint8", description="only uint8 is accepted")
+    channel_order: ChannelOrder = ChannelOrder.BGR
+    frame_index: int | None = Field(default=None, ge=1)
+    timestamp: float | None = None
+
+    @model_validator(mode="after")
+    def _one_payload(self) -> "FrameEnvelope":
+        if (self.image is None) == (self.array is None):
+            raise ValueError("expected exactly one of 'image' (encoded bytes) or 'array' (raw pixels)")
+        if self.array is not None:
+            if self.shape is None:
+                raise ValueError("'array' needs 'shape' ([H, W] or [H, W, C])")
+            if self.dtype != "uint8":
+                raise ValueError(f"expected dtype 'uint8', got {self.dtype!r}")
+            if any(d <= 0 for d in self.shape):
+                raise ValueError(f"shape dimensions must be positive, got {self.shape}")
+            if len(self.shape) == 3 and self.shape[2] not in (1, 3, 4):
+                raise ValueError(f"expected 1, 3 or 4 channels, got shape {self.shape}")
+            expected = 1
+            for d in self.shape:
+                expected *= d
+            if len(self.array) != expected:
+                raise ValueError(
+                    f"'array' has {len(self.array)} bytes but shape {self.shape} needs {expected}"
+                )
+        return self

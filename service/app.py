@@ -1,0 +1,131 @@
+"""The FastAPI application factory."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import TYPE_CHECKING
+
+from fastapi import FastAPI
+
+from service.decoding import ImageLimits
+from service.deps import Runtime
+from service.engine import load_engine, state_factory
+from service.errors import install_error_handlers
+from service.metrics import ServiceMetrics
+from service.processing import FrameProcessor
+from service.routers import docs, frames, health, metrics, sessions, stream
+from service.sessions import SessionManager
+from service.settings import Settings
+from service.worker import InferenceWorker
+
+if TYPE_CHECKING:
+    from gsdt_core.pipeline import Engine
+
+log = logging.getLogger(__name__)
+
+API_DESCRIPTION = """Online multi-object tracking (GSDT): open a session, send its frames in order over REST
+or a WebSocket, get tracked boxes with stable identities back, one result per frame."""
+
+
+async def _sweep(sessions_: SessionManager, interval_s: float) -> None:
+    while True:
+        await asyncio.sleep(interval_s)
+        evicted = sessions_.evict_idle()
+        if evicted:
+            log.info("evicted %d idle sessions", len(evicted))
+
+
+def create_app(
+    settings: Settings | None = None,
+    engine: Engine | Callable[[Settings], Engine] | None = None,
+) -> FastAPI:
+    """Build the service. The lifespan loads the model once (``engine`` overrides ``settings.weights``:
+    an already built engine or a loader) and starts the inference worker."""
+    settings = settings or Settings()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.torch_threads is not None:
+            import torch
+
+            torch.set_num_threads(settings.torch_threads)
+        if engine is None:
+            model = await asyncio.to_thread(load_engine, settings)
+        elif callable(engine) and not hasattr(engine, "step_batch"):
+            model = await asyncio.to_thread(engine, settings)
+        else:
+            model = engine  # type: ignore[assignment]
+        service_metrics = ServiceMetrics(settings.max_batch)
+        session_manager = SessionManager(
+            settings.max_sessions,
+            settings.session_ttl_s,
+            state_factory(model),
+            on_evict=lambda _s: service_metrics.evictions.inc(),
+        )
+
+        def on_batch(size: int, batch_ms: float) -> None:
+            service_metrics.batches.inc()
+            service_metrics.batch_size.observe(size)
+
+        worker = InferenceWorker(
+            model,
+            settings.max_batch,
+            settings.max_batch_wait_ms / 1000.0,
+            live_streams=session_manager.live_count,
+            on_batch=on_batch,
+        )
+        decode_pool = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="gsdt-decode")
+        processor = FrameProcessor(
+            session_manager,
+            worker,
+            service_metrics,
+            decode_pool,
+            ImageLimits(max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels),
+        )
+        service_metrics.bind(
+            live_sessions=session_manager.live_count,
+            live_tracks=session_manager.live_tracks,
+            queue_depth=worker.queue_depth,
+        )
+        worker.start()
+        sweeper = asyncio.create_task(_sweep(session_manager, settings.sweep_interval_s), name="gsdt-sweeper")
+        app.state.metrics = service_metrics
+        app.state.runtime = Runtime(
+            settings=settings,
+            engine=model,
+            sessions=session_manager,
+            processor=processor,
+            metrics=service_metrics,
+        )
+        log.info("gsdt service ready (max_batch=%d, max_sessions=%d)", settings.max_batch, settings.max_sessions)
+        try:
+            yield
+        finally:
+            app.state.runtime = None
+            sweeper.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sweeper
+            await asyncio.to_thread(worker.stop)
+            decode_pool.shutdown(wait=False, cancel_futures=True)
+            session_manager.clear()
+
+    app = FastAPI(
+        title="GSDT tracking service",
+        version="1",
+        description=API_DESCRIPTION,
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
+    )
+    app.state.settings = settings
+    app.state.runtime = None
+    app.state.metrics = None
+    install_error_handlers(app)
+    for module in (health, sessions, frames, stream, metrics, docs):
+        app.include_router(module.router)
+    return app

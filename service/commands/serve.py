@@ -1,0 +1,66 @@
+"""``gsdt serve``: run the tracking service (one process; settings from ``GSDT_*`` variables)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "serve",
+        help="run the tracking service (REST + WebSocket)",
+        description="Run the tracking service. Every setting also reads a GSDT_* environment variable "
+        "(GSDT_WEIGHTS, GSDT_DEVICE, GSDT_INPUT_SIZE, GSDT_MAX_SESSIONS, GSDT_SESSION_TTL_S, GSDT_MAX_BATCH, "
+        "GSDT_MAX_BATCH_WAIT_MS, GSDT_MAX_IMAGE_BYTES, GSDT_MAX_IMAGE_PIXELS, GSDT_API_KEYS, GSDT_HOST, "
+        "GSDT_PORT, ...); flags given here win.",
+    )
+    p.add_argument("--host", default=None, help="address to bind (default: GSDT_HOST or 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="port to bind (default: GSDT_PORT or 8000)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes; must be 1: sessions live in the process's memory (scale with more containers "
+        "behind a balancer that keeps a session on one of them)",
+    )
+    p.add_argument("--weights", default=None, help="checkpoint (default: GSDT_WEIGHTS or the bundled model)")
+    p.add_argument("--device", default=None, help="torch device (default: GSDT_DEVICE or cpu)")
+    p.add_argument("--log-level", default=None, choices=["critical", "error", "warning", "info", "debug"])
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+    from pydantic import ValidationError
+
+    from service.app import create_app
+    from service.server import uvicorn_config
+    from service.settings import Settings
+
+    if args.workers != 1:
+        print(
+            f"gsdt serve: error: --workers must be 1, got {args.workers}: each session's tracker state lives in "
+            "the process that created it; run more containers behind a session-affine balancer instead",
+            file=sys.stderr,
+        )
+        return 2
+    overrides = {
+        key: value
+        for key, value in {
+            "host": args.host,
+            "port": args.port,
+            "weights": args.weights,
+            "device": args.device,
+            "log_level": args.log_level,
+        }.items()
+        if value is not None
+    }
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        print(f"gsdt serve: error: invalid settings:\n{exc}", file=sys.stderr)
+        return 2
+    server = uvicorn.Server(uvicorn_config(create_app(settings), settings))
+    server.run()
+    return 0 if server.started else 1

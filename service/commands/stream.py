@@ -1,0 +1,198 @@
+"""``gsdt stream``: send a video, image folder or MOT sequence to a running service, write MOT rows."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+FRAME_ENCODINGS = ("raw", "png", "jpeg")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "stream",
+        help="track a video / image folder / MOT sequence on a running server",
+        description="Send every frame of SOURCE to a running `gsdt serve` and write the tracks as "
+        "MOTChallenge rows (the same rows `gsdt track` writes).",
+    )
+    p.add_argument("source", help="a video file, a folder of images or a MOTChallenge sequence folder")
+    p.add_argument("--url", required=True, help="the server, e.g. http://127.0.0.1:8000")
+    p.add_argument("-o", "--output", required=True, help="MOT result file to write")
+    p.add_argument("--ws", action="store_true", help="stream over a WebSocket instead of one POST per frame")
+    p.add_argument("--api-key", default=None, help="API key (default: the GSDT_API_KEY environment variable)")
+    p.add_argument("--fps", type=float, default=None, help="frame rate (default: the source's, else 30)")
+    p.add_argument("--layer", type=int, default=None, help="GNN layer whose heads are used (default: last)")
+    p.add_argument("--det-thresh", type=float, default=None, help="detection threshold (default: server's)")
+    p.add_argument(
+        "--encoding",
+        choices=FRAME_ENCODINGS,
+        default="raw",
+        help="how frames travel: raw pixels in a msgpack envelope (lossless, the same results as `gsdt "
+        "track`), png (lossless, smaller, slower) or jpeg (smallest, lossy)",
+    )
+    p.add_argument("--jpeg-quality", type=int, default=95)
+    p.add_argument(
+        "--window",
+        type=int,
+        default=2,
+        help="WebSocket: frames sent ahead of their results (keep it under the server's queue size so "
+        "that nothing is dropped)",
+    )
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for one result")
+    p.add_argument("--keep-session", action="store_true", help="do not delete the session at the end")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+
+
+def encode_frame(image: np.ndarray, encoding: str, jpeg_quality: int) -> bytes | np.ndarray:
+    import cv2
+
+    if encoding == "raw":
+        return image
+    if encoding == "png":
+        ok, buf = cv2.imencode(".png", image)
+    else:
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    if not ok:
+        raise ValueError(f"could not encode a frame as {encoding}")
+    return buf.tobytes()
+
+
+def tracks_to_mot(response: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ids, left-top-width-height boxes and scores of one result."""
+    tracks = response.tracks  # type: ignore[attr-defined]
+    ids = np.array([t.track_id for t in tracks], dtype=np.int64)
+    boxes = np.array([t.box for t in tracks], dtype=np.float64).reshape(-1, 4)
+    ltwh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
+    scores = np.array([t.score for t in tracks], dtype=np.float64)
+    return ids, ltwh, scores
+
+
+def _progress(total: int | None, enabled: bool, label: str) -> object:
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="frame", desc=label, disable=not enabled, file=sys.stderr)
+
+
+def run(args: argparse.Namespace) -> int:
+    from api_schemas import SessionOptions
+    from gsdt_core.io.mot import MotResultWriter
+    from gsdt_core.io.sources import open_source
+    from service.client import ServiceError, ServiceUnavailable, TrackingClient
+
+    api_key = args.api_key or os.environ.get("GSDT_API_KEY") or None
+    if args.window < 1:
+        print("gsdt stream: error: --window must be at least 1", file=sys.stderr)
+        return 2
+    source = open_source(args.source)
+    fps = args.fps or source.fps or 30.0
+    options = {"fps": fps, "layer": args.layer}
+    if args.det_thresh is not None:
+        options["det_thresh"] = args.det_thresh
+    written = 0
+    with source, TrackingClient(args.url, api_key=api_key, timeout_s=args.timeout) as client:
+        try:
+            session = client.create_session(SessionOptions(**options))
+        except ServiceUnavailable as exc:
+            print(f"gsdt stream: error: {exc} (is `gsdt serve` running there?)", file=sys.stderr)
+            return 3
+        except ServiceError as exc:
+            print(f"gsdt stream: error: the server refused the session: {exc}", file=sys.stderr)
+            return 4
+        frames: Iterator[tuple[int, bytes | np.ndarray]] = (
+            (index, encode_frame(image, args.encoding, args.jpeg_quality)) for index, image in source
+        )
+        bar = _progress(source.num_frames, not args.no_progress, Path(args.source).name)
+        try:
+            with MotResultWriter(args.output) as writer:
+                if args.ws:
+                    written = _stream_ws(args, session.session_id, api_key, frames, writer, bar)
+                else:
+                    written = _stream_rest(client, session.session_id, frames, writer, bar)
+        except ServiceUnavailable as exc:
+            print(
+                f"gsdt stream: error: the server went away after {written} frames: {exc}; "
+                f"rows so far are in {args.output}",
+                file=sys.stderr,
+            )
+            return 3
+        except ServiceError as exc:
+            print(f"gsdt stream: error: the server refused a frame: {exc}", file=sys.stderr)
+            return 4
+        finally:
+            bar.close()  # type: ignore[attr-defined]
+        if not args.keep_session:
+            try:
+                client.delete_session(session.session_id)
+            except ServiceError:
+                pass
+    print(f"{written} frames tracked, rows written to {args.output}", file=sys.stderr)
+    return 0
+
+
+def _stream_rest(client: object, session_id: str, frames: Iterator, writer: object, bar: object) -> int:
+    from service.client import ServiceUnavailable
+
+    count = 0
+    for index, frame in frames:
+        for attempt in range(3):  # a repeat of the same index is answered from the server's cache
+            try:
+                result = client.track(session_id, frame, frame_index=index)  # type: ignore[attr-defined]
+                break
+            except ServiceUnavailable:
+                if attempt == 2:
+                    raise
+        ids, boxes, scores = tracks_to_mot(result)
+        writer.write_frame(result.frame_index, ids, boxes, scores)  # type: ignore[attr-defined]
+        count += 1
+        bar.update(1)  # type: ignore[attr-defined]
+    return count
+
+
+def _stream_ws(
+    args: argparse.Namespace, session_id: str, api_key: str | None, frames: Iterator, writer: object, bar: object
+) -> int:
+    from api_schemas import FrameResponse, StreamEnd, StreamError
+    from service.client import ServiceError, StreamClient, StreamClosed
+
+    count = 0
+    in_flight = 0
+
+    def handle(message: object) -> bool:
+        nonlocal count
+        if isinstance(message, StreamError):
+            raise ServiceError(f"{message.error.value}: {message.detail}", body=message)
+        if isinstance(message, StreamEnd):
+            return False
+        assert isinstance(message, FrameResponse)
+        if message.dropped_frames:
+            print(f"gsdt stream: warning: the server dropped frames {message.dropped_frames}", file=sys.stderr)
+        ids, boxes, scores = tracks_to_mot(message)
+        writer.write_frame(message.frame_index, ids, boxes, scores)  # type: ignore[attr-defined]
+        count += 1
+        bar.update(1)  # type: ignore[attr-defined]
+        return True
+
+    from service.client import ServiceUnavailable
+
+    with StreamClient.connect(args.url, session_id, api_key=api_key) as stream:
+        try:
+            for index, frame in frames:
+                stream.send(frame, frame_index=index)
+                in_flight += 1
+                if in_flight >= args.window:
+                    handle(stream.recv(timeout_s=args.timeout))
+                    in_flight -= 1
+            stream.end()
+            while handle(stream.recv(timeout_s=args.timeout)):
+                pass
+        except StreamClosed as exc:
+            raise ServiceUnavailable(str(exc)) from exc
+        except TimeoutError as exc:
+            raise ServiceUnavailable(f"no result within {args.timeout:g} s") from exc
+    return count

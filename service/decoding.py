@@ -1,0 +1,280 @@
+"""Turning request bodies and WebSocket messages into BGR uint8 images, within limits.
+
+Everything here is CPU work meant for the decode thread pool, never for the event loop.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from enum import Enum
+
+import cv2
+import numpy as np
+from pydantic import ValidationError
+
+from api_schemas import ChannelOrder, ErrorKind, FrameEnvelope, MsgpackDecodeError, unpack
+from api_schemas.codec import MSGPACK_MEDIA_TYPES
+from service.errors import ApiError
+from service.settings import ENVELOPE_OVERHEAD
+
+JPEG_MAGIC = b"\xff\xd8\xff"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+PNG_IEND = b"IEND\xaeB`\x82"
+JPEG_EOI = b"\xff\xd9"
+# SOFn markers carry the frame size; C4 (DHT), C8 (JPG) and CC (DAC) share the range but are not SOFs.
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+class ImageFormat(str, Enum):
+    JPEG = "image/jpeg"
+    PNG = "image/png"
+
+
+class BodyKind(str, Enum):
+    """What a body or binary message holds."""
+
+    ENCODED_IMAGE = "encoded_image"
+    ENVELOPE = "envelope"
+
+
+
+ACCEPTED_CONTENT_TYPES = ["image/jpeg", "image/png", "application/msgpack"]
+_IMAGE_TYPES = {"image/jpeg": ImageFormat.JPEG, "image/jpg": ImageFormat.JPEG, "image/png": ImageFormat.PNG}
+
+
+@dataclass(frozen=True)
+class ImageLimits:
+    max_bytes: int
+    max_pixels: int
+
+
+@dataclass(frozen=True)
+class DecodedFrame:
+    """A frame ready for the tracker."""
+
+    image: np.ndarray  # BGR uint8 [H, W, 3], C-contiguous
+    frame_index: int | None
+    timestamp: float | None
+    decode_ms: float
+
+
+def media_type(content_type: str | None) -> str:
+    """``'image/jpeg; q=1'`` -> ``'image/jpeg'``; missing -> ``''``."""
+    return (content_type or "").split(";", 1)[0].strip().lower()
+
+
+def classify_content_type(content_type: str | None) -> tuple[BodyKind, ImageFormat | None]:
+    """Map a request Content-Type to what the body should hold, or raise 415."""
+    mtype = media_type(content_type)
+    if mtype in _IMAGE_TYPES:
+        return BodyKind.ENCODED_IMAGE, _IMAGE_TYPES[mtype]
+    if mtype in MSGPACK_MEDIA_TYPES:
+        return BodyKind.ENVELOPE, None
+    raise ApiError(
+        415,
+        ErrorKind.UNSUPPORTED_MEDIA_TYPE,
+        "a frame must be sent as image/jpeg, image/png or an application/msgpack envelope",
+        expected=ACCEPTED_CONTENT_TYPES,
+        received=mtype or "(no Content-Type)",
+    )
+
+
+def sniff(data: bytes) -> ImageFormat | None:
+    if data.startswith(JPEG_MAGIC):
+        return ImageFormat.JPEG
+    if data.startswith(PNG_MAGIC):
+        return ImageFormat.PNG
+    return None
+
+
+def _png_size(data: bytes) -> tuple[int, int]:
+    if len(data) < 24 or data[12:16] != b"IHDR":
+        raise _truncated("PNG", "the IHDR header is missing")
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    pos = 2
+    n = len(data)
+    while pos + 4 <= n:
+        if data[pos] != 0xFF:
+            raise ApiError(
+                400, ErrorKind.INVALID_IMAGE, f"corrupt JPEG: expected a marker at byte {pos}", received="jpeg"
+            )
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0x01,) or 0xD0 <= marker <= 0xD7:
+            pos += 2
+            continue
+        length = int.from_bytes(data[pos + 2 : pos + 4], "big")
+        if marker in _JPEG_SOF:
+            if pos + 9 > n:
+                break
+            height = int.from_bytes(data[pos + 5 : pos + 7], "big")
+            width = int.from_bytes(data[pos + 7 : pos + 9], "big")
+            return width, height
+        if marker == 0xDA:  # start of scan before any SOF
+            break
+        pos += 2 + length
+    raise _truncated("JPEG", "no frame header (SOF) before the data ends")
+
+
+def _truncated(fmt: str, why: str) -> ApiError:
+    return ApiError(400, ErrorKind.TRUNCATED_IMAGE, f"truncated or corrupt {fmt}: {why}", received=fmt.lower())
+
+
+def _check_pixels(width: int, height: int, limits: ImageLimits) -> None:
+    if width <= 0 or height <= 0:
+        raise ApiError(400, ErrorKind.INVALID_IMAGE, f"image has an empty size {width}x{height}")
+    if width * height > limits.max_pixels:
+        raise ApiError(
+            413,
+            ErrorKind.IMAGE_TOO_LARGE,
+            f"image is {width}x{height} = {width * height} pixels, over the limit",
+            expected=f"at most {limits.max_pixels} pixels",
+            received=f"{width}x{height}",
+        )
+
+
+def check_size(data: bytes, limits: ImageLimits) -> None:
+    if not data:
+        raise ApiError(400, ErrorKind.EMPTY_BODY, "the frame is empty", expected="image bytes", received="0 bytes")
+    if len(data) > limits.max_bytes:
+        raise ApiError(
+            413,
+            ErrorKind.IMAGE_TOO_LARGE,
+            f"the frame is {len(data)} bytes, over the limit",
+            expected=f"at most {limits.max_bytes} bytes",
+            received=len(data),
+        )
+
+
+def to_bgr(image: np.ndarray, order: ChannelOrder = ChannelOrder.BGR) -> np.ndarray:
+    """Grey, grey + alpha-less [H, W, 1], BGRA/RGBA and 16-bit images become BGR uint8."""
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise ApiError(400, ErrorKind.INVALID_IMAGE, "expected 8- or 16-bit pixels", received=str(image.dtype))
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    channels = image.shape[2]
+    if channels == 4:
+        code = cv2.COLOR_RGBA2BGR if order is ChannelOrder.RGB else cv2.COLOR_BGRA2BGR
+        return cv2.cvtColor(image, code)
+    if channels == 3:
+        if order is ChannelOrder.RGB:
+            return cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+        return np.ascontiguousarray(image)
+    raise ApiError(400, ErrorKind.INVALID_IMAGE, "expected 1, 3 or 4 channels", received=channels)
+
+
+def decode_encoded(data: bytes, declared: ImageFormat | None, limits: ImageLimits) -> np.ndarray:
+    """Decode JPEG or PNG bytes; refuse other formats, mismatches, truncation and oversize images."""
+    check_size(data, limits)
+    found = sniff(data)
+    if found is None:
+        raise ApiError(
+            400,
+            ErrorKind.INVALID_IMAGE,
+            "the bytes are not a JPEG or PNG image",
+            expected=declared.value if declared else ["image/jpeg", "image/png"],
+            received=f"bytes starting {data[:8].hex()}",
+        )
+    if declared is not None and found is not declared:
+        raise ApiError(
+            415,
+            ErrorKind.UNSUPPORTED_MEDIA_TYPE,
+            "the Content-Type does not match the image bytes",
+            expected=declared.value,
+            received=found.value,
+        )
+    if found is ImageFormat.JPEG:
+        width, height = _jpeg_size(data)
+        if not data.rstrip(b"\x00").endswith(JPEG_EOI):
+            raise _truncated("JPEG", "the end-of-image marker is missing")
+    else:
+        width, height = _png_size(data)
+        if not data.endswith(PNG_IEND):
+            raise _truncated("PNG", "the IEND chunk is missing")
+    _check_pixels(width, height, limits)
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ApiError(400, ErrorKind.INVALID_IMAGE, f"the {found.name} data could not be decoded")
+    return to_bgr(image)
+
+
+def decode_raw(envelope: FrameEnvelope, limits: ImageLimits) -> np.ndarray:
+    assert envelope.array is not None and envelope.shape is not None
+    check_size(envelope.array, limits)
+    height, width = envelope.shape[0], envelope.shape[1]
+    _check_pixels(width, height, limits)
+    pixels = np.frombuffer(envelope.array, dtype=np.uint8).reshape(envelope.shape)
+    image = to_bgr(pixels, envelope.channel_order)
+    if image is pixels or not image.flags.writeable:
+        image = image.copy()
+    return image
+
+
+def parse_envelope(data: bytes, limits: ImageLimits) -> FrameEnvelope:
+    try:
+        raw = unpack(data, max_bytes=limits.max_bytes + ENVELOPE_OVERHEAD)
+    except MsgpackDecodeError as exc:
+        raise ApiError(
+            400, ErrorKind.MALFORMED_MSGPACK, str(exc), expected="one msgpack map", received=f"{len(data)} bytes"
+        ) from exc
+    if not isinstance(raw, dict):
+        raise ApiError(
+            400,
+            ErrorKind.INVALID_ENVELOPE,
+            "a msgpack frame must be a map with 'image' or 'array'",
+            expected="map",
+            received=type(raw).__name__,
+        )
+    try:
+        return FrameEnvelope.model_validate(raw)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or 'envelope'}: {e['msg']}" for e in exc.errors()
+        )
+        raise ApiError(
+            400,
+            ErrorKind.INVALID_ENVELOPE,
+            f"invalid msgpack frame envelope: {problems}",
+            expected=sorted(FrameEnvelope.model_fields),
+            received=sorted(str(k) for k in raw)[:16],
+        ) from exc
+
+
+def decode_frame(
+    data: bytes, kind: BodyKind | None, declared: ImageFormat | None, limits: ImageLimits
+) -> DecodedFrame:
+    """Decode one frame. ``kind`` None (WebSocket): encoded image if it has JPEG/PNG magic, else envelope."""
+    start = time.perf_counter()
+    if not data:
+        check_size(data, limits)
+    if len(data) > limits.max_bytes + ENVELOPE_OVERHEAD:
+        check_size(data, limits)
+    if kind is None:
+        kind = BodyKind.ENCODED_IMAGE if sniff(data) is not None else BodyKind.ENVELOPE
+    frame_index: int | None = None
+    timestamp: float | None = None
+    if kind is BodyKind.ENCODED_IMAGE:
+        image = decode_encoded(data, declared, limits)
+    else:
+        envelope = parse_envelope(data, limits)
+        frame_index, timestamp = envelope.frame_index, envelope.timestamp
+        if envelope.image is not None:
+            image = decode_encoded(envelope.image, None, limits)
+        else:
+            image = decode_raw(envelope, limits)
+    return DecodedFrame(
+        image=image,
+        frame_index=frame_index,
+        timestamp=timestamp,
+        decode_ms=(time.perf_counter() - start) * 1000.0,
+    )

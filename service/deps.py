@@ -1,0 +1,95 @@
+"""FastAPI dependencies, as ``Annotated`` aliases."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Header, Request
+from starlette.requests import HTTPConnection
+
+from api_schemas import ResultFormat
+from api_schemas.codec import MSGPACK_MEDIA_TYPES
+from service.auth import authorization_error
+from service.metrics import ServiceMetrics
+from service.processing import FrameProcessor
+from service.sessions import Session, SessionManager
+from service.settings import Settings
+
+
+@dataclass
+class Runtime:
+    """What the lifespan builds once and every request uses."""
+
+    settings: Settings
+    engine: object
+    sessions: SessionManager
+    processor: FrameProcessor
+    metrics: ServiceMetrics
+
+
+def get_runtime(conn: HTTPConnection) -> Runtime:
+    runtime: Runtime | None = getattr(conn.app.state, "runtime", None)
+    if runtime is None:
+        raise RuntimeError("the service runtime is not started (lifespan not run)")
+    return runtime
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+
+def get_settings(conn: HTTPConnection) -> Settings:
+    return conn.app.state.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+def require_api_key(request: Request, settings: SettingsDep) -> None:
+    error = authorization_error(request, settings.api_keys)
+    if error is not None:
+        raise error
+
+
+Authorized = Depends(require_api_key)
+
+
+def get_sessions(runtime: RuntimeDep) -> SessionManager:
+    return runtime.sessions
+
+
+SessionsDep = Annotated[SessionManager, Depends(get_sessions)]
+
+
+def get_session(session_id: str, sessions: SessionsDep) -> Session:
+    return sessions.get(session_id)
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+def get_processor(runtime: RuntimeDep) -> FrameProcessor:
+    return runtime.processor
+
+
+ProcessorDep = Annotated[FrameProcessor, Depends(get_processor)]
+
+
+def get_metrics(runtime: RuntimeDep) -> ServiceMetrics:
+    return runtime.metrics
+
+
+MetricsDep = Annotated[ServiceMetrics, Depends(get_metrics)]
+
+
+def wants_msgpack(accept: str | None) -> bool:
+    if not accept:
+        return False
+    return any(part.split(";", 1)[0].strip().lower() in MSGPACK_MEDIA_TYPES for part in accept.split(","))
+
+
+def get_result_format(accept: Annotated[str | None, Header()] = None) -> ResultFormat:
+    return ResultFormat.MSGPACK if wants_msgpack(accept) else ResultFormat.JSON
+
+
+ResultFormatDep = Annotated[ResultFormat, Depends(get_result_format)]

@@ -1,0 +1,50 @@
+"""Loading the tracking engine and opening per-session tracker state from API options."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+from api_schemas import ErrorKind, SessionOptions
+from service.errors import ApiError
+from service.settings import Settings
+
+if TYPE_CHECKING:
+    from gsdt_core.pipeline import Engine, StreamState
+
+
+
+def load_engine(settings: Settings) -> Engine:
+    """The engine the settings describe (``GSDT_WEIGHTS`` unset: the bundled default model)."""
+    from gsdt_core.pipeline import Engine
+
+    return Engine.load(weights=settings.weights, device=settings.device, input_size=settings.input_size)
+
+
+def state_factory(engine: Engine) -> Callable[[SessionOptions], StreamState]:
+    """Opens a tracker stream for a session, refusing a model layer the network does not have."""
+    from gsdt_core.pipeline import StreamOptions
+
+    layers = int(engine.config.num_gnn_layers)
+
+    def new_state(options: SessionOptions) -> StreamState:
+        if options.layer is not None and options.layer > layers:
+            raise ApiError(
+                422,
+                ErrorKind.INVALID_REQUEST,
+                f"layer {options.layer} does not exist: the model has {layers} GNN layers",
+                expected=f"0..{layers} or null (the last layer)",
+                received=options.layer,
+            )
+        return engine.new_stream(
+            StreamOptions(
+                fps=options.fps,
+                layer=options.layer,
+                det_thresh=options.det_thresh,
+                embedding_thresh=options.embedding_thresh,
+                iou_thresh=options.iou_thresh,
+                max_lost_seconds=options.max_lost_seconds,
+            )
+        )
+
+    return new_state

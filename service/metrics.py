@@ -1,0 +1,98 @@
+"""Prometheus metrics of one app instance (its own registry: no process-global collectors)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from enum import Enum
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.exposition import CONTENT_TYPE_LATEST
+
+from api_schemas import ErrorKind
+
+LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
+
+
+class Transport(str, Enum):
+    """How a frame reached the service."""
+
+    REST = "rest"
+    WS = "ws"
+
+
+class ServiceMetrics:
+    """Frames, per-stage latency, batch sizes, queue depth, live sessions and tracks, errors by kind."""
+
+    content_type = CONTENT_TYPE_LATEST
+
+    def __init__(self, max_batch: int) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        self.frames = Counter(
+            "gsdt_frames", "Frames tracked, by transport", ["transport"], registry=self.registry
+        )
+        self.replayed = Counter(
+            "gsdt_frames_replayed", "Repeated frame indices answered from the cache", registry=self.registry
+        )
+        self.dropped = Counter(
+            "gsdt_frames_dropped",
+            "WebSocket frames dropped (oldest first) because a session queue was full",
+            registry=self.registry,
+        )
+        self.stage_latency = Histogram(
+            "gsdt_stage_latency_seconds",
+            "Per-frame latency by stage: image_decode, queue (waiting for the worker), engine (the whole "
+            "batched step) and its stages (letterbox, backbone, gnn_heads, decode, association, node_cache), "
+            "total (frame received to result ready)",
+            ["stage"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        batch_buckets = sorted({1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64, 128, 256, max_batch} - {0})
+        self.batch_size = Histogram(
+            "gsdt_batch_size",
+            "Frames per forward pass of the inference worker",
+            buckets=[b for b in batch_buckets if b <= max_batch],
+            registry=self.registry,
+        )
+        self.batches = Counter("gsdt_batches", "Forward passes of the inference worker", registry=self.registry)
+        self.errors = Counter("gsdt_errors", "Refused or failed requests, by kind", ["kind"], registry=self.registry)
+        self.evictions = Counter(
+            "gsdt_sessions_evicted", "Sessions evicted after being idle", registry=self.registry
+        )
+        self.sessions_created = Counter(
+            "gsdt_sessions_created", "Sessions created", registry=self.registry
+        )
+        self.queue_depth = Gauge(
+            "gsdt_queue_depth", "Frames waiting for the inference worker", registry=self.registry
+        )
+        self.ws_queue_depth = Gauge(
+            "gsdt_ws_queue_depth", "Frames buffered in WebSocket session queues", registry=self.registry
+        )
+        self.live_sessions = Gauge("gsdt_live_sessions", "Live sessions", registry=self.registry)
+        self.live_tracks = Gauge(
+            "gsdt_live_tracks", "Tracks held by the trackers of all live sessions", registry=self.registry
+        )
+        for kind in ErrorKind:
+            self.errors.labels(kind=kind.value)
+        for transport in (Transport.REST, Transport.WS):
+            self.frames.labels(transport=transport.value)
+
+    def bind(
+        self,
+        live_sessions: Callable[[], float],
+        live_tracks: Callable[[], float],
+        queue_depth: Callable[[], float],
+    ) -> None:
+        """Gauges read at scrape time from the objects that own the numbers."""
+        self.live_sessions.set_function(live_sessions)
+        self.live_tracks.set_function(live_tracks)
+        self.queue_depth.set_function(queue_depth)
+
+    def error(self, kind: ErrorKind) -> None:
+        self.errors.labels(kind=kind.value).inc()
+
+    def observe_stage(self, stage: str, milliseconds: float) -> None:
+        self.stage_latency.labels(stage=stage).observe(milliseconds / 1000.0)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

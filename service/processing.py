@@ -1,0 +1,187 @@
+"""From a decoded frame to a result: ordering, idempotent replay, the worker, bookkeeping, metrics."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from concurrent.futures import Executor
+from typing import TYPE_CHECKING
+
+from api_schemas import ErrorKind, FrameResponse, TrackOut, TrackState
+from service.decoding import BodyKind, DecodedFrame, ImageFormat, ImageLimits, decode_frame
+from service.errors import ApiError, session_not_found
+from service.metrics import ServiceMetrics, Transport
+from service.sessions import Session, SessionManager
+from service.worker import InferenceWorker, JobOutput, WorkerStopped
+
+if TYPE_CHECKING:
+    from gsdt_core.pipeline import FrameResult
+
+
+# Engine timing keys that are not per-stage milliseconds (the batch size is reported on its own).
+ENGINE_NOT_TIMINGS = frozenset({"batch_size"})
+
+
+def to_response(
+    session: Session,
+    frame_index: int,
+    output: JobOutput,
+    decoded: DecodedFrame,
+    dropped: list[int],
+) -> FrameResponse:
+    result: FrameResult = output.result
+    timings = {"image_decode": decoded.decode_ms, "queue": output.queue_ms}
+    for stage, ms in result.timings_ms.items():
+        if stage in ENGINE_NOT_TIMINGS:
+            continue
+        timings["engine" if stage == "total" else stage] = float(ms)
+    return FrameResponse(
+        session_id=session.session_id,
+        frame_index=frame_index,
+        tracks=[
+            TrackOut(
+                track_id=int(t.track_id),
+                box=tuple(float(v) for v in t.box),  # type: ignore[arg-type]
+                score=float(t.score),
+                state=TrackState(t.state),
+            )
+            for t in result.tracks
+        ],
+        timings_ms=timings,
+        batch_size=output.batch_size,
+        dropped_frames=dropped,
+        timestamp=decoded.timestamp,
+    )
+
+
+class FrameProcessor:
+    """Decodes off the event loop and runs frames through the worker, one at a time per session."""
+
+    def __init__(
+        self,
+        sessions: SessionManager,
+        worker: InferenceWorker,
+        metrics: ServiceMetrics,
+        decode_pool: Executor,
+        limits: ImageLimits,
+    ) -> None:
+        self.sessions = sessions
+        self.worker = worker
+        self.metrics = metrics
+        self.decode_pool = decode_pool
+        self.limits = limits
+        self._finishing: set[asyncio.Task[FrameResponse]] = set()
+
+    async def decode(self, data: bytes, kind: BodyKind | None, declared: ImageFormat | None) -> DecodedFrame:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self.decode_pool, decode_frame, data, kind, declared, self.limits)
+
+    @staticmethod
+    def _order(session: Session, requested: int | None, skipped: int) -> int | FrameResponse:
+        """The index this frame takes, or the cached result of a repeated last index; 409 otherwise."""
+        expected = session.last_index + 1 + skipped
+        if requested is None:
+            return expected
+        if requested == session.last_index and session.last_response is not None:
+            return session.last_response
+        if requested != expected:
+            raise ApiError(
+                409,
+                ErrorKind.FRAME_ORDER,
+                f"frames of a session are processed strictly in order: expected frame_index {expected}"
+                + (f" (or {session.last_index} to repeat the last one)" if session.last_index else ""),
+                expected=expected,
+                received=requested,
+                expected_frame_index=expected,
+            )
+        return expected
+
+    def replay(self, session: Session, requested: int | None) -> FrameResponse | None:
+        """The cached result when ``requested`` repeats the session's last index (no decoding needed)."""
+        if requested is None or requested != session.last_index or session.last_response is None:
+            return None
+        self.metrics.replayed.inc()
+        self.sessions.touch(session)
+        return session.last_response.model_copy(update={"replayed": True, "dropped_frames": []})
+
+    async def track(
+        self,
+        session: Session,
+        decoded: DecodedFrame,
+        transport: Transport,
+        requested_index: int | None = None,
+        skipped: int = 0,
+        received_at: float | None = None,
+    ) -> FrameResponse:
+        """Process one decoded frame of ``session``.
+
+        ``skipped`` frames (dropped from a WebSocket queue) consume the indices before this one. A frame is
+        either processed completely (state advanced, result cached) or not at all: cancellation of the
+        caller never leaves a half-recorded frame, and the session lock is held until the worker is done.
+        """
+        started = received_at if received_at is not None else time.perf_counter()
+        requested = requested_index if requested_index is not None else decoded.frame_index
+        await session.lock.acquire()
+        try:
+            if not session.is_open:
+                raise session_not_found(session.session_id)
+            if transport is Transport.REST and session.streaming:
+                raise ApiError(
+                    409,
+                    ErrorKind.SESSION_BUSY,
+                    "the session is streaming over a WebSocket; send its frames there or end the stream",
+                    expected="no WebSocket attached",
+                    received="WebSocket attached",
+                )
+            order = self._order(session, requested, skipped)
+            if isinstance(order, FrameResponse):
+                cached = self.replay(session, requested)
+                assert cached is not None
+                return cached
+            try:
+                future = self.worker.submit(session.session_id, session.state, decoded.image)
+            except WorkerStopped as exc:
+                raise ApiError(503, ErrorKind.NOT_READY, str(exc)) from exc
+        except BaseException:
+            session.lock.release()
+            raise
+        finish = asyncio.ensure_future(self._finish(session, future, order, decoded, skipped, transport, started))
+        self._finishing.add(finish)
+        finish.add_done_callback(self._finishing.discard)
+        return await asyncio.shield(finish)
+
+    async def _finish(
+        self,
+        session: Session,
+        future: asyncio.Future[JobOutput],
+        frame_index: int,
+        decoded: DecodedFrame,
+        skipped: int,
+        transport: Transport,
+        started: float,
+    ) -> FrameResponse:
+        try:
+            try:
+                output = await future
+            except WorkerStopped as exc:
+                raise ApiError(503, ErrorKind.NOT_READY, str(exc)) from exc
+            except Exception as exc:
+                raise ApiError(
+                    500, ErrorKind.ENGINE_ERROR, f"the tracker failed on this frame: {type(exc).__name__}: {exc}"
+                ) from exc
+            dropped = list(range(session.last_index + 1, frame_index))
+            response = to_response(session, frame_index, output, decoded, dropped)
+            session.last_index = frame_index
+            session.last_response = response
+            self.sessions.touch(session)
+            total_ms = (time.perf_counter() - started) * 1000.0
+            response.timings_ms["total"] = total_ms
+            self._observe(response, transport)
+            return response
+        finally:
+            session.lock.release()
+
+    def _observe(self, response: FrameResponse, transport: Transport) -> None:
+        self.metrics.frames.labels(transport=transport.value).inc()
+        for stage, ms in response.timings_ms.items():
+            self.metrics.observe_stage(stage, ms)

@@ -1,0 +1,106 @@
+"""``POST /v1/sessions/{id}/frames``: one frame in, its tracks out."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request, Response
+from starlette.requests import ClientDisconnect
+
+from api_schemas import ErrorBody, ErrorKind, FrameResponse
+from service.decoding import ACCEPTED_CONTENT_TYPES, classify_content_type
+from service.deps import Authorized, ProcessorDep, ResultFormatDep, SessionDep, SettingsDep
+from service.errors import ApiError
+from service.metrics import Transport
+from service.responses import MSGPACK_RESPONSE_DOC, encode
+
+router = APIRouter(prefix="/v1/sessions", tags=["frames"], dependencies=[Authorized])
+
+_BINARY = {"schema": {"type": "string", "format": "binary"}}
+_BODY_DOC = {
+    "requestBody": {
+        "required": True,
+        "description": "an encoded image, or a msgpack map {image | array + shape, frame_index?, timestamp?}",
+        "content": {ctype: _BINARY for ctype in ACCEPTED_CONTENT_TYPES},
+    }
+}
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    """The whole body, refusing it as soon as it passes ``limit`` bytes."""
+    declared = request.headers.get("content-length", "")
+    if declared.isdigit() and int(declared) > limit:
+        raise _too_large(int(declared), limit)
+    chunks: list[bytes] = []
+    size = 0
+    try:
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > limit:
+                raise _too_large(size, limit)
+            chunks.append(chunk)
+    except ClientDisconnect as exc:
+        raise ApiError(
+            400,
+            ErrorKind.CLIENT_DISCONNECTED,
+            "the client went away before the frame was complete; nothing was processed",
+            received=f"{size} bytes",
+        ) from exc
+    return b"".join(chunks)
+
+
+def _too_large(size: int, limit: int) -> ApiError:
+    return ApiError(
+        413,
+        ErrorKind.IMAGE_TOO_LARGE,
+        f"the body is {size} bytes or more, over the limit",
+        expected=f"at most {limit} bytes",
+        received=size,
+    )
+
+
+@router.post(
+    "/{session_id}/frames",
+    response_model=FrameResponse,
+    summary="Track one frame",
+    openapi_extra=_BODY_DOC,
+    responses={
+        200: MSGPACK_RESPONSE_DOC,
+        400: {"model": ErrorBody, "description": "not an image, truncated, empty, malformed msgpack"},
+        401: {"model": ErrorBody, "description": "missing or invalid API key"},
+        404: {"model": ErrorBody, "description": "unknown session"},
+        409: {"model": ErrorBody, "description": "frame_index out of order (body has expected_frame_index)"},
+        413: {"model": ErrorBody, "description": "image over the byte or pixel limit"},
+        415: {"model": ErrorBody, "description": "unsupported Content-Type"},
+    },
+)
+async def post_frame(
+    request: Request,
+    session: SessionDep,
+    processor: ProcessorDep,
+    settings: SettingsDep,
+    fmt: ResultFormatDep,
+    frame_index: Annotated[
+        int | None, Query(ge=1, description="1-based index; a repeat of the last one replays its result")
+    ] = None,
+) -> Response:
+    received_at = time.perf_counter()
+    kind, declared = classify_content_type(request.headers.get("content-type"))
+    cached = processor.replay(session, frame_index)
+    if cached is not None:
+        return encode(cached, fmt)
+    body = await read_body(request, settings.max_message_bytes)
+    decoded = await processor.decode(body, kind, declared)
+    if frame_index is not None and decoded.frame_index is not None and frame_index != decoded.frame_index:
+        raise ApiError(
+            400,
+            ErrorKind.INVALID_ENVELOPE,
+            "frame_index in the query and in the envelope differ",
+            expected=frame_index,
+            received=decoded.frame_index,
+        )
+    response = await processor.track(
+        session, decoded, Transport.REST, requested_index=frame_index, received_at=received_at
+    )
+    return encode(response, fmt)

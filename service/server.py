@@ -1,0 +1,26 @@
+"""Running the app under uvicorn with the limits the settings imply."""
+
+from __future__ import annotations
+
+import uvicorn
+from fastapi import FastAPI
+
+from service.settings import Settings
+
+
+def uvicorn_config(app: FastAPI, settings: Settings, **overrides: object) -> uvicorn.Config:
+    """One process, one event loop. WebSocket messages up to 4x the frame limit reach the app, which closes
+    over-limit ones with 1009 and a JSON reason; larger ones are refused by the protocol layer (also 1009)."""
+    options: dict[str, object] = {
+        "host": settings.host,
+        "port": settings.port,
+        "workers": 1,
+        "log_level": settings.log_level,
+        "ws_max_size": settings.max_message_bytes * 4,
+        "ws_ping_interval": 20.0,
+        "ws_ping_timeout": 20.0,
+        "timeout_graceful_shutdown": 10,
+        "proxy_headers": True,
+    }
+    options.update(overrides)
+    return uvicorn.Config(app, **options)  # type: ignore[arg-type]

@@ -1,0 +1,77 @@
+"""Service settings, read from ``GSDT_*`` environment variables."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+ENVELOPE_OVERHEAD = 4096  # bytes a msgpack envelope may add around one image
+
+
+class Settings(BaseSettings):
+    """Everything the tracking service can be told; every field has a ``GSDT_`` environment variable."""
+
+    model_config = SettingsConfigDict(env_prefix="GSDT_", extra="ignore")
+
+    weights: str | None = Field(default=None, description="checkpoint path; unset: the bundled model")
+    device: str = Field(default="cpu", description="torch device, e.g. cpu or cuda:0")
+    input_size: Annotated[tuple[int, int] | None, NoDecode] = Field(
+        default=None, description="network input WIDTHxHEIGHT (multiples of 32); unset: the checkpoint's"
+    )
+    max_sessions: int = Field(default=64, ge=1, le=10_000)
+    session_ttl_s: float = Field(default=300.0, gt=0.0, description="idle seconds before a session is evicted")
+    sweep_interval_s: float = Field(default=5.0, gt=0.0, description="how often idle sessions are looked for")
+    max_batch: int = Field(default=8, ge=1, le=256, description="frames (distinct sessions) per forward pass")
+    max_batch_wait_ms: float = Field(
+        default=5.0, ge=0.0, le=1000.0, description="how long the worker waits to fill a batch"
+    )
+    max_image_bytes: int = Field(default=16 * 1024 * 1024, ge=1024)
+    max_image_pixels: int = Field(default=4096 * 2304, ge=64 * 64)
+    ws_queue_size: int = Field(default=4, ge=1, le=1024, description="frames buffered per WebSocket stream")
+    decode_threads: int = Field(default=2, ge=1, le=64)
+    torch_threads: int | None = Field(default=None, ge=1, description="torch intra-op threads; unset: torch's")
+    api_keys: Annotated[tuple[str, ...], NoDecode] = Field(
+        default=(), description="comma-separated keys; empty: no authentication"
+    )
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    log_level: str = "info"
+
+    @field_validator("input_size", mode="before")
+    @classmethod
+    def _parse_size(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip().lower()
+            if not text:
+                return None
+            parts = text.replace(",", "x").split("x")
+            if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+                raise ValueError(f"expected WIDTHxHEIGHT such as 640x384, got {value!r}")
+            return (int(parts[0]), int(parts[1]))
+        return value
+
+    @field_validator("input_size")
+    @classmethod
+    def _check_size(cls, value: tuple[int, int] | None) -> tuple[int, int] | None:
+        if value is not None and (value[0] % 32 or value[1] % 32 or min(value) <= 0):
+            raise ValueError(f"input size must be positive multiples of 32, got {value[0]}x{value[1]}")
+        return value
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _parse_keys(cls, value: object) -> object:
+        if isinstance(value, str):
+            return tuple(k.strip() for k in value.split(",") if k.strip())
+        return value
+
+    @property
+    def auth_enabled(self) -> bool:
+        return bool(self.api_keys)
+
+    @property
+    def max_message_bytes(self) -> int:
+        """Largest frame message (body or WebSocket message): an image plus envelope overhead."""
+        return self.max_image_bytes + ENVELOPE_OVERHEAD

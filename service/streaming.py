@@ -1,0 +1,233 @@
+"""One WebSocket stream of a session: a bounded frame queue (drop oldest) feeding the frame processor."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import time
+from collections import deque
+from enum import Enum
+
+from pydantic import ValidationError
+from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
+
+from api_schemas import EndControl, ErrorKind, ResultFormat, StreamEnd, StreamError
+from api_schemas.errors import ErrorBody
+from service.errors import (
+    WS_CLOSE_NORMAL,
+    WS_CLOSE_NOT_FOUND,
+    WS_CLOSE_TOO_BIG,
+    ApiError,
+)
+from service.metrics import ServiceMetrics, Transport
+from service.processing import FrameProcessor
+from service.responses import encode_bytes
+from service.sessions import Session
+
+log = logging.getLogger(__name__)
+
+
+class StreamPhase(str, Enum):
+    OPEN = "open"  # frames are read and processed
+    ENDING = "ending"  # the client sent "end": the queue is drained, then the stream closes normally
+    CLOSED = "closed"  # the client went away or the server closed the stream: stop now
+
+
+def close_reason(error: ErrorKind, **extra: object) -> str:
+    """A JSON close reason, within the 123 bytes a close frame allows."""
+    reason = json.dumps({"error": error.value, **extra}, separators=(",", ":"))
+    return reason if len(reason.encode()) <= 123 else json.dumps({"error": error.value})
+
+
+class StreamConnection:
+    """Reads frames into a bounded queue and processes them one at a time, in order.
+
+    When the queue is full the oldest waiting frame is dropped; the next result lists the indices dropped
+    since the previous one (``dropped_frames``), so a slow client or a burst never grows memory.
+    """
+
+    def __init__(
+        self,
+        websocket: WebSocket,
+        session: Session,
+        processor: FrameProcessor,
+        metrics: ServiceMetrics,
+        fmt: ResultFormat,
+        queue_size: int,
+        max_message_bytes: int,
+    ) -> None:
+        self.ws = websocket
+        self.session = session
+        self.processor = processor
+        self.metrics = metrics
+        self.fmt = fmt
+        self.queue_size = queue_size
+        self.max_message_bytes = max_message_bytes
+        self.phase = StreamPhase.OPEN
+        self._queue: deque[tuple[bytes, float]] = deque()
+        self._wake = asyncio.Event()
+        self._send_lock = asyncio.Lock()
+        self._skipped = 0
+        self.frames_processed = 0
+        self.frames_dropped = 0
+
+    async def run(self) -> None:
+        receiver = asyncio.create_task(self._receive(), name=f"ws-recv-{self.session.session_id}")
+        worker = asyncio.create_task(self._process(), name=f"ws-proc-{self.session.session_id}")
+        try:
+            done, _ = await asyncio.wait({receiver, worker}, return_when=asyncio.FIRST_COMPLETED)
+            if receiver in done and self.phase is StreamPhase.ENDING:
+                await worker  # drain the queue, send the end message, close
+            for task in (receiver, worker):
+                if not task.done():
+                    task.cancel()
+            for task in (receiver, worker):
+                try:
+                    await task
+                except (asyncio.CancelledError, WebSocketDisconnect):
+                    pass
+                except Exception:
+                    log.exception("WebSocket stream of session %s failed", self.session.session_id)
+        finally:
+            self.phase = StreamPhase.CLOSED
+            self.metrics.ws_queue_depth.dec(len(self._queue))
+            self._queue.clear()
+
+    # -- sending ----------------------------------------------------------------------------------------
+
+    async def _send(self, payload: bytes | str) -> bool:
+        if self.phase is StreamPhase.CLOSED:
+            return False
+        async with self._send_lock:
+            try:
+                if isinstance(payload, bytes):
+                    await self.ws.send_bytes(payload)
+                else:
+                    await self.ws.send_text(payload)
+            except (WebSocketDisconnect, RuntimeError, OSError):
+                self._gone()
+                return False
+        return True
+
+    async def send_error(self, body: ErrorBody) -> bool:
+        self.metrics.error(body.error)
+        message = StreamError(**body.model_dump())
+        return await self._send(encode_bytes(message, self.fmt))
+
+    async def close(self, code: int, reason: str) -> None:
+        if self.phase is StreamPhase.CLOSED:
+            return
+        self.phase = StreamPhase.CLOSED
+        self._wake.set()
+        async with self._send_lock:
+            if self.ws.application_state is WebSocketState.CONNECTED:
+                try:
+                    await self.ws.close(code=code, reason=reason)
+                except (RuntimeError, OSError):
+                    pass
+
+    def _gone(self) -> None:
+        self.phase = StreamPhase.CLOSED
+        self._wake.set()
+
+    # -- receiving --------------------------------------------------------------------------------------
+
+    async def _receive(self) -> None:
+        while self.phase is StreamPhase.OPEN:
+            try:
+                message = await self.ws.receive()
+            except (WebSocketDisconnect, RuntimeError):
+                self._gone()
+                return
+            if message["type"] == "websocket.disconnect":
+                self._gone()
+                return
+            data = message.get("bytes")
+            text = message.get("text")
+            if data is not None:
+                await self._on_frame(data)
+            elif text is not None:
+                await self._on_control(text)
+
+    async def _on_frame(self, data: bytes) -> None:
+        if len(data) > self.max_message_bytes:
+            self.metrics.error(ErrorKind.MESSAGE_TOO_LARGE)
+            await self.close(
+                WS_CLOSE_TOO_BIG,
+                close_reason(ErrorKind.MESSAGE_TOO_LARGE, limit=self.max_message_bytes, received=len(data)),
+            )
+            return
+        if len(self._queue) >= self.queue_size:
+            self._queue.popleft()
+            self._skipped += 1
+            self.frames_dropped += 1
+            self.metrics.dropped.inc()
+            self.metrics.ws_queue_depth.dec()
+        self._queue.append((data, time.perf_counter()))
+        self.metrics.ws_queue_depth.inc()
+        self._wake.set()
+
+    async def _on_control(self, text: str) -> None:
+        try:
+            EndControl.model_validate_json(text)
+        except ValidationError:
+            await self.send_error(
+                ErrorBody(
+                    error=ErrorKind.BAD_CONTROL_MESSAGE,
+                    detail="text messages are control messages; frames go in binary messages",
+                    expected='{"type": "end"}',
+                    received=text[:64],
+                )
+            )
+            return
+        self.phase = StreamPhase.ENDING
+        self._wake.set()
+
+    # -- processing -------------------------------------------------------------------------------------
+
+    async def _process(self) -> None:
+        while True:
+            if self.phase is StreamPhase.CLOSED:
+                return
+            if not self._queue:
+                if self.phase is StreamPhase.ENDING:
+                    await self._finish()
+                    return
+                self._wake.clear()
+                await self._wake.wait()
+                continue
+            data, received_at = self._queue.popleft()
+            self.metrics.ws_queue_depth.dec()
+            skipped, self._skipped = self._skipped, 0
+            try:
+                if not self.session.is_open:
+                    raise ApiError(404, ErrorKind.SESSION_NOT_FOUND, "the session was deleted or evicted")
+                decoded = await self.processor.decode(data, None, None)
+                response = await self.processor.track(
+                    self.session, decoded, Transport.WS, skipped=skipped, received_at=received_at
+                )
+            except ApiError as exc:
+                self._skipped += skipped  # a refused frame takes no index; the drops stay pending
+                if exc.kind is ErrorKind.SESSION_NOT_FOUND:
+                    self.metrics.error(exc.kind)
+                    await self.close(WS_CLOSE_NOT_FOUND, close_reason(exc.kind, detail="session closed"))
+                    return
+                await self.send_error(exc.body)
+                continue
+            if response.replayed:
+                self._skipped += skipped
+            else:
+                self.frames_processed += 1
+            if not await self._send(encode_bytes(response, self.fmt)):
+                return
+
+    async def _finish(self) -> None:
+        end = StreamEnd(
+            session_id=self.session.session_id,
+            frames_processed=self.frames_processed,
+            frames_dropped=self.frames_dropped,
+            last_frame_index=self.session.last_index,
+        )
+        await self._send(encode_bytes(end, self.fmt))
+        await self.close(WS_CLOSE_NORMAL, "end")

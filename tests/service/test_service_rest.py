@@ -1,0 +1,213 @@
+"""REST sessions and frames against a live server, compared with the engine run in-process."""
+
+from __future__ import annotations
+
+import threading
+
+import cv2
+import httpx
+import numpy as np
+
+from api_schemas import FrameResponse, SessionInfo, SessionOptions, pack, unpack
+from gsdt_core.pipeline import Engine, StreamOptions
+from service.client import TrackingClient
+from service_helpers import LiveServer, assert_same_run, assert_same_tracks, run_in_process
+
+JPEG = {"Content-Type": "image/jpeg"}
+
+
+def _session(url: str, **options: object) -> str:
+    response = httpx.post(f"{url}/v1/sessions", json=options or None)
+    assert response.status_code == 201, response.text
+    return response.json()["session_id"]
+
+
+def test_rest_session_gives_the_same_tracks_as_in_process(
+    server: LiveServer, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    expected = run_in_process(engine, tud_images, StreamOptions(fps=25))
+    sid = _session(server.url, fps=25)
+    got = []
+    with httpx.Client(base_url=server.url) as http:
+        for index, jpeg in enumerate(tud_jpegs, start=1):
+            response = http.post(f"/v1/sessions/{sid}/frames", content=jpeg, headers=JPEG)
+            assert response.status_code == 200, response.text
+            assert response.headers["content-type"] == "application/json"
+            result = FrameResponse.model_validate_json(response.content)
+            assert result.frame_index == index and result.session_id == sid and not result.replayed
+            assert {"image_decode", "queue", "backbone", "engine", "total"} <= set(result.timings_ms)
+            got.append(result)
+        info = SessionInfo.model_validate_json(http.get(f"/v1/sessions/{sid}").content)
+    assert_same_run(got, expected)
+    assert info.frames_processed == info.last_frame_index == len(tud_jpegs)
+    assert info.live_tracks > 0
+
+
+def test_msgpack_envelopes_and_results(
+    server: LiveServer, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    """Raw arrays and image bytes in msgpack envelopes, with frame_index and timestamp; msgpack results."""
+    expected = run_in_process(engine, tud_images[:4])
+    sid = _session(server.url)
+    got = []
+    with httpx.Client(base_url=server.url, headers={"Accept": "application/msgpack"}) as http:
+        for index, (jpeg, image) in enumerate(zip(tud_jpegs[:4], tud_images[:4]), start=1):
+            if index % 2:
+                envelope = {"array": image.tobytes(), "shape": list(image.shape), "frame_index": index}
+            else:
+                envelope = {"image": jpeg, "frame_index": index, "timestamp": 100.0 + index}
+            response = http.post(
+                f"/v1/sessions/{sid}/frames",
+                content=pack(envelope),
+                headers={"Content-Type": "application/msgpack"},
+            )
+            assert response.status_code == 200, response.text
+            assert response.headers["content-type"] == "application/msgpack"
+            result = FrameResponse.model_validate(unpack(response.content))
+            assert result.frame_index == index
+            assert result.timestamp == (None if index % 2 else 100.0 + index)
+            got.append(result)
+    assert_same_run(got, expected)
+
+
+def test_rgb_raw_array_is_converted(server: LiveServer, engine: Engine, tud_images: list[np.ndarray]) -> None:
+    expected = run_in_process(engine, tud_images[:2])
+    sid = _session(server.url)
+    with TrackingClient(server.url) as client:
+        got = []
+        for image in tud_images[:2]:
+            rgb = np.ascontiguousarray(image[:, :, ::-1])
+            body = pack({"array": rgb.tobytes(), "shape": list(rgb.shape), "channel_order": "rgb"})
+            response = httpx.post(
+                f"{server.url}/v1/sessions/{sid}/frames", content=body, headers={"Content-Type": "application/msgpack"}
+            )
+            assert response.status_code == 200, response.text
+            got.append(FrameResponse.model_validate_json(response.content))
+        client.delete_session(sid)
+    assert_same_run(got, expected)
+
+
+def test_frame_order_409_and_idempotent_replay(server: LiveServer, tud_jpegs: list[bytes]) -> None:
+    sid = _session(server.url)
+    url = f"{server.url}/v1/sessions/{sid}/frames"
+    with httpx.Client() as http:
+        ahead = http.post(url, params={"frame_index": 2}, content=tud_jpegs[0], headers=JPEG)
+        assert ahead.status_code == 409
+        body = ahead.json()
+        assert body["error"] == "frame_order" and body["expected_frame_index"] == 1 and body["received"] == 2
+
+        first = http.post(url, params={"frame_index": 1}, content=tud_jpegs[0], headers=JPEG)
+        second = http.post(url, params={"frame_index": 2}, content=tud_jpegs[1], headers=JPEG)
+        assert first.status_code == second.status_code == 200
+
+        replay = http.post(url, params={"frame_index": 2}, content=tud_jpegs[1], headers=JPEG)
+        assert replay.status_code == 200
+        original, repeated = second.json(), replay.json()
+        assert repeated["replayed"] is True and original["replayed"] is False
+        assert repeated["frame_index"] == 2 and repeated["tracks"] == original["tracks"]
+        assert repeated["timings_ms"] == original["timings_ms"]  # the cached result, not a new run
+
+        back = http.post(url, params={"frame_index": 1}, content=tud_jpegs[0], headers=JPEG)
+        skip = http.post(url, params={"frame_index": 5}, content=tud_jpegs[2], headers=JPEG)
+        for response in (back, skip):
+            assert response.status_code == 409
+            assert response.json()["expected_frame_index"] == 3
+        info = http.get(f"{server.url}/v1/sessions/{sid}").json()
+        assert info["frames_processed"] == 2 and info["last_frame_index"] == 2
+
+        # without frame_index, frames are numbered as they arrive
+        third = http.post(url, content=tud_jpegs[2], headers=JPEG)
+        assert third.status_code == 200 and third.json()["frame_index"] == 3
+        # the envelope's index counts the same as the query parameter
+        fourth = http.post(
+            url, content=pack({"image": tud_jpegs[3], "frame_index": 5}), headers={"Content-Type": "application/msgpack"}
+        )
+        assert fourth.status_code == 409 and fourth.json()["expected_frame_index"] == 4
+
+
+def test_two_parallel_sessions_are_independent(
+    server: LiveServer,
+    engine: Engine,
+    tud_jpegs: list[bytes],
+    tud_images: list[np.ndarray],
+    mot_jpegs: list[bytes],
+    mot_images: list[np.ndarray],
+) -> None:
+    expected = {
+        "tud": run_in_process(engine, tud_images[:4], StreamOptions(fps=25)),
+        "mot": run_in_process(engine, mot_images, StreamOptions(fps=14)),
+    }
+    inputs = {"tud": (tud_jpegs[:4], 25.0), "mot": (mot_jpegs, 14.0)}
+    got: dict[str, list[FrameResponse]] = {}
+    errors: list[BaseException] = []
+
+    def feed(name: str) -> None:
+        try:
+            frames, fps = inputs[name]
+            with TrackingClient(server.url) as client:
+                session = client.create_session(SessionOptions(fps=fps))
+                got[name] = [client.track(session.session_id, f, frame_index=i) for i, f in enumerate(frames, 1)]
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=feed, args=(name,)) for name in inputs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    for name in inputs:
+        assert_same_run(got[name], expected[name])
+    ids_tud = {t.track_id for r in got["tud"] for t in r.tracks}
+    ids_mot = {t.track_id for r in got["mot"] for t in r.tracks}
+    assert min(ids_tud) == 1 and min(ids_mot) == 1  # each session numbers its own tracks
+
+
+def test_grey_and_four_channel_images_are_converted(
+    server: LiveServer, engine: Engine, tud_images: list[np.ndarray]
+) -> None:
+    grey = cv2.cvtColor(tud_images[0], cv2.COLOR_BGR2GRAY)
+    bgra = cv2.cvtColor(tud_images[1], cv2.COLOR_BGR2BGRA)
+    bgra[:, :, 3] = 128
+    as_bgr = [cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), tud_images[1]]
+    expected = run_in_process(engine, as_bgr)
+    cases = [
+        (cv2.imencode(".png", grey)[1].tobytes(), "image/png"),
+        (cv2.imencode(".png", bgra)[1].tobytes(), "image/png"),
+    ]
+    for as_array in (False, True):
+        sid = _session(server.url)
+        got = []
+        for (png, ctype), array in zip(cases, (grey, bgra)):
+            if as_array:
+                body, ctype = pack({"array": array.tobytes(), "shape": list(array.shape)}), "application/msgpack"
+            else:
+                body = png
+            response = httpx.post(f"{server.url}/v1/sessions/{sid}/frames", content=body, headers={"Content-Type": ctype})
+            assert response.status_code == 200, response.text
+            got.append(FrameResponse.model_validate_json(response.content))
+        for g, e in zip(got, expected):
+            assert_same_tracks(g.tracks, e.tracks)
+    assert sum(len(e.tracks) for e in expected) > 0
+
+
+def test_session_lifecycle_and_options(server: LiveServer) -> None:
+    with httpx.Client(base_url=server.url) as http:
+        created = http.post("/v1/sessions", json={"fps": 12.5, "layer": 0, "det_thresh": 0.3})
+        assert created.status_code == 201
+        sid = created.json()["session_id"]
+        assert created.json()["options"]["layer"] == 0 and created.json()["options"]["fps"] == 12.5
+        listed = http.get("/v1/sessions").json()
+        assert sid in [s["session_id"] for s in listed["sessions"]] and listed["max_sessions"] == 64
+        packed = http.get(f"/v1/sessions/{sid}", headers={"Accept": "application/msgpack"})
+        assert packed.headers["content-type"] == "application/msgpack"
+        assert unpack(packed.content)["session_id"] == sid
+        assert http.delete(f"/v1/sessions/{sid}").status_code == 204
+        for response in (http.get(f"/v1/sessions/{sid}"), http.delete(f"/v1/sessions/{sid}")):
+            assert response.status_code == 404 and response.json()["error"] == "session_not_found"
+
+        for bad in ({"fps": 0}, {"det_thresh": 1.5}, {"layer": -1}, {"unknown": 1}, {"layer": 2}):
+            refused = http.post("/v1/sessions", json=bad)
+            assert refused.status_code == 422, bad
+            assert refused.json()["error"] == "invalid_request" and refused.json()["detail"]
+        assert "the model has 1 GNN layers" in http.post("/v1/sessions", json={"layer": 2}).json()["detail"]
