@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from gsdt_core.training.datasets import FrameRecord, LoadedFrame, load_frame
+from gsdt_core.training.image_cache import ImageCache
 
 PAD_VALUE = 0.5
 _PAD_U8 = 128
@@ -177,10 +178,17 @@ def _to_tensor(bgr: np.ndarray, valid: np.ndarray) -> Tensor:
 
 
 class PairAugmenter:
-    """Loads and augments pairs; ``__call__`` takes 1 pair (or 4 for a mosaic) and returns an ``AugmentedPair``."""
+    """Loads and augments pairs; ``__call__`` takes 1 pair (or 4 for a mosaic) and returns an ``AugmentedPair``.
 
-    def __init__(self, settings: AugmentSettings = AugmentSettings()) -> None:
+    Args:
+        settings: the augmentation.
+        cache_mb: decoded images kept in memory per process (LRU; 0 = decode every time). The development data
+            (TUD-Stadtmitte + MOT17-mini) fits in about 0.5 GB.
+    """
+
+    def __init__(self, settings: AugmentSettings = AugmentSettings(), cache_mb: int = 1024) -> None:
         self.settings = settings
+        self.cache = ImageCache(int(cache_mb) * 2**20)
 
     def wants_mosaic(self, rng: np.random.Generator) -> bool:
         """Draw whether the next sample is a mosaic (never outside training)."""
@@ -252,7 +260,7 @@ class PairAugmenter:
         cur_rec, prev_rec = source.cur, source.prev
         preloaded: LoadedFrame | None = None
         if cur_rec.image_size is None or cur_rec.normalised:
-            preloaded = load_frame(cur_rec, source.id_offset)
+            preloaded = load_frame(cur_rec, source.id_offset, cache=self.cache)
             full_size = (preloaded.image.shape[1], preloaded.image.shape[0])
             cur_boxes_full = preloaded.boxes
         else:
@@ -261,8 +269,8 @@ class PairAugmenter:
         plan = self.plan(cur_boxes_full, full_size, out_size, rng)
         reduction = 1 if preloaded is not None else self._reduction(plan.scale)
         out: dict[str, np.ndarray] = {}
-        cur = preloaded if preloaded is not None else load_frame(cur_rec, source.id_offset, reduction)
-        prev = cur if prev_rec is cur_rec else load_frame(prev_rec, source.id_offset, reduction)
+        cur = preloaded if preloaded is not None else load_frame(cur_rec, source.id_offset, reduction, self.cache)
+        prev = cur if prev_rec is cur_rec else load_frame(prev_rec, source.id_offset, reduction, self.cache)
         for tag, frame in (("cur", cur), ("prev", prev)):
             h, w = frame.image.shape[:2]
             m = plan.matrix((w / full_size[0], h / full_size[1]))

@@ -24,6 +24,7 @@ import numpy as np
 
 from gsdt_core.io.mot import MOT_PEDESTRIAN_CLASS, GroundTruthLayout, read_mot_ground_truth
 from gsdt_core.io.seqinfo import read_seqinfo
+from gsdt_core.training.image_cache import ImageCache
 
 _EMPTY_BOXES = np.zeros((0, 4), dtype=np.float32)
 _EMPTY_IDS = np.zeros((0,), dtype=np.int64)
@@ -125,7 +126,9 @@ _REDUCED_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMR
                   8: cv2.IMREAD_REDUCED_COLOR_8}
 
 
-def load_frame(record: FrameRecord, id_offset: int = 0, reduction: int = 1) -> LoadedFrame:
+def load_frame(
+    record: FrameRecord, id_offset: int = 0, reduction: int = 1, cache: ImageCache | None = None
+) -> LoadedFrame:
     """Decode ``record``'s image and return it with its boxes in pixels of the decoded image.
 
     Args:
@@ -133,15 +136,20 @@ def load_frame(record: FrameRecord, id_offset: int = 0, reduction: int = 1) -> L
         id_offset: added to every known identity (``ids >= 0``); unknown identities stay -1.
         reduction: 1, 2, 4 or 8: decode at 1/reduction size (OpenCV's fast reduced JPEG decoding); the boxes are
             scaled to the decoded image.
+        cache: decoded images to reuse (the returned image is then read-only).
 
     Raises:
         ValueError: ``reduction`` not in {1, 2, 4, 8}, or the image cannot be decoded.
     """
     if reduction not in _REDUCED_FLAGS:
         raise ValueError(f"reduction must be one of {sorted(_REDUCED_FLAGS)}, got {reduction}")
-    image = cv2.imread(str(record.image_path), _REDUCED_FLAGS[reduction])
+    image = cache.get(record.image_path, reduction) if cache is not None else None
     if image is None:
-        raise ValueError(f"could not decode an image from {record.image_path}")
+        image = cv2.imread(str(record.image_path), _REDUCED_FLAGS[reduction])
+        if image is None:
+            raise ValueError(f"could not decode an image from {record.image_path}")
+        if cache is not None:
+            cache.put(record.image_path, reduction, image)
     h, w = image.shape[:2]
     if record.normalised:
         scale = np.array([w, h, w, h], dtype=np.float32)
