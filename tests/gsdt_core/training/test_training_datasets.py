@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gsdt_core.training.augment import AugmentSettings, PairAugmenter, PairSource
 from gsdt_core.training.datasets import (
     ConcatTrackingDataset,
     FrameRange,
@@ -137,6 +138,12 @@ def test_jde_label_list_parsing(tmp_path: Path, shared_data: Path) -> None:
     # The same identity keeps its index from frame to frame.
     f1, f2 = ds.sequences[0].frames
     assert set(f1.ids[:-1].tolist()) & set(f2.ids[:-1].tolist())
+    # Through the augmenter (letterbox 640x480 -> 256x256: scale 0.4, 32 px of padding above).
+    pair = PairAugmenter(AugmentSettings(output_size=(256, 256), train=False))(
+        [PairSource(f1, f2)], np.random.default_rng(0)
+    )
+    np.testing.assert_allclose(pair.boxes[: len(expected[1])], expected[1] * 0.4 + [0, 32, 0, 32], atol=0.01)
+    np.testing.assert_allclose(pair.prev_boxes[: len(expected[0])], expected[0] * 0.4 + [0, 32, 0, 32], atol=0.01)
     stills = JDEDataset(list_file, sequential=False)
     assert [len(s) for s in stills.sequences] == [1, 1]
     both = ConcatTrackingDataset([ds, MOTDataset([shared_data / "TUD-Stadtmitte"], keep=FrameRange(1, 2))])
