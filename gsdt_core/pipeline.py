@@ -248,7 +248,7 @@ class Engine:
             outputs = state.tracker.update(lb.to_original(bx[keep]), sc[keep], em[keep])
             results.append(FrameResult(
                 frame_index=state.tracker.frame_id,
-                tracks=[TrackResult(o.track_id, tuple(float(v) for v in o.box), float(o.score),
+                tracks=[TrackResult(o.track_id, _clip_box(o.box, lb.orig_width, lb.orig_height), float(o.score),
                                     _state_name(o.state)) for o in outputs],
             ))
         t5 = time.perf_counter()
@@ -311,6 +311,12 @@ class Engine:
             s.node_boxes = node_boxes
             s.node_features = crops[start:start + n]
             start += n
+
+
+def _clip_box(box: tuple[float, ...], width: int, height: int) -> tuple[float, float, float, float]:
+    """A track's Kalman box may reach past the frame; results stay inside it."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    return (min(max(x1, 0.0), width), min(max(y1, 0.0), height), min(max(x2, 0.0), width), min(max(y2, 0.0), height))
 
 
 def _state_name(state: TrackState) -> str:

@@ -1,0 +1,109 @@
+"""The full per-stream step (letterbox -> backbone -> graph -> GNN -> heads -> decode -> associate -> cache) on
+real frames, with a small randomly initialised network (a low detection threshold gives it detections)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from gsdt_core.config import light_config
+from gsdt_core.pipeline import Engine, StreamOptions, StreamState
+
+FRAMES = sorted((Path(__file__).resolve().parents[1] / "data" / "MOT17-05-FRCNN" / "img1").glob("*.jpg"))
+
+
+@pytest.fixture(scope="module")
+def engine() -> Engine:
+    cfg = light_config().replace(input_width=320, input_height=256, num_gnn_layers=2, name="test-small")
+    engine = Engine.from_config(cfg, seed=3)
+    # Random heads predict boxes of size ~0; give every layer's size head a person-like prior (8 x 16 cells, i.e.
+    # 32 x 64 input pixels) so that detections survive the tracker's box checks.
+    with torch.no_grad():
+        for heads in engine.model.heads:
+            heads.wh[2].bias.copy_(torch.tensor([8.0, 16.0]))
+    return engine
+
+
+@pytest.fixture(scope="module")
+def images() -> list[np.ndarray]:
+    assert len(FRAMES) >= 5
+    return [cv2.imread(str(p)) for p in FRAMES[:5]]
+
+
+def _options() -> StreamOptions:
+    return StreamOptions(fps=14.0, det_thresh=0.1)
+
+
+def _run(engine: Engine, state: StreamState, images: list[np.ndarray]) -> list[list[tuple]]:
+    out = []
+    for img in images:
+        r = engine.step(state, img)
+        out.append([(t.track_id, t.state, tuple(round(v, 3) for v in t.box)) for t in r.tracks])
+    return out
+
+
+def test_step_runs_end_to_end_and_caches_tracklet_nodes(engine: Engine, images: list[np.ndarray]) -> None:
+    state = engine.new_stream(_options())
+    assert state.frame_index == 0 and len(state.node_ids) == 0
+    first = engine.step(state, images[0])
+    assert first.frame_index == 1
+    assert first.tracks, "the first frame starts tracks from detections alone"
+    h, w = images[0].shape[:2]
+    for t in first.tracks:
+        x1, y1, x2, y2 = t.box
+        assert 0 <= x1 < x2 <= w and 0 <= y1 < y2 <= h and t.state == "tracked"
+    # The matched tracks become next frame's graph nodes: one C-dim RoIAlign crop each.
+    assert len(state.node_ids) > 0
+    assert state.node_features.shape == (len(state.node_ids), engine.model.channels)
+    assert np.isfinite(state.node_features).all() and np.abs(state.node_features).sum() > 0
+    second = engine.step(state, images[1])
+    assert second.frame_index == 2
+    assert {"backbone", "gnn_heads", "decode", "association", "total"} <= set(second.timings_ms)
+    ids = [t.track_id for t in second.tracks]
+    assert len(ids) == len(set(ids))
+
+
+def test_tracklet_nodes_change_the_network_output(engine: Engine, images: list[np.ndarray]) -> None:
+    # Frame 2 with frame 1's tracklets vs frame 2 as a first frame: the GNN layers see different graphs.
+    a = engine.new_stream(_options())
+    engine.step(a, images[0])
+    with_nodes = engine.step(a, images[1])
+    b = engine.new_stream(_options())
+    alone = engine.step(b, images[1])
+    boxes_a = sorted(t.box for t in with_nodes.tracks)
+    boxes_b = sorted(t.box for t in alone.tracks)
+    assert boxes_a != boxes_b
+
+
+def test_batched_streams_equal_sequential_and_state_round_trips(engine: Engine, images: list[np.ndarray]) -> None:
+    seq = _run(engine, engine.new_stream(_options()), images)
+    rev = _run(engine, engine.new_stream(_options()), images[::-1])
+    s1, s2 = engine.new_stream(_options()), engine.new_stream(_options())
+    batched1, batched2 = [], []
+    for fa, fb in zip(images, images[::-1]):
+        r1, r2 = engine.step_batch([s1, s2], [fa, fb])
+        batched1.append([(t.track_id, t.state, tuple(round(v, 3) for v in t.box)) for t in r1.tracks])
+        batched2.append([(t.track_id, t.state, tuple(round(v, 3) for v in t.box)) for t in r2.tracks])
+    assert batched1 == seq and batched2 == rev
+    # Serialise mid-stream, restore, continue: identical outputs.
+    s = engine.new_stream(_options())
+    _run(engine, s, images[:2])
+    restored = StreamState.from_bytes(s.to_bytes())
+    assert _run(engine, restored, images[2:]) == _run(engine, s, images[2:])
+
+
+def test_pre_gnn_layer_and_bad_inputs(engine: Engine, images: list[np.ndarray]) -> None:
+    s = engine.new_stream(StreamOptions(fps=14.0, det_thresh=0.1, layer=0))
+    assert engine.step(s, images[0]).frame_index == 1
+    with pytest.raises(ValueError, match="layer must be in 0..2"):
+        engine.new_stream(StreamOptions(layer=5))
+    st = engine.new_stream(_options())
+    with pytest.raises(ValueError, match="same stream"):
+        engine.step_batch([st, st], [images[0], images[1]])
+    with pytest.raises(ValueError, match="BGR uint8"):
+        engine.step(st, images[0][:, :, 0])
+    assert st.frame_index == 0  # a rejected frame leaves the stream as it was
