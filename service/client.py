@@ -237,7 +237,7 @@ class StreamClient:
             )
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
             raise ServiceUnavailable(f"cannot open a WebSocket to {url}: {type(exc).__name__}: {exc}") from exc
-        return cls(connection)
+        return cls(connection.__enter__())
 
     def __enter__(self) -> StreamClient:
         return self
@@ -279,4 +279,4 @@ class StreamClient:
             raise self._closed(exc) from exc
 
     def close(self) -> None:
-        self._ws.close()
+        self._ws.__exit__(None, None, None)

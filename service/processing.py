@@ -122,6 +122,7 @@ class FrameProcessor:
         started = received_at if received_at is not None else time.perf_counter()
         requested = requested_index if requested_index is not None else decoded.frame_index
         await session.lock.acquire()
+        handed_off = False  # once _finish owns the lock, it releases it
         try:
             if not session.is_open:
                 raise session_not_found(session.session_id)
@@ -142,10 +143,13 @@ class FrameProcessor:
                 future = self.worker.submit(session.session_id, session.state, decoded.image)
             except WorkerStopped as exc:
                 raise ApiError(503, ErrorKind.NOT_READY, str(exc)) from exc
-        except BaseException:
-            session.lock.release()
-            raise
-        finish = asyncio.ensure_future(self._finish(session, future, order, decoded, skipped, transport, started))
+            finish = asyncio.ensure_future(
+                self._finish(session, future, order, decoded, skipped, transport, started)
+            )
+            handed_off = True
+        finally:
+            if not handed_off:
+                session.lock.release()
         self._finishing.add(finish)
         finish.add_done_callback(self._finishing.discard)
         return await asyncio.shield(finish)

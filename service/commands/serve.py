@@ -3,7 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+from types import FrameType
+
+
+class _Terminated(Exception):
+    """SIGTERM, re-raised by uvicorn after its graceful shutdown."""
+
+
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    raise _Terminated()
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -62,5 +72,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"gsdt serve: error: invalid settings:\n{exc}", file=sys.stderr)
         return 2
     server = uvicorn.Server(uvicorn_config(create_app(settings), settings))
-    server.run()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        server.run()
+    except (KeyboardInterrupt, _Terminated):
+        pass  # uvicorn has shut down gracefully, then re-raised the signal it caught
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 0 if server.started else 1

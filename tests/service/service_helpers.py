@@ -34,8 +34,8 @@ SMALL_CONFIG = ModelConfig(
     num_gnn_layers=1,
     head_conv=32,
     emb_dim=32,
-    input_width=320,
-    input_height=192,
+    input_width=256,  # 640x480 frames fill 256x192 exactly: no letterbox padding, whose flat
+    input_height=192,  # response would give peaks of equal scores
     name="service-test",
 )
 

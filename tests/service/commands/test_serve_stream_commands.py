@@ -1,0 +1,144 @@
+"""``gsdt stream`` against a live server writes the rows ``gsdt track`` writes; ``gsdt serve`` serves."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from gsdt_core.models.checkpoint import save_checkpoint
+from gsdt_core.pipeline import Engine
+from service.cli import main
+from service.settings import Settings
+from service_helpers import TUD, LiveServer
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+@pytest.fixture(scope="module")
+def weights(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("weights") / "service-test.pt"
+    save_checkpoint(engine.model, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def tracked(weights: Path, tmp_path_factory: pytest.TempPathFactory) -> str:
+    """The rows of ``gsdt track`` on the test sequence."""
+    out = tmp_path_factory.mktemp("track") / "track.txt"
+    assert main(["track", str(TUD), "-o", str(out), "--weights", str(weights), "--quiet"]) == 0
+    text = out.read_text()
+    assert len(text.splitlines()) > 8
+    return text
+
+
+@pytest.fixture(scope="module")
+def loaded_server(weights: Path) -> LiveServer:
+    with LiveServer(Settings(), Engine.load(str(weights))) as live:
+        yield live
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [[], ["--ws"], ["--ws", "--encoding", "png", "--window", "3"], ["--encoding", "png"]],
+    ids=["rest-raw", "ws-raw", "ws-png", "rest-png"],
+)
+def test_stream_writes_the_same_rows_as_track(
+    loaded_server: LiveServer, tracked: str, tmp_path: Path, extra: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "stream.txt"
+    code = main(["stream", str(TUD), "--url", loaded_server.url, "-o", str(out), "--no-progress", *extra])
+    assert code == 0, capsys.readouterr().err
+    assert out.read_text() == tracked
+    assert "8 frames tracked" in capsys.readouterr().err
+    assert httpx.get(f"{loaded_server.url}/v1/sessions").json()["sessions"] == []  # deleted at the end
+
+
+def test_stream_says_clearly_when_there_is_no_server(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    code = main(["stream", str(TUD), "--url", f"http://127.0.0.1:{port}", "-o", str(tmp_path / "x.txt"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 3 and "cannot reach the tracking service" in err and "gsdt serve" in err
+
+
+def test_stream_says_clearly_when_refused(make_server: object, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    live: LiveServer = make_server(api_keys="secret")  # type: ignore[operator]
+    args = ["stream", str(TUD), "--url", live.url, "-o", str(tmp_path / "x.txt"), "--no-progress"]
+    assert main(args) == 4
+    assert "401 unauthorized" in capsys.readouterr().err
+    assert main([*args, "--api-key", "secret", "--ws"]) == 0
+
+
+def test_stream_says_clearly_when_the_server_goes_away(
+    make_server: object, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    live: LiveServer = make_server()  # type: ignore[operator]
+    out = tmp_path / "x.txt"
+    args = ["stream", str(TUD), "--url", live.url, "-o", str(out), "--no-progress", "--ws", "--timeout", "30"]
+    import threading
+
+    from service_helpers import metrics, wait_for
+
+    def stop_after_first_frame() -> None:
+        wait_for(lambda: metrics(live.url)['gsdt_frames_total{transport="ws"}'] >= 1, "a first frame")
+        live.server.should_exit = True
+
+    stopper = threading.Thread(target=stop_after_first_frame)
+    stopper.start()
+    code = main(args)
+    stopper.join()
+    err = capsys.readouterr().err
+    assert code == 3 and "the server went away" in err, err
+
+
+def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_MAX_SESSIONS": "3", "GSDT_LOG_LEVEL": "warning"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 180
+        while True:
+            assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
+            try:
+                if httpx.get(f"{url}/readyz", timeout=5).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, "gsdt serve did not become ready"
+            time.sleep(0.2)
+        sessions = httpx.get(f"{url}/v1/sessions").json()
+        assert sessions["max_sessions"] == 3
+        sid = httpx.post(f"{url}/v1/sessions").json()["session_id"]
+        frame = httpx.post(f"{url}/v1/sessions/{sid}/frames", content=tud_jpegs[0], headers={"Content-Type": "image/jpeg"})
+        assert frame.status_code == 200 and frame.json()["frame_index"] == 1
+    finally:
+        proc.send_signal(signal.SIGTERM)  # what a container runtime sends
+        try:
+            code = proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
+    assert code == 0
+
+
+def test_serve_refuses_more_than_one_worker(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["serve", "--workers", "2"]) == 2
+    assert "--workers must be 1" in capsys.readouterr().err

@@ -1,0 +1,194 @@
+"""The WebSocket stream against a live server: same results as in-process, end, drops, close codes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from api_schemas import FrameResponse, ResultFormat, StreamEnd, StreamError, pack
+from gsdt_core.pipeline import Engine, StreamOptions
+from service.client import StreamClient, TrackingClient, parse_stream_message
+from service_helpers import GatedEngine, LiveServer, assert_same_run, metrics, run_in_process, wait_for
+
+
+def _new_session(url: str, fps: float = 25.0) -> str:
+    with TrackingClient(url) as client:
+        return client.create_session(client_options(fps)).session_id
+
+
+def client_options(fps: float) -> object:
+    from api_schemas import SessionOptions
+
+    return SessionOptions(fps=fps)
+
+
+@pytest.mark.parametrize("fmt", [ResultFormat.JSON, ResultFormat.MSGPACK])
+def test_ws_session_gives_the_same_tracks_as_in_process(
+    server: LiveServer, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray], fmt: ResultFormat
+) -> None:
+    expected = run_in_process(engine, tud_images, StreamOptions(fps=25))
+    sid = _new_session(server.url)
+    results: list[FrameResponse] = []
+    with connect(f"{server.ws_url}/v1/sessions/{sid}/stream?format={fmt.value}") as ws:
+        for jpeg in tud_jpegs[:2]:  # two in flight, then one result per frame sent
+            ws.send(jpeg)
+        for jpeg in tud_jpegs[2:]:
+            message = ws.recv(timeout=60)
+            assert isinstance(message, bytes if fmt is ResultFormat.MSGPACK else str)
+            results.append(parse_stream_message(message))  # type: ignore[arg-type]
+            ws.send(jpeg)
+        ws.send(json.dumps({"type": "end"}))
+        while True:
+            message = parse_stream_message(ws.recv(timeout=60))
+            if isinstance(message, StreamEnd):
+                break
+            results.append(message)  # type: ignore[arg-type]
+        with pytest.raises(ConnectionClosed) as closed:
+            ws.recv(timeout=60)
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 1000
+    assert [r.frame_index for r in results] == list(range(1, len(tud_jpegs) + 1))
+    assert all(isinstance(r, FrameResponse) and not r.dropped_frames for r in results)
+    assert message.frames_processed == len(tud_jpegs) and message.frames_dropped == 0
+    assert message.last_frame_index == len(tud_jpegs)
+    assert_same_run(results, expected)
+
+
+def test_stream_client_with_envelopes_and_rest_after_the_stream(
+    server: LiveServer, engine: Engine, tud_images: list[np.ndarray], tud_jpegs: list[bytes]
+) -> None:
+    """Raw arrays with explicit indices; a repeat replays; after the stream ends, REST continues the session."""
+    expected = run_in_process(engine, tud_images[:4], StreamOptions(fps=25))
+    sid = _new_session(server.url)
+    with StreamClient.connect(server.url, sid) as stream:
+        stream.send(tud_images[0], frame_index=1)
+        first = stream.recv(60)
+        stream.send(tud_images[1], frame_index=2)
+        second = stream.recv(60)
+        stream.send(tud_images[1], frame_index=2)
+        again = stream.recv(60)
+        stream.send(tud_images[3], frame_index=7)
+        refused = stream.recv(60)
+        with TrackingClient(server.url) as client:  # REST is refused while a stream is attached
+            with pytest.raises(Exception) as busy:
+                client.track(sid, tud_jpegs[2])
+        stream.end()
+        end = stream.recv(60)
+    assert isinstance(first, FrameResponse) and isinstance(second, FrameResponse)
+    assert isinstance(again, FrameResponse) and again.replayed and again.tracks == second.tracks
+    assert isinstance(refused, StreamError) and refused.error.value == "frame_order"
+    assert refused.expected_frame_index == 3
+    assert getattr(busy.value, "status", None) == 409
+    assert isinstance(end, StreamEnd) and end.frames_processed == 2 and end.last_frame_index == 2
+    with TrackingClient(server.url) as client:
+        wait_for(lambda: not client.get_session(sid).streaming, "the stream to detach")
+        rest = [client.track(sid, tud_images[i], frame_index=i + 1) for i in (2, 3)]
+    assert_same_run([first, second, *rest], expected)
+
+
+def test_full_queue_drops_the_oldest_frames_and_says_so(
+    make_server: object, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    gated = GatedEngine(engine)
+    live: LiveServer = make_server(gated, ws_queue_size=2)  # type: ignore[operator]
+    sid = _new_session(live.url)
+    gated.gate.clear()
+    with StreamClient.connect(live.url, sid, fmt=ResultFormat.JSON) as stream:
+        stream.send(tud_jpegs[0])
+        assert gated.entered.wait(60), "frame 1 never reached the engine"
+        for jpeg in tud_jpegs[1:6]:  # frames 2..6 into a queue of 2: 2, 3 and 4 are dropped
+            stream.send(jpeg)
+        wait_for(lambda: metrics(live.url)["gsdt_frames_dropped_total"] == 3, "three drops")
+        assert metrics(live.url)["gsdt_ws_queue_depth"] == 2
+        gated.gate.set()
+        results = [stream.recv(60) for _ in range(3)]
+        stream.end()
+        end = stream.recv(60)
+    assert [r.frame_index for r in results] == [1, 5, 6]  # type: ignore[union-attr]
+    assert [r.dropped_frames for r in results] == [[], [2, 3, 4], []]  # type: ignore[union-attr]
+    assert isinstance(end, StreamEnd) and end.frames_dropped == 3 and end.frames_processed == 3
+    expected = run_in_process(engine, [tud_images[0], tud_images[4], tud_images[5]], StreamOptions(fps=25))
+    assert_same_run(results, expected)  # type: ignore[arg-type]
+    assert metrics(live.url)["gsdt_ws_queue_depth"] == 0
+
+
+def test_ws_bad_frames_get_error_messages_and_the_stream_goes_on(
+    server: LiveServer, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    expected = run_in_process(engine, tud_images[:2], StreamOptions(fps=25))
+    sid = _new_session(server.url)
+    errors = []
+    results = []
+    with connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
+        ws.send(tud_jpegs[0])
+        results.append(parse_stream_message(ws.recv(timeout=60)))
+        for bad in (b"\xc1\xc1 not msgpack", pack({"shape": [2, 2]}), tud_jpegs[1][: len(tud_jpegs[1]) // 2], b""):
+            ws.send(bad)
+            errors.append(parse_stream_message(ws.recv(timeout=60)))
+        ws.send("hello")
+        errors.append(parse_stream_message(ws.recv(timeout=60)))
+        ws.send(tud_jpegs[1])
+        results.append(parse_stream_message(ws.recv(timeout=60)))
+    assert [e.error.value for e in errors] == [  # type: ignore[union-attr]
+        "malformed_msgpack",
+        "invalid_envelope",
+        "truncated_image",
+        "empty_body",
+        "bad_control_message",
+    ]
+    assert all(isinstance(e, StreamError) and e.detail for e in errors)
+    assert [r.frame_index for r in results] == [1, 2]  # type: ignore[union-attr]
+    assert_same_run(results, expected)  # type: ignore[arg-type]
+
+
+def _close_of(url: str, *, send: bytes | None = None, headers: dict[str, str] | None = None) -> tuple[int, dict]:
+    with connect(url, additional_headers=headers, max_size=None) as ws:
+        if send is not None:
+            ws.send(send)
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                ws.recv(timeout=60)
+    frame = closed.value.rcvd
+    assert frame is not None
+    return frame.code, json.loads(frame.reason)
+
+
+def test_ws_close_codes(make_server: object, tud_jpegs: list[bytes]) -> None:
+    live: LiveServer = make_server(max_image_bytes=50_000)  # type: ignore[operator]
+    code, reason = _close_of(f"{live.ws_url}/v1/sessions/nope/stream")
+    assert code == 4404 and reason["error"] == "session_not_found"
+    sid = _new_session(live.url)
+    code, reason = _close_of(f"{live.ws_url}/v1/sessions/{sid}/stream?format=xml")
+    assert code == 1003 and reason["error"] == "invalid_request"
+    assert len(tud_jpegs[0]) > 50_000 + 4096
+    code, reason = _close_of(f"{live.ws_url}/v1/sessions/{sid}/stream", send=tud_jpegs[0])
+    assert code == 1009 and reason["error"] == "message_too_large" and reason["received"] == len(tud_jpegs[0])
+    with connect(f"{live.ws_url}/v1/sessions/{sid}/stream") as first:
+        wait_for(lambda: TrackingClient(live.url).get_session(sid).streaming, "the first stream")
+        code, reason = _close_of(f"{live.ws_url}/v1/sessions/{sid}/stream")
+        assert code == 4409 and reason["error"] == "session_busy"
+        first.send(json.dumps({"type": "end"}))
+        assert isinstance(parse_stream_message(first.recv(timeout=60)), StreamEnd)
+    with TrackingClient(live.url) as client:
+        info = client.get_session(sid)
+    assert info.frames_processed == 0 and info.last_frame_index == 0
+    counts = metrics(live.url)
+    assert counts['gsdt_errors_total{kind="message_too_large"}'] == 1
+    assert counts['gsdt_errors_total{kind="session_not_found"}'] == 1
+    assert counts['gsdt_errors_total{kind="session_busy"}'] == 1
+
+
+def test_deleting_a_session_closes_its_stream(server: LiveServer, tud_jpegs: list[bytes]) -> None:
+    sid = _new_session(server.url)
+    with connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
+        ws.send(tud_jpegs[0])
+        assert isinstance(parse_stream_message(ws.recv(timeout=60)), FrameResponse)
+        with TrackingClient(server.url) as client:
+            client.delete_session(sid)
+        ws.send(tud_jpegs[1])
+        with pytest.raises(ConnectionClosed) as closed:
+            ws.recv(timeout=60)
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 4404
