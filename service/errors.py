@@ -92,6 +92,11 @@ def install_error_handlers(app: FastAPI) -> None:
         kind = kinds.get(exc.status_code, ErrorKind.INVALID_REQUEST)
         return ApiError(exc.status_code, kind, str(exc.detail), headers=dict(exc.headers or {})).response()
 
+    async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
+        error = ApiError(500, ErrorKind.INTERNAL, f"internal error: {type(exc).__name__}")
+        return await on_api_error(request, error)
+
+    app.add_exception_handler(Exception, on_unexpected)
     app.add_exception_handler(ApiError, on_api_error)
     app.add_exception_handler(RequestValidationError, on_validation_error)
     app.add_exception_handler(StarletteHTTPException, on_http_error)

@@ -15,6 +15,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 from api_schemas import EndControl, ErrorKind, ResultFormat, StreamEnd, StreamError
 from api_schemas.errors import ErrorBody
 from service.errors import (
+    WS_CLOSE_INTERNAL,
     WS_CLOSE_NORMAL,
     WS_CLOSE_NOT_FOUND,
     WS_CLOSE_TOO_BIG,
@@ -215,6 +216,11 @@ class StreamConnection:
                     return
                 await self.send_error(exc.body)
                 continue
+            except Exception:  # a bug, not bad input: say so and end this stream only
+                log.exception("stream of session %s failed on a frame", self.session.session_id)
+                self.metrics.error(ErrorKind.INTERNAL)
+                await self.close(WS_CLOSE_INTERNAL, close_reason(ErrorKind.INTERNAL))
+                return
             if response.replayed:
                 self._skipped += skipped
             else:

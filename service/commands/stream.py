@@ -7,8 +7,20 @@ import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
+
+    from api_schemas import FrameResponse
+    from gsdt_core.io.mot import MotResultWriter
+    from service.client import TrackingClient
+
+Frames = Iterator[tuple[int, "bytes | np.ndarray"]]
+
+
 
 FRAME_ENCODINGS = ("raw", "png", "jpeg")
 
@@ -63,9 +75,9 @@ def encode_frame(image: np.ndarray, encoding: str, jpeg_quality: int) -> bytes |
     return buf.tobytes()
 
 
-def tracks_to_mot(response: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """ids, left-top-width-height boxes and scores of one result."""
-    tracks = response.tracks  # type: ignore[attr-defined]
+def tracks_to_mot(response: FrameResponse) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ids, left-top-width-height boxes and scores of one result (as ``gsdt track`` writes them)."""
+    tracks = response.tracks
     ids = np.array([t.track_id for t in tracks], dtype=np.int64)
     boxes = np.array([t.box for t in tracks], dtype=np.float64).reshape(-1, 4)
     ltwh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
@@ -73,10 +85,21 @@ def tracks_to_mot(response: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return ids, ltwh, scores
 
 
-def _progress(total: int | None, enabled: bool, label: str) -> object:
-    from tqdm import tqdm
+class Progress:
+    """Frames written so far, and the progress bar that shows them."""
 
-    return tqdm(total=total, unit="frame", desc=label, disable=not enabled, file=sys.stderr)
+    def __init__(self, total: int | None, enabled: bool, label: str) -> None:
+        from tqdm import tqdm
+
+        self.frames = 0
+        self.bar: tqdm = tqdm(total=total, unit="frame", desc=label, disable=not enabled, file=sys.stderr)
+
+    def advance(self) -> None:
+        self.frames += 1
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -94,7 +117,6 @@ def run(args: argparse.Namespace) -> int:
     options = {"fps": fps, "layer": args.layer}
     if args.det_thresh is not None:
         options["det_thresh"] = args.det_thresh
-    written = 0
     with source, TrackingClient(args.url, api_key=api_key, timeout_s=args.timeout) as client:
         try:
             session = client.create_session(SessionOptions(**options))
@@ -104,19 +126,19 @@ def run(args: argparse.Namespace) -> int:
         except ServiceError as exc:
             print(f"gsdt stream: error: the server refused the session: {exc}", file=sys.stderr)
             return 4
-        frames: Iterator[tuple[int, bytes | np.ndarray]] = (
+        frames: Frames = (
             (index, encode_frame(image, args.encoding, args.jpeg_quality)) for index, image in source
         )
-        bar = _progress(source.num_frames, not args.no_progress, Path(args.source).name)
+        progress = Progress(source.num_frames, not args.no_progress, Path(args.source).name)
         try:
             with MotResultWriter(args.output) as writer:
                 if args.ws:
-                    written = _stream_ws(args, session.session_id, api_key, frames, writer, bar)
+                    _stream_ws(args, session.session_id, api_key, frames, writer, progress)
                 else:
-                    written = _stream_rest(client, session.session_id, frames, writer, bar)
+                    _stream_rest(client, session.session_id, frames, writer, progress)
         except ServiceUnavailable as exc:
             print(
-                f"gsdt stream: error: the server went away after {written} frames: {exc}; "
+                f"gsdt stream: error: the server went away after {progress.frames} frames: {exc}; "
                 f"rows so far are in {args.output}",
                 file=sys.stderr,
             )
@@ -125,46 +147,49 @@ def run(args: argparse.Namespace) -> int:
             print(f"gsdt stream: error: the server refused a frame: {exc}", file=sys.stderr)
             return 4
         finally:
-            bar.close()  # type: ignore[attr-defined]
+            progress.close()
         if not args.keep_session:
             try:
                 client.delete_session(session.session_id)
             except ServiceError:
                 pass
-    print(f"{written} frames tracked, rows written to {args.output}", file=sys.stderr)
+    print(f"{progress.frames} frames tracked, rows written to {args.output}", file=sys.stderr)
     return 0
 
 
-def _stream_rest(client: object, session_id: str, frames: Iterator, writer: object, bar: object) -> int:
+def _stream_rest(
+    client: TrackingClient, session_id: str, frames: Frames, writer: MotResultWriter, progress: Progress
+) -> None:
     from service.client import ServiceUnavailable
 
-    count = 0
     for index, frame in frames:
         for attempt in range(3):  # a repeat of the same index is answered from the server's cache
             try:
-                result = client.track(session_id, frame, frame_index=index)  # type: ignore[attr-defined]
+                result = client.track(session_id, frame, frame_index=index)
                 break
             except ServiceUnavailable:
                 if attempt == 2:
                     raise
         ids, boxes, scores = tracks_to_mot(result)
-        writer.write_frame(result.frame_index, ids, boxes, scores)  # type: ignore[attr-defined]
-        count += 1
-        bar.update(1)  # type: ignore[attr-defined]
-    return count
+        writer.write_frame(result.frame_index, ids, boxes, scores)
+        progress.advance()
 
 
 def _stream_ws(
-    args: argparse.Namespace, session_id: str, api_key: str | None, frames: Iterator, writer: object, bar: object
-) -> int:
+    args: argparse.Namespace,
+    session_id: str,
+    api_key: str | None,
+    frames: Frames,
+    writer: MotResultWriter,
+    progress: Progress,
+) -> None:
     from api_schemas import FrameResponse, StreamEnd, StreamError
-    from service.client import ServiceError, StreamClient, StreamClosed
+    from service.client import ServiceError, ServiceUnavailable, StreamClient, StreamClosed, StreamMessage
 
-    count = 0
     in_flight = 0
 
-    def handle(message: object) -> bool:
-        nonlocal count
+    def handle(message: StreamMessage) -> bool:
+        """Write one result; False at the end message."""
         if isinstance(message, StreamError):
             raise ServiceError(f"{message.error.value}: {message.detail}", body=message)
         if isinstance(message, StreamEnd):
@@ -173,12 +198,9 @@ def _stream_ws(
         if message.dropped_frames:
             print(f"gsdt stream: warning: the server dropped frames {message.dropped_frames}", file=sys.stderr)
         ids, boxes, scores = tracks_to_mot(message)
-        writer.write_frame(message.frame_index, ids, boxes, scores)  # type: ignore[attr-defined]
-        count += 1
-        bar.update(1)  # type: ignore[attr-defined]
+        writer.write_frame(message.frame_index, ids, boxes, scores)
+        progress.advance()
         return True
-
-    from service.client import ServiceUnavailable
 
     with StreamClient.connect(args.url, session_id, api_key=api_key) as stream:
         try:
@@ -195,4 +217,3 @@ def _stream_ws(
             raise ServiceUnavailable(str(exc)) from exc
         except TimeoutError as exc:
             raise ServiceUnavailable(f"no result within {args.timeout:g} s") from exc
-    return count

@@ -97,7 +97,7 @@ def test_stream_says_clearly_when_the_server_goes_away(
     code = main(args)
     stopper.join()
     err = capsys.readouterr().err
-    assert code == 3 and "the server went away" in err, err
+    assert code == 3 and "the server went away after" in err and "rows so far are in" in err, err
 
 
 def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -> None:

@@ -1,0 +1,86 @@
+"""The wire models: validation with clear messages, JSON and msgpack round trips, no heavy imports."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+from pydantic import ValidationError
+
+from api_schemas import (
+    ErrorBody,
+    FrameEnvelope,
+    FrameResponse,
+    MsgpackDecodeError,
+    SessionOptions,
+    StreamError,
+    TrackOut,
+    pack,
+    to_msgpack,
+    unpack,
+)
+
+
+def test_envelope_needs_exactly_one_payload_and_a_matching_shape() -> None:
+    assert FrameEnvelope(image=b"\xff\xd8\xff").image == b"\xff\xd8\xff"
+    ok = FrameEnvelope(array=bytes(2 * 3 * 4), shape=[2, 3, 4], frame_index=5, timestamp=1.5)
+    assert ok.frame_index == 5 and ok.channel_order.value == "bgr"
+    cases = {
+        "exactly one of 'image'": {},
+        "exactly one of": {"image": b"x", "array": b"x", "shape": [1, 1]},
+        "needs 'shape'": {"array": b"xx"},
+        "needs 4": {"array": b"xx", "shape": [2, 2]},
+        "1, 3 or 4 channels": {"array": bytes(8), "shape": [2, 2, 2]},
+        "dtype 'uint8'": {"array": bytes(4), "shape": [2, 2], "dtype": "float32"},
+        "positive": {"array": b"", "shape": [0, 2]},
+        "greater than or equal to 1": {"image": b"x", "frame_index": 0},
+        "Extra inputs": {"image": b"x", "extra": 1},
+    }
+    for message, data in cases.items():
+        with pytest.raises(ValidationError, match=message):
+            FrameEnvelope.model_validate(data)
+
+
+def test_session_options_ranges() -> None:
+    assert SessionOptions().fps == 30.0 and SessionOptions().layer is None
+    for bad in ({"fps": 0}, {"fps": 1000}, {"det_thresh": 0}, {"iou_thresh": 1.5}, {"layer": -1}, {"max_lost_seconds": 0}):
+        with pytest.raises(ValidationError):
+            SessionOptions.model_validate(bad)
+
+
+def test_results_round_trip_through_json_and_msgpack() -> None:
+    result = FrameResponse(
+        session_id="s",
+        frame_index=3,
+        tracks=[TrackOut(track_id=7, box=(1.25, 2.5, 30.0, 60.125), score=0.75, state="tracked")],
+        timings_ms={"total": 12.5},
+        batch_size=2,
+        dropped_frames=[2],
+        timestamp=9.0,
+    )
+    assert FrameResponse.model_validate_json(result.model_dump_json()) == result
+    assert FrameResponse.model_validate(unpack(to_msgpack(result))) == result
+    error = StreamError(error="frame_order", detail="expected 4", expected_frame_index=4)
+    assert unpack(to_msgpack(error))["type"] == "error"
+    assert ErrorBody.model_validate_json(ErrorBody(error="internal", detail="x").model_dump_json()).detail == "x"
+
+
+def test_unpack_refuses_bad_msgpack_with_a_reason() -> None:
+    assert unpack(pack({"image": b"\x00\x01"})) == {"image": b"\x00\x01"}
+    with pytest.raises(MsgpackDecodeError, match="trailing"):
+        unpack(pack(1) + pack(2))
+    with pytest.raises(MsgpackDecodeError, match="not valid msgpack"):
+        unpack(b"\xc1")
+    with pytest.raises(MsgpackDecodeError, match="not valid msgpack"):
+        unpack(pack({"image": bytes(100)})[:20])
+
+
+def test_api_schemas_imports_only_pydantic_and_msgpack() -> None:
+    code = (
+        "import sys, api_schemas, api_schemas.codec; "
+        "bad = [m for m in ('torch', 'numpy', 'fastapi', 'starlette', 'cv2', 'httpx', 'gsdt_core', 'service') "
+        "if m in sys.modules]; print(','.join(bad))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""

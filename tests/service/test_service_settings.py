@@ -1,0 +1,35 @@
+"""Settings from GSDT_* environment variables."""
+
+from __future__ import annotations
+
+import pytest
+from pydantic import ValidationError
+
+from service.settings import Settings
+
+
+def test_environment_variables_are_read(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("GSDT_INPUT_SIZE", "640x384")
+    monkeypatch.setenv("GSDT_API_KEYS", " one , two,,")
+    monkeypatch.setenv("GSDT_MAX_SESSIONS", "5")
+    monkeypatch.setenv("GSDT_MAX_BATCH_WAIT_MS", "2.5")
+    monkeypatch.setenv("GSDT_WEIGHTS", "/models/x.pt")
+    settings = Settings()
+    assert settings.input_size == (640, 384)
+    assert settings.api_keys == ("one", "two") and settings.auth_enabled
+    assert settings.max_sessions == 5 and settings.max_batch_wait_ms == 2.5
+    assert settings.weights == "/models/x.pt"
+
+
+def test_defaults_are_local_and_open(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in ("GSDT_API_KEYS", "GSDT_HOST", "GSDT_INPUT_SIZE"):
+        monkeypatch.delenv(name, raising=False)
+    settings = Settings()
+    assert not settings.auth_enabled and settings.host == "127.0.0.1" and settings.input_size is None
+
+
+@pytest.mark.parametrize("value", ["640", "640x380", "axb", "0x0"])
+def test_bad_input_size_says_what_is_expected(monkeypatch: pytest.MonkeyPatch, value: str) -> None:
+    monkeypatch.setenv("GSDT_INPUT_SIZE", value)
+    with pytest.raises(ValidationError, match="WIDTHxHEIGHT|multiples of 32"):
+        Settings()
