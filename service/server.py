@@ -9,14 +9,14 @@ from service.settings import Settings
 
 
 def uvicorn_config(app: FastAPI, settings: Settings, **overrides: object) -> uvicorn.Config:
-    """One process, one event loop. WebSocket messages up to 4x the frame limit reach the app, which closes
+    """One process, one event loop. WebSocket messages up to 2x the frame limit reach the app, which closes
     over-limit ones with 1009 and a JSON reason; larger ones are refused by the protocol layer (also 1009)."""
     options: dict[str, object] = {
         "host": settings.host,
         "port": settings.port,
         "workers": 1,
         "log_level": settings.log_level,
-        "ws_max_size": settings.max_message_bytes * 4,
+        "ws_max_size": settings.max_message_bytes * 2,
         "ws_ping_interval": 20.0,
         "ws_ping_timeout": 20.0,
         "timeout_graceful_shutdown": 10,

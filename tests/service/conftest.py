@@ -6,6 +6,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
+import torch
 
 from gsdt_core.pipeline import Engine
 from service.settings import Settings
@@ -17,6 +18,16 @@ from service_helpers import (
     read_bgr,
     sequence_files,
 )
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    """One intra-op thread for the tiny test model: on a shared 2-core machine spinning OpenMP threads
+    make each step several times slower. Restored after each module."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
 
 
 @pytest.fixture(scope="session")

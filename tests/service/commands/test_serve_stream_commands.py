@@ -104,7 +104,8 @@ def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = {**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_MAX_SESSIONS": "3", "GSDT_LOG_LEVEL": "warning"}
+    env = {**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_MAX_SESSIONS": "3", "GSDT_LOG_LEVEL": "warning",
+           "GSDT_TORCH_THREADS": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
         cwd=REPO,
