@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 from fastapi import Depends, Header, Request
 from starlette.requests import HTTPConnection
@@ -16,13 +16,16 @@ from service.processing import FrameProcessor
 from service.sessions import Session, SessionManager
 from service.settings import Settings
 
+if TYPE_CHECKING:
+    from gsdt_core.pipeline import Engine
+
 
 @dataclass
 class Runtime:
     """What the lifespan builds once and every request uses."""
 
     settings: Settings
-    engine: object
+    engine: Engine
     sessions: SessionManager
     processor: FrameProcessor
     metrics: ServiceMetrics

@@ -47,11 +47,11 @@ class ServiceMetrics:
             buckets=LATENCY_BUCKETS_S,
             registry=self.registry,
         )
-        batch_buckets = sorted({1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64, 128, 256, max_batch} - {0})
+        batch_buckets = sorted({b for b in (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64, 128) if b <= max_batch} | {max_batch})
         self.batch_size = Histogram(
             "gsdt_batch_size",
             "Frames per forward pass of the inference worker",
-            buckets=[b for b in batch_buckets if b <= max_batch],
+            buckets=batch_buckets,
             registry=self.registry,
         )
         self.batches = Counter("gsdt_batches", "Forward passes of the inference worker", registry=self.registry)

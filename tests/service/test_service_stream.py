@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 
+import httpx
 import numpy as np
 import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from api_schemas import FrameResponse, ResultFormat, StreamEnd, StreamError, pack
+from api_schemas import FrameResponse, ResultFormat, SessionOptions, StreamEnd, StreamError, pack
 from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import StreamClient, TrackingClient, parse_stream_message
 from service_helpers import GatedEngine, LiveServer, assert_same_run, metrics, run_in_process, wait_for
@@ -17,13 +18,7 @@ from service_helpers import GatedEngine, LiveServer, assert_same_run, metrics, r
 
 def _new_session(url: str, fps: float = 25.0) -> str:
     with TrackingClient(url) as client:
-        return client.create_session(client_options(fps)).session_id
-
-
-def client_options(fps: float) -> object:
-    from api_schemas import SessionOptions
-
-    return SessionOptions(fps=fps)
+        return client.create_session(SessionOptions(fps=fps)).session_id
 
 
 @pytest.mark.parametrize("fmt", [ResultFormat.JSON, ResultFormat.MSGPACK])
@@ -167,7 +162,7 @@ def test_ws_close_codes(make_server: object, tud_jpegs: list[bytes]) -> None:
     code, reason = _close_of(f"{live.ws_url}/v1/sessions/{sid}/stream", send=tud_jpegs[0])
     assert code == 1009 and reason["error"] == "message_too_large" and reason["received"] == len(tud_jpegs[0])
     with connect(f"{live.ws_url}/v1/sessions/{sid}/stream") as first:
-        wait_for(lambda: TrackingClient(live.url).get_session(sid).streaming, "the first stream")
+        wait_for(lambda: httpx.get(f"{live.url}/v1/sessions/{sid}").json()["streaming"], "the first stream")
         code, reason = _close_of(f"{live.ws_url}/v1/sessions/{sid}/stream")
         assert code == 4409 and reason["error"] == "session_busy"
         first.send(json.dumps({"type": "end"}))
