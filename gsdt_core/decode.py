@@ -44,8 +44,14 @@ def decode(out: dict[str, Tensor], k: int = 128, down_ratio: int = 4) -> Decoded
     xs = (inds % w).float()
 
     def at(name: str) -> Tensor:
-        t = out[name].float().reshape(b, out[name].shape[1], -1)
-        return t.gather(2, inds.unsqueeze(1).expand(b, t.shape[1], k)).permute(0, 2, 1)  # [B, K, C]
+        # Gather the K peaks first, then cast: a cast of the whole map (e.g. a 512-channel id map) is not needed.
+        src = out[name]
+        c = src.shape[1]
+        if src.dim() == 4 and src.is_contiguous(memory_format=torch.channels_last) and not src.is_contiguous():
+            rows = src.permute(0, 2, 3, 1).reshape(b, -1, c)  # a view of the channels-last map: [B, h*w, C]
+            return rows.gather(1, inds.unsqueeze(2).expand(b, k, c)).float()  # [B, K, C]
+        t = src.reshape(b, c, -1)
+        return t.gather(2, inds.unsqueeze(1).expand(b, c, k)).permute(0, 2, 1).float()  # [B, K, C]
 
     reg, wh = at("reg"), at("wh")
     cx, cy = xs + reg[..., 0], ys + reg[..., 1]

@@ -159,11 +159,19 @@ class Engine:
     """
 
     def __init__(self, model: GSDT, device: str = "cpu", precision: str = "fp32",
-                 weights_description: str = "random initialisation") -> None:
+                 weights_description: str = "random initialisation", optimize: bool = True,
+                 compile: bool = False) -> None:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.precision: Precision = resolve_precision(precision, self.device)
         self.weights_description = weights_description
+        # optimize: run a fused inference copy of the backbone and heads (gsdt_core.fastpath), built on the first
+        # step or in warmup(); False runs ``model`` itself (the eager reference the benchmark compares with).
+        self.optimize = optimize
+        # compile: also torch.compile the fused backbone (warm up every batch size first: see warmup()).
+        self.compile = compile and optimize
+        self._net: GSDT | None = None
+        self._host_buffers: dict[tuple[int, int, int], np.ndarray] = {}
 
     @property
     def config(self) -> ModelConfig:
@@ -171,21 +179,49 @@ class Engine:
 
     @classmethod
     def from_config(cls, config: ModelConfig, device: str = "cpu", precision: str = "fp32",
-                    seed: int = 0) -> "Engine":
+                    seed: int = 0, optimize: bool = True) -> "Engine":
         """A randomly initialised network (reproducible with ``seed``): for tests and benchmarks."""
         torch.manual_seed(seed)
-        return cls(build_model(config), device, precision, f"random initialisation of '{config.name}' (seed {seed})")
+        return cls(build_model(config), device, precision, f"random initialisation of '{config.name}' (seed {seed})",
+                   optimize=optimize)
 
     @classmethod
     def load(cls, weights: str | Path | None = None, device: str = "cpu",
-             input_size: tuple[int, int] | None = None, precision: str = "fp32") -> "Engine":
+             input_size: tuple[int, int] | None = None, precision: str = "fp32",
+             optimize: bool = True) -> "Engine":
         """Load a checkpoint (ours or a released GSDT one); ``None`` loads the bundled default model."""
         path = Path(weights) if weights is not None else default_weights_path()
         model, report = load_checkpoint(path, map_location="cpu")
         if input_size is not None:
             model.config = model.config.replace(input_width=input_size[0], input_height=input_size[1])
         desc = f"{path} ({report.source_format}, config '{report.config.name}')"
-        return cls(model, device, precision, desc)
+        return cls(model, device, precision, desc, optimize=optimize)
+
+    def network(self) -> GSDT:
+        """The module the step runs: the fused inference copy (built once) or, unoptimised, ``model``."""
+        if not self.optimize:
+            return self.model
+        if self._net is None:
+            from gsdt_core.fastpath import build_inference_net
+
+            self._net = build_inference_net(self.model, self.precision, compile=self.compile)
+        return self._net
+
+    def refresh(self) -> None:
+        """Rebuild the fused inference copy on the next step (after the model's weights were changed)."""
+        self._net = None
+
+    def warmup(self, batch_sizes: Sequence[int] = (1,), frames: int = 2) -> float:
+        """Build the inference copy and run ``frames`` steps per batch size on grey frames, on throwaway streams,
+        so that first requests do not pay for it (oneDNN primitive creation). Returns the seconds it took."""
+        start = time.perf_counter()
+        cfg = self.config
+        grey = np.full((cfg.input_height, cfg.input_width, 3), 127, dtype=np.uint8)
+        for b in batch_sizes:
+            states = [self.new_stream() for _ in range(int(b))]
+            for _ in range(frames):
+                self.step_batch(states, [grey] * len(states))
+        return time.perf_counter() - start
 
     def new_stream(self, options: StreamOptions | None = None) -> StreamState:
         options = options or StreamOptions()
@@ -216,23 +252,28 @@ class Engine:
             return []
         t0 = time.perf_counter()
         cfg = self.config
-        inputs, boxes_lb = [], []
-        for img in images:
-            chw, lb = letterbox_image(img, cfg.input_width, cfg.input_height)
-            inputs.append(chw)
-            boxes_lb.append(lb)
-        batch = torch.from_numpy(np.stack(inputs)).to(self.device, non_blocking=True)
-        if self.precision.channels_last:
-            batch = batch.contiguous(memory_format=torch.channels_last)
+        net = self.network()
+        if self.optimize:
+            batch, boxes_lb = self._letterbox_batch(images)
+        else:
+            inputs, boxes_lb = [], []
+            for img in images:
+                chw, lb = letterbox_image(img, cfg.input_width, cfg.input_height)
+                inputs.append(chw)
+                boxes_lb.append(lb)
+            batch = torch.from_numpy(np.stack(inputs)).to(self.device, non_blocking=True)
+            if self.precision.channels_last:
+                batch = batch.contiguous(memory_format=torch.channels_last)
         t1 = time.perf_counter()
 
         tracklets = self._tracklets(states, boxes_lb)
         layers = sorted({self._layer_of(s) for s in states})
         with autocast_context(self.precision, self.device):
-            features = self.model.backbone(batch)  # [B, C, h, w]
+            features = net.backbone(batch)  # [B, C, h, w]
             t2 = self._sync_time()
-            out = self.model.forward_features(features, tracklets, head_layers=layers)
+            out = net.forward_features(features, tracklets, head_layers=layers)
             t3 = self._sync_time()
+        heads_ms = float(getattr(net, "last_heads_ms", 0.0))
         decoded = {l: decode(out.layers[l], k=max(s.options.top_k for s in states),
                              down_ratio=cfg.down_ratio) for l in layers}
         per_layer = {l: (d.scores.cpu().numpy(), d.boxes.cpu().numpy(), d.embeddings.cpu().numpy())
@@ -258,6 +299,8 @@ class Engine:
             "letterbox": (t1 - t0) * 1e3,
             "backbone": (t2 - t1) * 1e3,
             "gnn_heads": (t3 - t2) * 1e3,
+            "graph_gnn": (t3 - t2) * 1e3 - heads_ms,
+            "heads": heads_ms,
             "decode": (t4 - t3) * 1e3,
             "association": (t5 - t4) * 1e3,
             "node_cache": (t6 - t5) * 1e3,
@@ -267,6 +310,26 @@ class Engine:
         for r in results:
             r.timings_ms = dict(timings)
         return results
+
+    def _letterbox_batch(self, images: Sequence[np.ndarray]) -> tuple[torch.Tensor, list[Letterbox]]:
+        """Letterbox every frame straight into one ``[B, H, W, 3]`` float32 host buffer (pinned on CUDA, reused
+        across steps of the same batch size) and hand it over as the channels-last ``[B, 3, H, W]`` input."""
+        from gsdt_core.fastpath import letterbox_into
+
+        cfg = self.config
+        key = (len(images), cfg.input_height, cfg.input_width)
+        if self.device.type == "cuda":
+            host = self._host_buffers.get(key)
+            if host is None:
+                host = torch.empty((*key, 3), dtype=torch.float32).pin_memory().numpy()
+                self._host_buffers[key] = host
+        else:
+            host = np.empty((*key, 3), dtype=np.float32)  # the batch tensor shares it: a fresh one per step
+        boxes_lb = [letterbox_into(img, host[b]) for b, img in enumerate(images)]
+        batch = torch.from_numpy(host).permute(0, 3, 1, 2)  # channels-last view [B, 3, H, W]
+        if self.device.type != "cpu":
+            batch = batch.to(self.device, non_blocking=True)
+        return batch, boxes_lb
 
     def _sync_time(self) -> float:
         if self.device.type == "cuda":

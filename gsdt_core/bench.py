@@ -1,0 +1,333 @@
+"""Model-only benchmark: frames/s, per-stage milliseconds and the fraction of the machine's bf16 matmul peak.
+
+Everything here runs in this process on real JPEG frames of the bundled TUD-Stadtmitte clip. A network is either
+randomly initialised (its heads turned so that it reports person-sized boxes, as the service tests do: random
+heads give a flat heatmap) or loaded from a checkpoint; the speed of the network does not depend on its weights,
+but the number of detections does (it sets the size of the graph and the work of association), so every result
+says how many tracks a frame had on average.
+"""
+
+from __future__ import annotations
+
+import resource
+import statistics
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from gsdt_core.config import ModelConfig
+from gsdt_core.flops import count_flops
+from gsdt_core.models.factory import build_model
+from gsdt_core.models.gsdt import GSDT
+from gsdt_core.pipeline import Engine, StreamOptions
+
+SAMPLE_FRAMES = Path(__file__).resolve().parent / "samples" / "TUD-Stadtmitte-141-179" / "img1"
+
+# Stage names of the report, in order, and the Engine timings that make them up.
+STAGES: tuple[str, ...] = ("image_decode", "letterbox", "backbone", "graph_gnn", "heads_decode", "association",
+                           "node_cache")
+
+
+def sample_jpegs(folder: Path = SAMPLE_FRAMES, limit: int | None = None) -> list[bytes]:
+    """The JPEG bytes of a folder's frames, in name order (default: the bundled 39-frame TUD clip)."""
+    files = sorted(folder.glob("*.jpg"))
+    if not files:
+        raise FileNotFoundError(f"no JPEG frames in {folder}")
+    return [p.read_bytes() for p in files[:limit]]
+
+
+def decode_jpeg(data: bytes) -> np.ndarray:
+    """JPEG bytes -> BGR uint8 ``[H, W, 3]`` (OpenCV, as the service decodes)."""
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError("not a decodable image")
+    return image
+
+
+def _decoders() -> dict[str, object]:
+    """JPEG -> BGR uint8 decoders that are importable here: OpenCV always; simplejpeg and PyTurboJPEG if present."""
+    out: dict[str, object] = {"cv2.imdecode": decode_jpeg}
+    try:
+        import simplejpeg
+
+        out["simplejpeg"] = lambda data: simplejpeg.decode_jpeg(data, colorspace="BGR")
+    except ImportError:
+        pass
+    try:
+        from turbojpeg import TurboJPEG
+
+        tj = TurboJPEG()
+        out["PyTurboJPEG"] = lambda data: tj.decode(data)  # BGR by default
+    except (ImportError, RuntimeError, OSError):  # the wrapper needs the system libturbojpeg
+        pass
+    return out
+
+
+def compare_decoders(jpegs: Sequence[bytes], rounds: int = 3) -> dict[str, dict[str, float]]:
+    """Milliseconds per frame (best of ``rounds`` passes over ``jpegs``, this thread only) of each available
+    decoder, and the largest pixel difference from OpenCV's output."""
+    reference = [decode_jpeg(d) for d in jpegs]
+    out: dict[str, dict[str, float]] = {}
+    for name, fn in _decoders().items():
+        best = float("inf")
+        for _ in range(rounds):
+            start = time.perf_counter()
+            for d in jpegs:
+                fn(d)  # type: ignore[operator]
+            best = min(best, (time.perf_counter() - start) / len(jpegs) * 1e3)
+        diff = max(int(np.abs(fn(d).astype(np.int16) - r.astype(np.int16)).max())  # type: ignore[operator]
+                   for d, r in zip(jpegs, reference))
+        out[name] = {"ms_per_frame": best, "max_abs_diff_vs_cv2": float(diff)}
+    return out
+
+
+def matmul_peak_gflops(dtype: torch.dtype = torch.bfloat16, size: int = 2048, seconds: float = 1.0,
+                       device: str = "cpu") -> float:
+    """Sustained GFLOP/s of ``size x size`` matrix products in ``dtype`` on all of torch's threads.
+
+    The best of several timed rounds (each about ``seconds / 4``) after a warm-up, so that a short disturbance by
+    another process lowers no figure; ``2 * size**3`` FLOPs per product.
+    """
+    dev = torch.device(device)
+    a = torch.randn(size, size, device=dev).to(dtype)
+    b = torch.randn(size, size, device=dev).to(dtype)
+    out = torch.empty(size, size, device=dev, dtype=dtype)
+
+    def sync() -> None:
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+
+    with torch.inference_mode():
+        for _ in range(3):
+            torch.mm(a, b, out=out)
+        sync()
+        start = time.perf_counter()
+        torch.mm(a, b, out=out)
+        sync()
+        one = max(time.perf_counter() - start, 1e-6)
+        reps = max(1, int(seconds / 4 / one))
+        best = float("inf")
+        deadline = time.perf_counter() + seconds
+        while True:
+            start = time.perf_counter()
+            for _ in range(reps):
+                torch.mm(a, b, out=out)
+            sync()
+            best = min(best, (time.perf_counter() - start) / reps)
+            if time.perf_counter() > deadline:
+                break
+    return 2.0 * size ** 3 / best / 1e9
+
+
+def detecting_model(config: ModelConfig, seed: int = 0, target_detections: int = 15,
+                    det_thresh: float = 0.4, image: np.ndarray | None = None,
+                    min_detections: int | None = None) -> GSDT:
+    """A random-init network whose heads report about ``target_detections`` person-sized boxes per frame.
+
+    Random heads give a flat heatmap and zero-sized boxes; here the size head gets a constant person-like box
+    (24 x 56 input pixels) and the heatmap of every head set is scaled and shifted so that, on ``image``
+    (default: the first bundled frame), between ``min_detections`` (default ``target_detections / 2``) and
+    ``2 * target_detections`` local maxima score above ``det_thresh``, with the threshold in the widest gap
+    between peak scores -- a realistic
+    graph size and association load for a pedestrian scene.
+    """
+    from gsdt_core.decode import heatmap_nms
+    from gsdt_core.letterbox import letterbox_image
+
+    torch.manual_seed(seed)
+    model = build_model(config).eval()
+    if image is None:
+        image = decode_jpeg(sample_jpegs(limit=1)[0])
+    chw, _ = letterbox_image(image, config.input_width, config.input_height)
+    logit_thresh = float(np.log(det_thresh / (1.0 - det_thresh)))
+    with torch.inference_mode():
+        out = model(torch.from_numpy(chw)[None], None)  # every layer's heads, no tracklets
+        for layer, head in enumerate(model.heads):
+            head.wh[2].weight.mul_(0.1)
+            head.wh[2].bias.copy_(torch.tensor([6.0, 14.0]))
+            logits = out.layers[layer]["hm"]  # [1, 1, h, w]; scaling hm's last conv scales these exactly
+            scale = 4.0 / float(logits.std().clamp(min=1e-6))
+            peaks = heatmap_nms(logits * scale - (logits * scale).min() + 1.0).flatten()  # > 0 at local maxima
+            order = peaks.argsort(descending=True)[: 2 * target_detections + 1]
+            top = (logits * scale).flatten()[order]  # peak logits, best first
+            if top.numel() > 2:
+                # Cut in the widest gap between ranks target/2 and 2*target: no score sits near the threshold,
+                # so that small numeric differences (bf16) cannot move a detection across it.
+                lo = max(1, target_detections // 2 if min_detections is None else min_detections)
+                gaps = top[lo - 1:-1] - top[lo:]
+                g = int(gaps.argmax())
+                cut = float((top[lo - 1 + g] + top[lo + g]) / 2)
+            else:
+                cut = float(top[-1]) - 1.0
+            head.hm[2].weight.mul_(scale)
+            head.hm[2].bias.mul_(scale).add_(logit_thresh - cut)
+    return model
+
+
+@dataclass
+class ModelBench:
+    """One engine variant on one configuration.
+
+    Attributes:
+        variant: e.g. ``"bf16"`` or ``"fp32-eager"``.
+        input: [w, h] of the network input.
+        frames: frames timed (after the warm-up), ``batch`` streams per step.
+        model_fps: frames per second of the whole per-frame step (letterbox to node cache, JPEG decode excluded).
+        ms_per_frame: 1000 / model_fps.
+        stage_ms: mean milliseconds per frame of each stage in ``STAGES`` (a batched step's time divided by the
+            batch), plus ``network`` (backbone + graph/GNN + heads) and ``total`` (the step).
+        gflop_per_frame: operator-counted FLOPs of one network forward at this input, with ``mean_tracks`` nodes.
+        achieved_gflops: gflop_per_frame * model_fps (``extra``: the same for the network part alone).
+        fraction_of_peak: achieved_gflops / the bf16 matmul peak of the same run.
+        mean_tracks: tracks output per frame, on average (graph size and association work).
+    """
+
+    variant: str
+    input: list[int]
+    frames: int
+    batch: int
+    model_fps: float
+    ms_per_frame: float
+    stage_ms: dict[str, float]
+    gflop_per_frame: float
+    achieved_gflops: float
+    fraction_of_peak: float
+    mean_tracks: float
+    warmup_s: float
+    extra: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflops: float, variant: str,
+                 batch: int = 1, warmup_frames: int = 2, options: StreamOptions | None = None,
+                 gflop_per_frame: float | None = None) -> ModelBench:
+    """Time ``frames`` frames (per stream) of ``batch`` streams through ``engine.step_batch``.
+
+    Each stream reads the clip from its own offset; the first ``warmup_frames`` steps are not timed (they build
+    the fused inference copy and oneDNN's primitives).
+    """
+    options = options or StreamOptions(fps=25.0)
+    states = [engine.new_stream(options) for _ in range(batch)]
+    n = len(jpegs)
+    start = time.perf_counter()
+
+    def frame(i: int) -> tuple[np.ndarray, float]:
+        t = time.perf_counter()
+        data = jpegs[i % n]
+        img = decode_jpeg(data)
+        return img, (time.perf_counter() - t) * 1e3
+
+    step = 0
+    for _ in range(warmup_frames):
+        imgs = [frame(step + b * 7)[0] for b in range(batch)]
+        engine.step_batch(states, imgs)
+        step += 1
+    warmup_s = time.perf_counter() - start
+    sums: dict[str, float] = {k: 0.0 for k in (*STAGES, "network", "total")}
+    tracks = 0
+    for _ in range(frames):
+        decoded = [frame(step + b * 7) for b in range(batch)]
+        results = engine.step_batch(states, [d[0] for d in decoded])
+        step += 1
+        t = results[0].timings_ms
+        sums["image_decode"] += sum(d[1] for d in decoded)
+        sums["letterbox"] += t["letterbox"]
+        sums["backbone"] += t["backbone"]
+        sums["graph_gnn"] += t.get("graph_gnn", t["gnn_heads"])
+        sums["heads_decode"] += t.get("heads", 0.0) + t["decode"]
+        sums["association"] += t["association"]
+        sums["node_cache"] += t["node_cache"]
+        sums["network"] += t["backbone"] + t["gnn_heads"]
+        sums["total"] += t["total"]
+        tracks += sum(len(r.tracks) for r in results)
+    count = frames * batch
+    stage_ms = {k: v / count for k, v in sums.items()}
+    mean_tracks = tracks / count
+    if gflop_per_frame is None:
+        gflop_per_frame = count_flops(engine.model, *engine.config.input_size,
+                                      num_tracklets=int(round(mean_tracks))) / 1e9
+    model_fps = 1000.0 / stage_ms["total"] if stage_ms["total"] > 0 else 0.0
+    net_fps = 1000.0 / stage_ms["network"] if stage_ms["network"] > 0 else 0.0
+    achieved = gflop_per_frame * model_fps
+    return ModelBench(
+        variant=variant,
+        input=list(engine.config.input_size),
+        frames=frames,
+        batch=batch,
+        model_fps=model_fps,
+        ms_per_frame=stage_ms["total"],
+        stage_ms=stage_ms,
+        gflop_per_frame=gflop_per_frame,
+        achieved_gflops=achieved,
+        fraction_of_peak=achieved / peak_gflops if peak_gflops > 0 else 0.0,
+        mean_tracks=mean_tracks,
+        warmup_s=warmup_s,
+        extra={
+            "network_fps": net_fps,
+            "network_gflops": gflop_per_frame * net_fps,
+            "network_fraction_of_peak": gflop_per_frame * net_fps / peak_gflops if peak_gflops > 0 else 0.0,
+        },
+    )
+
+
+def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Path | None = None,
+                 device: str = "cpu", seed: int = 0) -> dict[str, Engine]:
+    """Engines sharing one network: ``"fp32-eager"`` (the unoptimised reference), ``"fp32"``, ``"bf16"``,
+    ``"auto"`` (fused copies; ``auto`` is bf16 where the CPU runs it fast, else fp32), each optionally with
+    ``"+compile"`` (the fused backbone through ``torch.compile``)."""
+    if weights is not None:
+        base = Engine.load(weights, device=device, input_size=config.input_size)
+        model = base.model
+        description = base.weights_description
+    else:
+        model = detecting_model(config, seed)
+        description = f"random initialisation of '{config.name}' (seed {seed}), heads turned to detect"
+    engines: dict[str, Engine] = {}
+    for v in variants:
+        if v == "fp32-eager":
+            engines[v] = Engine(timed_reference(model), device, "fp32", description, optimize=False)
+        else:
+            precision, _, suffix = v.partition("+")
+            if precision not in ("fp32", "bf16", "fp16", "auto") or suffix not in ("", "compile"):
+                raise ValueError(f"unknown variant {v!r}: expected fp32-eager or PRECISION[+compile]")
+            engines[v] = Engine(model, device, precision, description, optimize=True, compile=bool(suffix))
+    return engines
+
+
+def timed_reference(model: GSDT) -> GSDT:
+    """``model``'s own modules (unchanged arithmetic) in a GSDT that also records its heads' time, so that the
+    eager reference gets the same stage breakdown as the fast path."""
+    from gsdt_core.fastpath import FastGSDT, _TimedHeads
+
+    owner: list[FastGSDT] = []
+    heads = torch.nn.ModuleList(_TimedHeads(h, owner) for h in model.heads)
+    ref = FastGSDT(model.backbone, model.gnn, heads, model.config).eval()
+    owner.append(ref)
+    return ref
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far (MiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def current_rss_mb(pid: int | str = "self") -> float:
+    """Resident memory now (MiB) of a process (Linux ``/proc``); 0 where unavailable."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+def median(values: Sequence[float]) -> float:
+    return float(statistics.median(values)) if values else 0.0

@@ -1,0 +1,489 @@
+"""The inference fast path: a frozen, fused copy of a GSDT network that computes the same function faster.
+
+``build_inference_net(model, precision)`` returns a ``FastGSDT`` that shares the GNN layers with ``model`` and
+holds its own copies of the backbone and heads, rewritten for inference:
+
+- every BatchNorm that follows a convolution (plain or deformable) is folded into that convolution's weight and
+  bias, and a ReLU / ReLU6 after it (and, in DLA's BasicBlock, the residual add before the ReLU) is fused into
+  the same oneDNN convolution call (``torch.ops.mkldnn._convolution_pointwise``) on CPU;
+- under bf16 the weights are stored in bf16 and channels-last once, instead of being cast on every call by
+  autocast; two operators that are slow in bf16 on CPU run in fp32: the depthwise transposed convolutions of the
+  DLA neck (about 10x slower in bf16) and the bilinear sampling of the deformable convolutions (``grid_sample``,
+  about 2x slower in bf16); their matrix products stay in bf16;
+- the four heads of a head set run as one 3x3 convolution with ``4 * head_conv`` outputs (+ ReLU) and four
+  matrix products on channel slices of its channels-last output; the small ``hm`` / ``wh`` / ``reg`` outputs are
+  computed in fp32 (box sizes and scores keep full precision; the ``id`` embedding stays in the compute dtype).
+
+Decoding, association and the Kalman filter are untouched (fp32). The copy is a snapshot: changes made to the
+original backbone or heads afterwards are not seen (``Engine.refresh()`` rebuilds it); the GNN is shared.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import time
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from gsdt_core.letterbox import PAD_VALUE, Letterbox, letterbox_params
+from gsdt_core.models.backbones.dla import BasicBlock, NeckConv, Root
+from gsdt_core.models.backbones.mobilenet import InvertedResidual
+from gsdt_core.models.deform_conv import ModulatedDeformConv2d
+from gsdt_core.models.gsdt import GSDT, GSDTOutput, TrackletBatch
+from gsdt_core.models.heads import HEAD_NAMES, HeadSet
+from gsdt_core.precision import Precision
+
+_ACTIVATIONS: dict[type[nn.Module], tuple[str, list[float]]] = {
+    nn.ReLU: ("relu", []),
+    nn.ReLU6: ("hardtanh", [0.0, 6.0]),
+}
+
+
+def _mkldnn_fusion_available() -> bool:
+    """True when this PyTorch build has oneDNN's fused convolution operators (CPU builds with mkldnn)."""
+    try:
+        return bool(torch.backends.mkldnn.is_available()) and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def _bn_scale_shift(bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor]:
+    """Per-channel ``(scale [C], shift [C])`` with ``bn(y) = y * scale + shift`` in eval mode (float32)."""
+    if bn.running_mean is None or bn.running_var is None:
+        raise ValueError("cannot fold a BatchNorm without running statistics")
+    scale = torch.rsqrt(bn.running_var.float() + bn.eps)
+    if bn.weight is not None:
+        scale = scale * bn.weight.float()
+    shift = -bn.running_mean.float() * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias.float()
+    return scale, shift
+
+
+def _folded(weight: Tensor, bias: Tensor | None, bn: nn.BatchNorm2d | None) -> tuple[Tensor, Tensor | None]:
+    """``(weight [O, ...], bias [O])`` of a convolution followed by ``bn`` (float32); no BN: as they are."""
+    w = weight.detach().float()
+    b = None if bias is None else bias.detach().float()
+    if bn is None:
+        return w, b
+    scale, shift = _bn_scale_shift(bn)
+    w = w * scale.view(-1, *([1] * (w.dim() - 1)))
+    b = shift if b is None else b * scale + shift
+    return w, b
+
+
+class FusedConv2d(nn.Module):
+    """Conv2d (+ folded BatchNorm) (+ residual add) (+ ReLU / ReLU6) as one oneDNN call on CPU.
+
+    ``forward(x [N, Cin, H, W], residual [N, Cout, H', W'] | None) -> [N, Cout, H', W']`` in the weight's dtype,
+    channels-last. Elsewhere (CUDA, no mkldnn) the same arithmetic with plain operators.
+    """
+
+    def __init__(self, conv: nn.Conv2d, bn: nn.BatchNorm2d | None, act: nn.Module | None,
+                 dtype: torch.dtype, channels_last: bool) -> None:
+        super().__init__()
+        if conv.padding_mode != "zeros" or isinstance(conv.padding, str):
+            raise ValueError("only zero-padded convolutions with explicit padding are fused")
+        w, b = _folded(conv.weight, conv.bias, bn)
+        fmt = torch.channels_last if channels_last else torch.contiguous_format
+        self.weight = nn.Parameter(w.to(dtype).contiguous(memory_format=fmt), requires_grad=False)
+        self.bias = nn.Parameter(b.to(dtype) if b is not None else torch.zeros(w.shape[0], dtype=dtype),
+                                 requires_grad=False)
+        self.stride = list(conv.stride)
+        self.padding = list(conv.padding)  # type: ignore[arg-type]
+        self.dilation = list(conv.dilation)
+        self.groups = conv.groups
+        self.channels_last = channels_last
+        # oneDNN-blocked copies of the weight, one per input shape (reordered once, not on every call).
+        self._packed: dict[tuple[int, ...], Tensor] = {}
+        if act is None:
+            self.attr, self.scalars = "none", []
+        elif type(act) in _ACTIVATIONS:
+            self.attr, self.scalars = _ACTIVATIONS[type(act)]
+        else:
+            raise ValueError(f"cannot fuse activation {type(act).__name__}")
+
+    def _packed_weight(self, x: Tensor) -> Tensor:
+        """The weight reordered into oneDNN's blocked layout for inputs of ``x``'s shape (cached; at most 16)."""
+        key = tuple(x.shape)
+        packed = self._packed.get(key)
+        if packed is None:
+            try:
+                packed = torch.ops.mkldnn._reorder_convolution_weight(
+                    self.weight, self.padding, self.stride, self.dilation, self.groups, list(key))
+            except (RuntimeError, AttributeError):
+                packed = self.weight
+            if len(self._packed) >= 16:
+                self._packed.clear()
+            self._packed[key] = packed
+        return packed
+
+    def _activate(self, y: Tensor) -> Tensor:
+        if self.attr == "relu":
+            return F.relu(y)
+        if self.attr == "hardtanh":
+            return F.hardtanh(y, self.scalars[0], self.scalars[1])
+        return y
+
+    def forward(self, x: Tensor, residual: Tensor | None = None) -> Tensor:
+        x = x.to(self.weight.dtype)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        if x.device.type == "cpu" and _mkldnn_fusion_available() and not torch.is_grad_enabled():
+            weight = self._packed_weight(x)
+            if residual is None:
+                return torch.ops.mkldnn._convolution_pointwise(
+                    x, weight, self.bias, self.padding, self.stride, self.dilation, self.groups,
+                    self.attr, self.scalars, "",
+                )
+            other = residual.to(x.dtype).contiguous(memory_format=torch.channels_last) \
+                if self.channels_last else residual.to(x.dtype)
+            return torch.ops.mkldnn._convolution_pointwise.binary(
+                x, other, weight, self.bias, self.padding, self.stride, self.dilation, self.groups,
+                "add", None, None if self.attr == "none" else self.attr, self.scalars, "",
+            )
+        y = F.conv2d(x, self.weight, self.bias, self.stride, self.padding, self.dilation, self.groups)
+        if residual is not None:
+            y = y + residual.to(y.dtype)
+        return self._activate(y)
+
+
+class FastDeformConv(nn.Module):
+    """DCNv2 (+ folded BatchNorm) (+ ReLU), the same function as ``deform_conv2d``.
+
+    The offsets/masks conv runs in the compute dtype; the bilinear sampling (``grid_sample``) runs in fp32
+    (``sample_dtype``); the modulated samples are written in the compute dtype and meet the weight in one matrix
+    product whose output is channels-last ``[N, Cout, H, W]``.
+    """
+
+    def __init__(self, dcn: ModulatedDeformConv2d, bn: nn.BatchNorm2d | None, act: nn.Module | None,
+                 dtype: torch.dtype, channels_last: bool, sample_dtype: torch.dtype = torch.float32) -> None:
+        super().__init__()
+        w, b = _folded(dcn.weight, dcn.bias, bn)
+        c_out, c_in, kh, kw = w.shape
+        self.kh, self.kw = kh, kw
+        self.padding, self.dilation = dcn.padding, dcn.dilation
+        # [Cout, Cin, kh, kw] -> [Cin * K, Cout] (rows in the order of the sampled columns: c major, tap minor).
+        self.weight_t = nn.Parameter(w.reshape(c_out, c_in * kh * kw).t().contiguous().to(dtype),
+                                     requires_grad=False)
+        self.bias = nn.Parameter((b if b is not None else torch.zeros(c_out)).to(dtype), requires_grad=False)
+        self.offset_conv = FusedConv2d(dcn.conv_offset_mask, None, None, dtype, channels_last)
+        self.sample_dtype = sample_dtype
+        self.relu = act is not None
+        if act is not None and not isinstance(act, nn.ReLU):
+            raise ValueError(f"cannot fuse activation {type(act).__name__} into a deformable convolution")
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``[N, Cin, H, W] -> [N, Cout, H, W]`` (stride 1, "same" size for 3x3 with padding 1)."""
+        return self._deform(x, self.offset_conv(x))
+
+    def _deform(self, x: Tensor, om: Tensor) -> Tensor:
+        """The sampling and the matrix product, given the offsets/masks conv output ``om [N, 3K, H, W]``."""
+        dtype = self.weight_t.dtype
+        n, c, h, w = x.shape
+        k = self.kh * self.kw
+        h_out = h + 2 * self.padding - self.dilation * (self.kh - 1)
+        w_out = w + 2 * self.padding - self.dilation * (self.kw - 1)
+        ky, kx = torch.meshgrid(torch.arange(self.kh, device=x.device) * self.dilation,
+                                torch.arange(self.kw, device=x.device) * self.dilation, indexing="ij")
+        oy = torch.arange(h_out, device=x.device, dtype=torch.float32) - self.padding
+        ox = torch.arange(w_out, device=x.device, dtype=torch.float32) - self.padding
+        off = om[:, : 2 * k].float().view(n, k, 2, h_out, w_out)
+        gy = (ky.reshape(1, k, 1, 1).float() + oy.view(1, 1, h_out, 1) + off[:, :, 0]) * (2.0 / max(h - 1, 1)) - 1.0
+        gx = (kx.reshape(1, k, 1, 1).float() + ox.view(1, 1, 1, w_out) + off[:, :, 1]) * (2.0 / max(w - 1, 1)) - 1.0
+        grid = torch.stack((gx, gy), dim=-1).view(n, k * h_out, w_out, 2)  # [N, K*H', W', 2]
+        with _no_autocast(x.device):
+            src = x.to(self.sample_dtype).contiguous()
+            sampled = F.grid_sample(src, grid.to(self.sample_dtype), mode="bilinear", padding_mode="zeros",
+                                    align_corners=True)  # [N, C, K*H', W']
+            mask = torch.sigmoid(om[:, 2 * k:].float()).to(self.sample_dtype)  # [N, K, H', W']
+            cols = torch.empty((n, c, k, h_out, w_out), device=x.device, dtype=dtype)
+            torch.mul(sampled.view(n, c, k, h_out, w_out), mask.unsqueeze(1), out=cols)
+            # out^T [N, H'W', Cout] = cols^T [N, H'W', C*K] @ W^T [C*K, Cout]: channels-last output directly.
+            out = torch.baddbmm(self.bias.view(1, 1, -1).expand(n, 1, -1),
+                                cols.view(n, c * k, h_out * w_out).transpose(1, 2),
+                                self.weight_t.unsqueeze(0).expand(n, -1, -1))
+            if self.relu:
+                out = F.relu_(out)
+        return out.view(n, h_out, w_out, -1).permute(0, 3, 1, 2)
+
+
+class Fp32ConvTranspose2d(nn.Module):
+    """A transposed convolution computed in fp32 channels-last whatever the input dtype (returned in it).
+
+    oneDNN's bf16 depthwise transposed convolution is about 10x slower than its fp32 one on CPU.
+    """
+
+    def __init__(self, up: nn.ConvTranspose2d) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(up.weight.detach().float().clone(), requires_grad=False)
+        self.bias = None if up.bias is None else nn.Parameter(up.bias.detach().float().clone(), requires_grad=False)
+        self.stride, self.padding = up.stride, up.padding
+        self.output_padding, self.groups, self.dilation = up.output_padding, up.groups, up.dilation
+
+    def forward(self, x: Tensor) -> Tensor:
+        with _no_autocast(x.device):
+            y = F.conv_transpose2d(x.float().contiguous(memory_format=torch.channels_last), self.weight, self.bias,
+                                   self.stride, self.padding, self.output_padding, self.groups, self.dilation)
+        return y.to(x.dtype)
+
+
+class FastBasicBlock(nn.Module):
+    """DLA's BasicBlock with BN folded: conv1+ReLU, then conv2 + residual + ReLU, two oneDNN calls."""
+
+    def __init__(self, block: BasicBlock, dtype: torch.dtype, channels_last: bool) -> None:
+        super().__init__()
+        self.conv1 = FusedConv2d(block.conv1, block.bn1, nn.ReLU(), dtype, channels_last)
+        self.conv2 = FusedConv2d(block.conv2, block.bn2, nn.ReLU(), dtype, channels_last)
+
+    def forward(self, x: Tensor, residual: Tensor | None = None) -> Tensor:
+        residual = x if residual is None else residual
+        return self.conv2(self.conv1(x), residual)
+
+
+class FastRoot(nn.Module):
+    """DLA's Root with BN folded: one conv (+ReLU) on the concatenated children."""
+
+    def __init__(self, root: Root, dtype: torch.dtype, channels_last: bool) -> None:
+        super().__init__()
+        self.conv = FusedConv2d(root.conv, root.bn, nn.ReLU(), dtype, channels_last)
+
+    def forward(self, *children: Tensor) -> Tensor:
+        return self.conv(torch.cat([c.to(self.conv.weight.dtype) for c in children], dim=1))
+
+
+class FastNeckConv(nn.Module):
+    """DLA's neck block (deformable or plain 3x3 conv -> BN -> ReLU) with BN and ReLU fused."""
+
+    def __init__(self, block: NeckConv, dtype: torch.dtype, channels_last: bool) -> None:
+        super().__init__()
+        bn, act = block.actf[0], block.actf[1]
+        if isinstance(block.conv, ModulatedDeformConv2d):
+            self.conv: nn.Module = FastDeformConv(block.conv, bn, act, dtype, channels_last)
+        else:
+            self.conv = FusedConv2d(block.conv, bn, act, dtype, channels_last)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.conv(x)
+
+
+class FastInvertedResidual(nn.Module):
+    """MobileNetV2's block with BN folded, ReLU6 fused, and the residual add fused into the last 1x1 conv."""
+
+    def __init__(self, block: InvertedResidual, dtype: torch.dtype, channels_last: bool) -> None:
+        super().__init__()
+        self.use_residual = block.use_residual
+        self.conv = _fuse_sequential(block.conv, dtype, channels_last)
+        if not all(isinstance(m, FusedConv2d) for m in self.conv):
+            raise ValueError("unexpected InvertedResidual layout")
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = x
+        last = len(self.conv) - 1
+        for i, conv in enumerate(self.conv):
+            y = conv(y, x) if (i == last and self.use_residual) else conv(y)
+        return y
+
+
+def _fuse_sequential(seq: nn.Sequential, dtype: torch.dtype, channels_last: bool) -> nn.Sequential:
+    """Conv2d [-> BatchNorm2d] [-> ReLU/ReLU6] runs of a Sequential as FusedConv2d; other children kept."""
+    out: list[nn.Module] = []
+    items = list(seq.children())
+    i = 0
+    while i < len(items):
+        m = items[i]
+        if isinstance(m, nn.Conv2d) and not isinstance(m, nn.ConvTranspose2d) and m.padding_mode == "zeros" \
+                and not isinstance(m.padding, str):
+            bn = items[i + 1] if i + 1 < len(items) and isinstance(items[i + 1], nn.BatchNorm2d) else None
+            j = i + 1 + (bn is not None)
+            act = items[j] if j < len(items) and type(items[j]) in _ACTIVATIONS else None
+            out.append(FusedConv2d(m, bn, act, dtype, channels_last))
+            i = j + (act is not None)
+            continue
+        out.append(m)
+        i += 1
+    return nn.Sequential(*out)
+
+
+def _rewrite(module: nn.Module, dtype: torch.dtype, channels_last: bool, fp32_upsampling: bool) -> nn.Module:
+    """The inference version of ``module`` (children rewritten recursively; the input is not changed)."""
+    if isinstance(module, BasicBlock):
+        return FastBasicBlock(module, dtype, channels_last)
+    if isinstance(module, InvertedResidual):
+        return FastInvertedResidual(module, dtype, channels_last)
+    if isinstance(module, Root):
+        return FastRoot(module, dtype, channels_last)
+    if isinstance(module, NeckConv):
+        return FastNeckConv(module, dtype, channels_last)
+    if isinstance(module, ModulatedDeformConv2d):
+        return FastDeformConv(module, None, None, dtype, channels_last)
+    if isinstance(module, nn.ConvTranspose2d):
+        return Fp32ConvTranspose2d(module) if fp32_upsampling else module
+    if isinstance(module, nn.Sequential):
+        module = _fuse_sequential(module, dtype, channels_last)
+    for name, child in list(module.named_children()):
+        new = _rewrite(child, dtype, channels_last, fp32_upsampling)
+        if new is not child:
+            setattr(module, name, new)
+    if isinstance(module, nn.Conv2d) and not isinstance(module, nn.ConvTranspose2d):
+        return FusedConv2d(module, None, None, dtype, channels_last)
+    return module
+
+
+class FusedHeadSet(nn.Module):
+    """A HeadSet as one 3x3 conv (``C -> 4 * hidden``, + ReLU) and four matrix products on its channel slices.
+
+    ``forward(feat [N, C, h, w])`` gives the HeadSet's dict; ``hm``, ``wh`` and ``reg`` in fp32 (their final
+    1x1 products run in fp32), ``id`` in the compute dtype. All outputs are channels-last views.
+    """
+
+    def __init__(self, heads: HeadSet, dtype: torch.dtype, channels_last: bool) -> None:
+        super().__init__()
+        firsts = [getattr(heads, name)[0] for name in HEAD_NAMES]
+        lasts = [getattr(heads, name)[2] for name in HEAD_NAMES]
+        first = nn.Conv2d(firsts[0].in_channels, sum(c.out_channels for c in firsts), 3, padding=1, bias=True)
+        with torch.no_grad():
+            first.weight.copy_(torch.cat([c.weight for c in firsts], dim=0))
+            first.bias.copy_(torch.cat([c.bias for c in firsts], dim=0))
+        self.first = FusedConv2d(first, None, nn.ReLU(), dtype, channels_last)
+        self.hidden = [c.out_channels for c in firsts]
+        self.names = list(HEAD_NAMES)
+        self.fp32_names = {"hm", "wh", "reg"}
+        for name, conv in zip(HEAD_NAMES, lasts):
+            out_dtype = torch.float32 if name in self.fp32_names else dtype
+            w = conv.weight.detach().reshape(conv.out_channels, conv.in_channels).t().contiguous().to(out_dtype)
+            b = (conv.bias.detach() if conv.bias is not None else torch.zeros(conv.out_channels)).to(out_dtype)
+            self.register_buffer(f"w_{name}", w, persistent=False)
+            self.register_buffer(f"b_{name}", b, persistent=False)
+
+    def forward(self, feat: Tensor) -> dict[str, Tensor]:
+        n, _, h, w = feat.shape
+        hid = self.first(feat)  # [N, 4*hidden, h, w], channels-last
+        rows = hid.permute(0, 2, 3, 1).reshape(n * h * w, -1)  # a view when channels-last
+        out: dict[str, Tensor] = {}
+        start = 0
+        with _no_autocast(feat.device):
+            for name, size in zip(self.names, self.hidden):
+                part = rows[:, start:start + size]
+                start += size
+                wt, bt = getattr(self, f"w_{name}"), getattr(self, f"b_{name}")
+                y = torch.addmm(bt, part.to(wt.dtype), wt)  # [N*h*w, out]
+                out[name] = y.view(n, h, w, -1).permute(0, 3, 1, 2)
+        return out
+
+
+class FastGSDT(GSDT):
+    """A GSDT whose backbone and heads are the rewritten inference versions; records the heads' time.
+
+    ``last_heads_ms``: milliseconds spent in the heads during the last ``forward_features`` (0 when compiled).
+    """
+
+    last_heads_ms: float = 0.0
+
+    def forward_features(self, features: Tensor, tracklets: TrackletBatch | None,
+                         head_layers: Sequence[int] | None = None) -> GSDTOutput:
+        self.last_heads_ms = 0.0
+        return super().forward_features(features, tracklets, head_layers)
+
+
+class _TimedHeads(nn.Module):
+    """Wraps a head set to add its wall time to ``owner.last_heads_ms`` (CPU; on CUDA it syncs first)."""
+
+    def __init__(self, heads: nn.Module, owner: list[FastGSDT]) -> None:
+        super().__init__()
+        self.heads = heads
+        self._owner = owner  # a list, so that the owner is not registered as a submodule (no cycle)
+
+    def forward(self, feat: Tensor) -> dict[str, Tensor]:
+        if feat.device.type == "cuda":
+            torch.cuda.synchronize(feat.device)
+        start = time.perf_counter()
+        out = self.heads(feat)
+        if feat.device.type == "cuda":
+            torch.cuda.synchronize(feat.device)
+        self._owner[0].last_heads_ms += (time.perf_counter() - start) * 1e3
+        return out
+
+
+@contextlib.contextmanager
+def _no_autocast(device: torch.device):  # type: ignore[no-untyped-def]
+    with torch.autocast(device_type=device.type, enabled=False):
+        yield
+
+
+def compiled_backbone(backbone: nn.Module) -> nn.Module:
+    """``torch.compile`` of a copy of the original ``backbone`` (inductor, static shapes: one graph per batch
+    size, frozen weights so that inductor folds BatchNorm, fuses activations and prepacks the weights itself).
+
+    The first call for each input shape compiles (tens of seconds on two cores): call ``Engine.warmup`` with
+    the batch sizes the service will see before taking requests.
+    """
+    import torch._inductor.config as inductor_config
+
+    inductor_config.freezing = True
+    return torch.compile(copy.deepcopy(backbone).eval(), dynamic=False)  # type: ignore[return-value]
+
+
+def build_inference_net(model: GSDT, precision: Precision, compile: bool = False) -> FastGSDT:
+    """The fused inference copy of ``model`` for ``precision`` (same device; GNN layers shared, not copied);
+    ``compile``: the backbone is ``compiled_backbone(model.backbone)`` instead of the rewritten copy.
+
+    Raises:
+        ValueError: a BatchNorm of the backbone could not be folded (an unexpected module layout).
+    """
+    dtype = precision.dtype or torch.float32
+    device = next(model.parameters()).device
+    channels_last = True
+    fp32_upsampling = dtype != torch.float32 and device.type == "cpu"
+    with torch.no_grad():
+        if compile:
+            backbone = compiled_backbone(model.backbone)
+        else:
+            backbone = _rewrite(copy.deepcopy(model.backbone), dtype, channels_last, fp32_upsampling)
+        if dtype != torch.float32 and not compile:
+            # What is left unfused (e.g. MobileNet's mean/std buffers) in the compute dtype as well, except the
+            # fp32 transposed convolutions.
+            for m in backbone.modules():
+                if isinstance(m, Fp32ConvTranspose2d):
+                    continue
+                for name, p in list(m.named_parameters(recurse=False)):
+                    if p.is_floating_point() and not isinstance(m, (FusedConv2d, FastDeformConv)):
+                        setattr(m, name, nn.Parameter(p.detach().to(dtype), requires_grad=False))
+        left = [] if compile else [type(m).__name__ for m in backbone.modules() if isinstance(m, nn.BatchNorm2d)]
+        if left:
+            raise ValueError(f"{len(left)} BatchNorm layers could not be folded: {left[:3]}")
+        owner: list[FastGSDT] = []
+        heads = nn.ModuleList(_TimedHeads(FusedHeadSet(h, dtype, channels_last), owner) for h in model.heads)
+        net = FastGSDT(backbone, model.gnn, heads, model.config).to(device).eval()
+        owner.append(net)
+    return net
+
+
+def letterbox_into(image_bgr: np.ndarray, out: np.ndarray) -> Letterbox:
+    """Letterbox ``image_bgr`` ([H, W, 3] BGR uint8) into ``out`` ([th, tw, 3] float32, RGB in [0, 1], written).
+
+    The same values as ``letterbox_image`` (INTER_AREA resize, grey 127.5 padding, / 255), laid out HWC so that
+    a batch ``[B, th, tw, 3]`` is the channels-last ``[B, 3, th, tw]`` network input without another copy; only
+    the padding bands and the image area are written, once each.
+    """
+    if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+        raise ValueError(f"expected a BGR uint8 image [H, W, 3], got {image_bgr.dtype} {image_bgr.shape}")
+    th, tw = out.shape[:2]
+    h, w = image_bgr.shape[:2]
+    lb, new_w, new_h, left, top = letterbox_params(w, h, tw, th)
+    pad = np.float32(PAD_VALUE) * np.float32(1 / 255.0)
+    out[:top] = pad
+    out[top + new_h:] = pad
+    out[top:top + new_h, :left] = pad
+    out[top:top + new_h, left + new_w:] = pad
+    resized = cv2.resize(image_bgr, (new_w, new_h), interpolation=cv2.INTER_AREA) \
+        if (new_w, new_h) != (w, h) else image_bgr
+    rgb = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)
+    np.multiply(rgb, np.float32(1 / 255.0), out=out[top:top + new_h, left:left + new_w], casting="unsafe")
+    return lb

@@ -1,0 +1,331 @@
+"""End-to-end service benchmark: a real uvicorn server in a subprocess on 127.0.0.1, N concurrent streams.
+
+The server process builds the benchmark engine (``gsdt_core.bench.make_engines``: the same network as the
+model-only figures), warms it up before it listens, and serves ``service.app.create_app``. This process plays
+the clients: one thread per stream, each with its own session, sending the bundled TUD-Stadtmitte JPEG frames
+one after another and waiting for each result (REST ``POST /v1/sessions/{id}/frames`` or the WebSocket
+``/v1/sessions/{id}/stream``). Every request loop is bounded in count and time; only loopback is contacted.
+
+Run as a module (``python -m service.bench --serve CONFIG_JSON``) it is the server process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+READY_LINE = "GSDT-BENCH-SERVER-READY"
+
+
+@dataclass
+class LoadResult:
+    """One transport at one concurrency.
+
+    Attributes:
+        transport: ``"rest"`` or ``"ws"``.
+        streams: concurrent streams (one session each).
+        frames: frames sent in all (``streams * frames_per_stream``).
+        throughput_fps: frames answered per second, all streams together (first send to last answer).
+        per_stream_fps_min, per_stream_fps_max: the slowest and fastest stream's own frames/s.
+        p50_ms, p95_ms, p99_ms: round-trip latency of one frame (send to result), all streams pooled.
+        rss_peak_mb: the server's largest resident memory seen during the run (sampled every 20 ms).
+        rss_per_session_mb: (rss_peak_mb - the idle server's RSS) / streams.
+        errors: requests that failed.
+    """
+
+    transport: str
+    streams: int
+    frames: int
+    throughput_fps: float
+    per_stream_fps_min: float
+    per_stream_fps_max: float
+    p50_ms: float
+    p95_ms: float
+    p99_ms: float
+    rss_peak_mb: float
+    rss_per_session_mb: float
+    errors: int = 0
+
+
+@dataclass
+class ServiceBench:
+    variant: str
+    input: list[int]
+    rss_idle_mb: float
+    rss_hwm_mb: float
+    startup_s: float
+    runs: list[LoadResult] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _proc_status(pid: int, key: str) -> float:
+    """A ``/proc/<pid>/status`` memory field (``VmRSS``, ``VmHWM``) in MiB; 0 where unavailable."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+class _RssSampler:
+    """Samples a process's RSS in a thread; ``peak`` is the largest seen."""
+
+    def __init__(self, pid: int, interval_s: float = 0.02) -> None:
+        self.pid, self.interval_s, self.peak = pid, interval_s, 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="rss-sampler", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, _proc_status(self.pid, "VmRSS"))
+            self._stop.wait(self.interval_s)
+
+    def __enter__(self) -> _RssSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+class BenchServer:
+    """The server subprocess: ``with BenchServer(spec) as srv: srv.url``.
+
+    ``spec``: ``{"config": ModelConfig dict, "variant": str, "weights": str | None, "threads": int | None,
+    "max_batch": int, "warmup_batches": [int]}``.
+    """
+
+    def __init__(self, spec: dict, start_timeout_s: float = 240.0) -> None:
+        self.spec = dict(spec)
+        self.port = _free_port()
+        self.spec["port"] = self.port
+        self.start_timeout_s = start_timeout_s
+        self.proc: subprocess.Popen[str] | None = None
+        self.startup_s = 0.0
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> BenchServer:
+        start = time.perf_counter()
+        env = dict(os.environ)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.bench", "--serve", json.dumps(self.spec)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        )
+        ready = threading.Event()
+        lines: list[str] = []
+
+        def read() -> None:
+            assert self.proc is not None and self.proc.stdout is not None
+            for line in self.proc.stdout:
+                lines.append(line)
+                if line.startswith(READY_LINE):
+                    ready.set()
+
+        threading.Thread(target=read, name="bench-server-stdout", daemon=True).start()
+        deadline = time.monotonic() + self.start_timeout_s
+        while not ready.wait(0.1):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                err = self.proc.stderr.read() if self.proc.stderr and self.proc.poll() is not None else ""
+                self.__exit__(None, None, None)
+                raise RuntimeError(f"the benchmark server did not start: {err[-2000:]}")
+        self.startup_s = time.perf_counter() - start
+        return self
+
+    def rss_mb(self) -> float:
+        return _proc_status(self.proc.pid, "VmRSS") if self.proc else 0.0
+
+    def hwm_mb(self) -> float:
+        return _proc_status(self.proc.pid, "VmHWM") if self.proc else 0.0
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        if self.proc.stderr:
+            threading.Thread(target=self.proc.stderr.read, daemon=True).start()
+
+
+def _stream_worker(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frames: int,
+                   barrier: threading.Barrier, out: dict, deadline: float) -> None:
+    """One stream: a session, ``frames`` frames in order (each waits for its result), latencies into ``out``."""
+    from api_schemas import FrameResponse, SessionOptions
+    from service.client import StreamClient, TrackingClient
+
+    lat: list[float] = []
+    errors = 0
+    start = end = time.perf_counter()
+    with TrackingClient(url, timeout_s=120.0) as client:
+        session = client.create_session(SessionOptions(fps=25.0))
+        sid = session.session_id
+        try:
+            if transport == "ws":
+                with StreamClient.connect(url, sid) as ws:
+                    barrier.wait(120)
+                    start = time.perf_counter()
+                    for i in range(frames):
+                        if time.perf_counter() > deadline:
+                            break
+                        t = time.perf_counter()
+                        ws.send(jpegs[(offset + i) % len(jpegs)])
+                        msg = ws.recv(timeout_s=120.0)
+                        if isinstance(msg, FrameResponse):
+                            lat.append((time.perf_counter() - t) * 1e3)
+                        else:
+                            errors += 1
+                    end = time.perf_counter()
+                    ws.end()
+            else:
+                barrier.wait(120)
+                start = time.perf_counter()
+                for i in range(frames):
+                    if time.perf_counter() > deadline:
+                        break
+                    t = time.perf_counter()
+                    try:
+                        client.track(sid, jpegs[(offset + i) % len(jpegs)], frame_index=i + 1)
+                        lat.append((time.perf_counter() - t) * 1e3)
+                    except Exception:  # noqa: BLE001 - counted, the run goes on
+                        errors += 1
+                end = time.perf_counter()
+        finally:
+            try:
+                client.delete_session(sid)
+            except Exception:  # noqa: BLE001
+                pass
+    out.update(lat=lat, errors=errors, start=start, end=end)
+
+
+def run_load(server: BenchServer, transport: str, streams: int, frames_per_stream: int,
+             jpegs: Sequence[bytes], idle_rss_mb: float, max_seconds: float = 120.0) -> LoadResult:
+    """``streams`` concurrent streams of ``frames_per_stream`` frames each over ``transport``."""
+    barrier = threading.Barrier(streams)
+    outs: list[dict] = [{} for _ in range(streams)]
+    deadline = time.perf_counter() + max_seconds
+    threads = [
+        threading.Thread(target=_stream_worker, name=f"bench-stream-{i}",
+                         args=(server.url, transport, jpegs, i * 5, frames_per_stream, barrier, outs[i], deadline),
+                         daemon=True)
+        for i in range(streams)
+    ]
+    with _RssSampler(server.proc.pid) as sampler:  # type: ignore[union-attr]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(max_seconds + 240)
+    done = [o for o in outs if "lat" in o]
+    lat = [x for o in done for x in o["lat"]]
+    errors = sum(o["errors"] for o in done) + (streams - len(done)) * frames_per_stream
+    if not done or not lat:
+        return LoadResult(transport, streams, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, sampler.peak, 0.0, errors)
+    span = max(o["end"] for o in done) - min(o["start"] for o in done)
+    per_stream = [len(o["lat"]) / (o["end"] - o["start"]) for o in done if o["end"] > o["start"]]
+    pct = np.percentile(np.asarray(lat), [50, 95, 99])
+    return LoadResult(
+        transport=transport,
+        streams=streams,
+        frames=len(lat),
+        throughput_fps=len(lat) / span if span > 0 else 0.0,
+        per_stream_fps_min=min(per_stream) if per_stream else 0.0,
+        per_stream_fps_max=max(per_stream) if per_stream else 0.0,
+        p50_ms=float(pct[0]),
+        p95_ms=float(pct[1]),
+        p99_ms=float(pct[2]),
+        rss_peak_mb=sampler.peak,
+        rss_per_session_mb=max(0.0, sampler.peak - idle_rss_mb) / streams,
+        errors=errors,
+    )
+
+
+def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int], frames_per_stream: int,
+                  transports: Sequence[str] = ("rest", "ws"), min_frames: int = 0) -> ServiceBench:
+    """Start one server for ``spec`` and run every (transport, concurrency); ``frames_per_stream`` frames each
+    (at least ``min_frames`` in all per run, spread over the streams)."""
+    from gsdt_core.config import ModelConfig
+
+    cfg = ModelConfig.from_dict(spec["config"])
+    with BenchServer(spec) as server:
+        time.sleep(0.5)
+        idle = server.rss_mb()
+        result = ServiceBench(variant=spec["variant"], input=list(cfg.input_size), rss_idle_mb=idle,
+                              rss_hwm_mb=0.0, startup_s=server.startup_s)
+        for transport in transports:
+            for n in concurrency:
+                per_stream = max(frames_per_stream, -(-min_frames // n))
+                result.runs.append(run_load(server, transport, n, per_stream, jpegs, idle))
+        result.rss_hwm_mb = server.hwm_mb()
+    return result
+
+
+def _serve(spec: dict) -> int:
+    """The server process: build and warm up the engine, then serve until SIGINT/SIGTERM."""
+    import torch
+    import uvicorn
+
+    from gsdt_core.bench import make_engines
+    from gsdt_core.config import ModelConfig
+    from service.app import create_app
+    from service.server import uvicorn_config
+    from service.settings import Settings
+
+    if spec.get("threads"):
+        torch.set_num_threads(int(spec["threads"]))
+    cfg = ModelConfig.from_dict(spec["config"])
+    engine = make_engines(cfg, [spec["variant"]], weights=spec.get("weights"))[spec["variant"]]
+    engine.warmup(batch_sizes=tuple(spec.get("warmup_batches", (1,))), frames=2)
+    settings = Settings(host="127.0.0.1", port=int(spec["port"]), max_batch=int(spec.get("max_batch", 8)),
+                        max_sessions=max(64, int(spec.get("max_sessions", 64))), log_level="warning")
+    app = create_app(settings, engine=engine)
+    server = uvicorn.Server(uvicorn_config(app, settings, log_level="warning"))
+
+    def announce() -> None:
+        while not server.started and not server.should_exit:
+            time.sleep(0.02)
+        if server.started:
+            print(READY_LINE, flush=True)
+
+    threading.Thread(target=announce, daemon=True).start()
+    server.run()
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="the gsdt bench server process (internal)")
+    parser.add_argument("--serve", required=True, help="JSON spec")
+    args = parser.parse_args(argv)
+    return _serve(json.loads(args.serve))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

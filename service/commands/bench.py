@@ -1,0 +1,290 @@
+"""``gsdt bench``: model-only speed per stage against the machine's bf16 matmul peak, and end-to-end service
+throughput / latency / memory with 1, 4 and 16 streams over REST and WebSocket; every figure beside the fp32
+eager baseline measured in the same run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+
+def _size(text: str) -> tuple[int, int]:
+    parts = text.lower().replace(",", "x").split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 768x576, got {text!r}")
+    w, h = int(parts[0]), int(parts[1])
+    if w % 32 or h % 32 or w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"input size must be positive multiples of 32, got {w}x{h}")
+    return w, h
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        values = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "bench",
+        help="benchmark the model (per stage, vs the bf16 matmul peak) and the service (1/4/16 streams)",
+        description="Model-only frames/s and per-stage ms for the paper configuration (DLA-34 + DCN, 3 GraphConv, "
+        "1088x608) and the light default, the achieved GFLOP/s as a fraction of a bf16 matmul peak measured in "
+        "the same run, then end-to-end service throughput and p50/p95/p99 latency (a uvicorn server on "
+        "127.0.0.1 in a subprocess, light model) with 1, 4 and 16 streams over REST and WebSocket, and the "
+        "server's resident memory. Every figure has the fp32 eager baseline beside it.",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    p.add_argument("--quick", action="store_true",
+                   help="fewer frames (light 4, paper 1, service 4 per stream, streams 1,4) for a fast check")
+    p.add_argument("--frames", type=int, default=None, help="timed frames of the light config (default 12)")
+    p.add_argument("--paper-frames", type=int, default=None, help="timed frames of the paper config (default 2)")
+    p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
+    p.add_argument("--variants", default="fp32-eager,auto",
+                   help="engines to compare; fp32-eager is the unoptimised reference, fp32/bf16/auto the fast path "
+                   "(auto: bf16 where the CPU runs it fast), +compile adds torch.compile of the backbone, e.g. "
+                   "auto+compile; the last one is the headline figure (default fp32-eager,auto)")
+    p.add_argument("--light-input", type=_size, default=None, metavar="WxH", help="light input (default: its own)")
+    p.add_argument("--paper-input", type=_size, default=None, metavar="WxH", help="paper input (default 1088x608)")
+    p.add_argument("--weights", default=None,
+                   help="light checkpoint (default: the bundled model if present, else random init)")
+    p.add_argument("--batch", type=int, default=1, help="streams per model-only step (default 1)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--peak-seconds", type=float, default=2.0, help="time spent measuring the matmul peak")
+    p.add_argument("--skip-service", action="store_true", help="model-only figures")
+    p.add_argument("--streams", type=_ints, default=None, help="service concurrency levels (default 1,4,16)")
+    p.add_argument("--transports", default="rest,ws", help="service transports (default rest,ws)")
+    p.add_argument("--service-frames", type=int, default=None,
+                   help="frames per stream (default 8; at least 32 in all per run)")
+    p.set_defaults(run=run)
+
+
+def _light_weights(arg: str | None) -> str | None:
+    if arg is not None:
+        return arg
+    from gsdt_core.weights import DEFAULT_WEIGHTS
+
+    return str(DEFAULT_WEIGHTS) if DEFAULT_WEIGHTS.is_file() else None
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from gsdt_core.bench import (
+        bench_engine,
+        compare_decoders,
+        make_engines,
+        matmul_peak_gflops,
+        peak_rss_mb,
+        sample_jpegs,
+    )
+    from gsdt_core.config import light_config, paper_config
+    from gsdt_core.flops import count_flops
+    from gsdt_core.precision import cpu_has_fast_bf16
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    quick = args.quick
+    light_frames = args.frames or (4 if quick else 12)
+    paper_frames = args.paper_frames or (1 if quick else 2)
+    streams = args.streams or ([1, 4] if quick else [1, 4, 16])
+    service_frames = args.service_frames or (4 if quick else 8)
+    min_service_frames = 0 if quick else 32
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    for v in variants:
+        if v != "fp32-eager" and (v.partition("+")[0] not in ("fp32", "bf16", "auto")
+                                  or v.partition("+")[2] not in ("", "compile")):
+            raise ValueError(f"unknown variant {v!r}; expected fp32-eager, or fp32/bf16/auto with +compile or not")
+    if "fp32-eager" not in variants:
+        variants.insert(0, "fp32-eager")
+    configs = [c.strip() for c in args.configs.split(",") if c.strip()]
+    for c in configs:
+        if c not in ("paper", "light"):
+            raise ValueError(f"unknown config {c!r}; expected paper or light")
+    transports = [t.strip() for t in args.transports.split(",") if t.strip()]
+    for t in transports:
+        if t not in ("rest", "ws"):
+            raise ValueError(f"unknown transport {t!r}; expected rest or ws")
+
+    def log(msg: str) -> None:
+        print(f"gsdt bench: {msg}", file=sys.stderr, flush=True)
+
+    started = time.perf_counter()
+    jpegs = sample_jpegs()
+    log(f"measuring the bf16 matmul peak ({torch.get_num_threads()} threads)")
+    peak = matmul_peak_gflops(torch.bfloat16, seconds=args.peak_seconds)
+    peak_fp32 = matmul_peak_gflops(torch.float32, seconds=max(0.5, args.peak_seconds / 2))
+    report: dict[str, Any] = {
+        "peak_gflops": peak,
+        "peak_fp32_gflops": peak_fp32,
+        "threads": torch.get_num_threads(),
+        "cpu_fast_bf16": cpu_has_fast_bf16(),
+        "torch": torch.__version__,
+        "configs": {},
+    }
+    light_weights = _light_weights(args.weights)
+    log("comparing JPEG decoders")
+    report["image_decoders"] = compare_decoders(jpegs, rounds=2 if quick else 5)
+    for name in configs:
+        if name == "paper":
+            cfg = paper_config()
+            if args.paper_input:
+                cfg = cfg.replace(input_width=args.paper_input[0], input_height=args.paper_input[1])
+            frames, weights = paper_frames, None
+        else:
+            cfg = light_config()
+            if args.light_input:
+                cfg = cfg.replace(input_width=args.light_input[0], input_height=args.light_input[1])
+            frames, weights = light_frames, light_weights
+        log(f"{name} {cfg.input_width}x{cfg.input_height}: {frames} frames x {len(variants)} variants")
+        engines = make_engines(cfg, variants, weights=weights)
+        gflop = None
+        entry: dict[str, Any] = {"input": list(cfg.input_size), "weights": weights or "random init",
+                                 "variants": {}}
+        for v, engine in engines.items():
+            label = v if not v.startswith("auto") else v.replace("auto", f"auto({engine.precision.name})", 1)
+            res = bench_engine(engine, jpegs, frames, peak, label, batch=args.batch, gflop_per_frame=gflop)
+            gflop = res.gflop_per_frame
+            entry["variants"][v] = res.to_dict()
+            log(f"  {label}: {res.model_fps:.2f} frames/s, {res.ms_per_frame:.1f} ms/frame")
+        fast = variants[-1]
+        best = entry["variants"][fast]
+        entry.update(
+            model_fps=best["model_fps"],
+            ms_per_frame=best["ms_per_frame"],
+            gflop_per_frame=best["gflop_per_frame"],
+            achieved_gflops=best["achieved_gflops"],
+            fraction_of_peak=best["fraction_of_peak"],
+            stage_ms=best["stage_ms"],
+            variant=best["variant"],
+            baseline=entry["variants"]["fp32-eager"],
+            gflop_no_tracklets=count_flops(engines[fast].model, *cfg.input_size) / 1e9,
+        )
+        if name == "light":
+            state = engines[fast].new_stream()
+            from gsdt_core.bench import decode_jpeg
+
+            for data in jpegs[:5]:
+                engines[fast].step(state, decode_jpeg(data))
+            entry["state_bytes_per_session"] = len(state.to_bytes())
+        report["configs"][name] = entry
+        del engines
+    report["model_peak_rss_mb"] = peak_rss_mb()
+
+    if not args.skip_service:
+        from service.bench import bench_service
+
+        cfg = light_config()
+        if args.light_input:
+            cfg = cfg.replace(input_width=args.light_input[0], input_height=args.light_input[1])
+        service: dict[str, Any] = {"input": list(cfg.input_size), "streams": streams, "transports": transports,
+                                   "frames_per_stream": service_frames, "variants": {}}
+        for v in (variants[0], variants[-1]) if len(variants) > 1 else variants:
+            log(f"service ({v}): streams {streams} over {transports}")
+            spec = {"config": cfg.to_dict(), "variant": v, "weights": light_weights, "threads": args.threads,
+                    "max_batch": 8, "warmup_batches": sorted({1, min(8, max(streams))})}
+            res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames)
+            service["variants"][v] = res.to_dict()
+        light = report["configs"].get("light")
+        if light is not None:
+            inproc = {v: 1000.0 / (r["stage_ms"]["total"] + r["stage_ms"]["image_decode"])
+                      for v, r in light["variants"].items()}
+            service["inprocess_fps_with_decode"] = inproc
+            for v, res in service["variants"].items():
+                one = [r for r in res["runs"] if r["streams"] == 1]
+                res["one_stream_vs_inprocess"] = {r["transport"]: r["throughput_fps"] / inproc[v]
+                                                  for r in one if inproc.get(v)}
+        report["service"] = service
+    report["wall_s"] = time.perf_counter() - started
+
+    if args.json:
+        print(json.dumps(report, indent=None, sort_keys=False))
+    else:
+        print(format_report(report))
+    return 0
+
+
+def _fmt(v: float, digits: int = 1) -> str:
+    return f"{v:.{digits}f}"
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The tables ``gsdt bench`` prints (fp32 eager baseline column first)."""
+    lines = [
+        f"bf16 matmul peak (2048x2048, {report['threads']} threads): {report['peak_gflops']:.0f} GFLOP/s; "
+        f"fp32: {report['peak_fp32_gflops']:.0f} GFLOP/s; fast bf16 CPU: {report['cpu_fast_bf16']}; "
+        f"torch {report['torch']}",
+    ]
+    decoders = report.get("image_decoders")
+    if decoders:
+        lines.append("JPEG decode of the 640x480 TUD frames, one thread: " + ", ".join(
+            f"{n} {d['ms_per_frame']:.2f} ms (max |diff| vs cv2 {d['max_abs_diff_vs_cv2']:.0f})"
+            for n, d in decoders.items()))
+    for name, entry in report["configs"].items():
+        vs = entry["variants"]
+        names = list(vs)
+        w, h = entry["input"]
+        lines.append("")
+        lines.append(f"model only: {name} {w}x{h} ({entry['weights']}), {vs[names[0]]['frames']} timed frames, "
+                     f"{vs[names[-1]]['mean_tracks']:.1f} tracks/frame, "
+                     f"{entry['gflop_per_frame']:.1f} GFLOP/frame")
+        header = f"  {'':28s}" + "".join(f"{vs[n]['variant']:>16s}" for n in names) + f"{'speed-up':>10s}"
+        lines.append(header)
+
+        def row(label: str, values: list[float], digits: int = 1, ratio: bool = True, inverse: bool = False) -> None:
+            cells = "".join(f"{_fmt(v, digits):>16s}" for v in values)
+            extra = ""
+            if ratio and len(values) > 1 and values[0] > 0 and values[-1] > 0:
+                extra = f"{(values[0] / values[-1] if inverse else values[-1] / values[0]):>9.2f}x"
+            lines.append(f"  {label:28s}{cells}{extra}")
+
+        row("frames/s", [vs[n]["model_fps"] for n in names], 2)
+        row("ms/frame", [vs[n]["ms_per_frame"] for n in names], 1, inverse=True)
+        for stage in ("image_decode", "letterbox", "backbone", "graph_gnn", "heads_decode", "association",
+                      "node_cache", "network"):
+            row(f"  {stage} ms", [vs[n]["stage_ms"][stage] for n in names], 1, inverse=True)
+        row("GFLOP/s achieved", [vs[n]["achieved_gflops"] for n in names], 0)
+        row("fraction of bf16 peak", [vs[n]["fraction_of_peak"] for n in names], 3)
+        row("  network alone", [vs[n]["extra"]["network_fraction_of_peak"] for n in names], 3)
+        if "state_bytes_per_session" in entry:
+            lines.append(f"  serialised session state: {entry['state_bytes_per_session']} bytes")
+    if "model_peak_rss_mb" in report:
+        lines.append(f"\nbenchmark process peak RSS (model-only part): {report['model_peak_rss_mb']:.0f} MiB")
+    service = report.get("service")
+    if service:
+        w, h = service["input"]
+        lines.append("")
+        lines.append(f"service end to end: light {w}x{h}, uvicorn on 127.0.0.1 (subprocess), JPEG frames, "
+                     f"each stream waits for its result before the next frame")
+        names = list(service["variants"])
+        lines.append(f"  {'transport streams':20s}" + "".join(
+            f"{'|':>2s} {n:>10s}: {'fps':>6s} {'p50':>7s} {'p95':>7s} {'p99':>7s} {'min/max fps':>12s} "
+            f"{'RSS MiB':>8s} {'/sess':>6s}" for n in names))
+        runs = {n: {(r["transport"], r["streams"]): r for r in service["variants"][n]["runs"]} for n in names}
+        for key in runs[names[0]]:
+            cells = ""
+            for n in names:
+                r = runs[n].get(key)
+                if r is None:
+                    continue
+                cells += (f"{'|':>2s} {'':>10s}  {r['throughput_fps']:6.2f} {r['p50_ms']:7.0f} {r['p95_ms']:7.0f} "
+                          f"{r['p99_ms']:7.0f} {r['per_stream_fps_min']:5.2f}/{r['per_stream_fps_max']:<6.2f} "
+                          f"{r['rss_peak_mb']:8.0f} {r['rss_per_session_mb']:6.1f}")
+                if r["errors"]:
+                    cells += f" ({r['errors']} errors)"
+            lines.append(f"  {key[0]:>9s} {key[1]:>10d}" + cells)
+        for n in names:
+            res = service["variants"][n]
+            ratio = ", ".join(f"{t}: {v:.2f}" for t, v in res.get("one_stream_vs_inprocess", {}).items())
+            lines.append(f"  {n}: idle server RSS {res['rss_idle_mb']:.0f} MiB, peak (VmHWM) {res['rss_hwm_mb']:.0f} "
+                         f"MiB, start-up + warm-up {res['startup_s']:.1f} s; one stream / in-process step (with "
+                         f"JPEG decode): {ratio or 'n/a'}")
+    lines.append(f"\nwall time {report['wall_s']:.0f} s")
+    return "\n".join(lines)

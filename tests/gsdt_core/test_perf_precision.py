@@ -1,0 +1,214 @@
+"""The inference fast path (gsdt_core.fastpath) computes the reference network's function, bf16 tracks match fp32
+tracks on real frames, and ``gsdt bench --json`` prints the figures it promises."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from gsdt_core.bench import detecting_model
+from gsdt_core.config import light_config, paper_config
+from gsdt_core.fastpath import FastDeformConv, build_inference_net, letterbox_into
+from gsdt_core.letterbox import letterbox_image
+from gsdt_core.models.deform_conv import ModulatedDeformConv2d
+from gsdt_core.models.factory import build_model
+from gsdt_core.models.gsdt import TrackletBatch
+from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
+from gsdt_core.precision import resolve_precision
+from gsdt_core.weights import DEFAULT_WEIGHTS
+
+SAMPLE = Path(__file__).resolve().parents[2] / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179" / "img1"
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[np.ndarray]:
+    files = sorted(SAMPLE.glob("*.jpg"))
+    assert len(files) >= 10
+    return [cv2.imread(str(p)) for p in files[:10]]
+
+
+def _perturb_batchnorms(model: torch.nn.Module) -> None:
+    """Non-trivial BN statistics and DCN offsets, so that folding and deformable sampling are really exercised."""
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.copy_(torch.rand(m.num_features, generator=g) * 0.2 - 0.1)
+                m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+                m.weight.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+                m.bias.copy_(torch.rand(m.num_features, generator=g) * 0.2 - 0.1)
+            if isinstance(m, ModulatedDeformConv2d):
+                m.conv_offset_mask.weight.normal_(0.0, 0.02, generator=g)
+                m.conv_offset_mask.bias.normal_(0.0, 0.5, generator=g)
+
+
+@pytest.mark.parametrize("config", [
+    light_config().replace(input_width=160, input_height=128, name="t-light"),
+    paper_config().replace(input_width=128, input_height=96, num_gnn_layers=2, head_conv=32, emb_dim=16,
+                           name="t-paper"),
+], ids=["mobilenet", "dla34-dcn"])
+def test_fused_fp32_network_equals_the_reference(config, frames: list[np.ndarray]) -> None:
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    _perturb_batchnorms(model)
+    net = build_inference_net(model, resolve_precision("fp32", torch.device("cpu")))
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in net.backbone.modules())
+    chw, _ = letterbox_image(frames[0], config.input_width, config.input_height)
+    x = torch.from_numpy(chw)[None]
+    boxes = torch.tensor([[30.0, 20.0, 60.0, 90.0], [80.0, 10.0, 110.0, 70.0]])
+    tracklets = TrackletBatch(torch.randn(2, model.channels), boxes, torch.zeros(2, dtype=torch.long))
+    with torch.inference_mode():
+        ref = model(x, tracklets)
+        got = net.forward_features(net.backbone(x.contiguous(memory_format=torch.channels_last)), tracklets)
+    torch.testing.assert_close(got.features, ref.features, atol=2e-4, rtol=1e-3)
+    assert set(got.layers) == set(ref.layers)
+    for layer in ref.layers:
+        for name, value in ref.layers[layer].items():
+            torch.testing.assert_close(got.layers[layer][name], value, atol=5e-4, rtol=1e-3,
+                                       msg=lambda m: f"layer {layer} {name}: {m}")
+
+
+@pytest.mark.parametrize("config", [
+    light_config().replace(input_width=160, input_height=128, name="t-light"),
+    paper_config().replace(input_width=128, input_height=96, num_gnn_layers=1, head_conv=32, emb_dim=16,
+                           name="t-paper"),
+], ids=["mobilenet", "dla34-dcn"])
+def test_bf16_network_stays_close_to_fp32(config, frames: list[np.ndarray]) -> None:
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    _perturb_batchnorms(model)
+    net = build_inference_net(model, resolve_precision("bf16", torch.device("cpu")))
+    chw, _ = letterbox_image(frames[0], config.input_width, config.input_height)
+    x = torch.from_numpy(chw)[None]
+    with torch.inference_mode():
+        ref = model(x, None, head_layers=[config.num_gnn_layers])
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            got = net(x.contiguous(memory_format=torch.channels_last), None, head_layers=[config.num_gnn_layers])
+    assert got.features.dtype == torch.bfloat16
+    outs = got.layers[config.num_gnn_layers]
+    assert outs["hm"].dtype == outs["wh"].dtype == outs["reg"].dtype == torch.float32  # small heads in fp32
+    for name, value in ref.layers[config.num_gnn_layers].items():
+        err = (outs[name].float() - value).abs().max().item()
+        scale = value.abs().max().item()
+        assert err <= 0.03 * scale + 1e-4, f"{name}: max error {err} for values up to {scale}"
+
+
+def test_fast_deformable_conv_matches_the_plain_one() -> None:
+    torch.manual_seed(1)
+    dcn = ModulatedDeformConv2d(8, 6).eval()
+    with torch.no_grad():
+        dcn.conv_offset_mask.weight.normal_(0.0, 0.3)
+        dcn.conv_offset_mask.bias.normal_(0.0, 1.0)
+        dcn.bias.normal_()
+    fast = FastDeformConv(dcn, None, None, torch.float32, channels_last=True)
+    x = torch.randn(2, 8, 11, 13)
+    with torch.inference_mode():
+        torch.testing.assert_close(fast(x), dcn(x), atol=1e-4, rtol=1e-4)
+
+
+def test_letterbox_into_gives_the_reference_values(frames: list[np.ndarray]) -> None:
+    for image, (tw, th) in ((frames[0], (320, 256)), (frames[1][:300, :200].copy(), (256, 256)),
+                            (frames[2], (640, 480))):
+        chw, lb = letterbox_image(image, tw, th)
+        out = np.empty((th, tw, 3), dtype=np.float32)
+        lb2 = letterbox_into(image, out)
+        assert lb2 == lb
+        np.testing.assert_array_equal(out.transpose(2, 0, 1), chw)
+
+
+def test_auto_precision_falls_back_to_fp32_without_fast_bf16(monkeypatch: pytest.MonkeyPatch) -> None:
+    import gsdt_core.precision as precision
+
+    monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: False)
+    assert precision.resolve_precision("auto", torch.device("cpu")).name == "fp32"
+    monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: True)
+    assert precision.resolve_precision("auto", torch.device("cpu")).name == "bf16"
+
+
+def _tracks(results: list[FrameResult]) -> list[list[tuple[int, str, tuple[float, ...], float]]]:
+    return [[(t.track_id, t.state, t.box, t.score) for t in r.tracks] for r in results]
+
+
+def _engine_pair() -> tuple[Engine, Engine, StreamOptions]:
+    """fp32 and bf16 engines on one network: the bundled model when it exists, else a detecting random init."""
+    if DEFAULT_WEIGHTS.is_file():
+        fp32 = Engine.load(None, input_size=(384, 288), precision="fp32")
+        bf16 = Engine(fp32.model, precision="bf16")
+        return fp32, bf16, StreamOptions(fps=25.0)
+    cfg = light_config().replace(input_width=320, input_height=256, name="t-light")
+    # Random features give many near-equal peaks; the threshold goes in the widest gap of the first 16 peaks.
+    model = detecting_model(cfg, seed=0, target_detections=8, min_detections=1)
+    return Engine(model, precision="fp32"), Engine(model, precision="bf16"), StreamOptions(fps=25.0)
+
+
+def assert_same_tracks(a: list[list[tuple]], b: list[list[tuple]], box_tol: float, score_tol: float) -> None:
+    """Per frame the same tracks: each track of ``a`` has one of ``b`` with the same state, its box within
+    ``box_tol`` pixels and score within ``score_tol``; the ids may be other labels, but one fixed one-to-one map
+    between the two runs' ids holds over all frames (a track keeps its identity in both)."""
+    id_map: dict[int, int] = {}
+    for i, (x, y) in enumerate(zip(a, b, strict=True)):
+        assert len(x) == len(y), f"frame {i + 1}: {len(x)} vs {len(y)} tracks"
+        unused = list(y)
+        for tid, state, box, score in x:
+            near = [t for t in unused if t[1] == state and max(abs(p - q) for p, q in zip(t[2], box)) <= box_tol]
+            assert near, f"frame {i + 1}: track {tid} {state} {box} has no counterpart in {unused}"
+            other = min(near, key=lambda t: max(abs(p - q) for p, q in zip(t[2], box)))
+            unused.remove(other)
+            assert abs(other[3] - score) <= score_tol, f"frame {i + 1}: score {score} vs {other[3]}"
+            assert id_map.setdefault(tid, other[0]) == other[0], f"frame {i + 1}: track {tid} changed identity"
+    assert len(set(id_map.values())) == len(id_map), "two tracks of one run map onto one of the other"
+
+
+def test_bf16_and_fp32_paths_give_the_same_tracks_on_real_frames(frames: list[np.ndarray]) -> None:
+    fp32, bf16, options = _engine_pair()
+    assert bf16.precision.name == "bf16" and fp32.precision.name == "fp32"
+    s32, s16 = fp32.new_stream(options), bf16.new_stream(options)
+    a = _tracks([fp32.step(s32, f) for f in frames])
+    b = _tracks([bf16.step(s16, f) for f in frames])
+    assert sum(len(x) for x in a) >= len(frames), "the fp32 run tracked (almost) nothing: the test would be void"
+    assert_same_tracks(a, b, box_tol=2.0, score_tol=0.03)
+
+
+def test_optimised_fp32_engine_tracks_as_the_eager_reference(frames: list[np.ndarray]) -> None:
+    cfg = light_config().replace(input_width=320, input_height=256, name="t-light")
+    model = detecting_model(cfg, seed=0, target_detections=8)
+    ref, fast = Engine(model, precision="fp32", optimize=False), Engine(model, precision="fp32")
+    sr, sf = ref.new_stream(), fast.new_stream()
+    a = _tracks([ref.step(sr, f) for f in frames[:6]])
+    b = _tracks([fast.step(sf, f) for f in frames[:6]])
+    assert sum(len(x) for x in a) > 0
+    assert_same_tracks(a, b, box_tol=1e-2, score_tol=1e-4)
+    assert "graph_gnn" in fast.step(sf, frames[6]).timings_ms
+
+
+def test_warmup_builds_the_fast_copy_and_leaves_no_stream_behind(frames: list[np.ndarray]) -> None:
+    cfg = light_config().replace(input_width=160, input_height=128, name="t-light")
+    engine = Engine(build_model(cfg), precision="auto")
+    seconds = engine.warmup(batch_sizes=(1, 2), frames=1)
+    assert seconds > 0 and engine.network() is engine.network() and engine.network() is not engine.model
+    engine.refresh()
+    assert engine._net is None
+
+
+def test_bench_json_quick_prints_the_required_keys(capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main
+
+    code = main(["bench", "--json", "--quick", "--skip-service", "--frames", "1", "--paper-frames", "1",
+                 "--light-input", "128x96", "--paper-input", "128x96", "--peak-seconds", "0.2"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["peak_gflops"] > 0
+    assert set(report["configs"]) == {"paper", "light"}
+    for name, entry in report["configs"].items():
+        assert entry["input"] == [128, 96]
+        for key in ("model_fps", "gflop_per_frame", "fraction_of_peak"):
+            assert isinstance(entry[key], float) and entry[key] > 0, (name, key)
+        assert {"image_decode", "letterbox", "backbone", "graph_gnn", "heads_decode", "association"} \
+            <= set(entry["stage_ms"])
+        assert set(entry["variants"]) == {"fp32-eager", "auto"}
+        assert entry["baseline"]["variant"] == "fp32-eager"
