@@ -10,9 +10,9 @@ holds its own copies of the backbone and heads, rewritten for inference:
   autocast; two operators that are slow in bf16 on CPU run in fp32: the depthwise transposed convolutions of the
   DLA neck (about 10x slower in bf16) and the bilinear sampling of the deformable convolutions (``grid_sample``,
   about 2x slower in bf16); their matrix products stay in bf16;
-- the four heads of a head set run as one 3x3 convolution with ``4 * head_conv`` outputs (+ ReLU) and four
-  matrix products on channel slices of its channels-last output; the small ``hm`` / ``wh`` / ``reg`` outputs are
-  computed in fp32 (box sizes and scores keep full precision; the ``id`` embedding stays in the compute dtype).
+- the four heads of a head set run as one 3x3 convolution with ``4 * head_conv`` outputs (+ ReLU) and two
+  matrix products on channel slices of its channels-last output (``hm`` / ``wh`` / ``reg`` together, ``id``);
+- MobileNetV2's stride-4 output stays channels-last (no copy back to NCHW; the GNN reads it as NHWC rows).
 
 Decoding, association and the Kalman filter are untouched (fp32). The copy is a snapshot: changes made to the
 original backbone or heads afterwards are not seen (``Engine.refresh()`` rebuilds it); the GNN is shared.
@@ -33,7 +33,7 @@ from torch import Tensor, nn
 
 from gsdt_core.letterbox import PAD_VALUE, Letterbox, letterbox_params
 from gsdt_core.models.backbones.dla import BasicBlock, NeckConv, Root
-from gsdt_core.models.backbones.mobilenet import InvertedResidual
+from gsdt_core.models.backbones.mobilenet import _TAPS, InvertedResidual, MobileNetV2Backbone
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.models.gsdt import GSDT, GSDTOutput, TrackletBatch
 from gsdt_core.models.heads import HEAD_NAMES, HeadSet
@@ -291,6 +291,41 @@ class FastInvertedResidual(nn.Module):
         return y
 
 
+class FastMobileNetV2(nn.Module):
+    """MobileNetV2Backbone's forward on the rewritten blocks, handing back the channels-last map as it is.
+
+    ``[N, 3, H, W]`` RGB in [0, 1] -> ``[N, C, H/4, W/4]`` (channels-last strides; the original returns a
+    contiguous copy, which the GNN then transposes back into NHWC rows: two full-map copies saved).
+    """
+
+    def __init__(self, backbone: MobileNetV2Backbone, dtype: torch.dtype, channels_last: bool,
+                 fp32_upsampling: bool) -> None:
+        super().__init__()
+        self.out_channels = backbone.out_channels
+        self.features = _rewrite(backbone.features, dtype, channels_last, fp32_upsampling)
+        self.lateral = _rewrite(backbone.lateral, dtype, channels_last, fp32_upsampling)
+        self.smooth = _rewrite(backbone.smooth, dtype, channels_last, fp32_upsampling)
+        self.register_buffer("mean", backbone.mean.detach().clone(), persistent=False)
+        self.register_buffer("std", backbone.std.detach().clone(), persistent=False)
+        self.taps = tuple(_TAPS)
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
+            raise ValueError(f"expected [N, 3, H, W] with H, W multiples of 32, got {tuple(x.shape)}")
+        x = ((x - self.mean.to(x.dtype)) / self.std.to(x.dtype)).contiguous(memory_format=torch.channels_last)
+        taps: list[Tensor] = []
+        for i, block in enumerate(self.features):
+            x = block(x)
+            if i in self.taps:
+                taps.append(x)
+        out = self.lateral[-1](taps[-1])
+        for level in range(len(taps) - 2, -1, -1):
+            lat = self.lateral[level](taps[level])
+            up = F.interpolate(out, size=lat.shape[-2:], mode="bilinear", align_corners=False)
+            out = self.smooth[level](lat + up)
+        return out
+
+
 def _fuse_sequential(seq: nn.Sequential, dtype: torch.dtype, channels_last: bool) -> nn.Sequential:
     """Conv2d [-> BatchNorm2d] [-> ReLU/ReLU6] runs of a Sequential as FusedConv2d; other children kept."""
     out: list[nn.Module] = []
@@ -313,6 +348,8 @@ def _fuse_sequential(seq: nn.Sequential, dtype: torch.dtype, channels_last: bool
 
 def _rewrite(module: nn.Module, dtype: torch.dtype, channels_last: bool, fp32_upsampling: bool) -> nn.Module:
     """The inference version of ``module`` (children rewritten recursively; the input is not changed)."""
+    if isinstance(module, MobileNetV2Backbone):
+        return FastMobileNetV2(module, dtype, channels_last, fp32_upsampling)
     if isinstance(module, BasicBlock):
         return FastBasicBlock(module, dtype, channels_last)
     if isinstance(module, InvertedResidual):
@@ -337,44 +374,61 @@ def _rewrite(module: nn.Module, dtype: torch.dtype, channels_last: bool, fp32_up
 
 
 class FusedHeadSet(nn.Module):
-    """A HeadSet as one 3x3 conv (``C -> 4 * hidden``, + ReLU) and four matrix products on its channel slices.
+    """A HeadSet as one 3x3 conv (``C -> 4 * hidden``, + ReLU) and two matrix products on its output.
 
-    ``forward(feat [N, C, h, w])`` gives the HeadSet's dict; ``hm``, ``wh`` and ``reg`` in fp32 (their final
-    1x1 products run in fp32), ``id`` in the compute dtype. All outputs are channels-last views.
+    The fused conv's output channels are ordered hm, wh, reg, id; the three small heads' 1x1 convs are one
+    block-diagonal ``[3 * hidden, 5]`` product (AMX accumulates in fp32; its output is rounded to the compute
+    dtype once, as under autocast, then cast to fp32), the id head's another. ``forward(feat [N, C, h, w])``
+    gives the HeadSet's dict: ``hm``, ``wh``, ``reg`` float32, ``id`` in the compute dtype (channels-last).
     """
+
+    SMALL = ("hm", "wh", "reg")
 
     def __init__(self, heads: HeadSet, dtype: torch.dtype, channels_last: bool) -> None:
         super().__init__()
-        firsts = [getattr(heads, name)[0] for name in HEAD_NAMES]
-        lasts = [getattr(heads, name)[2] for name in HEAD_NAMES]
+        order = [*self.SMALL, "id"]
+        if sorted(order) != sorted(HEAD_NAMES):
+            raise ValueError(f"unexpected head names {HEAD_NAMES}")
+        firsts = [getattr(heads, name)[0] for name in order]
+        lasts = [getattr(heads, name)[2] for name in order]
         first = nn.Conv2d(firsts[0].in_channels, sum(c.out_channels for c in firsts), 3, padding=1, bias=True)
         with torch.no_grad():
             first.weight.copy_(torch.cat([c.weight for c in firsts], dim=0))
             first.bias.copy_(torch.cat([c.bias for c in firsts], dim=0))
         self.first = FusedConv2d(first, None, nn.ReLU(), dtype, channels_last)
-        self.hidden = [c.out_channels for c in firsts]
-        self.names = list(HEAD_NAMES)
-        self.fp32_names = {"hm", "wh", "reg"}
-        for name, conv in zip(HEAD_NAMES, lasts):
-            out_dtype = torch.float32 if name in self.fp32_names else dtype
-            w = conv.weight.detach().reshape(conv.out_channels, conv.in_channels).t().contiguous().to(out_dtype)
-            b = (conv.bias.detach() if conv.bias is not None else torch.zeros(conv.out_channels)).to(out_dtype)
-            self.register_buffer(f"w_{name}", w, persistent=False)
-            self.register_buffer(f"b_{name}", b, persistent=False)
+        small_in = sum(c.out_channels for c in firsts[:3])
+        self.small_in = small_in
+        self.small_out = [c.out_channels for c in lasts[:3]]
+        w_small = torch.zeros(small_in, sum(self.small_out))
+        b_small = torch.zeros(sum(self.small_out))
+        r = c = 0
+        for conv in lasts[:3]:
+            w_small[r:r + conv.in_channels, c:c + conv.out_channels] = \
+                conv.weight.detach().reshape(conv.out_channels, conv.in_channels).t()
+            if conv.bias is not None:
+                b_small[c:c + conv.out_channels] = conv.bias.detach()
+            r, c = r + conv.in_channels, c + conv.out_channels
+        last_id = lasts[3]
+        w_id = last_id.weight.detach().reshape(last_id.out_channels, last_id.in_channels).t().contiguous()
+        b_id = last_id.bias.detach() if last_id.bias is not None else torch.zeros(last_id.out_channels)
+        self.register_buffer("w_small", w_small.to(dtype), persistent=False)
+        self.register_buffer("b_small", b_small.to(dtype), persistent=False)
+        self.register_buffer("w_id", w_id.to(dtype), persistent=False)
+        self.register_buffer("b_id", b_id.to(dtype), persistent=False)
 
     def forward(self, feat: Tensor) -> dict[str, Tensor]:
         n, _, h, w = feat.shape
         hid = self.first(feat)  # [N, 4*hidden, h, w], channels-last
         rows = hid.permute(0, 2, 3, 1).reshape(n * h * w, -1)  # a view when channels-last
+        with _no_autocast(feat.device):
+            small = torch.addmm(self.b_small, rows[:, :self.small_in], self.w_small).float()  # [N*h*w, 5]
+            ident = torch.addmm(self.b_id, rows[:, self.small_in:], self.w_id)  # [N*h*w, D]
         out: dict[str, Tensor] = {}
         start = 0
-        with _no_autocast(feat.device):
-            for name, size in zip(self.names, self.hidden):
-                part = rows[:, start:start + size]
-                start += size
-                wt, bt = getattr(self, f"w_{name}"), getattr(self, f"b_{name}")
-                y = torch.addmm(bt, part.to(wt.dtype), wt)  # [N*h*w, out]
-                out[name] = y.view(n, h, w, -1).permute(0, 3, 1, 2)
+        for name, size in zip(self.SMALL, self.small_out):
+            out[name] = small[:, start:start + size].reshape(n, h, w, size).permute(0, 3, 1, 2)
+            start += size
+        out["id"] = ident.view(n, h, w, -1).permute(0, 3, 1, 2)
         return out
 
 
