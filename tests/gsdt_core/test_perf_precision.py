@@ -98,17 +98,21 @@ def test_bf16_network_stays_close_to_fp32(config, frames: list[np.ndarray]) -> N
         assert err <= 0.03 * scale + 1e-4, f"{name}: max error {err} for values up to {scale}"
 
 
-def test_fast_deformable_conv_matches_the_plain_one() -> None:
+@pytest.mark.parametrize("offset_scale", [1.0, 8.0], ids=["near", "far-outside"])
+def test_fast_deformable_conv_matches_the_plain_one(offset_scale: float) -> None:
     torch.manual_seed(1)
     dcn = ModulatedDeformConv2d(8, 6).eval()
     with torch.no_grad():
         dcn.conv_offset_mask.weight.normal_(0.0, 0.3)
-        dcn.conv_offset_mask.bias.normal_(0.0, 1.0)
+        dcn.conv_offset_mask.bias.normal_(0.0, offset_scale)
         dcn.bias.normal_()
     fast = FastDeformConv(dcn, None, None, torch.float32, channels_last=True)
     x = torch.randn(2, 8, 11, 13)
     with torch.inference_mode():
-        torch.testing.assert_close(fast(x), dcn(x), atol=1e-4, rtol=1e-4)
+        expected = dcn(x)
+        torch.testing.assert_close(fast(x), expected, atol=1e-4, rtol=1e-4)  # embedding_bag sampling (CPU)
+        om = fast.offset_conv(x)
+        torch.testing.assert_close(fast._deform_grid(x, om), expected, atol=1e-4, rtol=1e-4)  # the CUDA path
 
 
 def test_letterbox_into_gives_the_reference_values(frames: list[np.ndarray]) -> None:
