@@ -221,13 +221,15 @@ class FastDeformConv(nn.Module):
         ly, lx = py - y0, px - x0
         mask = torch.sigmoid(om[:, 2 * k:].float()).permute(0, 2, 3, 1)  # [N, H', W', K]
         top, bottom = mask * (1.0 - ly), mask * ly
-        weights = torch.stack((top * (1.0 - lx), top * lx, bottom * (1.0 - lx), bottom * lx), dim=-1)
-        first = ((y0 + 1.0) * wp + (x0 + 1.0)).long()
+        hx = 1.0 - lx
+        weights = torch.stack((top * hx, top * lx, bottom * hx, bottom * lx), dim=-1).to(dtype)  # [N,H',W',K,4]
+        first = ((y0 + 1.0) * wp + (x0 + 1.0)).to(torch.int32)
         if n > 1:
-            first += (torch.arange(n, device=x.device) * (hp * wp)).view(n, 1, 1, 1)
-        index = torch.stack((first, first + 1, first + wp, first + wp + 1), dim=-1)  # [N, H', W', K, 4]
+            first += (torch.arange(n, device=x.device, dtype=torch.int32) * (hp * wp)).view(n, 1, 1, 1)
+        corners = torch.tensor([0, 1, wp, wp + 1], device=x.device, dtype=torch.int32)
+        index = first.unsqueeze(-1) + corners  # [N, H', W', K, 4], int32 (the table has < 2**31 rows)
         cols = F.embedding_bag(index.view(-1, 4), table.view(-1, c),
-                               per_sample_weights=weights.view(-1, 4).to(dtype), mode="sum")  # [N*H'*W'*K, C]
+                               per_sample_weights=weights.view(-1, 4), mode="sum")  # [N*H'*W'*K, C]
         out = torch.addmm(self.bias, cols.view(n * h_out * w_out, k * c), self.weight_k)  # [N*H'*W', Cout]
         if self.relu:
             out = F.relu_(out)
