@@ -84,9 +84,13 @@ else
         say "base: $tool bookworm minbase ($pkgs) from $mirror"
         if [ "$tool" = mmdebstrap ]; then
             # mmdebstrap: the same minbase as debootstrap, with apt's parallel downloads and one dpkg run (~3x faster).
-            dpkgopts=(--dpkgopt=force-unsafe-io)
-            for opt in "${slim[@]}"; do dpkgopts+=("--dpkgopt=$opt"); done
-            mmdebstrap --variant=minbase --mode=root --include="$pkgs" "${dpkgopts[@]}" \
+            # No Recommends (debootstrap installs none either); dpkg without fsync (a throwaway build root).
+            mmopts=(--aptopt="APT::Install-Recommends \"false\"" --dpkgopt=force-unsafe-io)
+            for opt in "${slim[@]}"; do mmopts+=("--dpkgopt=$opt"); done
+            # merged /usr as debootstrap makes it (usr-is-merged), not the usrmerge package and its perl (~50 MB).
+            hooks=/usr/share/mmdebstrap/hooks/merged-usr
+            [ -d "$hooks" ] && mmopts+=("--hook-dir=$hooks")
+            mmdebstrap --variant=minbase --mode=root --include="$pkgs" "${mmopts[@]}" \
                 bookworm "$WORK/rootfs" "$mirror" > "$WORK/bootstrap.log" 2>&1 \
                 || { tail -20 "$WORK/bootstrap.log" >&2; say "mmdebstrap failed"; exit 1; }
         else

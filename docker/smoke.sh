@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # Smoke test of a built gsdt image against the running container, from the host.
 #
-#   docker/smoke.sh IMAGE [--bench N] [--port PORT]
+#   docker/smoke.sh IMAGE [--bench N] [--port PORT] [--weights CHECKPOINT] [--det-thresh T]
 #
 # 1. inside the image: exactly one OpenCV (pip list), no gcc/cc or other build tools, not root (id -u), the whole
 #    stack imports, whether the bundled model is there (docker/image_check.py);
 # 2. starts the container as it is meant to run behind other apps (read-only root filesystem, a tmpfs /tmp, the
 #    image's own user, settings from GSDT_* variables) and waits for /readyz; without a bundled model a
-#    randomly initialised checkpoint is mounted and named by GSDT_WEIGHTS (ids may then be empty);
+#    randomly initialised checkpoint is mounted and named by GSDT_WEIGHTS (ids may then be empty); --weights
+#    mounts CHECKPOINT instead (a trained one: ids must come back); --det-thresh sets the sessions' threshold;
 # 3. streams real frames (tests/data/MOT17-05-FRCNN/img1) over REST and over the WebSocket with the project's
 #    python (httpx, websockets): the result structure always, the same results on both, ids when the bundled
 #    model is inside (docker/smoke_client.py); --bench N adds the latency of one frame;
@@ -26,17 +27,22 @@ ROOT=$(cd "$HERE/.." && pwd)
 IMAGE=
 BENCH=0
 PORT=
+WEIGHTS=
+CLIENT_OPTS=()
 while [ $# -gt 0 ]; do
     case "$1" in
         --bench) BENCH=${2:?--bench needs a count}; shift ;;
         --port) PORT=${2:?--port needs a number}; shift ;;
+        --weights) WEIGHTS=${2:?--weights needs a checkpoint}; shift ;;
+        --det-thresh) CLIENT_OPTS+=(--det-thresh "${2:?--det-thresh needs a value}"); shift ;;
         -h|--help) sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         -*) echo "smoke.sh: unknown option $1" >&2; exit 2 ;;
         *) IMAGE=$1 ;;
     esac
     shift
 done
-[ -n "$IMAGE" ] || { echo "usage: docker/smoke.sh IMAGE [--bench N] [--port PORT]" >&2; exit 2; }
+[ -n "$IMAGE" ] || { echo "usage: docker/smoke.sh IMAGE [--bench N] [--port PORT] [--weights CHECKPOINT] [--det-thresh T]" >&2; exit 2; }
+[ -z "$WEIGHTS" ] || [ -f "$WEIGHTS" ] || { echo "smoke.sh: no checkpoint $WEIGHTS" >&2; exit 2; }
 
 say() { echo "smoke: $*"; }
 fail() { echo "smoke: FAIL $*"; exit 1; }
@@ -84,7 +90,13 @@ if [ -z "$PORT" ]; then
 fi
 RUN_ARGS=(-d --name "$NAME" "${RUN_OPTS[@]}" --read-only --tmpfs /tmp -e GSDT_PORT="$PORT" -e GSDT_LOG_LEVEL=info)
 EXPECT_IDS=()
-if echo "$inside" | grep -q 'image-check: ok   bundled model'; then
+if [ -n "$WEIGHTS" ]; then
+    chmod 755 "$WORK"
+    cp "$WEIGHTS" "$WORK/weights.pt" && chmod 644 "$WORK/weights.pt"
+    RUN_ARGS+=(-v "$WORK/weights.pt:/models/weights.pt:ro" -e GSDT_WEIGHTS=/models/weights.pt)
+    EXPECT_IDS=(--expect-ids)
+    say "checkpoint $WEIGHTS mounted (GSDT_WEIGHTS): ids must come back"
+elif echo "$inside" | grep -q 'image-check: ok   bundled model'; then
     EXPECT_IDS=(--expect-ids)
     say "bundled model inside: ids must come back"
 else
@@ -108,7 +120,8 @@ say "container $NAME started on port $PORT (pid 1: $("${ENGINE_CMD[@]}" exec "$N
 
 # 3. The client side: REST, WebSocket, ids, latency.
 set +e
-"$PY" "$HERE/smoke_client.py" --url "http://127.0.0.1:$PORT" --frames "$FRAMES" "${EXPECT_IDS[@]}" --bench "$BENCH"
+"$PY" "$HERE/smoke_client.py" --url "http://127.0.0.1:$PORT" --frames "$FRAMES" "${EXPECT_IDS[@]}" --bench "$BENCH" \
+    "${CLIENT_OPTS[@]}"
 rc=$?
 set -e
 logs_and_fail() {

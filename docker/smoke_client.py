@@ -85,8 +85,11 @@ def check_result(result: dict[str, Any], expected_index: int, where: str) -> lis
     return out
 
 
+SESSION_OPTIONS: dict[str, Any] = {}
+
+
 def new_session(client: httpx.Client) -> str:
-    r = client.post("/v1/sessions")
+    r = client.post("/v1/sessions", json=SESSION_OPTIONS) if SESSION_OPTIONS else client.post("/v1/sessions")
     check(r.status_code == 201, f"POST /v1/sessions: HTTP {r.status_code} {r.text[:300]}")
     sid = r.json().get("session_id")
     check(isinstance(sid, str) and sid, f"POST /v1/sessions: no session_id in {r.text[:300]}")
@@ -226,6 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stop-cmd", default=None, help="command that stops the server (run with a frame in flight)")
     parser.add_argument("--stop-timeout", type=float, default=10.0)
     parser.add_argument("--only-stop", action="store_true", help="skip the REST/WebSocket checks, only --stop-cmd")
+    parser.add_argument("--det-thresh", type=float, default=None, help="session detection threshold")
     parser.add_argument("--api-key", default=None)
     args = parser.parse_args(argv)
 
@@ -234,6 +238,8 @@ def main(argv: list[str] | None = None) -> int:
         log(f"FAIL no *.jpg frames in {args.frames}")
         return 2
     frames = [p.read_bytes() for p in paths]
+    if args.det_thresh is not None:
+        SESSION_OPTIONS["det_thresh"] = args.det_thresh
     headers = {"Authorization": f"Bearer {args.api_key}"} if args.api_key else {}
     try:
         with httpx.Client(base_url=args.url, timeout=60.0, headers=headers) as client:
@@ -248,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
                                   f"  REST {rest}\n  WS   {ws}")
                 log("REST and WebSocket results are identical")
                 if args.expect_ids:
-                    check(bool(ids), "the bundled model found no track on real frames")
+                    check(bool(ids), "the model found no track on real frames")
                     log(f"track ids come back: {ids}")
                 else:
                     log("ids may be empty (random weights): checked the response structure only")

@@ -147,7 +147,7 @@ def test_every_setting_reads_a_gsdt_variable():
         assert field.alias is None, f"{name} has an alias: its variable would not be GSDT_{name.upper()}"
 
 
-@pytest.mark.parametrize("script", ["build.sh", "smoke.sh", "engine.sh", "../.ci/container"])
+@pytest.mark.parametrize("script", ["build.sh", "smoke.sh", "engine.sh", "latency.sh", "../.ci/container"])
 def test_shell_scripts_parse(script: str):
     subprocess.run(["bash", "-n", str(DOCKER / script)], check=True)
 
