@@ -18,7 +18,9 @@ class SessionOptions(BaseModel):
         ge=0,
         description="GNN layer whose heads are used (0: before the GNN); null: the last layer",
     )
-    det_thresh: float = Field(default=0.4, gt=0.0, lt=1.0, description="detection score threshold")
+    det_thresh: float | None = Field(
+        default=None, gt=0.0, lt=1.0, description="detection score threshold; null: the model's own (0.4 in the paper)"
+    )
     embedding_thresh: float = Field(
         default=0.7, gt=0.0, le=1.0, description="embedding association threshold"
     )

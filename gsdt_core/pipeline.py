@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import msgpack
@@ -29,6 +29,7 @@ from gsdt_core.tracking import Tracker, TrackerConfig, TrackState
 from gsdt_core.weights import default_weights_path
 
 STATE_FORMAT = "gsdt-stream-v1"
+PAPER_DET_THRESH = 0.4  # the paper: a new track from a detection scoring above 0.4
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,8 @@ class StreamOptions:
         fps: the stream's frame rate (scales how long a lost track is kept).
         layer: heads of which layer to read (None: the last GNN layer; 0: the pre-GNN heads).
         det_thresh: detections at or below this score are dropped; new tracks need more than this.
+            None: the model's own threshold (``ModelConfig.extras["det_thresh"]``, chosen on validation frames
+            when the model was trained), else the paper's 0.4.
         embedding_thresh: stage-1 (embedding + motion) match threshold.
         iou_thresh: stage-2 IoU-distance match threshold.
         max_lost_seconds: how long a lost track is kept (default: 30 frames at 30 fps = 1 s).
@@ -47,7 +50,7 @@ class StreamOptions:
 
     fps: float = 30.0
     layer: int | None = None
-    det_thresh: float = 0.4
+    det_thresh: float | None = None
     embedding_thresh: float = 0.7
     iou_thresh: float = 0.5
     max_lost_seconds: float | None = None
@@ -62,6 +65,8 @@ class StreamOptions:
             raise ValueError(f"top_k must be in 1..1024, got {self.top_k}")
 
     def tracker_config(self) -> TrackerConfig:
+        if self.det_thresh is None:
+            raise ValueError("det_thresh must be resolved (Engine.new_stream does it) before building a tracker")
         buffer = 30 if self.max_lost_seconds is None else int(round(self.max_lost_seconds * 30))
         return TrackerConfig(
             det_thresh=self.det_thresh,
@@ -223,8 +228,15 @@ class Engine:
                 self.step_batch(states, [grey] * len(states))
         return time.perf_counter() - start
 
+    @property
+    def default_det_thresh(self) -> float:
+        """The model's detection threshold: chosen on validation frames for trained models, else the paper's 0.4."""
+        return float(self.config.extras.get("det_thresh", PAPER_DET_THRESH))
+
     def new_stream(self, options: StreamOptions | None = None) -> StreamState:
         options = options or StreamOptions()
+        if options.det_thresh is None:
+            options = replace(options, det_thresh=self.default_det_thresh)
         if options.layer is not None and not 0 <= options.layer <= self.model.num_layers:
             raise ValueError(f"layer must be in 0..{self.model.num_layers}, got {options.layer}")
         tracker = Tracker(options.tracker_config(), frame_rate=options.fps)

@@ -16,7 +16,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16", "auto"])
     p.add_argument("--layer", type=int, default=None, help="heads of this GNN layer (default: the last; 0: pre-GNN)")
-    p.add_argument("--det-thresh", type=float, default=0.4, help="detection score threshold (default 0.4)")
+    p.add_argument("--det-thresh", type=float, default=None,
+                   help="detection score threshold (default: the model's, chosen on validation frames; else 0.4)")
     p.add_argument("--input-size", default=None, metavar="WxH", help="network input size (default: the model's)")
     p.add_argument("--save-video", type=Path, default=None, help="also write a video with boxes and ids")
     p.add_argument("--eval", nargs="?", const="auto", default=None, metavar="GT",
