@@ -179,16 +179,34 @@ class BenchServer:
 
 def _stream_worker(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frames: int,
                    barrier: threading.Barrier, out: dict, deadline: float) -> None:
-    """One stream: a session, ``frames`` frames in order (each waits for its result), latencies into ``out``."""
-    from api_schemas import FrameResponse, SessionOptions
+    """One stream: a session, ``frames`` frames in order (each waits for its result), latencies into ``out``;
+    a stream that fails records ``error`` (and its frames count as errors) instead of raising."""
+    try:
+        _stream(url, transport, jpegs, offset, frames, barrier, out, deadline)
+    except Exception as exc:  # noqa: BLE001 - reported in the result
+        out["error"] = f"{type(exc).__name__}: {exc}"
+        try:
+            barrier.abort()
+        except threading.BrokenBarrierError:
+            pass
+
+
+def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frames: int,
+            barrier: threading.Barrier, out: dict, deadline: float) -> None:
+    import httpx
+
+    from api_schemas import FrameResponse
     from service.client import StreamClient, TrackingClient
 
     lat: list[float] = []
     errors = 0
     start = end = time.perf_counter()
     with TrackingClient(url, timeout_s=120.0) as client:
-        session = client.create_session(SessionOptions(fps=25.0))
-        sid = session.session_id
+        # Only the frame rate is set: every other option keeps the server's default.
+        created = httpx.post(f"{url}/v1/sessions", json={"fps": 25.0}, headers={"Accept": "application/json"},
+                             timeout=60.0)
+        created.raise_for_status()
+        sid = str(created.json()["session_id"])
         try:
             if transport == "ws":
                 with StreamClient.connect(url, sid) as ws:
