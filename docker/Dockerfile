@@ -73,6 +73,7 @@ HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
     CMD ["/opt/gsdt/bin/python", "/opt/gsdt/healthcheck.py"]
 # uvicorn finishes the requests in flight on SIGTERM, then exits (graceful timeout 10 s).
 STOPSIGNAL SIGTERM
-# Exec form: gsdt serve is PID 1 and receives the stop signal itself. Extra arguments go to `gsdt serve`.
+# Exec form: gsdt serve is PID 1 and receives the stop signal itself. Extra arguments go to `gsdt serve`; set the
+# port with GSDT_PORT rather than --port, so that the HEALTHCHECK (which reads GSDT_PORT) probes the same one.
 ENTRYPOINT ["/opt/gsdt/bin/gsdt", "serve"]
 CMD []
