@@ -24,6 +24,7 @@ from gsdt_core.config import ModelConfig
 from gsdt_core.flops import count_flops
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT
+from torch import Tensor
 from gsdt_core.pipeline import Engine, StreamOptions
 
 SAMPLE_FRAMES = Path(__file__).resolve().parent / "samples" / "TUD-Stadtmitte-141-179" / "img1"
@@ -203,6 +204,42 @@ class ModelBench:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def calibrated_options(engine: Engine, image: np.ndarray, target_detections: int = 15,
+                       fps: float = 25.0) -> StreamOptions:
+    """Stream options whose ``det_thresh`` lets about ``target_detections`` peaks of ``engine``'s own network
+    through on ``image`` (in the widest score gap between ranks target/2 and 2*target).
+
+    For random-init networks only: their heatmaps are nearly flat, so a rounding difference (bf16) moves every
+    score, and one threshold would give one variant dozens of tracks and another none -- unequal work.
+    """
+    import gsdt_core.pipeline as pipeline
+
+    state = engine.new_stream(StreamOptions(fps=fps, det_thresh=0.999))
+    captured: list[Tensor] = []
+
+    original = pipeline.decode
+
+    def spy(out, k=128, down_ratio=4):  # type: ignore[no-untyped-def]
+        d = original(out, k=k, down_ratio=down_ratio)
+        captured.append(d.scores[0])
+        return d
+
+    pipeline.decode = spy  # type: ignore[assignment]
+    try:
+        engine.step(state, image)
+    finally:
+        pipeline.decode = original  # type: ignore[assignment]
+    # Distinct peak scores, best first (bf16-rounded heads give ties); cut in the widest gap past rank target/2.
+    top = torch.unique(captured[0][: 2 * target_detections + 1].double()).flip(0)
+    lo = max(1, min(target_detections // 2, top.numel() - 1))
+    if top.numel() < 2:
+        return StreamOptions(fps=fps, det_thresh=0.4)
+    gaps = top[lo - 1:-1] - top[lo:]
+    g = int(gaps.argmax())
+    thresh = float((top[lo - 1 + g] + top[lo + g]) / 2)
+    return StreamOptions(fps=fps, det_thresh=min(max(thresh, 1e-4), 0.999))
 
 
 def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflops: float, variant: str,

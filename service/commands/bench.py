@@ -79,7 +79,9 @@ def run(args: argparse.Namespace) -> int:
 
     from gsdt_core.bench import (
         bench_engine,
+        calibrated_options,
         compare_decoders,
+        decode_jpeg,
         make_engines,
         matmul_peak_gflops,
         peak_rss_mb,
@@ -150,7 +152,10 @@ def run(args: argparse.Namespace) -> int:
                                  "variants": {}}
         for v, engine in engines.items():
             label = v if not v.startswith("auto") else v.replace("auto", f"auto({engine.precision.name})", 1)
-            res = bench_engine(engine, jpegs, frames, peak, label, batch=args.batch, gflop_per_frame=gflop)
+            # Random init: each variant gets the threshold that gives its own network ~15 detections per frame.
+            options = None if weights else calibrated_options(engine, decode_jpeg(jpegs[0]))
+            res = bench_engine(engine, jpegs, frames, peak, label, batch=args.batch, gflop_per_frame=gflop,
+                               options=options)
             gflop = res.gflop_per_frame
             entry["variants"][v] = res.to_dict()
             log(f"  {label}: {res.model_fps:.2f} frames/s, {res.ms_per_frame:.1f} ms/frame")
@@ -169,8 +174,6 @@ def run(args: argparse.Namespace) -> int:
         )
         if name == "light":
             state = engines[fast].new_stream()
-            from gsdt_core.bench import decode_jpeg
-
             for data in jpegs[:5]:
                 engines[fast].step(state, decode_jpeg(data))
             entry["state_bytes_per_session"] = len(state.to_bytes())
