@@ -40,7 +40,11 @@ class LoadResult:
         per_stream_fps_min, per_stream_fps_max: the slowest and fastest stream's own frames/s.
         p50_ms, p95_ms, p99_ms: round-trip latency of one frame (send to result), all streams pooled.
         rss_peak_mb: the server's largest resident memory seen during the run (sampled every 20 ms).
-        rss_per_session_mb: (rss_peak_mb - the idle server's RSS) / streams.
+        rss_per_session_mb: (rss_peak_mb - the server's RSS just before the run) / streams: what the live
+            sessions and the batches they make add (the serialised session state itself is a few kB).
+        server_step_ms: mean of the server's own ``engine`` (batched step) + ``image_decode`` time per frame,
+            read from the responses' ``timings_ms``: the in-process work, measured under the same load.
+        overhead_ms: mean round trip - server_step_ms (HTTP/WebSocket, event loop, queueing, client).
         errors: requests that failed.
     """
 
@@ -55,6 +59,8 @@ class LoadResult:
     p99_ms: float
     rss_peak_mb: float
     rss_per_session_mb: float
+    server_step_ms: float = 0.0
+    overhead_ms: float = 0.0
     errors: int = 0
 
 
@@ -199,6 +205,7 @@ def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frame
     from service.client import StreamClient, TrackingClient
 
     lat: list[float] = []
+    server: list[float] = []
     errors = 0
     start = end = time.perf_counter()
     with TrackingClient(url, timeout_s=120.0) as client:
@@ -220,6 +227,7 @@ def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frame
                         msg = ws.recv(timeout_s=120.0)
                         if isinstance(msg, FrameResponse):
                             lat.append((time.perf_counter() - t) * 1e3)
+                            server.append(_server_step(msg.timings_ms))
                         else:
                             errors += 1
                     end = time.perf_counter()
@@ -232,8 +240,9 @@ def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frame
                         break
                     t = time.perf_counter()
                     try:
-                        client.track(sid, jpegs[(offset + i) % len(jpegs)], frame_index=i + 1)
+                        resp = client.track(sid, jpegs[(offset + i) % len(jpegs)], frame_index=i + 1)
                         lat.append((time.perf_counter() - t) * 1e3)
+                        server.append(_server_step(resp.timings_ms))
                     except Exception:  # noqa: BLE001 - counted, the run goes on
                         errors += 1
                 end = time.perf_counter()
@@ -242,7 +251,12 @@ def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frame
                 client.delete_session(sid)
             except Exception:  # noqa: BLE001
                 pass
-    out.update(lat=lat, errors=errors, start=start, end=end)
+    out.update(lat=lat, server=server, errors=errors, start=start, end=end)
+
+
+def _server_step(timings: dict[str, float]) -> float:
+    """The server's in-process work for one frame: its batched engine step and its JPEG decode (ms)."""
+    return float(timings.get("engine", 0.0)) + float(timings.get("image_decode", 0.0))
 
 
 def run_load(server: BenchServer, transport: str, streams: int, frames_per_stream: int,
@@ -257,6 +271,7 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
                          daemon=True)
         for i in range(streams)
     ]
+    before = server.rss_mb()
     with _RssSampler(server.proc.pid) as sampler:  # type: ignore[union-attr]
         for t in threads:
             t.start()
@@ -264,6 +279,7 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
             t.join(max_seconds + 240)
     done = [o for o in outs if "lat" in o]
     lat = [x for o in done for x in o["lat"]]
+    steps = [x for o in done for x in o.get("server", [])]
     errors = sum(o["errors"] for o in done) + (streams - len(done)) * frames_per_stream
     if not done or not lat:
         return LoadResult(transport, streams, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, sampler.peak, 0.0, errors)
@@ -281,7 +297,9 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
         p95_ms=float(pct[1]),
         p99_ms=float(pct[2]),
         rss_peak_mb=sampler.peak,
-        rss_per_session_mb=max(0.0, sampler.peak - idle_rss_mb) / streams,
+        rss_per_session_mb=max(0.0, sampler.peak - before) / streams,
+        server_step_ms=float(np.mean(steps)) if steps else 0.0,
+        overhead_ms=float(np.mean(lat)) - float(np.mean(steps)) if steps else 0.0,
         errors=errors,
     )
 

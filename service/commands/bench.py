@@ -204,6 +204,11 @@ def run(args: argparse.Namespace) -> int:
                 one = [r for r in res["runs"] if r["streams"] == 1]
                 res["one_stream_vs_inprocess"] = {r["transport"]: r["throughput_fps"] / inproc[v]
                                                   for r in one if inproc.get(v)}
+        for v, res in service["variants"].items():
+            # The same ratio against the server's own step time in that run (not confounded by load drift).
+            res["one_stream_vs_server_step"] = {
+                r["transport"]: r["throughput_fps"] * r["server_step_ms"] / 1000.0
+                for r in res["runs"] if r["streams"] == 1 and r["server_step_ms"] > 0}
         report["service"] = service
     report["wall_s"] = time.perf_counter() - started
 
@@ -283,11 +288,18 @@ def format_report(report: dict[str, Any]) -> str:
                 if r["errors"]:
                     cells += f" ({r['errors']} errors)"
             lines.append(f"  {key[0]:>9s} {key[1]:>10d}" + cells)
+        lines.append("  server-side step (engine + JPEG decode, from the responses) and the rest of the round trip, ms:")
+        for key in runs[names[0]]:
+            cells = "".join(f"   {n}: step {runs[n][key]['server_step_ms']:7.1f} + overhead "
+                            f"{runs[n][key]['overhead_ms']:7.1f}" for n in names if key in runs[n])
+            lines.append(f"  {key[0]:>9s} {key[1]:>10d}" + cells)
         for n in names:
             res = service["variants"][n]
             ratio = ", ".join(f"{t}: {v:.2f}" for t, v in res.get("one_stream_vs_inprocess", {}).items())
+            ratio2 = ", ".join(f"{t}: {v:.2f}" for t, v in res.get("one_stream_vs_server_step", {}).items())
             lines.append(f"  {n}: idle server RSS {res['rss_idle_mb']:.0f} MiB, peak (VmHWM) {res['rss_hwm_mb']:.0f} "
-                         f"MiB, start-up + warm-up {res['startup_s']:.1f} s; one stream / in-process step (with "
-                         f"JPEG decode): {ratio or 'n/a'}")
+                         f"MiB, start-up + warm-up {res['startup_s']:.1f} s; one stream frames/s over the "
+                         f"model-only in-process step: {ratio or 'n/a'}; over the server's own step in the same "
+                         f"run: {ratio2 or 'n/a'}")
     lines.append(f"\nwall time {report['wall_s']:.0f} s")
     return "\n".join(lines)
