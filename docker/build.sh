@@ -14,7 +14,7 @@
 #   --tag NAME   the image name (default gsdt:local).
 #   --no-cache   build every step afresh and keep no intermediate layers (CI).
 #   --keep-work  keep the temporary work folder (/tmp/gsdt-build.*) for inspection.
-# Environment: DEBIAN_MIRROR (default http://deb.debian.org/debian), GSDT_BOOTSTRAP=mmdebstrap|debootstrap,
+# Environment: DEBIAN_MIRROR (default: the first Debian mirror in this host's apt sources), GSDT_BOOTSTRAP=mmdebstrap|debootstrap,
 # PYTHON (the host python that prepares the wheelhouse; default the project's .venv), TORCH_INDEX_URL,
 # REQUIRE_MODEL=1 (fail without the bundled model), GSDT_ENGINE / GSDT_PODMAN_* (see docker/engine.sh).
 set -euo pipefail
@@ -74,7 +74,10 @@ else
 
     if [ -z "$BASE" ]; then
         t0=$(date +%s)
-        mirror=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
+        # The mirror this host's apt already uses (deb822 .sources or a classic sources.list), unless given.
+        mirror=${DEBIAN_MIRROR:-$(awk '/^URIs:/ { print $2; exit }' /etc/apt/sources.list.d/*.sources 2>/dev/null || true)}
+        [ -n "$mirror" ] || mirror=$(awk '/^deb / { print $2; exit }' /etc/apt/sources.list 2>/dev/null || true)
+        [ -n "$mirror" ] || { say "no Debian mirror in /etc/apt sources: set DEBIAN_MIRROR"; exit 1; }
         pkgs=python3,python3-venv,ca-certificates
         # What a slim base leaves out: documentation (but the copyright files), man and info pages, translations.
         slim=(path-exclude=/usr/share/doc/* path-include=/usr/share/doc/*/copyright path-exclude=/usr/share/man/*
