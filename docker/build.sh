@@ -7,7 +7,7 @@
 #                the repository root as build context (see .dockerignore).
 #   --offline    an air-gapped build: the base is made here (Debian bookworm minbase with python3, python3-venv
 #                and ca-certificates, by mmdebstrap or else debootstrap; no apt lists, docs but the copyrights,
-#                man pages or translations) and imported as localhost/gsdt-base:bookworm; every wheel
+#                man pages or translations) and imported as $GSDT_BASE_TAG (localhost/gsdt-base:bookworm); every wheel
 #                (docker/requirements.txt, trackeval, the torch CPU wheel) is prepared on the host into a
 #                wheelhouse; the image is built from those alone (pip --no-index) with no network at all.
 #   --base IMAGE use IMAGE as BASE (with --offline: no bootstrap, e.g. a base imported by an earlier run).
@@ -16,7 +16,8 @@
 #   --keep-work  keep the temporary work folder (/tmp/gsdt-build.*) for inspection.
 # Environment: DEBIAN_MIRROR (default: the first Debian mirror in this host's apt sources), GSDT_BOOTSTRAP=mmdebstrap|debootstrap,
 # PYTHON (the host python that prepares the wheelhouse; default the project's .venv), TORCH_INDEX_URL,
-# REQUIRE_MODEL=1 (fail without the bundled model), GSDT_ENGINE / GSDT_PODMAN_* (see docker/engine.sh).
+# REQUIRE_MODEL=1 (fail without the bundled model), GSDT_BASE_TAG (the name given to the base made by --offline),
+# GSDT_ENGINE / GSDT_PODMAN_* (see docker/engine.sh).
 set -euo pipefail
 
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
@@ -107,7 +108,7 @@ else
             find "$WORK/rootfs/usr/share/doc" -mindepth 1 ! -type d ! -name copyright -delete
             find "$WORK/rootfs/usr/share/locale" -mindepth 1 -maxdepth 1 ! -name locale.alias -exec rm -rf {} +
         fi
-        BASE=localhost/gsdt-base:bookworm
+        BASE=${GSDT_BASE_TAG:-localhost/gsdt-base:bookworm}
         tar -C "$WORK/rootfs" -c . | "${ENGINE_CMD[@]}" import \
             --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
             --change 'CMD ["/bin/bash"]' - "$BASE" >/dev/null
