@@ -318,7 +318,7 @@ def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Pa
                  device: str = "cpu", seed: int = 0) -> dict[str, Engine]:
     """Engines sharing one network: ``"fp32-eager"`` (the unoptimised reference), ``"fp32"``, ``"bf16"``,
     ``"auto"`` (fused copies; ``auto`` is bf16 where the CPU runs it fast, else fp32), each optionally with
-    ``"+compile"`` (the fused backbone through ``torch.compile``)."""
+    ``"+compile"`` (the backbone through ``torch.compile``) and/or ``"+mixed"`` (heads and FPN neck in fp32)."""
     if weights is not None:
         base = Engine.load(weights, device=device, input_size=config.input_size)
         model = base.model
@@ -331,10 +331,11 @@ def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Pa
         if v == "fp32-eager":
             engines[v] = Engine(timed_reference(model), device, "fp32", description, optimize=False)
         else:
-            precision, _, suffix = v.partition("+")
-            if precision not in ("fp32", "bf16", "fp16", "auto") or suffix not in ("", "compile"):
-                raise ValueError(f"unknown variant {v!r}: expected fp32-eager or PRECISION[+compile]")
-            engines[v] = Engine(model, device, precision, description, optimize=True, compile=bool(suffix))
+            precision, *suffixes = v.split("+")
+            if precision not in ("fp32", "bf16", "fp16", "auto") or not set(suffixes) <= {"compile", "mixed"}:
+                raise ValueError(f"unknown variant {v!r}: expected fp32-eager or PRECISION[+compile][+mixed]")
+            engines[v] = Engine(model, device, precision, description, optimize=True,
+                                compile="compile" in suffixes, mixed="mixed" in suffixes)
     return engines
 
 

@@ -165,7 +165,7 @@ class Engine:
 
     def __init__(self, model: GSDT, device: str = "cpu", precision: str = "fp32",
                  weights_description: str = "random initialisation", optimize: bool = True,
-                 compile: bool = False) -> None:
+                 compile: bool = False, mixed: bool = False) -> None:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.precision: Precision = resolve_precision(precision, self.device)
@@ -175,6 +175,8 @@ class Engine:
         self.optimize = optimize
         # compile: also torch.compile the fused backbone (warm up every batch size first: see warmup()).
         self.compile = compile and optimize
+        # mixed: under bf16/fp16 keep the heads (and MobileNetV2's FPN neck) in fp32 (see fastpath).
+        self.mixed = mixed
         self._net: GSDT | None = None
         self._host_buffers: dict[tuple[int, int, int], np.ndarray] = {}
 
@@ -209,7 +211,7 @@ class Engine:
         if self._net is None:
             from gsdt_core.fastpath import build_inference_net
 
-            self._net = build_inference_net(self.model, self.precision, compile=self.compile)
+            self._net = build_inference_net(self.model, self.precision, compile=self.compile, mixed=self.mixed)
         return self._net
 
     def refresh(self) -> None:

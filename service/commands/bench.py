@@ -47,10 +47,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=None, help="timed frames of the light config (default 12)")
     p.add_argument("--paper-frames", type=int, default=None, help="timed frames of the paper config (default 2)")
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
-    p.add_argument("--variants", default="fp32-eager,auto",
+    p.add_argument("--variants", default="fp32-eager,auto+mixed,auto",
                    help="engines to compare; fp32-eager is the unoptimised reference, fp32/bf16/auto the fast path "
-                   "(auto: bf16 where the CPU runs it fast), +compile adds torch.compile of the backbone, e.g. "
-                   "auto+compile; the last one is the headline figure (default fp32-eager,auto)")
+                   "(auto: bf16 where the CPU runs it fast), +compile adds torch.compile of the backbone, +mixed keeps "
+                   "the heads and FPN neck in fp32, e.g. auto+mixed; the last one is the headline figure "
+                   "(default fp32-eager,auto+mixed,auto)")
     p.add_argument("--light-input", type=_size, default=None, metavar="WxH", help="light input (default: its own)")
     p.add_argument("--paper-input", type=_size, default=None, metavar="WxH", help="paper input (default 1088x608)")
     p.add_argument("--weights", default=None,
@@ -101,9 +102,9 @@ def run(args: argparse.Namespace) -> int:
     min_service_frames = 0 if quick else 32
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     for v in variants:
-        if v != "fp32-eager" and (v.partition("+")[0] not in ("fp32", "bf16", "auto")
-                                  or v.partition("+")[2] not in ("", "compile")):
-            raise ValueError(f"unknown variant {v!r}; expected fp32-eager, or fp32/bf16/auto with +compile or not")
+        head, *suffixes = v.split("+")
+        if v != "fp32-eager" and (head not in ("fp32", "bf16", "auto") or not set(suffixes) <= {"compile", "mixed"}):
+            raise ValueError(f"unknown variant {v!r}; expected fp32-eager, or fp32/bf16/auto[+compile][+mixed]")
     if "fp32-eager" not in variants:
         variants.insert(0, "fp32-eager")
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]

@@ -236,6 +236,17 @@ def test_optimised_fp32_engine_tracks_as_the_eager_reference(frames: list[np.nda
     assert "graph_gnn" in fast.step(sf, frames[6]).timings_ms
 
 
+def test_mixed_keeps_heads_and_neck_in_fp32(frames: list[np.ndarray]) -> None:
+    cfg = light_config().replace(input_width=160, input_height=128, name="t-light")
+    engine = Engine(build_model(cfg), precision="bf16", mixed=True)
+    net = engine.network()
+    assert net.heads[0].heads.first.weight.dtype == torch.float32
+    assert net.backbone.smooth[0].block[0].weight.dtype == torch.float32
+    assert net.backbone.features[3].conv[0].weight.dtype == torch.bfloat16
+    result = engine.step(engine.new_stream(), frames[0])
+    assert result.frame_index == 1
+
+
 def test_warmup_builds_the_fast_copy_and_leaves_no_stream_behind(frames: list[np.ndarray]) -> None:
     cfg = light_config().replace(input_width=160, input_height=128, name="t-light")
     engine = Engine(build_model(cfg), precision="auto")
@@ -260,5 +271,5 @@ def test_bench_json_quick_prints_the_required_keys(capsys: pytest.CaptureFixture
             assert isinstance(entry[key], float) and entry[key] > 0, (name, key)
         assert {"image_decode", "letterbox", "backbone", "graph_gnn", "heads_decode", "association"} \
             <= set(entry["stage_ms"])
-        assert set(entry["variants"]) == {"fp32-eager", "auto"}
+        assert set(entry["variants"]) == {"fp32-eager", "auto+mixed", "auto"}
         assert entry["baseline"]["variant"] == "fp32-eager"
