@@ -186,23 +186,24 @@ class Engine:
 
     @classmethod
     def from_config(cls, config: ModelConfig, device: str = "cpu", precision: str = "fp32",
-                    seed: int = 0, optimize: bool = True) -> "Engine":
+                    seed: int = 0, optimize: bool = True, compile: bool = False,
+                    mixed: bool = False) -> "Engine":
         """A randomly initialised network (reproducible with ``seed``): for tests and benchmarks."""
         torch.manual_seed(seed)
         return cls(build_model(config), device, precision, f"random initialisation of '{config.name}' (seed {seed})",
-                   optimize=optimize)
+                   optimize=optimize, compile=compile, mixed=mixed)
 
     @classmethod
     def load(cls, weights: str | Path | None = None, device: str = "cpu",
              input_size: tuple[int, int] | None = None, precision: str = "fp32",
-             optimize: bool = True) -> "Engine":
+             optimize: bool = True, compile: bool = False, mixed: bool = False) -> "Engine":
         """Load a checkpoint (ours or a released GSDT one); ``None`` loads the bundled default model."""
         path = Path(weights) if weights is not None else default_weights_path()
         model, report = load_checkpoint(path, map_location="cpu")
         if input_size is not None:
             model.config = model.config.replace(input_width=input_size[0], input_height=input_size[1])
         desc = f"{path} ({report.source_format}, config '{report.config.name}')"
-        return cls(model, device, precision, desc, optimize=optimize)
+        return cls(model, device, precision, desc, optimize=optimize, compile=compile, mixed=mixed)
 
     def network(self) -> GSDT:
         """The module the step runs: the fused inference copy (built once) or, unoptimised, ``model``."""
