@@ -44,7 +44,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
     p.add_argument("--quick", action="store_true",
                    help="fewer frames (light 4, paper 1, service 4 per stream, streams 1,4) for a fast check")
-    p.add_argument("--frames", type=int, default=None, help="timed frames of the light config (default 12)")
+    p.add_argument("--frames", type=int, default=None, help="timed frames of the light config (default 10)")
     p.add_argument("--paper-frames", type=int, default=None, help="timed frames of the paper config (default 2)")
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
     p.add_argument("--variants", default="fp32-eager,auto+mixed,auto",
@@ -62,8 +62,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--skip-service", action="store_true", help="model-only figures")
     p.add_argument("--streams", type=_ints, default=None, help="service concurrency levels (default 1,4,16)")
     p.add_argument("--transports", default="rest,ws", help="service transports (default rest,ws)")
+    p.add_argument("--max-batch", type=int, default=8,
+                   help="the server's GSDT_MAX_BATCH (default 8, the service default; on CPU 1 gives more frames/s)")
     p.add_argument("--service-frames", type=int, default=None,
-                   help="frames per stream (default 8; at least 32 in all per run)")
+                   help="frames per stream (default 4; at least 16 in all per run)")
     p.set_defaults(run=run)
 
 
@@ -95,11 +97,11 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     quick = args.quick
-    light_frames = args.frames or (4 if quick else 12)
+    light_frames = args.frames or (4 if quick else 10)
     paper_frames = args.paper_frames or (1 if quick else 2)
     streams = args.streams or ([1, 4] if quick else [1, 4, 16])
-    service_frames = args.service_frames or (4 if quick else 8)
-    min_service_frames = 0 if quick else 32
+    service_frames = args.service_frames or 4
+    min_service_frames = 0 if quick else 16
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     for v in variants:
         head, *suffixes = v.split("+")
@@ -193,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
         for v in (variants[0], variants[-1]) if len(variants) > 1 else variants:
             log(f"service ({v}): streams {streams} over {transports}")
             spec = {"config": cfg.to_dict(), "variant": v, "weights": light_weights, "threads": args.threads,
-                    "max_batch": 8, "warmup_batches": sorted({1, min(8, max(streams))})}
+                    "max_batch": args.max_batch, "warmup_batches": sorted({1, min(args.max_batch, max(streams))})}
             res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames)
             service["variants"][v] = res.to_dict()
         light = report["configs"].get("light")
