@@ -183,6 +183,17 @@ def run(args: argparse.Namespace) -> int:
         report["configs"][name] = entry
         del engines
     report["model_peak_rss_mb"] = peak_rss_mb()
+    # The peak again after the model runs: another process's burst lowers one measurement; the fractions use
+    # the higher of the two (both are in the report).
+    peak_end = matmul_peak_gflops(torch.bfloat16, seconds=args.peak_seconds)
+    report["peak_gflops_start_end"] = [peak, peak_end]
+    if peak_end > peak:
+        report["peak_gflops"] = peak_end
+        for entry in report["configs"].values():
+            for res in entry["variants"].values():
+                res["fraction_of_peak"] = res["achieved_gflops"] / peak_end
+                res["extra"]["network_fraction_of_peak"] = res["extra"]["network_gflops"] / peak_end
+            entry["fraction_of_peak"] = entry["variants"][variants[-1]]["fraction_of_peak"]
 
     if not args.skip_service:
         from service.bench import bench_service
@@ -229,7 +240,9 @@ def _fmt(v: float, digits: int = 1) -> str:
 def format_report(report: dict[str, Any]) -> str:
     """The tables ``gsdt bench`` prints (fp32 eager baseline column first)."""
     lines = [
-        f"bf16 matmul peak (2048x2048, {report['threads']} threads): {report['peak_gflops']:.0f} GFLOP/s; "
+        f"bf16 matmul peak (2048x2048, {report['threads']} threads): {report['peak_gflops']:.0f} GFLOP/s "
+        f"(best of the measurements before/after the model runs: "
+        f"{', '.join(f'{x:.0f}' for x in report.get('peak_gflops_start_end', [report['peak_gflops']]))}); "
         f"fp32: {report['peak_fp32_gflops']:.0f} GFLOP/s; fast bf16 CPU: {report['cpu_fast_bf16']}; "
         f"torch {report['torch']}",
     ]
