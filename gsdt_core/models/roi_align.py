@@ -8,8 +8,6 @@ pixel outside the map is zero, one within a pixel of the border is clamped to it
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
@@ -106,7 +104,3 @@ def roi_align(
     out = (vals * weight).sum(dim=3) / count  # [R, out, out, C]
     return out.permute(0, 3, 1, 2).contiguous()
 
-
-def adaptive_grid(roi_side: float, output_size: int) -> int:
-    """Samples per bin side chosen by the adaptive rule for a box side of ``roi_side`` map pixels."""
-    return max(1, math.ceil(roi_side / output_size))

@@ -9,7 +9,6 @@ with TrackEval (``gsdt eval``'s code).
 from __future__ import annotations
 
 import json
-import math
 import random
 import sys
 import tempfile
@@ -289,6 +288,3 @@ def validation_callback(sequences: Sequence[Path], workdir: Path | None = None, 
 
     return run
 
-
-def describe(x: float) -> str:
-    return "nan" if math.isnan(x) else f"{x:.3f}"
