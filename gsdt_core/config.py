@@ -44,7 +44,9 @@ class ModelConfig:
         window: s, the side of the square window of pixels joined to each tracklet (the paper: 15).
         roi_output: side of the RoIAlign crop per tracklet (1 as the original: one node vector per tracklet).
         roi_sampling_ratio: bilinear samples per bin side; -1 means adaptive (ceil(roi size / bins)).
-        head_conv: hidden channels of each head (3x3 conv -> ReLU -> 1x1 conv).
+        head_conv: hidden channels of each head (k x k conv -> ReLU -> 1x1 conv).
+        head_kernel: k, the kernel of each head's first conv (CenterNet and the paper: 3; 1 makes the heads ~9x
+            cheaper, for CPU serving, where the neck's last 3x3 conv already gives each pixel its context).
         emb_dim: identity embedding size (the released model: 512).
         down_ratio: stride of the feature map with respect to the network input.
         input_width, input_height: network input size (letterbox target), multiples of 32.
@@ -61,6 +63,7 @@ class ModelConfig:
     roi_output: int = 1
     roi_sampling_ratio: int = -1
     head_conv: int = 256
+    head_kernel: int = 3
     emb_dim: int = 512
     down_ratio: int = 4
     input_width: int = 1088
@@ -77,6 +80,8 @@ class ModelConfig:
             raise ValueError(f"num_gnn_layers must be in 0..8, got {self.num_gnn_layers}")
         if self.window < 1 or self.window % 2 == 0:
             raise ValueError(f"window must be a positive odd number, got {self.window}")
+        if self.head_kernel < 1 or self.head_kernel % 2 == 0:
+            raise ValueError(f"head_kernel must be a positive odd number, got {self.head_kernel}")
         if self.input_width % 32 or self.input_height % 32:
             raise ValueError(
                 f"input size must be a multiple of 32, got {self.input_width}x{self.input_height}"
@@ -128,6 +133,7 @@ def light_config() -> ModelConfig:
         neck=NeckType.CONV,
         num_gnn_layers=1,
         head_conv=64,
+        head_kernel=1,
         emb_dim=128,
         input_width=768,
         input_height=576,

@@ -421,7 +421,7 @@ def _rewrite(module: nn.Module, dtype: torch.dtype, channels_last: bool, fp32_up
 
 
 class FusedHeadSet(nn.Module):
-    """A HeadSet as one 3x3 conv (``C -> 4 * hidden``, + ReLU) and two matrix products on its output.
+    """A HeadSet as one k x k conv (``C -> 4 * hidden``, + ReLU) and two matrix products on its output.
 
     The fused conv's output channels are ordered hm, wh, reg, id; the three small heads' 1x1 convs are one
     block-diagonal ``[3 * hidden, 5]`` product (AMX accumulates in fp32; its output is rounded to the compute
@@ -438,7 +438,9 @@ class FusedHeadSet(nn.Module):
             raise ValueError(f"unexpected head names {HEAD_NAMES}")
         firsts = [getattr(heads, name)[0] for name in order]
         lasts = [getattr(heads, name)[2] for name in order]
-        first = nn.Conv2d(firsts[0].in_channels, sum(c.out_channels for c in firsts), 3, padding=1, bias=True)
+        k = firsts[0].kernel_size[0]
+        first = nn.Conv2d(firsts[0].in_channels, sum(c.out_channels for c in firsts), k, padding=k // 2,
+                          bias=True)
         with torch.no_grad():
             first.weight.copy_(torch.cat([c.weight for c in firsts], dim=0))
             first.bias.copy_(torch.cat([c.bias for c in firsts], dim=0))

@@ -38,6 +38,6 @@ def build_model(config: ModelConfig) -> GSDT:
         build_gnn_layer(config.gnn_type, c, config.gatconv_heads) for _ in range(config.num_gnn_layers)
     )
     heads = nn.ModuleList(
-        HeadSet(c, config.head_conv, config.emb_dim) for _ in range(config.num_gnn_layers + 1)
+        HeadSet(c, config.head_conv, config.emb_dim, config.head_kernel) for _ in range(config.num_gnn_layers + 1)
     )
     return GSDT(backbone, gnn, heads, config)

@@ -8,10 +8,11 @@ HEAD_NAMES = ("hm", "wh", "id", "reg")
 HEATMAP_BIAS = -2.19  # sigmoid(-2.19) ~ 0.1: the focal-loss prior of CenterNet
 
 
-def _head(in_channels: int, hidden: int, out_channels: int, bias_fill: float | None) -> nn.Sequential:
-    """3x3 conv -> ReLU -> 1x1 conv; index names 0 and 2 match the released checkpoints."""
+def _head(in_channels: int, hidden: int, out_channels: int, bias_fill: float | None,
+          kernel: int = 3) -> nn.Sequential:
+    """k x k conv -> ReLU -> 1x1 conv; index names 0 and 2 match the released checkpoints."""
     head = nn.Sequential(
-        nn.Conv2d(in_channels, hidden, 3, padding=1, bias=True),
+        nn.Conv2d(in_channels, hidden, kernel, padding=kernel // 2, bias=True),
         nn.ReLU(inplace=True),
         nn.Conv2d(hidden, out_channels, 1, bias=True),
     )
@@ -33,12 +34,12 @@ class HeadSet(nn.Module):
         id: ``[N, D, h, w]`` identity embedding (not normalised).
     """
 
-    def __init__(self, in_channels: int, hidden: int, emb_dim: int) -> None:
+    def __init__(self, in_channels: int, hidden: int, emb_dim: int, kernel: int = 3) -> None:
         super().__init__()
-        self.hm = _head(in_channels, hidden, 1, HEATMAP_BIAS)
-        self.wh = _head(in_channels, hidden, 2, None)
-        self.id = _head(in_channels, hidden, emb_dim, None)
-        self.reg = _head(in_channels, hidden, 2, None)
+        self.hm = _head(in_channels, hidden, 1, HEATMAP_BIAS, kernel)
+        self.wh = _head(in_channels, hidden, 2, None, kernel)
+        self.id = _head(in_channels, hidden, emb_dim, None, kernel)
+        self.reg = _head(in_channels, hidden, 2, None, kernel)
 
     def forward(self, feat: Tensor) -> dict[str, Tensor]:
         return {name: getattr(self, name)(feat) for name in HEAD_NAMES}
