@@ -184,6 +184,12 @@ class Engine:
     def config(self) -> ModelConfig:
         return self.model.config
 
+    @property
+    def precision_mode(self) -> str:
+        """What the network runs in: ``"fp32"``, ``"bf16"``, ``"bf16-mixed"``, ... (see ``PRECISION_MODES``)."""
+        name = self.precision.name
+        return f"{name}-mixed" if self.mixed and name != "fp32" else name
+
     @classmethod
     def from_config(cls, config: ModelConfig, device: str = "cpu", precision: str = "fp32",
                     seed: int = 0, optimize: bool = True, compile: bool = False,

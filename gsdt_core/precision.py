@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:  # torch is imported where it is used, so that parsing a precision name does not load it
+    import torch
 
 
 @dataclass(frozen=True)
@@ -23,6 +25,8 @@ class Precision:
 
 def cpu_has_fast_bf16() -> bool:
     """True when this CPU has native bf16 matrix units (AMX or AVX-512 BF16), as oneDNN reports them."""
+    import torch
+
     try:
         return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
@@ -31,6 +35,8 @@ def cpu_has_fast_bf16() -> bool:
 
 def resolve_precision(name: str, device: torch.device) -> Precision:
     """``"fp32" | "bf16" | "fp16" | "auto"`` -> a Precision; ``auto`` falls back to fp32 without fast bf16."""
+    import torch
+
     name = name.lower()
     if name == "auto":
         if device.type == "cuda":
@@ -48,7 +54,30 @@ def resolve_precision(name: str, device: torch.device) -> Precision:
     raise ValueError(f"unknown precision {name!r}; expected fp32, bf16, fp16 or auto")
 
 
+# What a user names (CLI --precision, GSDT_PRECISION): a precision, and "-mixed" to keep the heads (and
+# MobileNetV2's FPN neck) in fp32 while the encoder runs in bf16/fp16. "auto" is bf16-mixed where bf16 is fast
+# (fp16-mixed on a GPU without bf16), else fp32: on TUD-Stadtmitte all-bf16 heads moved HOTA by more than
+# the 0.5 we allow, the mixed path did not (issue 6 note).
+PRECISION_MODES = ("auto", "fp32", "bf16", "bf16-mixed", "fp16", "fp16-mixed")
+
+
+def parse_precision_mode(mode: str) -> tuple[str, bool]:
+    """``"bf16-mixed"`` -> ``("bf16", True)``; ``"auto"`` -> ``("auto", True)``; ``"fp32"`` -> ``("fp32", False)``.
+
+    The pair is ``Engine``'s ``precision`` and ``mixed`` arguments. Raises ValueError naming the valid modes.
+    """
+    text = mode.strip().lower()
+    if text not in PRECISION_MODES:
+        raise ValueError(f"unknown precision {mode!r}; expected one of {', '.join(PRECISION_MODES)}")
+    if text == "auto":
+        return "auto", True
+    name, _, suffix = text.partition("-")
+    return name, suffix == "mixed"
+
+
 def autocast_context(precision: Precision, device: torch.device) -> contextlib.AbstractContextManager:
+    import torch
+
     if precision.dtype is None:
         return contextlib.nullcontext()
     return torch.autocast(device_type=device.type, dtype=precision.dtype)

@@ -101,7 +101,9 @@ def create_app(
             processor=processor,
             metrics=service_metrics,
         )
-        log.info("gsdt service ready (max_batch=%d, max_sessions=%d)", settings.max_batch, settings.max_sessions)
+        log.info("gsdt service ready (model %s, precision %s, max_batch=%d, max_sessions=%d)",
+                 getattr(model, "weights_description", "?"), getattr(model, "precision_mode", "?"),
+                 settings.max_batch, settings.max_sessions)
         try:
             yield
         finally:

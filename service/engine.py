@@ -17,8 +17,15 @@ if TYPE_CHECKING:
 def load_engine(settings: Settings) -> Engine:
     """The engine the settings describe (``GSDT_WEIGHTS`` unset: the bundled default model)."""
     from gsdt_core.pipeline import Engine
+    from gsdt_core.precision import parse_precision_mode
 
-    return Engine.load(weights=settings.weights, device=settings.device, input_size=settings.input_size)
+    precision, mixed = parse_precision_mode(settings.precision)
+    engine = Engine.load(weights=settings.weights, device=settings.device, input_size=settings.input_size,
+                         precision=precision, mixed=mixed)
+    if settings.warmup:
+        # oneDNN builds its kernels for each batch size on first use (hundreds of ms): do it before /readyz
+        engine.warmup(sorted({1, settings.max_batch}))
+    return engine
 
 
 def state_factory(engine: Engine) -> Callable[[SessionOptions], StreamState]:

@@ -18,6 +18,12 @@ class Settings(BaseSettings):
 
     weights: str | None = Field(default=None, description="checkpoint path; unset: the bundled model")
     device: str = Field(default="cpu", description="torch device, e.g. cpu or cuda:0")
+    precision: str = Field(
+        default="auto",
+        description="network precision: auto (bf16 with fp32 heads where bf16 is fast, else fp32), fp32, bf16, "
+        "bf16-mixed, fp16, fp16-mixed",
+    )
+    warmup: bool = Field(default=True, description="run the network on grey frames before accepting requests")
     input_size: Annotated[tuple[int, int] | None, NoDecode] = Field(
         default=None, description="network input WIDTHxHEIGHT (multiples of 32); unset: the checkpoint's"
     )
@@ -59,6 +65,16 @@ class Settings(BaseSettings):
         if value is not None and (value[0] % 32 or value[1] % 32 or min(value) <= 0):
             raise ValueError(f"input size must be positive multiples of 32, got {value[0]}x{value[1]}")
         return value
+
+    @field_validator("precision")
+    @classmethod
+    def _check_precision(cls, value: str) -> str:
+        from gsdt_core.precision import PRECISION_MODES
+
+        text = value.strip().lower()
+        if text not in PRECISION_MODES:
+            raise ValueError(f"expected one of {', '.join(PRECISION_MODES)}, got {value!r}")
+        return text
 
     @field_validator("api_keys", mode="before")
     @classmethod

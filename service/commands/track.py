@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from gsdt_core.precision import PRECISION_MODES
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("track", help="track a video / image folder / MOT sequence, write MOT-format rows")
@@ -14,7 +16,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", help="checkpoint (default: the bundled model)")
     p.add_argument("--fps", type=float, default=None, help="frame rate (default: from the source, else 30)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16", "auto"])
+    p.add_argument("--precision", default="fp32", choices=list(PRECISION_MODES),
+                   help="network precision (default fp32; auto: bf16 with fp32 heads where bf16 is fast)")
     p.add_argument("--layer", type=int, default=None, help="heads of this GNN layer (default: the last; 0: pre-GNN)")
     p.add_argument("--det-thresh", type=float, default=None,
                    help="detection score threshold (default: the model's, chosen on validation frames; else 0.4)")
@@ -30,13 +33,15 @@ def run(args: argparse.Namespace) -> int:
     from gsdt_core.io.sources import open_source
     from gsdt_core.offline import track_source
     from gsdt_core.pipeline import Engine, StreamOptions
+    from gsdt_core.precision import parse_precision_mode
 
     from service.commands.info import parse_size
 
     size = parse_size(args.input_size) if args.input_size else None
-    engine = Engine.load(args.weights, device=args.device, input_size=size, precision=args.precision)
+    precision, mixed = parse_precision_mode(args.precision)
+    engine = Engine.load(args.weights, device=args.device, input_size=size, precision=precision, mixed=mixed)
     print(f"gsdt track: model {engine.weights_description}; input {engine.config.input_width}x"
-          f"{engine.config.input_height}, precision {engine.precision.name}, device {engine.device}", file=sys.stderr)
+          f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device}", file=sys.stderr)
     output = Path(args.output)
     with open_source(args.source) as source:
         fps = args.fps or source.fps or 30.0

@@ -273,3 +273,15 @@ def test_bench_json_quick_prints_the_required_keys(capsys: pytest.CaptureFixture
             <= set(entry["stage_ms"])
         assert set(entry["variants"]) == {"fp32-eager", "auto+mixed", "auto"}
         assert entry["baseline"]["variant"] == "fp32-eager"
+
+
+def test_precision_modes_parse_to_engine_arguments() -> None:
+    from gsdt_core.precision import parse_precision_mode
+
+    assert parse_precision_mode("auto") == ("auto", True)
+    assert parse_precision_mode("fp32") == ("fp32", False)
+    assert parse_precision_mode("bf16") == ("bf16", False)
+    assert parse_precision_mode(" BF16-mixed") == ("bf16", True)
+    assert parse_precision_mode("fp16-mixed") == ("fp16", True)
+    with pytest.raises(ValueError, match="expected one of auto, fp32"):
+        parse_precision_mode("bf16-fast")

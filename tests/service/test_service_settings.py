@@ -33,3 +33,15 @@ def test_bad_input_size_says_what_is_expected(monkeypatch: pytest.MonkeyPatch, v
     monkeypatch.setenv("GSDT_INPUT_SIZE", value)
     with pytest.raises(ValidationError, match="WIDTHxHEIGHT|multiples of 32"):
         Settings()
+
+
+def test_precision_is_read_and_checked(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("GSDT_PRECISION", raising=False)
+    assert Settings().precision == "auto" and Settings().warmup
+    monkeypatch.setenv("GSDT_PRECISION", " BF16-Mixed ")
+    monkeypatch.setenv("GSDT_WARMUP", "false")
+    settings = Settings()
+    assert settings.precision == "bf16-mixed" and not settings.warmup
+    monkeypatch.setenv("GSDT_PRECISION", "int8")
+    with pytest.raises(ValidationError, match="expected one of auto, fp32, bf16, bf16-mixed"):
+        Settings()

@@ -1,0 +1,42 @@
+"""Loading the service's engine from settings: precision mode, warm-up before requests."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gsdt_core.models.checkpoint import save_checkpoint
+from gsdt_core.pipeline import Engine
+from service.engine import load_engine
+from service.settings import Settings
+from service_helpers import TUD, detecting_engine, read_bgr, sequence_files
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("weights") / "small.pt"
+    save_checkpoint(detecting_engine().model, path)
+    return path
+
+
+def _tracks(engine: Engine, images: list[np.ndarray]) -> list[list[tuple[int, tuple[float, ...]]]]:
+    state = engine.new_stream()
+    return [[(t.track_id, tuple(round(v, 3) for v in t.box)) for t in engine.step(state, im).tracks] for im in images]
+
+
+@pytest.mark.parametrize("mode,expected", [("fp32", "fp32"), ("bf16-mixed", "bf16-mixed"), ("bf16", "bf16")])
+def test_precision_mode_reaches_the_engine(weights: Path, mode: str, expected: str) -> None:
+    engine = load_engine(Settings(weights=str(weights), precision=mode, warmup=False))
+    assert engine.precision_mode == expected
+
+
+def test_warmup_leaves_no_trace_in_a_new_stream(weights: Path) -> None:
+    """Warm-up runs throwaway streams; the first real stream tracks exactly as on an engine never warmed up."""
+    images = [read_bgr(p) for p in sequence_files(TUD)[:4]]
+    warm = load_engine(Settings(weights=str(weights), precision="fp32", warmup=True, max_batch=2))
+    cold = load_engine(Settings(weights=str(weights), precision="fp32", warmup=False))
+    warm_tracks, cold_tracks = _tracks(warm, images), _tracks(cold, images)
+    assert any(warm_tracks) and warm_tracks == cold_tracks
+    assert warm_tracks[0][0][0] == 1  # ids of the new stream start at 1: no track counter was shared
