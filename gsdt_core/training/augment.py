@@ -4,7 +4,9 @@ Geometry (one affine map per pair, or per tile of a 4-tile mosaic): a scale chos
 frame t is ``median_height_range`` pixels tall (log-uniform; small people matter), a random crop of the output
 size (centred near a random person most of the time), and a horizontal flip. Photometry (the same draw for both
 frames): colour jitter (brightness, contrast, saturation, hue), Gaussian blur, JPEG re-encoding at a random
-quality. Outputs are RGB float ``[3, H, W]`` tensors in [0, 1] with the letterbox padding exactly 0.5, and boxes
+quality. Copy-paste (``paste_prob``): people of the assembled pair are copied, shrunk to ``paste_height_range``
+pixels, and pasted elsewhere into both frames alike (the t-1 copy keeps the person's motion, scaled), with a
+feathered elliptical mask, so that small people are seen more often than the data holds them. Outputs are RGB float ``[3, H, W]`` tensors in [0, 1] with the letterbox padding exactly 0.5, and boxes
 ``x1, y1, x2, y2`` in network-input pixels.
 
 With ``AugmentSettings.train = False`` the map is the deterministic letterbox (fit, centred, no flip, no photometry),
@@ -49,6 +51,10 @@ class AugmentSettings:
         blur_prob, blur_sigma: Gaussian blur with sigma drawn in the range (output pixels).
         jpeg_prob, jpeg_quality: JPEG re-encoding at a quality drawn in the range.
         mosaic_prob: a 4-tile mosaic of four pairs (split point drawn in 30..70% of each side).
+        paste_prob: probability of copy-paste on a pair (training only).
+        paste_count: how many copies per pair, drawn uniformly in ``[low, high]``.
+        paste_height_range: pixels; a copy's height is log-uniform in this range (never larger than its source).
+        paste_min_source_height: pixels; only people at least this tall (and whole inside both frames) are copied.
         min_visible_fraction: frame-t people keeping less of their area inside the crop become ignore regions.
         min_box_size: pixels; boxes thinner than this inside the crop are dropped (frame t: made ignore regions).
     """
@@ -70,6 +76,10 @@ class AugmentSettings:
     jpeg_prob: float = 0.3
     jpeg_quality: tuple[int, int] = (40, 95)
     mosaic_prob: float = 0.0
+    paste_prob: float = 0.0
+    paste_count: tuple[int, int] = (1, 4)
+    paste_height_range: tuple[float, float] = (16.0, 64.0)
+    paste_min_source_height: float = 24.0
     min_visible_fraction: float = 0.3
     min_box_size: float = 2.0
 
@@ -80,7 +90,12 @@ class AugmentSettings:
         lo, hi = self.median_height_range
         if not 0 < lo <= hi:
             raise ValueError(f"median_height_range must satisfy 0 < low <= high, got {self.median_height_range}")
-        for name in ("person_crop_prob", "flip_prob", "colour_prob", "blur_prob", "jpeg_prob", "mosaic_prob"):
+        if not 0 <= self.paste_count[0] <= self.paste_count[1]:
+            raise ValueError(f"paste_count must satisfy 0 <= low <= high, got {self.paste_count}")
+        if not 0 < self.paste_height_range[0] <= self.paste_height_range[1]:
+            raise ValueError(f"paste_height_range must satisfy 0 < low <= high, got {self.paste_height_range}")
+        for name in ("person_crop_prob", "flip_prob", "colour_prob", "blur_prob", "jpeg_prob", "mosaic_prob",
+                     "paste_prob"):
             p = getattr(self, name)
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {p}")
@@ -351,17 +366,117 @@ class PairAugmenter:
             parts["cur_boxes"].append(boxes + shift)
             parts["cur_ids"].append(ids)
             parts["cur_ignore"].append(ignore + shift)
+        merged = {k: np.concatenate(v) for k, v in parts.items()}
+        s = self.settings
+        if s.train and s.paste_prob > 0 and rng.random() < s.paste_prob:
+            self._paste_people(canvas, merged, rng)
         params = self._photometric_params(rng)
         images = {tag: self._photometric(canvas[f"{tag}_image"], params) for tag in ("prev", "cur")}
         return AugmentedPair(
             prev_image=_to_tensor(images["prev"], canvas["prev_valid"]),
             image=_to_tensor(images["cur"], canvas["cur_valid"]),
-            prev_boxes=np.concatenate(parts["prev_boxes"]).astype(np.float32).reshape(-1, 4),
-            prev_ids=np.concatenate(parts["prev_ids"]).astype(np.int64),
-            boxes=np.concatenate(parts["cur_boxes"]).astype(np.float32).reshape(-1, 4),
-            ids=np.concatenate(parts["cur_ids"]).astype(np.int64),
-            ignore=np.concatenate(parts["cur_ignore"]).astype(np.float32).reshape(-1, 4),
+            prev_boxes=merged["prev_boxes"].astype(np.float32).reshape(-1, 4),
+            prev_ids=merged["prev_ids"].astype(np.int64),
+            boxes=merged["cur_boxes"].astype(np.float32).reshape(-1, 4),
+            ids=merged["cur_ids"].astype(np.int64),
+            ignore=merged["cur_ignore"].astype(np.float32).reshape(-1, 4),
         )
+
+    # ------------------------------------------------------------------------------------------- copy-paste
+
+    def _paste_people(self, canvas: dict[str, np.ndarray], boxes: dict[str, np.ndarray],
+                      rng: np.random.Generator) -> None:
+        """Copy-paste small copies of the pair's people, in place.
+
+        ``canvas``: ``prev_image`` / ``cur_image`` ``[H, W, 3] uint8`` and their ``*_valid`` masks; ``boxes``:
+        ``prev_boxes``, ``prev_ids``, ``cur_boxes``, ``cur_ids``, ``cur_ignore`` (output pixels), extended here.
+        A source is a frame-t person with a known identity whose t-1 box exists too, both whole inside the valid
+        image. A copy at scale f < 1 maps ``p -> f * (p - c) + c'`` in both frames (c: the source's frame-t
+        centre, c': the copy's), so it moves like the source, scaled. Copies land where they overlap no person,
+        ignore region or earlier copy of frame t; they get identity -1 (no identity loss: the same person twice
+        in one frame would contradict the identity classifier).
+        """
+        s = self.settings
+        h, w = canvas["cur_image"].shape[:2]
+        cur_b, cur_i = boxes["cur_boxes"].reshape(-1, 4), boxes["cur_ids"]
+        prev_b, prev_i = boxes["prev_boxes"].reshape(-1, 4), boxes["prev_ids"]
+        prev_of = {int(i): b for b, i in zip(prev_b, prev_i) if i >= 0}
+        sources = [(b, prev_of[int(i)]) for b, i in zip(cur_b, cur_i)
+                   if i >= 0 and int(i) in prev_of and b[3] - b[1] >= s.paste_min_source_height
+                   and self._whole(b, canvas["cur_valid"]) and self._whole(prev_of[int(i)], canvas["prev_valid"])]
+        if not sources:
+            return
+        originals = {tag: canvas[f"{tag}_image"].copy() for tag in ("prev", "cur")}
+        taken = [cur_b, boxes["cur_ignore"].reshape(-1, 4)]
+        new_cur: list[np.ndarray] = []
+        new_prev: list[np.ndarray] = []
+        for _ in range(int(rng.integers(s.paste_count[0], s.paste_count[1] + 1))):
+            src_cur, src_prev = sources[int(rng.integers(len(sources)))]
+            src_h = float(src_cur[3] - src_cur[1])
+            lo, hi = s.paste_height_range
+            target = math.exp(rng.uniform(math.log(lo), math.log(hi)))
+            f = min(target, src_h) / src_h
+            centre = np.array([(src_cur[0] + src_cur[2]) / 2, (src_cur[1] + src_cur[3]) / 2])
+            for _attempt in range(10):
+                dest = rng.uniform([0.0, 0.0], [w, h])
+                dst_cur = self._scale_about(src_cur, centre, dest, f)
+                dst_prev = self._scale_about(src_prev, centre, dest, f)
+                if not (self._whole(dst_cur, canvas["cur_valid"]) and self._whole(dst_prev, canvas["prev_valid"])):
+                    continue
+                others = np.concatenate(taken + [np.array(new_cur, dtype=np.float32).reshape(-1, 4)])
+                if len(others) and self._overlap(dst_cur, others).max() > 0.0:
+                    continue
+                self._blend(canvas["cur_image"], originals["cur"], src_cur, dst_cur)
+                self._blend(canvas["prev_image"], originals["prev"], src_prev, dst_prev)
+                new_cur.append(dst_cur)
+                new_prev.append(dst_prev)
+                break
+        if new_cur:
+            boxes["cur_boxes"] = np.concatenate([cur_b, np.array(new_cur, dtype=np.float32)])
+            boxes["cur_ids"] = np.concatenate([cur_i, np.full(len(new_cur), -1, dtype=np.int64)])
+            boxes["prev_boxes"] = np.concatenate([prev_b, np.array(new_prev, dtype=np.float32)])
+            boxes["prev_ids"] = np.concatenate([prev_i, np.full(len(new_prev), -1, dtype=np.int64)])
+
+    @staticmethod
+    def _scale_about(box: np.ndarray, centre: np.ndarray, dest: np.ndarray, f: float) -> np.ndarray:
+        """``box`` x1, y1, x2, y2 through ``p -> f * (p - centre) + dest``."""
+        return np.concatenate([f * (box[:2] - centre) + dest, f * (box[2:] - centre) + dest]).astype(np.float32)
+
+    @staticmethod
+    def _whole(box: np.ndarray, valid: np.ndarray) -> bool:
+        """The box lies inside the image and every pixel it touches is real image (not padding)."""
+        h, w = valid.shape
+        x1, y1, x2, y2 = (float(v) for v in box)
+        if x1 < 0 or y1 < 0 or x2 > w or y2 > h or x2 - x1 < 2 or y2 - y1 < 2:
+            return False
+        return bool(valid[int(y1):int(math.ceil(y2)), int(x1):int(math.ceil(x2))].all())
+
+    @staticmethod
+    def _overlap(box: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """``[M]`` intersection areas of ``box`` grown by 2 pixels with ``others [M, 4]``."""
+        m = 2.0
+        ix = np.clip(np.minimum(box[2] + m, others[:, 2]) - np.maximum(box[0] - m, others[:, 0]), 0, None)
+        iy = np.clip(np.minimum(box[3] + m, others[:, 3]) - np.maximum(box[1] - m, others[:, 1]), 0, None)
+        return ix * iy
+
+    @staticmethod
+    def _blend(image: np.ndarray, original: np.ndarray, src: np.ndarray, dst: np.ndarray) -> None:
+        """Resample ``original[src]`` onto ``image[dst]`` (boxes x1, y1, x2, y2) through a feathered ellipse
+        inscribed in the box: the person is kept, most of the background around them is not."""
+        sx, sy = (dst[2] - dst[0]) / (src[2] - src[0]), (dst[3] - dst[1]) / (src[3] - src[1])
+        x0, y0 = int(math.floor(dst[0])), int(math.floor(dst[1]))
+        x1, y1 = int(math.ceil(dst[2])), int(math.ceil(dst[3]))
+        # source box coordinates -> the patch's box coordinates (OpenCV's pixel centres below)
+        m = np.array([[sx, 0.0, dst[0] - sx * src[0] - x0], [0.0, sy, dst[1] - sy * src[1] - y0]], dtype=np.float64)
+        patch = cv2.warpAffine(original, _pixel_centre_matrix(m), (x1 - x0, y1 - y0), flags=cv2.INTER_AREA,
+                               borderMode=cv2.BORDER_REFLECT).astype(np.float32)
+        ys, xs = np.mgrid[y0:y1, x0:x1] + 0.5
+        cx, cy = (dst[0] + dst[2]) / 2, (dst[1] + dst[3]) / 2
+        rx, ry = (dst[2] - dst[0]) / 2, (dst[3] - dst[1]) / 2
+        r = np.sqrt(((xs - cx) / rx) ** 2 + ((ys - cy) / ry) ** 2)
+        alpha = np.clip((1.1 - r) / 0.3, 0.0, 1.0)[:, :, None]  # 1 inside 0.8 of the radii, 0 beyond 1.1
+        region = image[y0:y1, x0:x1].astype(np.float32)
+        image[y0:y1, x0:x1] = np.rint(alpha * patch + (1.0 - alpha) * region).astype(np.uint8)
 
     def _keep_tracklets(
         self, boxes: np.ndarray, ids: np.ndarray, size: tuple[int, int]

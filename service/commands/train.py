@@ -36,6 +36,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--mosaic", type=float, default=0.5, help="probability of a 4-tile mosaic (default 0.5)")
+    p.add_argument("--paste", type=float, default=0.0,
+                   help="probability of copy-pasting 1-4 shrunk copies (16-64 px tall) of a pair's people into "
+                   "both frames (default 0)")
     p.add_argument("--min-visibility", type=float, default=0.3,
                    help="MOT17 pedestrians less visible than this are ignore regions")
     p.add_argument("--no-imagenet", action="store_true", help="do not initialise MobileNetV2 from ImageNet")
@@ -80,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
     for lst in args.jde:
         sources.append(JDEDataset(Path(lst)))
     crop = _size(args.crop)
-    dataset = build_dataset(sources, crop, args.seed, AugmentSettings(output_size=crop, mosaic_prob=args.mosaic))
+    dataset = build_dataset(sources, crop, args.seed, AugmentSettings(output_size=crop, mosaic_prob=args.mosaic,
+                                                                        paste_prob=args.paste))
     settings = TrainSettings(
         epochs=args.epochs, lr=args.lr, lr_steps=tuple(int(v) for v in args.lr_steps.split(",") if v),
         optimizer=args.optimizer, weight_decay=args.weight_decay, batch_size=args.batch_size,

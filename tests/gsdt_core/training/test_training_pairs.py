@@ -161,3 +161,40 @@ def test_augmenter_rejects_wrong_tile_count(shared_data: Path) -> None:
     rec = MOTDataset([shared_data / "TUD-Stadtmitte"], keep=FrameRange(1, 1)).sequences[0].frames[0]
     with pytest.raises(ValueError, match="expects 1 pair or 4"):
         PairAugmenter()([PairSource(rec, rec)] * 2, np.random.default_rng(0))
+
+
+def _central(box: np.ndarray, fraction: float) -> np.ndarray:
+    cx, cy = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
+    hw, hh = fraction * (box[2] - box[0]) / 2, fraction * (box[3] - box[1]) / 2
+    return np.array([cx - hw, cy - hh, cx + hw, cy + hh])
+
+
+def test_copy_paste_adds_small_people_to_both_frames_in_sync(painted_sequence: Path) -> None:
+    ds = PairDataset(
+        MOTDataset([painted_sequence]),
+        PairAugmenter(AugmentSettings(output_size=(320, 320), paste_prob=1.0, paste_count=(2, 2),
+                                      paste_height_range=(16.0, 40.0), **GEOMETRY_ONLY)),
+        NO_NOISE,
+        seed=11,
+    )
+    pasted = 0
+    for epoch in range(3):
+        ds.set_epoch(epoch)
+        for item in range(len(ds)):
+            pair = ds[item]
+            src, src_prev = pair.boxes[pair.ids >= 0], pair.prev_boxes[pair.prev_ids >= 0]
+            assert len(src) == 1 and len(src_prev) == 1
+            _assert_box_is_painted(pair.image, src[0], check_outside=False)
+            copies, copies_prev = pair.boxes[pair.ids < 0], pair.prev_boxes[pair.prev_ids < 0]
+            assert len(copies) == len(copies_prev) <= 2
+            for box, box_prev in zip(copies, copies_prev):
+                pasted += 1
+                h = box[3] - box[1]
+                assert 16 - 1e-3 <= h <= min(40, src[0, 3] - src[0, 1]) + 1e-3
+                f = h / (src[0, 3] - src[0, 1])
+                # the copy moves like its source, scaled by the copy's size
+                np.testing.assert_allclose(box[:2] - box_prev[:2], f * (src[0, :2] - src_prev[0, :2]), atol=1e-3)
+                assert not (box[0] < src[0, 2] and src[0, 0] < box[2] and box[1] < src[0, 3] and src[0, 1] < box[3])
+                _assert_box_is_painted(pair.image, _central(box, 0.5), check_outside=False)
+                _assert_box_is_painted(pair.prev_image, _central(box_prev, 0.5), check_outside=False)
+    assert pasted >= 4
