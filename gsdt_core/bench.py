@@ -248,9 +248,10 @@ def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflop
     """Time ``frames`` frames (per stream) of ``batch`` streams through ``engine.step_batch``.
 
     Each stream reads the clip from its own offset; the first ``warmup_frames`` steps are not timed (they build
-    the fused inference copy and oneDNN's primitives).
+    the fused inference copy and oneDNN's primitives). Turns on ``engine.stage_sync``.
     """
     options = options or StreamOptions(fps=25.0)
+    engine.stage_sync = True  # true per-stage times on a GPU (each stage waits for the device)
     states = [engine.new_stream(options) for _ in range(batch)]
     n = len(jpegs)
     start = time.perf_counter()

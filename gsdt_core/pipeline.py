@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from gsdt_core.config import ModelConfig
-from gsdt_core.decode import decode
+from gsdt_core.decode import DecodedDetections, decode
 from gsdt_core.letterbox import Letterbox, letterbox_image
 from gsdt_core.models.checkpoint import load_checkpoint
 from gsdt_core.models.factory import build_model
@@ -177,6 +177,10 @@ class Engine:
         self.compile = compile and optimize
         # mixed: under bf16/fp16 keep the heads (and MobileNetV2's FPN neck) in fp32 (see fastpath).
         self.mixed = mixed
+        # stage_sync: on CUDA, synchronise after the backbone and the GNN so that the per-stage timings are true
+        # (benchmarks); off, a step waits for the device only where results come back to the host (the decoded
+        # detections, then the tracklet crops), and the GPU stages' time shows up under "decode".
+        self.stage_sync = False
         self._net: GSDT | None = None
         self._host_buffers: dict[tuple[int, int, int], np.ndarray] = {}
 
@@ -297,8 +301,7 @@ class Engine:
         heads_ms = float(getattr(net, "last_heads_ms", 0.0))
         decoded = {l: decode(out.layers[l], k=max(s.options.top_k for s in states),
                              down_ratio=cfg.down_ratio) for l in layers}
-        per_layer = {l: (d.scores.cpu().numpy(), d.boxes.cpu().numpy(), d.embeddings.cpu().numpy())
-                     for l, d in decoded.items()}
+        per_layer = {l: _to_host(d) for l, d in decoded.items()}
         t4 = time.perf_counter()
 
         results: list[FrameResult] = []
@@ -353,7 +356,7 @@ class Engine:
         return batch, boxes_lb
 
     def _sync_time(self) -> float:
-        if self.device.type == "cuda":
+        if self.stage_sync and self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         return time.perf_counter()
 
@@ -395,6 +398,15 @@ class Engine:
             s.node_boxes = node_boxes
             s.node_features = crops[start:start + n]
             start += n
+
+
+def _to_host(d: DecodedDetections) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scores ``[B, K]``, boxes ``[B, K, 4]``, embeddings ``[B, K, D]`` as numpy float32, in one device-to-host
+    copy (one wait for the device instead of three)."""
+    if d.scores.device.type == "cpu":
+        return d.scores.numpy(), d.boxes.numpy(), d.embeddings.numpy()
+    packed = torch.cat([d.scores[..., None], d.boxes, d.embeddings], dim=-1).cpu().numpy()  # [B, K, 5 + D]
+    return packed[..., 0], packed[..., 1:5], packed[..., 5:]
 
 
 def _clip_box(box: tuple[float, ...], width: int, height: int) -> tuple[float, float, float, float]:

@@ -22,9 +22,13 @@ def engine() -> Engine:
     engine = Engine.from_config(cfg, seed=3)
     # Random heads predict boxes of size ~0; give every layer's size head a person-like prior (8 x 16 cells, i.e.
     # 32 x 64 input pixels) so that detections survive the tracker's box checks.
+    # Scaled heatmap logits spread the scores away from the threshold, so that float noise between batch
+    # compositions (a Linear over more tracklet rows rounds differently) does not flip a detection.
     with torch.no_grad():
         for heads in engine.model.heads:
             heads.wh[2].bias.copy_(torch.tensor([8.0, 16.0]))
+            heads.hm[2].weight.mul_(100.0)
+            heads.hm[2].bias.fill_(-0.6)
     return engine
 
 
@@ -44,6 +48,15 @@ def _run(engine: Engine, state: StreamState, images: list[np.ndarray]) -> list[l
         r = engine.step(state, img)
         out.append([(t.track_id, t.state, tuple(round(v, 3) for v in t.box)) for t in r.tracks])
     return out
+
+
+def _assert_same_tracks(got: list[list[tuple]], want: list[list[tuple]]) -> None:
+    """Same ids and states frame by frame, boxes equal to 0.01 px (batching changes float rounding only)."""
+    assert len(got) == len(want)
+    for frame, (g, w) in enumerate(zip(got, want)):
+        assert [t[:2] for t in g] == [t[:2] for t in w], f"frame {frame}: different tracks"
+        np.testing.assert_allclose(np.array([t[2] for t in g]).reshape(-1, 4),
+                                   np.array([t[2] for t in w]).reshape(-1, 4), atol=0.01)
 
 
 def test_step_runs_end_to_end_and_caches_tracklet_nodes(engine: Engine, images: list[np.ndarray]) -> None:
@@ -88,7 +101,8 @@ def test_batched_streams_equal_sequential_and_state_round_trips(engine: Engine, 
         r1, r2 = engine.step_batch([s1, s2], [fa, fb])
         batched1.append([(t.track_id, t.state, tuple(round(v, 3) for v in t.box)) for t in r1.tracks])
         batched2.append([(t.track_id, t.state, tuple(round(v, 3) for v in t.box)) for t in r2.tracks])
-    assert batched1 == seq and batched2 == rev
+    _assert_same_tracks(batched1, seq)
+    _assert_same_tracks(batched2, rev)
     # Serialise mid-stream, restore, continue: identical outputs.
     s = engine.new_stream(_options())
     _run(engine, s, images[:2])
