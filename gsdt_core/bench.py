@@ -26,6 +26,7 @@ from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT
 from torch import Tensor
 from gsdt_core.pipeline import Engine, StreamOptions
+from gsdt_core.precision import PRECISION_MODES, parse_precision_mode
 
 SAMPLE_FRAMES = Path(__file__).resolve().parent / "samples" / "TUD-Stadtmitte-141-179" / "img1"
 
@@ -317,9 +318,10 @@ def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflop
 
 def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Path | None = None,
                  device: str = "cpu", seed: int = 0) -> dict[str, Engine]:
-    """Engines sharing one network: ``"fp32-eager"`` (the unoptimised reference), ``"fp32"``, ``"bf16"``,
-    ``"auto"`` (fused copies; ``auto`` is bf16 where the CPU runs it fast, else fp32), each optionally with
-    ``"+compile"`` (the backbone through ``torch.compile``) and/or ``"+mixed"`` (heads and FPN neck in fp32)."""
+    """Engines sharing one network: ``"fp32-eager"`` (the unoptimised reference), or a precision mode of
+    ``gsdt_core.precision.PRECISION_MODES`` (fused copies: ``fp32``, ``bf16``, ``bf16-mixed`` = heads and FPN neck
+    in fp32, ``auto`` = bf16-mixed where bf16 is fast, as the service runs), optionally with ``"+compile"`` (the
+    backbone through ``torch.compile``)."""
     if weights is not None:
         base = Engine.load(weights, device=device, input_size=config.input_size)
         model = base.model
@@ -332,11 +334,13 @@ def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Pa
         if v == "fp32-eager":
             engines[v] = Engine(timed_reference(model), device, "fp32", description, optimize=False)
         else:
-            precision, *suffixes = v.split("+")
-            if precision not in ("fp32", "bf16", "fp16", "auto") or not set(suffixes) <= {"compile", "mixed"}:
-                raise ValueError(f"unknown variant {v!r}: expected fp32-eager or PRECISION[+compile][+mixed]")
+            mode, *suffixes = v.split("+")
+            if mode not in PRECISION_MODES or not set(suffixes) <= {"compile"}:
+                raise ValueError(f"unknown variant {v!r}: expected fp32-eager or MODE[+compile], MODE one of "
+                                 f"{', '.join(PRECISION_MODES)}")
+            precision, mixed = parse_precision_mode(mode)
             engines[v] = Engine(model, device, precision, description, optimize=True,
-                                compile="compile" in suffixes, mixed="mixed" in suffixes)
+                                compile="compile" in suffixes, mixed=mixed)
     return engines
 
 

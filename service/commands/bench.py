@@ -47,11 +47,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=None, help="timed frames of the light config (default 10)")
     p.add_argument("--paper-frames", type=int, default=None, help="timed frames of the paper config (default 2)")
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
-    p.add_argument("--variants", default="fp32-eager,auto+mixed,auto",
-                   help="engines to compare; fp32-eager is the unoptimised reference, fp32/bf16/auto the fast path "
-                   "(auto: bf16 where the CPU runs it fast), +compile adds torch.compile of the backbone, +mixed keeps "
-                   "the heads and FPN neck in fp32, e.g. auto+mixed; the last one is the headline figure "
-                   "(default fp32-eager,auto+mixed,auto)")
+    p.add_argument("--variants", default="fp32-eager,bf16,auto",
+                   help="engines to compare; fp32-eager is the unoptimised reference, the precision modes (fp32, bf16, "
+                   "bf16-mixed: heads and FPN neck in fp32, auto: bf16-mixed where bf16 is fast, as the service "
+                   "runs) the fast path, +compile adds torch.compile of the backbone, e.g. bf16+compile; the last one "
+                   "is the headline figure and the one the service part runs (default fp32-eager,bf16,auto)")
     p.add_argument("--light-input", type=_size, default=None, metavar="WxH", help="light input (default: its own)")
     p.add_argument("--paper-input", type=_size, default=None, metavar="WxH", help="paper input (default 1088x608)")
     p.add_argument("--weights", default=None,
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from gsdt_core.config import light_config, paper_config
     from gsdt_core.flops import count_flops
-    from gsdt_core.precision import cpu_has_fast_bf16
+    from gsdt_core.precision import PRECISION_MODES, cpu_has_fast_bf16
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -105,8 +105,9 @@ def run(args: argparse.Namespace) -> int:
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     for v in variants:
         head, *suffixes = v.split("+")
-        if v != "fp32-eager" and (head not in ("fp32", "bf16", "auto") or not set(suffixes) <= {"compile", "mixed"}):
-            raise ValueError(f"unknown variant {v!r}; expected fp32-eager, or fp32/bf16/auto[+compile][+mixed]")
+        if v != "fp32-eager" and (head not in PRECISION_MODES or not set(suffixes) <= {"compile"}):
+            raise ValueError(f"unknown variant {v!r}; expected fp32-eager, or one of "
+                             f"{', '.join(PRECISION_MODES)} with an optional +compile")
     if "fp32-eager" not in variants:
         variants.insert(0, "fp32-eager")
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
@@ -154,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         entry: dict[str, Any] = {"input": list(cfg.input_size), "weights": weights or "random init",
                                  "variants": {}}
         for v, engine in engines.items():
-            label = v if not v.startswith("auto") else v.replace("auto", f"auto({engine.precision.name})", 1)
+            label = v if not v.startswith("auto") else v.replace("auto", f"auto({engine.precision_mode})", 1)
             # Random init: each variant gets the threshold that gives its own network ~15 detections per frame.
             options = None if weights else calibrated_options(engine, decode_jpeg(jpegs[0]))
             res = bench_engine(engine, jpegs, frames, peak, label, batch=args.batch, gflop_per_frame=gflop,

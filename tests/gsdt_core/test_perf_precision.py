@@ -271,7 +271,7 @@ def test_bench_json_quick_prints_the_required_keys(capsys: pytest.CaptureFixture
             assert isinstance(entry[key], float) and entry[key] > 0, (name, key)
         assert {"image_decode", "letterbox", "backbone", "graph_gnn", "heads_decode", "association"} \
             <= set(entry["stage_ms"])
-        assert set(entry["variants"]) == {"fp32-eager", "auto+mixed", "auto"}
+        assert set(entry["variants"]) == {"fp32-eager", "bf16", "auto"}
         assert entry["baseline"]["variant"] == "fp32-eager"
 
 
