@@ -23,6 +23,7 @@ services:
       GSDT_HOST: 0.0.0.0
       GSDT_PORT: "8000"
       GSDT_DEVICE: cpu
+      GSDT_PRECISION: auto                              # bf16 with fp32 heads where the CPU runs bf16 fast
       # GSDT_WEIGHTS: /models/my_checkpoint.pt        # unset: the bundled model (mount a volume for your own)
       # GSDT_INPUT_SIZE: 768x576                       # unset: the checkpoint's
       GSDT_MAX_SESSIONS: "64"
