@@ -36,6 +36,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--mosaic", type=float, default=0.5, help="probability of a 4-tile mosaic (default 0.5)")
+    p.add_argument("--person-height", default="40-150", metavar="LOW-HIGH",
+                   help="pixels: each training input is scaled so that its median person is log-uniformly this "
+                   "tall (default 40-150)")
     p.add_argument("--paste", type=float, default=0.0,
                    help="probability of copy-pasting 1-4 shrunk copies (16-64 px tall) of a pair's people into "
                    "both frames (default 0)")
@@ -83,8 +86,9 @@ def run(args: argparse.Namespace) -> int:
     for lst in args.jde:
         sources.append(JDEDataset(Path(lst)))
     crop = _size(args.crop)
-    dataset = build_dataset(sources, crop, args.seed, AugmentSettings(output_size=crop, mosaic_prob=args.mosaic,
-                                                                        paste_prob=args.paste))
+    dataset = build_dataset(sources, crop, args.seed, AugmentSettings(
+        output_size=crop, mosaic_prob=args.mosaic, paste_prob=args.paste,
+        median_height_range=_height_range(args.person_height)))
     settings = TrainSettings(
         epochs=args.epochs, lr=args.lr, lr_steps=tuple(int(v) for v in args.lr_steps.split(",") if v),
         optimizer=args.optimizer, weight_decay=args.weight_decay, batch_size=args.batch_size,
@@ -108,3 +112,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"gsdt train: {result.steps} steps, {result.epochs_done} epochs in {result.seconds / 60:.1f} min -> "
           f"{result.checkpoint}", file=sys.stderr)
     return 0
+
+
+def _height_range(text: str) -> tuple[float, float]:
+    try:
+        low, high = (float(v) for v in text.split("-"))
+    except ValueError:
+        raise ValueError(f"--person-height: expected LOW-HIGH in pixels such as 40-150, got {text!r}") from None
+    if not 0 < low <= high:
+        raise ValueError(f"--person-height: expected 0 < LOW <= HIGH, got {text!r}")
+    return (low, high)
