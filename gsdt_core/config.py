@@ -40,6 +40,8 @@ class ModelConfig:
         feat_channels: C of the shared feature map ``[N, C, H/4, W/4]`` (the paper: 64).
         gnn_type: node aggregation rule for every GNN layer.
         num_gnn_layers: L, 0..3 (the paper's best: 3). L = 0 is plain CenterNet/FairMOT.
+        gnn_aggr: GraphConv's neighbour aggregation, ``"add"`` (eq. 7, the paper) or ``"mean"`` (divided by the
+            number of neighbours; trains with L >= 2 from a short schedule, see ``GraphConv``).
         gnn_residual: ``h_l = h_{l-1} + gnn(h_{l-1})`` instead of ``h_l = gnn(h_{l-1})``.
         window: s, the side of the square window of pixels joined to each tracklet (the paper: 15).
         roi_output: side of the RoIAlign crop per tracklet (1 as the original: one node vector per tracklet).
@@ -58,6 +60,7 @@ class ModelConfig:
     feat_channels: int = 64
     gnn_type: GNNType = GNNType.GRAPH_CONV
     num_gnn_layers: int = 3
+    gnn_aggr: str = "add"
     gnn_residual: bool = False
     window: int = 15
     roi_output: int = 1
@@ -78,6 +81,8 @@ class ModelConfig:
         object.__setattr__(self, "gnn_type", GNNType(self.gnn_type))
         if not 0 <= self.num_gnn_layers <= 8:
             raise ValueError(f"num_gnn_layers must be in 0..8, got {self.num_gnn_layers}")
+        if self.gnn_aggr not in ("add", "mean"):
+            raise ValueError(f"gnn_aggr must be 'add' or 'mean', got {self.gnn_aggr!r}")
         if self.window < 1 or self.window % 2 == 0:
             raise ValueError(f"window must be a positive odd number, got {self.window}")
         if self.head_kernel < 1 or self.head_kernel % 2 == 0:

@@ -35,7 +35,7 @@ def build_model(config: ModelConfig) -> GSDT:
     backbone = build_backbone(config)
     c = config.feat_channels
     gnn = nn.ModuleList(
-        build_gnn_layer(config.gnn_type, c, config.gatconv_heads) for _ in range(config.num_gnn_layers)
+        build_gnn_layer(config.gnn_type, c, config.gatconv_heads, config.gnn_aggr) for _ in range(config.num_gnn_layers)
     )
     heads = nn.ModuleList(
         HeadSet(c, config.head_conv, config.emb_dim, config.head_kernel) for _ in range(config.num_gnn_layers + 1)

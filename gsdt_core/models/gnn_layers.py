@@ -49,15 +49,26 @@ class GraphConv(nn.Module):
 
     ``rho1`` is ``lin_root`` plus the bias of ``lin_rel``; ``rho2`` is ``lin_rel``'s weight, applied once to the
     summed neighbours (linear, so the same as summing ``rho2(h_j)``).
+
+    ``aggr="mean"`` (PyG's ``GraphConv(aggr="mean")``, same parameters) divides the sum by the node's number of
+    neighbours. Why it exists: a tracklet node sums its s x s = 225 window pixels, so after one layer its
+    feature is ~225x larger than a pixel's; with L >= 2 the next layer passes that to the pixels and, trained
+    briefly from scratch, the layer-2 heatmap loss never fell (measured: it stayed at ~9 while L = 1 reached 0.7).
     """
 
-    def __init__(self, channels: int) -> None:
+    def __init__(self, channels: int, aggr: str = "add") -> None:
         super().__init__()
+        if aggr not in ("add", "mean"):
+            raise ValueError(f"GraphConv aggregation must be 'add' or 'mean', got {aggr!r}")
+        self.aggr = aggr
         self.lin_rel = nn.Linear(channels, channels, bias=True)
         self.lin_root = nn.Linear(channels, channels, bias=False)
 
     def forward(self, x: Tensor, src: Tensor, dst: Tensor) -> Tensor:
         agg = _scatter_sum(x[src], dst, x.shape[0])  # [N, C]
+        if self.aggr == "mean":
+            degree = torch.bincount(dst, minlength=x.shape[0]).clamp_(min=1)  # [N]
+            agg = agg / degree.unsqueeze(-1).to(agg.dtype)
         return self.lin_root(x) + self.lin_rel(agg)
 
 
@@ -152,10 +163,10 @@ class GCNConv(nn.Module):
         return out + self.bias.to(out.dtype)
 
 
-def build_gnn_layer(kind: GNNType, channels: int, gat_heads: int = 4) -> nn.Module:
-    """One layer of the given type, ``[N, channels] -> [N, channels]``."""
+def build_gnn_layer(kind: GNNType, channels: int, gat_heads: int = 4, aggr: str = "add") -> nn.Module:
+    """One layer of the given type, ``[N, channels] -> [N, channels]`` (``aggr``: GraphConv's aggregation)."""
     if kind is GNNType.GRAPH_CONV:
-        return GraphConv(channels)
+        return GraphConv(channels, aggr)
     if kind is GNNType.AGNN_CONV:
         return AGNNConv(channels)
     if kind is GNNType.EDGE_CONV:

@@ -21,6 +21,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", choices=sorted(NAMED_CONFIGS), default="light")
     p.add_argument("--layers", type=int, default=None, help="number of GNN layers L (0..3)")
     p.add_argument("--gnn", choices=[g.value for g in GNNType], default=None)
+    p.add_argument("--gnn-aggr", choices=["add", "mean"], default=None,
+                   help="GraphConv aggregation: add (eq. 7, the default) or mean (trains with L >= 2 on short runs)")
     p.add_argument("--infer-size", default=None, metavar="WxH", help="inference input size saved in the model")
     p.add_argument("--crop", default="384x384", metavar="WxH", help="training input size (default 384x384)")
     p.add_argument("--epochs", type=int, default=30)
@@ -71,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
         changes["num_gnn_layers"] = args.layers
     if args.gnn is not None:
         changes["gnn_type"] = args.gnn
+    if args.gnn_aggr is not None:
+        changes["gnn_aggr"] = args.gnn_aggr
     if args.infer_size:
         changes["input_width"], changes["input_height"] = _size(args.infer_size)
     if changes:

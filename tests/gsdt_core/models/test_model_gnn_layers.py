@@ -64,3 +64,21 @@ def test_agnnconv_leaves_unjoined_nodes_unchanged_and_mixes_joined_ones() -> Non
     logits = torch.stack([xn[p] @ xn[p], xn[p] @ xn[t]])
     w = torch.softmax(logits, 0)
     torch.testing.assert_close(out[p], w[0] * x[p] + w[1] * x[t], atol=1e-5, rtol=1e-5)
+
+
+def test_graphconv_mean_divides_by_the_number_of_neighbours() -> None:
+    g, x = _graph()
+    add, mean = GraphConv(8), GraphConv(8, aggr="mean")
+    mean.load_state_dict(add.state_dict())  # same parameters, same names: checkpoints carry over
+    src, dst = g.directed_edges()
+    with torch.no_grad():
+        rho1 = lambda h: h @ add.lin_root.weight.T + add.lin_rel.bias  # noqa: E731
+        rho2 = lambda h: h @ add.lin_rel.weight.T  # noqa: E731
+        out = mean(x, src, dst)
+        t0 = g.num_pixels
+        nb = g.pixel[g.tracklet == 0]
+        torch.testing.assert_close(out[t0], rho1(x[t0]) + rho2(x[nb]).mean(0), atol=1e-5, rtol=1e-5)
+        outside = 6 * 7 - 1  # no neighbours: the root term alone, as with add
+        torch.testing.assert_close(out[outside], rho1(x[outside]))
+    with pytest.raises(ValueError, match="'add' or 'mean'"):
+        GraphConv(8, aggr="max")
