@@ -9,6 +9,7 @@ backbone pass, no stored feature map. The model holds no stream state and is sha
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -296,7 +297,11 @@ class Engine:
         with autocast_context(self.precision, self.device):
             features = net.backbone(batch)  # [B, C, h, w]
             t2 = self._sync_time()
-            out = net.forward_features(features, tracklets, head_layers=layers)
+        # mixed: the graph, the GNN layers and the heads run in fp32 on the encoder's output (a few % of the
+        # FLOPs; under bf16 they moved near-threshold scores enough to change tracks)
+        mixed = self.mixed and self.precision.dtype is not None
+        with autocast_context(self.precision, self.device) if not mixed else contextlib.nullcontext():
+            out = net.forward_features(features.float() if mixed else features, tracklets, head_layers=layers)
             t3 = self._sync_time()
         heads_ms = float(getattr(net, "last_heads_ms", 0.0))
         decoded = {l: decode(out.layers[l], k=max(s.options.top_k for s in states),
