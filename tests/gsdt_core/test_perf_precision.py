@@ -139,10 +139,11 @@ def _tracks(results: list[FrameResult]) -> list[list[tuple[int, str, tuple[float
 
 
 def _engine_pair() -> tuple[Engine, Engine, StreamOptions]:
-    """fp32 and bf16 engines on one network: the bundled model when it exists, else a detecting random init."""
+    """fp32 and bf16 engines on one network: the bundled model when it exists, else a detecting random init.
+    With the bundled model the bf16 engine is the one the service runs (``auto``: bf16-mixed)."""
     if DEFAULT_WEIGHTS.is_file():
         fp32 = Engine.load(None, precision="fp32")
-        bf16 = Engine(fp32.model, precision="bf16")
+        bf16 = Engine(fp32.model, precision="bf16", mixed=True)
         return fp32, bf16, StreamOptions(fps=25.0)
     cfg = light_config().replace(input_width=320, input_height=256, name="t-light")
     # Random features give many near-equal peaks; the threshold goes in the widest gap of the first 16 peaks.
@@ -206,7 +207,16 @@ def track_agreement(a: list[list[tuple]], b: list[list[tuple]], box_tol: float) 
     return matched / total, agreeing / len(pairs)
 
 
-def test_bf16_and_fp32_paths_give_the_same_tracks_on_real_frames() -> None:
+def _write_mot(results: list[list[tuple]], path: Path) -> Path:
+    from gsdt_core.io.mot import format_mot_row
+
+    rows = [format_mot_row(i + 1, tid, (x1, y1, x2 - x1, y2 - y1), score)
+            for i, tracks in enumerate(results) for tid, _state, (x1, y1, x2, y2), score in tracks]
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_bf16_and_fp32_paths_give_the_same_tracks_on_real_frames(tmp_path: Path) -> None:
     frames = [cv2.imread(str(p)) for p in sorted(SAMPLE.glob("*.jpg"))]  # the whole 39-frame clip
     fp32, bf16, options = _engine_pair()
     assert bf16.precision.name == "bf16" and fp32.precision.name == "fp32"
@@ -215,13 +225,22 @@ def test_bf16_and_fp32_paths_give_the_same_tracks_on_real_frames() -> None:
     b = _tracks([bf16.step(s16, f) for f in frames])
     assert sum(len(x) for x in a) >= len(frames), "the fp32 run tracked (almost) nothing: the test would be void"
     # A flat heatmap peak may move by one feature-map cell under bf16: that is the box tolerance (original
-    # pixels). A detection scoring within bf16's error of the threshold may fall on either side of it (the
-    # bundled model's scores sit close to its threshold), so the runs must agree on nearly all, not all, boxes.
+    # pixels). The bundled model's scores sit close to its threshold, so a detection within bf16's error of it
+    # may fall on either side and start or end a track a frame apart: most boxes and nearly all ids agree.
     h, w = frames[0].shape[:2]
     cfg = fp32.config
     cell = cfg.down_ratio / min(cfg.input_width / w, cfg.input_height / h)
     boxes, ids = track_agreement(a, b, box_tol=cell + 1.0)
-    assert boxes >= 0.85 and ids >= 0.9, f"bf16 vs fp32: {boxes:.0%} of boxes matched, {ids:.0%} ids agree"
+    assert boxes >= 0.75 and ids >= 0.9, f"bf16 vs fp32: {boxes:.0%} of boxes matched, {ids:.0%} ids agree"
+    if DEFAULT_WEIGHTS.is_file():
+        # ... and the bf16 tracks are as good against the ground truth (measured: HOTA 56.5 fp32, 60.2 bf16-mixed)
+        from gsdt_core.evaluation import evaluate
+
+        gt = SAMPLE.parent / "gt" / "gt.txt"
+        r32 = evaluate(gt, _write_mot(a, tmp_path / "fp32.txt")).combined
+        r16 = evaluate(gt, _write_mot(b, tmp_path / "bf16.txt")).combined
+        for metric in ("HOTA", "MOTA", "IDF1"):
+            assert r16[metric] >= r32[metric] - 2.0, f"{metric}: bf16 {r16[metric]:.2f} vs fp32 {r32[metric]:.2f}"
 
 
 def test_optimised_fp32_engine_tracks_as_the_eager_reference(frames: list[np.ndarray]) -> None:
