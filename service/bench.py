@@ -340,7 +340,8 @@ def _serve(spec: dict) -> int:
     cfg = ModelConfig.from_dict(spec["config"])
     engine = make_engines(cfg, [spec["variant"]], weights=spec.get("weights"))[spec["variant"]]
     engine.warmup(batch_sizes=tuple(spec.get("warmup_batches", (1,))), frames=2)
-    settings = Settings(host="127.0.0.1", port=int(spec["port"]), max_batch=int(spec.get("max_batch", 8)),
+    batch = {"max_batch": int(spec["max_batch"])} if spec.get("max_batch") else {}  # none: the service default
+    settings = Settings(host="127.0.0.1", port=int(spec["port"]), **batch,
                         max_sessions=max(64, int(spec.get("max_sessions", 64))), log_level="warning")
     app = create_app(settings, engine=engine)
     server = uvicorn.Server(uvicorn_config(app, settings, log_level="warning"))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
@@ -30,7 +30,10 @@ class Settings(BaseSettings):
     max_sessions: int = Field(default=64, ge=1, le=10_000)
     session_ttl_s: float = Field(default=300.0, gt=0.0, description="idle seconds before a session is evicted")
     sweep_interval_s: float = Field(default=5.0, gt=0.0, description="how often idle sessions are looked for")
-    max_batch: int = Field(default=8, ge=1, le=256, description="frames (distinct sessions) per forward pass")
+    max_batch: int = Field(
+        default=8, ge=1, le=256,
+        description="frames (distinct sessions) per forward pass; unset: 1 on a CPU, 8 on a GPU",
+    )
     max_batch_wait_ms: float = Field(
         default=5.0, ge=0.0, le=1000.0, description="how long the worker waits to fill a batch"
     )
@@ -82,6 +85,15 @@ class Settings(BaseSettings):
         if isinstance(value, str):
             return tuple(k.strip() for k in value.split(",") if k.strip())
         return value
+
+    @model_validator(mode="after")
+    def _cpu_batch_default(self) -> "Settings":
+        # Measured (gsdt bench, light model, 2 cores): batching frames of several streams into one forward pass
+        # is slower on a CPU, whose activations then leave the caches (16 streams: 4.7 f/s at 8 vs 7.8 at 1,
+        # peak memory 1205 vs 717 MiB); a GPU needs the batch.
+        if "max_batch" not in self.model_fields_set and not self.device.startswith("cuda"):
+            self.max_batch = 1
+        return self
 
     @property
     def auth_enabled(self) -> bool:

@@ -62,8 +62,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--skip-service", action="store_true", help="model-only figures")
     p.add_argument("--streams", type=_ints, default=None, help="service concurrency levels (default 1,4,16)")
     p.add_argument("--transports", default="rest,ws", help="service transports (default rest,ws)")
-    p.add_argument("--max-batch", type=int, default=8,
-                   help="the server's GSDT_MAX_BATCH (default 8, the service default; on CPU 1 gives more frames/s)")
+    p.add_argument("--max-batch", type=int, default=None,
+                   help="the server's GSDT_MAX_BATCH (default: the service's, 1 on a CPU and 8 on a GPU)")
     p.add_argument("--service-frames", type=int, default=None,
                    help="frames per stream (default 4; at least 16 in all per run)")
     p.set_defaults(run=run)
@@ -207,7 +207,8 @@ def run(args: argparse.Namespace) -> int:
         for v in (variants[0], variants[-1]) if len(variants) > 1 else variants:
             log(f"service ({v}): streams {streams} over {transports}")
             spec = {"config": cfg.to_dict(), "variant": v, "weights": light_weights, "threads": args.threads,
-                    "max_batch": args.max_batch, "warmup_batches": sorted({1, min(args.max_batch, max(streams))})}
+                    "max_batch": args.max_batch,
+                    "warmup_batches": sorted({1, min(args.max_batch or 1, max(streams))})}
             res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames)
             service["variants"][v] = res.to_dict()
         light = report["configs"].get("light")

@@ -45,3 +45,12 @@ def test_precision_is_read_and_checked(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("GSDT_PRECISION", "int8")
     with pytest.raises(ValidationError, match="expected one of auto, fp32, bf16, bf16-mixed"):
         Settings()
+
+
+def test_batching_defaults_to_one_frame_on_a_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("GSDT_MAX_BATCH", raising=False)
+    monkeypatch.delenv("GSDT_DEVICE", raising=False)
+    assert Settings().max_batch == 1
+    assert Settings(device="cuda:0").max_batch == 8
+    monkeypatch.setenv("GSDT_MAX_BATCH", "4")
+    assert Settings().max_batch == 4  # an explicit value always wins
