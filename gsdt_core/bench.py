@@ -19,12 +19,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from torch import Tensor
 
 from gsdt_core.config import ModelConfig
 from gsdt_core.flops import count_flops
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT
-from torch import Tensor
 from gsdt_core.pipeline import Engine, StreamOptions
 from gsdt_core.precision import PRECISION_MODES, parse_precision_mode
 
@@ -319,9 +319,9 @@ def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflop
 def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Path | None = None,
                  device: str = "cpu", seed: int = 0) -> dict[str, Engine]:
     """Engines sharing one network: ``"fp32-eager"`` (the unoptimised reference), or a precision mode of
-    ``gsdt_core.precision.PRECISION_MODES`` (fused copies: ``fp32``, ``bf16``, ``bf16-mixed`` = heads and FPN neck
-    in fp32, ``auto`` = bf16-mixed where bf16 is fast, as the service runs), optionally with ``"+compile"`` (the
-    backbone through ``torch.compile``)."""
+    ``gsdt_core.precision.PRECISION_MODES`` (fused copies: ``fp32``, ``bf16``, ``bf16-mixed`` = bf16 encoder with
+    graph, GNN and heads in fp32, ``auto`` = bf16-mixed where bf16 is fast, as the service runs), optionally with
+    ``"+compile"`` (the backbone through ``torch.compile``); see ``parse_variant``."""
     if weights is not None:
         base = Engine.load(weights, device=device, input_size=config.input_size)
         model = base.model
@@ -334,14 +334,22 @@ def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Pa
         if v == "fp32-eager":
             engines[v] = Engine(timed_reference(model), device, "fp32", description, optimize=False)
         else:
-            mode, *suffixes = v.split("+")
-            if mode not in PRECISION_MODES or not set(suffixes) <= {"compile"}:
-                raise ValueError(f"unknown variant {v!r}: expected fp32-eager or MODE[+compile], MODE one of "
-                                 f"{', '.join(PRECISION_MODES)}")
-            precision, mixed = parse_precision_mode(mode)
-            engines[v] = Engine(model, device, precision, description, optimize=True,
-                                compile="compile" in suffixes, mixed=mixed)
+            precision, mixed, compile = parse_variant(v)
+            engines[v] = Engine(model, device, precision, description, optimize=True, compile=compile, mixed=mixed)
     return engines
+
+
+def parse_variant(variant: str) -> tuple[str, bool, bool]:
+    """A fast-path benchmark variant ``MODE[+compile]`` -> Engine's ``(precision, mixed, compile)``.
+
+    Raises ValueError naming what is accepted (``fp32-eager``, the reference, is not a fast-path variant).
+    """
+    mode, *suffixes = variant.split("+")
+    if mode not in PRECISION_MODES or not set(suffixes) <= {"compile"}:
+        raise ValueError(f"unknown variant {variant!r}: expected fp32-eager or MODE[+compile], MODE one of "
+                         f"{', '.join(PRECISION_MODES)}")
+    precision, mixed = parse_precision_mode(mode)
+    return precision, mixed, "compile" in suffixes
 
 
 def timed_reference(model: GSDT) -> GSDT:

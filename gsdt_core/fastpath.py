@@ -538,7 +538,8 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
     """The fused inference copy of ``model`` for ``precision`` (same device; GNN layers shared, not copied);
     ``compile``: the backbone is ``compiled_backbone(model.backbone)`` instead of the rewritten copy;
     ``mixed`` (reduced precision only): the heads, and MobileNetV2's FPN neck, stay in fp32 -- the encoder runs
-    in bf16 (on TUD-Stadtmitte with the bundled model: HOTA +0.3 against fp32 where all-bf16 gave -1.3).
+    in bf16; ``Engine.step_batch`` runs the graph and GNN layers in fp32 too (on TUD-Stadtmitte with the bundled
+    model: HOTA +0.32 against fp32 where all-bf16 gave -0.67).
 
     Raises:
         ValueError: a BatchNorm of the backbone could not be folded (an unexpected module layout).

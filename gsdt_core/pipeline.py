@@ -176,7 +176,8 @@ class Engine:
         self.optimize = optimize
         # compile: also torch.compile the fused backbone (warm up every batch size first: see warmup()).
         self.compile = compile and optimize
-        # mixed: under bf16/fp16 keep the heads (and MobileNetV2's FPN neck) in fp32 (see fastpath).
+        # mixed: under bf16/fp16 only the encoder runs reduced: MobileNetV2's FPN neck (see fastpath), the graph,
+        # the GNN layers and the heads run in fp32 (step_batch).
         self.mixed = mixed
         # stage_sync: on CUDA, synchronise after the backbone and the GNN so that the per-stage timings are true
         # (benchmarks); off, a step waits for the device only where results come back to the host (the decoded

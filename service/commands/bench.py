@@ -49,7 +49,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
     p.add_argument("--variants", default="fp32-eager,bf16,auto",
                    help="engines to compare; fp32-eager is the unoptimised reference, the precision modes (fp32, bf16, "
-                   "bf16-mixed: heads and FPN neck in fp32, auto: bf16-mixed where bf16 is fast, as the service "
+                   "bf16-mixed: bf16 encoder, graph, GNN and heads in fp32, auto: bf16-mixed where bf16 is fast, as the service "
                    "runs) the fast path, +compile adds torch.compile of the backbone, e.g. bf16+compile; the last one "
                    "is the headline figure and the one the service part runs (default fp32-eager,bf16,auto)")
     p.add_argument("--light-input", type=_size, default=None, metavar="WxH", help="light input (default: its own)")
@@ -87,12 +87,13 @@ def run(args: argparse.Namespace) -> int:
         decode_jpeg,
         make_engines,
         matmul_peak_gflops,
+        parse_variant,
         peak_rss_mb,
         sample_jpegs,
     )
     from gsdt_core.config import light_config, paper_config
     from gsdt_core.flops import count_flops
-    from gsdt_core.precision import PRECISION_MODES, cpu_has_fast_bf16
+    from gsdt_core.precision import cpu_has_fast_bf16
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -104,10 +105,8 @@ def run(args: argparse.Namespace) -> int:
     min_service_frames = 0 if quick else 16
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     for v in variants:
-        head, *suffixes = v.split("+")
-        if v != "fp32-eager" and (head not in PRECISION_MODES or not set(suffixes) <= {"compile"}):
-            raise ValueError(f"unknown variant {v!r}; expected fp32-eager, or one of "
-                             f"{', '.join(PRECISION_MODES)} with an optional +compile")
+        if v != "fp32-eager":
+            parse_variant(v)  # fail before any measurement
     if "fp32-eager" not in variants:
         variants.insert(0, "fp32-eager")
     configs = [c.strip() for c in args.configs.split(",") if c.strip()]
