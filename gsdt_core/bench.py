@@ -19,7 +19,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from torch import Tensor
 
 from gsdt_core.config import ModelConfig
 from gsdt_core.flops import count_flops
@@ -215,25 +214,9 @@ def calibrated_options(engine: Engine, image: np.ndarray, target_detections: int
     For random-init networks only: their heatmaps are nearly flat, so a rounding difference (bf16) moves every
     score, and one threshold would give one variant dozens of tracks and another none -- unequal work.
     """
-    import gsdt_core.pipeline as pipeline
-
-    state = engine.new_stream(StreamOptions(fps=fps, det_thresh=0.999))
-    captured: list[Tensor] = []
-
-    original = pipeline.decode
-
-    def spy(out, k=128, down_ratio=4):  # type: ignore[no-untyped-def]
-        d = original(out, k=k, down_ratio=down_ratio)
-        captured.append(d.scores[0])
-        return d
-
-    pipeline.decode = spy  # type: ignore[assignment]
-    try:
-        engine.step(state, image)
-    finally:
-        pipeline.decode = original  # type: ignore[assignment]
+    scores = torch.from_numpy(engine.peak_scores(image, StreamOptions(fps=fps, det_thresh=0.999)))
     # Distinct peak scores, best first (bf16-rounded heads give ties); cut in the widest gap past rank target/2.
-    top = torch.unique(captured[0][: 2 * target_detections + 1].double()).flip(0)
+    top = torch.unique(scores[: 2 * target_detections + 1].double()).flip(0)
     lo = max(1, min(target_detections // 2, top.numel() - 1))
     if top.numel() < 2:
         return StreamOptions(fps=fps, det_thresh=0.4)
@@ -279,8 +262,8 @@ def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflop
         sums["image_decode"] += sum(d[1] for d in decoded)
         sums["letterbox"] += t["letterbox"]
         sums["backbone"] += t["backbone"]
-        sums["graph_gnn"] += t.get("graph_gnn", t["gnn_heads"])
-        sums["heads_decode"] += t.get("heads", 0.0) + t["decode"]
+        sums["graph_gnn"] += t["graph_gnn"]
+        sums["heads_decode"] += t["heads"] + t["decode"]
         sums["association"] += t["association"]
         sums["node_cache"] += t["node_cache"]
         sums["network"] += t["backbone"] + t["gnn_heads"]
@@ -290,8 +273,10 @@ def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflop
     stage_ms = {k: v / count for k, v in sums.items()}
     mean_tracks = tracks / count
     if gflop_per_frame is None:
+        # What this engine computes: the fast path runs three of the four heads at the top-K peaks only.
         gflop_per_frame = count_flops(engine.model, *engine.config.input_size,
-                                      num_tracklets=int(round(mean_tracks))) / 1e9
+                                      num_tracklets=int(round(mean_tracks)),
+                                      sparse_heads_k=options.top_k if engine.optimize else None) / 1e9
     model_fps = 1000.0 / stage_ms["total"] if stage_ms["total"] > 0 else 0.0
     net_fps = 1000.0 / stage_ms["network"] if stage_ms["network"] > 0 else 0.0
     achieved = gflop_per_frame * model_fps
@@ -332,7 +317,7 @@ def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Pa
     engines: dict[str, Engine] = {}
     for v in variants:
         if v == "fp32-eager":
-            engines[v] = Engine(timed_reference(model), device, "fp32", description, optimize=False)
+            engines[v] = Engine(model, device, "fp32", description, optimize=False)
         else:
             precision, mixed, compile = parse_variant(v)
             engines[v] = Engine(model, device, precision, description, optimize=True, compile=compile, mixed=mixed)
@@ -350,18 +335,6 @@ def parse_variant(variant: str) -> tuple[str, bool, bool]:
                          f"{', '.join(PRECISION_MODES)}")
     precision, mixed = parse_precision_mode(mode)
     return precision, mixed, "compile" in suffixes
-
-
-def timed_reference(model: GSDT) -> GSDT:
-    """``model``'s own modules (unchanged arithmetic) in a GSDT that also records its heads' time, so that the
-    eager reference gets the same stage breakdown as the fast path."""
-    from gsdt_core.fastpath import FastGSDT, _TimedHeads
-
-    owner: list[FastGSDT] = []
-    heads = torch.nn.ModuleList(_TimedHeads(h, owner) for h in model.heads)
-    ref = FastGSDT(model.backbone, model.gnn, heads, model.config).eval()
-    owner.append(ref)
-    return ref
 
 
 def peak_rss_mb() -> float:

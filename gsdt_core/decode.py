@@ -30,32 +30,47 @@ def heatmap_nms(heat: Tensor, kernel: int = 3) -> Tensor:
     return heat * (hmax == heat).to(heat.dtype)
 
 
-def decode(out: dict[str, Tensor], k: int = 128, down_ratio: int = 4) -> DecodedDetections:
-    """Top-``k`` detections from one layer's heads (``hm [B,1,h,w]`` logits, ``wh``, ``reg``, ``id``).
+def top_peaks(hm_logits: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """Scores ``[B, K]`` (float32, best first) and flat cell indices ``[B, K]`` (``y * w + x``) of the top-``k``
+    local maxima of the heatmap logits ``hm_logits [B, 1, h, w]`` (sigmoid, 3x3 max-pool NMS, top-K)."""
+    heat = heatmap_nms(torch.sigmoid(hm_logits.float()))
+    b, _, h, w = heat.shape
+    return heat.view(b, -1).topk(min(k, h * w), dim=1)
+
+
+def assemble(scores: Tensor, inds: Tensor, width: int, reg: Tensor, wh: Tensor, emb: Tensor,
+             down_ratio: int = 4) -> DecodedDetections:
+    """Detections from the peaks ``inds [B, K]`` of a ``width``-wide map and the heads read at them
+    (``reg``, ``wh`` ``[B, K, 2]``, ``emb`` ``[B, K, D]``, any float dtype).
 
     Box of a peak at cell (x, y): centre ``(x + reg_x, y + reg_y)``, size ``(wh_w, wh_h)``, both times the stride.
-    Runs in float32 whatever the heads' dtype (decoding and association keep full precision).
     """
-    heat = heatmap_nms(torch.sigmoid(out["hm"].float()))
-    b, _, h, w = heat.shape
-    k = min(k, h * w)
-    scores, inds = heat.view(b, -1).topk(k, dim=1)  # [B, K]
-    ys = (inds // w).float()
-    xs = (inds % w).float()
-
-    def at(name: str) -> Tensor:
-        # Gather the K peaks first, then cast: a cast of the whole map (e.g. a 512-channel id map) is not needed.
-        src = out[name]
-        c = src.shape[1]
-        if src.dim() == 4 and src.is_contiguous(memory_format=torch.channels_last) and not src.is_contiguous():
-            rows = src.permute(0, 2, 3, 1).reshape(b, -1, c)  # a view of the channels-last map: [B, h*w, C]
-            return rows.gather(1, inds.unsqueeze(2).expand(b, k, c)).float()  # [B, K, C]
-        t = src.reshape(b, c, -1)
-        return t.gather(2, inds.unsqueeze(1).expand(b, c, k)).permute(0, 2, 1).float()  # [B, K, C]
-
-    reg, wh = at("reg"), at("wh")
+    ys = (inds // width).float()
+    xs = (inds % width).float()
+    reg, wh = reg.float(), wh.float()
     cx, cy = xs + reg[..., 0], ys + reg[..., 1]
     half_w, half_h = wh[..., 0] / 2, wh[..., 1] / 2
     boxes = torch.stack([cx - half_w, cy - half_h, cx + half_w, cy + half_h], dim=-1) * down_ratio
-    emb = F.normalize(at("id"), dim=-1)
-    return DecodedDetections(scores=scores, boxes=boxes, embeddings=emb)
+    return DecodedDetections(scores=scores, boxes=boxes, embeddings=F.normalize(emb.float(), dim=-1))
+
+
+def gather_cells(fmap: Tensor, inds: Tensor) -> Tensor:
+    """``fmap [B, C, h, w]`` read at the flat cells ``inds [B, K]`` -> ``[B, K, C]`` (in ``fmap``'s dtype)."""
+    b, c = fmap.shape[:2]
+    k = inds.shape[1]
+    if fmap.is_contiguous(memory_format=torch.channels_last) and not fmap.is_contiguous():
+        rows = fmap.permute(0, 2, 3, 1).reshape(b, -1, c)  # a view of the channels-last map: [B, h*w, C]
+        return rows.gather(1, inds.unsqueeze(2).expand(b, k, c))
+    return fmap.reshape(b, c, -1).gather(2, inds.unsqueeze(1).expand(b, c, k)).permute(0, 2, 1)
+
+
+def decode(out: dict[str, Tensor], k: int = 128, down_ratio: int = 4) -> DecodedDetections:
+    """Top-``k`` detections from one layer's dense heads (``hm [B,1,h,w]`` logits, ``wh``, ``reg``, ``id``).
+
+    Runs in float32 whatever the heads' dtype (decoding and association keep full precision); the K peaks are
+    gathered before the cast (a cast of the whole map, e.g. a 512-channel id map, is not needed).
+    """
+    scores, inds = top_peaks(out["hm"], k)
+    width = out["hm"].shape[-1]
+    return assemble(scores, inds, width, gather_cells(out["reg"], inds), gather_cells(out["wh"], inds),
+                    gather_cells(out["id"], inds), down_ratio)

@@ -1,6 +1,6 @@
 """The inference fast path: a frozen, fused copy of a GSDT network that computes the same function faster.
 
-``build_inference_net(model, precision)`` returns a ``FastGSDT`` that shares the GNN layers with ``model`` and
+``build_inference_net(model, precision)`` returns a ``GSDT`` that shares the GNN layers with ``model`` and
 holds its own copies of the backbone and heads, rewritten for inference:
 
 - every BatchNorm that follows a convolution (plain or deformable) is folded into that convolution's weight and
@@ -10,11 +10,12 @@ holds its own copies of the backbone and heads, rewritten for inference:
   autocast; the depthwise transposed convolutions of the DLA neck run in fp32 (about 10x slower in bf16);
 - the deformable convolutions sample with one ``embedding_bag`` over NHWC rows (see ``FastDeformConv``)
   instead of ``grid_sample`` on NCHW, and meet their weight in one matrix product;
-- the four heads of a head set run as one 3x3 convolution with ``4 * head_conv`` outputs (+ ReLU) and two
-  matrix products on channel slices of its channels-last output (``hm`` / ``wh`` / ``reg`` together, ``id``);
+- a head set computes its heatmap head on the whole map, and its box-size, offset and identity heads only at
+  the top-K peaks that decoding reads (``FusedHeadSet.detect``: the same values there, 3/4 of the heads'
+  arithmetic never done);
 - MobileNetV2's stride-4 output stays channels-last (no copy back to NCHW; the GNN reads it as NHWC rows).
 
-Decoding, association and the Kalman filter are untouched (fp32). The copy is a snapshot: changes made to the
+Decoding's arithmetic, association and the Kalman filter are untouched (fp32). The copy is a snapshot: changes made to the
 original backbone or heads afterwards are not seen (``Engine.refresh()`` rebuilds it); the GNN is shared.
 """
 
@@ -22,8 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import time
-from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -35,7 +34,8 @@ from gsdt_core.letterbox import PAD_VALUE, Letterbox, letterbox_params
 from gsdt_core.models.backbones.dla import BasicBlock, NeckConv, Root
 from gsdt_core.models.backbones.mobilenet import _TAPS, InvertedResidual, MobileNetV2Backbone
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
-from gsdt_core.models.gsdt import GSDT, GSDTOutput, TrackletBatch
+from gsdt_core.decode import DecodedDetections, assemble, decode, gather_cells, top_peaks
+from gsdt_core.models.gsdt import GSDT
 from gsdt_core.models.heads import HEAD_NAMES, HeadSet
 from gsdt_core.precision import Precision
 
@@ -420,98 +420,112 @@ def _rewrite(module: nn.Module, dtype: torch.dtype, channels_last: bool, fp32_up
     return module
 
 
-class FusedHeadSet(nn.Module):
-    """A HeadSet as one k x k conv (``C -> 4 * hidden``, + ReLU) and two matrix products on its output.
+def _linear_weight(conv: nn.Conv2d) -> Tensor:
+    """A 1x1 convolution's weight as a ``[Cin, Cout]`` matrix (float32)."""
+    return conv.weight.detach().float().reshape(conv.out_channels, conv.in_channels).t().contiguous()
 
-    The fused conv's output channels are ordered hm, wh, reg, id; the three small heads' 1x1 convs are one
-    block-diagonal ``[3 * hidden, 5]`` product (AMX accumulates in fp32; its output is rounded to the compute
-    dtype once, as under autocast, then cast to fp32), the id head's another. ``forward(feat [N, C, h, w])``
-    gives the HeadSet's dict: ``hm``, ``wh``, ``reg`` float32, ``id`` in the compute dtype (channels-last).
+
+class FusedHeadSet(nn.Module):
+    """A HeadSet for inference: the heatmap head on the whole map, the other three only where they are read.
+
+    The heatmap head is its k x k conv (+ ReLU, one oneDNN call) and one matrix product. ``detect`` finds the
+    top-K peaks on it and runs the ``wh``, ``reg`` and ``id`` heads on the K peak cells alone: their three
+    k x k convs are one ``[k*k*C, 3 * hidden]`` product on the peaks' gathered k x k neighbourhoods (zeros past
+    the border, as the convs' padding), then ReLU and two products (``wh`` / ``reg`` block-diagonal, ``id``).
+    The values at the peaks are those of the dense heads; the dense maps of those three heads -- 3/4 of the
+    heads' arithmetic, e.g. 37 of the paper configuration's 49 GFLOP per 1088x608 frame -- are never made.
+    ``forward(feat)`` still gives the HeadSet's dense dict (``hm``, ``wh``, ``reg`` float32, ``id`` in the
+    compute dtype) for comparisons with the original.
     """
 
-    SMALL = ("hm", "wh", "reg")
+    SPARSE = ("wh", "reg", "id")
 
     def __init__(self, heads: HeadSet, dtype: torch.dtype, channels_last: bool) -> None:
         super().__init__()
-        order = [*self.SMALL, "id"]
-        if sorted(order) != sorted(HEAD_NAMES):
+        if sorted(("hm", *self.SPARSE)) != sorted(HEAD_NAMES):
             raise ValueError(f"unexpected head names {HEAD_NAMES}")
-        firsts = [getattr(heads, name)[0] for name in order]
-        lasts = [getattr(heads, name)[2] for name in order]
-        k = firsts[0].kernel_size[0]
-        first = nn.Conv2d(firsts[0].in_channels, sum(c.out_channels for c in firsts), k, padding=k // 2,
-                          bias=True)
+        hm_first, hm_last = heads.hm[0], heads.hm[2]
+        firsts = [getattr(heads, name)[0] for name in self.SPARSE]
+        lasts = [getattr(heads, name)[2] for name in self.SPARSE]
+        self.kernel = k = hm_first.kernel_size[0]
+        self.hidden = hidden = hm_first.out_channels
+        if any(c.kernel_size[0] != k or c.out_channels != hidden for c in firsts):
+            raise ValueError("every head must have the same kernel and hidden width to be fused")
+        self.hm_first = FusedConv2d(hm_first, None, nn.ReLU(), dtype, channels_last)
+        rest = nn.Conv2d(hm_first.in_channels, 3 * hidden, k, padding=k // 2, bias=True)
         with torch.no_grad():
-            first.weight.copy_(torch.cat([c.weight for c in firsts], dim=0))
-            first.bias.copy_(torch.cat([c.bias for c in firsts], dim=0))
-        self.first = FusedConv2d(first, None, nn.ReLU(), dtype, channels_last)
-        small_in = sum(c.out_channels for c in firsts[:3])
-        self.small_in = small_in
-        self.small_out = [c.out_channels for c in lasts[:3]]
-        w_small = torch.zeros(small_in, sum(self.small_out))
-        b_small = torch.zeros(sum(self.small_out))
-        r = c = 0
-        for conv in lasts[:3]:
-            w_small[r:r + conv.in_channels, c:c + conv.out_channels] = \
-                conv.weight.detach().reshape(conv.out_channels, conv.in_channels).t()
-            if conv.bias is not None:
-                b_small[c:c + conv.out_channels] = conv.bias.detach()
-            r, c = r + conv.in_channels, c + conv.out_channels
-        last_id = lasts[3]
-        w_id = last_id.weight.detach().reshape(last_id.out_channels, last_id.in_channels).t().contiguous()
-        b_id = last_id.bias.detach() if last_id.bias is not None else torch.zeros(last_id.out_channels)
-        self.register_buffer("w_small", w_small.to(dtype), persistent=False)
-        self.register_buffer("b_small", b_small.to(dtype), persistent=False)
-        self.register_buffer("w_id", w_id.to(dtype), persistent=False)
-        self.register_buffer("b_id", b_id.to(dtype), persistent=False)
+            rest.weight.copy_(torch.cat([c.weight for c in firsts], dim=0))
+            rest.bias.copy_(torch.cat([c.bias for c in firsts], dim=0))
+        self.rest_first = FusedConv2d(rest, None, nn.ReLU(), dtype, channels_last)  # the dense path only
+        # [3h, C, k, k] -> [k, k, C, 3h] -> [k*k*C, 3h]: rows in the order of the gathered neighbourhoods.
+        w_rest = rest.weight.detach().float().permute(2, 3, 1, 0).reshape(-1, 3 * hidden)
+        wh_last, reg_last, id_last = lasts
+        w_small = torch.zeros(2 * hidden, wh_last.out_channels + reg_last.out_channels)
+        w_small[:hidden, :wh_last.out_channels] = _linear_weight(wh_last)
+        w_small[hidden:, wh_last.out_channels:] = _linear_weight(reg_last)
+        self.wh_size = wh_last.out_channels
+        params = {
+            "w_hm": _linear_weight(hm_last), "b_hm": hm_last.bias.detach(),
+            "w_rest": w_rest, "b_rest": rest.bias.detach(),
+            "w_small": w_small, "b_small": torch.cat([wh_last.bias.detach(), reg_last.bias.detach()]),
+            "w_id": _linear_weight(id_last), "b_id": id_last.bias.detach(),
+        }
+        for name, value in params.items():
+            self.register_buffer(name, value.float().contiguous().to(dtype), persistent=False)
+
+    def heatmap(self, feat: Tensor) -> Tensor:
+        """Heatmap logits ``[N, 1, h, w]`` float32 of ``feat [N, C, h, w]``."""
+        n, _, h, w = feat.shape
+        hid = self.hm_first(feat)  # [N, hidden, h, w], channels-last
+        rows = hid.permute(0, 2, 3, 1).reshape(n * h * w, -1)  # a view when channels-last
+        with _no_autocast(feat.device):
+            logits = torch.addmm(self.b_hm, rows, self.w_hm)  # [N*h*w, 1]
+        return logits.float().view(n, 1, h, w)
+
+    def _outputs(self, hid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``wh [R, 2]``, ``reg [R, 2]`` float32 and ``id [R, D]`` (compute dtype) from hidden rows ``[R, 3h]``."""
+        with _no_autocast(hid.device):
+            small = torch.addmm(self.b_small, hid[:, :2 * self.hidden], self.w_small).float()
+            ident = torch.addmm(self.b_id, hid[:, 2 * self.hidden:], self.w_id)
+        return small[:, :self.wh_size], small[:, self.wh_size:], ident
+
+    def detect(self, feat: Tensor, k: int, down_ratio: int) -> DecodedDetections:
+        """Top-``k`` detections of ``feat [N, C, h, w]``: the same as ``decode(self(feat), k, down_ratio)``."""
+        n, c, h, w = feat.shape
+        scores, inds = top_peaks(self.heatmap(feat), k)  # [N, K]
+        kk = inds.shape[1]
+        # The k x k neighbourhood of every peak, zero outside the map: [N, K, k*k, C].
+        r = self.kernel // 2
+        d = torch.arange(-r, r + 1, device=feat.device)
+        dy, dx = (t.reshape(1, 1, -1) for t in torch.meshgrid(d, d, indexing="ij"))
+        ys, xs = (inds // w).unsqueeze(-1) + dy, (inds % w).unsqueeze(-1) + dx  # [N, K, k*k]
+        inside = (ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)
+        cells = (ys.clamp(0, h - 1) * w + xs.clamp(0, w - 1)).view(n, -1)  # [N, K*k*k]
+        patch = gather_cells(feat, cells).to(self.w_rest.dtype)  # [N, K*k*k, C]
+        patch = patch.view(n, kk, -1, c) * inside.unsqueeze(-1).to(patch.dtype)
+        with _no_autocast(feat.device):
+            hid = F.relu_(torch.addmm(self.b_rest, patch.reshape(n * kk, -1), self.w_rest))  # [N*K, 3h]
+        wh, reg, ident = self._outputs(hid)
+        return assemble(scores, inds, w, reg.view(n, kk, -1), wh.view(n, kk, -1), ident.view(n, kk, -1),
+                        down_ratio)
 
     def forward(self, feat: Tensor) -> dict[str, Tensor]:
         n, _, h, w = feat.shape
-        hid = self.first(feat)  # [N, 4*hidden, h, w], channels-last
-        rows = hid.permute(0, 2, 3, 1).reshape(n * h * w, -1)  # a view when channels-last
-        with _no_autocast(feat.device):
-            small = torch.addmm(self.b_small, rows[:, :self.small_in], self.w_small).float()  # [N*h*w, 5]
-            ident = torch.addmm(self.b_id, rows[:, self.small_in:], self.w_id)  # [N*h*w, D]
-        out: dict[str, Tensor] = {}
-        start = 0
-        for name, size in zip(self.SMALL, self.small_out):
-            out[name] = small[:, start:start + size].reshape(n, h, w, size).permute(0, 3, 1, 2)
-            start += size
-        out["id"] = ident.view(n, h, w, -1).permute(0, 3, 1, 2)
-        return out
+        hid = self.rest_first(feat)  # [N, 3*hidden, h, w], channels-last
+        wh, reg, ident = self._outputs(hid.permute(0, 2, 3, 1).reshape(n * h * w, -1))
+
+        def as_map(rows: Tensor) -> Tensor:
+            return rows.reshape(n, h, w, -1).permute(0, 3, 1, 2)
+
+        return {"hm": self.heatmap(feat), "wh": as_map(wh), "reg": as_map(reg), "id": as_map(ident)}
 
 
-class FastGSDT(GSDT):
-    """A GSDT whose backbone and heads are the rewritten inference versions; records the heads' time.
-
-    ``last_heads_ms``: milliseconds spent in the heads during the last ``forward_features`` (0 when compiled).
-    """
-
-    last_heads_ms: float = 0.0
-
-    def forward_features(self, features: Tensor, tracklets: TrackletBatch | None,
-                         head_layers: Sequence[int] | None = None) -> GSDTOutput:
-        self.last_heads_ms = 0.0
-        return super().forward_features(features, tracklets, head_layers)
-
-
-class _TimedHeads(nn.Module):
-    """Wraps a head set to add its wall time to ``owner.last_heads_ms`` (CPU; on CUDA it syncs first)."""
-
-    def __init__(self, heads: nn.Module, owner: list[FastGSDT]) -> None:
-        super().__init__()
-        self.heads = heads
-        self._owner = owner  # a list, so that the owner is not registered as a submodule (no cycle)
-
-    def forward(self, feat: Tensor) -> dict[str, Tensor]:
-        if feat.device.type == "cuda":
-            torch.cuda.synchronize(feat.device)
-        start = time.perf_counter()
-        out = self.heads(feat)
-        if feat.device.type == "cuda":
-            torch.cuda.synchronize(feat.device)
-        self._owner[0].last_heads_ms += (time.perf_counter() - start) * 1e3
-        return out
+def detect(heads: nn.Module, feat: Tensor, k: int, down_ratio: int) -> DecodedDetections:
+    """Top-``k`` detections of one layer's heads on its map ``feat [N, C, h, w]``: sparse where the heads are
+    a ``FusedHeadSet``, else the dense heads and ``decode``."""
+    if isinstance(heads, FusedHeadSet):
+        return heads.detect(feat, k, down_ratio)
+    return decode(heads(feat), k=k, down_ratio=down_ratio)
 
 
 @contextlib.contextmanager
@@ -534,7 +548,7 @@ def compiled_backbone(backbone: nn.Module) -> nn.Module:
 
 
 def build_inference_net(model: GSDT, precision: Precision, compile: bool = False,
-                        mixed: bool = False) -> FastGSDT:
+                        mixed: bool = False) -> GSDT:
     """The fused inference copy of ``model`` for ``precision`` (same device; GNN layers shared, not copied);
     ``compile``: the backbone is ``compiled_backbone(model.backbone)`` instead of the rewritten copy;
     ``mixed`` (reduced precision only): the heads, and MobileNetV2's FPN neck, stay in fp32 -- the encoder runs
@@ -568,12 +582,9 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
         left = [] if compile else [type(m).__name__ for m in backbone.modules() if isinstance(m, nn.BatchNorm2d)]
         if left:
             raise ValueError(f"{len(left)} BatchNorm layers could not be folded: {left[:3]}")
-        owner: list[FastGSDT] = []
         head_dtype = torch.float32 if mixed else dtype
-        heads = nn.ModuleList(_TimedHeads(FusedHeadSet(h, head_dtype, channels_last), owner) for h in model.heads)
-        net = FastGSDT(backbone, model.gnn, heads, model.config).to(device).eval()
-        owner.append(net)
-    return net
+        heads = nn.ModuleList(FusedHeadSet(h, head_dtype, channels_last) for h in model.heads)
+        return GSDT(backbone, model.gnn, heads, model.config).to(device).eval()
 
 
 def letterbox_into(image_bgr: np.ndarray, out: np.ndarray) -> Letterbox:

@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from gsdt_core.config import ModelConfig
-from gsdt_core.decode import DecodedDetections, decode
+from gsdt_core.decode import DecodedDetections
+from gsdt_core.fastpath import build_inference_net, detect, letterbox_into
 from gsdt_core.letterbox import Letterbox, letterbox_image
 from gsdt_core.models.checkpoint import load_checkpoint
 from gsdt_core.models.factory import build_model
@@ -222,8 +223,6 @@ class Engine:
         if not self.optimize:
             return self.model
         if self._net is None:
-            from gsdt_core.fastpath import build_inference_net
-
             self._net = build_inference_net(self.model, self.precision, compile=self.compile, mixed=self.mixed)
         return self._net
 
@@ -277,6 +276,50 @@ class Engine:
             raise ValueError("a batch must not hold two frames of the same stream")
         if not states:
             return []
+        per_layer, boxes_lb, features, timings = self._detect(states, images)
+
+        t4 = time.perf_counter()
+        results: list[FrameResult] = []
+        for b, (state, lb) in enumerate(zip(states, boxes_lb)):
+            scores, boxes, embs = per_layer[self._layer_of(state)]
+            k = state.options.top_k
+            sc, bx, em = scores[b, :k], boxes[b, :k], embs[b, :k]
+            keep = sc > state.options.det_thresh
+            outputs = state.tracker.update(lb.to_original(bx[keep]), sc[keep], em[keep])
+            results.append(FrameResult(
+                frame_index=state.tracker.frame_id,
+                tracks=[TrackResult(o.track_id, _clip_box(o.box, lb.orig_width, lb.orig_height), float(o.score),
+                                    _state_name(o.state)) for o in outputs],
+            ))
+        t5 = time.perf_counter()
+        self._cache_nodes(states, boxes_lb, features)
+        t6 = time.perf_counter()
+        timings["association"] = (t5 - t4) * 1e3
+        timings["node_cache"] = (t6 - t5) * 1e3
+        timings["total"] += (t6 - t4) * 1e3
+        timings["batch_size"] = float(len(states))
+        for r in results:
+            r.timings_ms = dict(timings)
+        return results
+
+    @torch.inference_mode()
+    def peak_scores(self, image: np.ndarray, options: StreamOptions | None = None) -> np.ndarray:
+        """Scores ``[K]`` (float32, best first) of the top-K peaks the network finds on ``image`` as the first
+        frame of a stream with ``options``; nothing is tracked (what a detection threshold is chosen from)."""
+        state = self.new_stream(options)
+        per_layer, *_ = self._detect([state], [image])
+        return per_layer[self._layer_of(state)][0][0].copy()
+
+    def _detect(self, states: Sequence[StreamState], images: Sequence[np.ndarray]
+                ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], list[Letterbox], torch.Tensor,
+                           dict[str, float]]:
+        """The network part of a step: letterbox, backbone, graph + GNN with the states' cached tracklets,
+        heads and peaks of every layer the states read.
+
+        Returns:
+            layer -> (scores ``[B, K]``, boxes ``[B, K, 4]`` network-input pixels, embeddings ``[B, K, D]``) on
+            the host; the letterboxes; frame t's backbone map ``[B, C, h, w]``; stage timings (ms).
+        """
         t0 = time.perf_counter()
         cfg = self.config
         net = self.network()
@@ -302,50 +345,27 @@ class Engine:
         # FLOPs; under bf16 they moved near-threshold scores enough to change tracks)
         mixed = self.mixed and self.precision.dtype is not None
         with autocast_context(self.precision, self.device) if not mixed else contextlib.nullcontext():
-            out = net.forward_features(features.float() if mixed else features, tracklets, head_layers=layers)
+            maps = net.layer_maps(features.float() if mixed else features, tracklets, layers)  # l -> [B,C,h,w]
             t3 = self._sync_time()
-        heads_ms = float(getattr(net, "last_heads_ms", 0.0))
-        decoded = {l: decode(out.layers[l], k=max(s.options.top_k for s in states),
-                             down_ratio=cfg.down_ratio) for l in layers}
+            k = max(s.options.top_k for s in states)
+            decoded = {l: detect(net.heads[l], maps[l], k, cfg.down_ratio) for l in layers}
+            t4 = self._sync_time()
         per_layer = {l: _to_host(d) for l, d in decoded.items()}
-        t4 = time.perf_counter()
-
-        results: list[FrameResult] = []
-        for b, (state, lb) in enumerate(zip(states, boxes_lb)):
-            scores, boxes, embs = per_layer[self._layer_of(state)]
-            k = state.options.top_k
-            sc, bx, em = scores[b, :k], boxes[b, :k], embs[b, :k]
-            keep = sc > state.options.det_thresh
-            outputs = state.tracker.update(lb.to_original(bx[keep]), sc[keep], em[keep])
-            results.append(FrameResult(
-                frame_index=state.tracker.frame_id,
-                tracks=[TrackResult(o.track_id, _clip_box(o.box, lb.orig_width, lb.orig_height), float(o.score),
-                                    _state_name(o.state)) for o in outputs],
-            ))
         t5 = time.perf_counter()
-        self._cache_nodes(states, boxes_lb, features)
-        t6 = time.perf_counter()
         timings = {
             "letterbox": (t1 - t0) * 1e3,
             "backbone": (t2 - t1) * 1e3,
-            "gnn_heads": (t3 - t2) * 1e3,
-            "graph_gnn": (t3 - t2) * 1e3 - heads_ms,
-            "heads": heads_ms,
-            "decode": (t4 - t3) * 1e3,
-            "association": (t5 - t4) * 1e3,
-            "node_cache": (t6 - t5) * 1e3,
-            "total": (t6 - t0) * 1e3,
-            "batch_size": float(len(states)),
+            "gnn_heads": (t4 - t2) * 1e3,
+            "graph_gnn": (t3 - t2) * 1e3,
+            "heads": (t4 - t3) * 1e3,  # heads and peak finding (on a GPU without stage_sync: up to the copy)
+            "decode": (t5 - t4) * 1e3,  # the detections' copy to the host
+            "total": (t5 - t0) * 1e3,
         }
-        for r in results:
-            r.timings_ms = dict(timings)
-        return results
+        return per_layer, boxes_lb, features, timings
 
     def _letterbox_batch(self, images: Sequence[np.ndarray]) -> tuple[torch.Tensor, list[Letterbox]]:
         """Letterbox every frame straight into one ``[B, H, W, 3]`` float32 host buffer (pinned on CUDA, reused
         across steps of the same batch size) and hand it over as the channels-last ``[B, 3, H, W]`` input."""
-        from gsdt_core.fastpath import letterbox_into
-
         cfg = self.config
         key = (len(images), cfg.input_height, cfg.input_width)
         if self.device.type == "cuda":

@@ -115,16 +115,22 @@ class GSDT(nn.Module):
     def forward_features(self, features: Tensor, tracklets: TrackletBatch | None,
                          head_layers: Sequence[int] | None = None) -> GSDTOutput:
         """Graph, GNN and heads on a backbone map ``[B, C, h, w]`` already computed."""
+        wanted = range(self.num_layers + 1) if head_layers is None else head_layers
+        maps = self.layer_maps(features, tracklets, wanted)
+        return GSDTOutput(features=features, layers={l: self.heads[l](m) for l, m in maps.items()})
+
+    def layer_maps(self, features: Tensor, tracklets: TrackletBatch | None,
+                   layers: Sequence[int]) -> dict[int, Tensor]:
+        """The pixel nodes' features after each of ``layers`` (0: the backbone map itself) as ``[B, C, h, w]``
+        maps, the GNN run only as far as the last one asked for (what the heads of those layers read)."""
         b, c, h, w = features.shape
-        wanted = set(range(self.num_layers + 1)) if head_layers is None else set(head_layers)
+        wanted = set(layers)
         bad = sorted(x for x in wanted if not 0 <= x <= self.num_layers)
         if bad:
             raise ValueError(f"head layers must be in 0..{self.num_layers}, got {bad}")
-        layers: dict[int, dict[str, Tensor]] = {}
-        if 0 in wanted:
-            layers[0] = self.heads[0](features)
-        if self.num_layers == 0 or max(wanted) == 0:
-            return GSDTOutput(features=features, layers=layers)
+        maps: dict[int, Tensor] = {0: features} if 0 in wanted else {}
+        if not wanted or max(wanted) == 0:
+            return maps
 
         if tracklets is None:
             tracklets = TrackletBatch.empty(c, features.device, features.dtype)
@@ -140,11 +146,10 @@ class GSDT(nn.Module):
             x = x + out if self.config.gnn_residual else out
             if layer in wanted:
                 # A view of the NHWC node rows: channels-last strides, which Conv2d takes as they are.
-                fmap = x[: b * h * w].view(b, h, w, c).permute(0, 3, 1, 2)  # [B, C, h, w]
-                layers[layer] = self.heads[layer](fmap)
+                maps[layer] = x[: b * h * w].view(b, h, w, c).permute(0, 3, 1, 2)  # [B, C, h, w]
             if layer >= max(wanted):
                 break
-        return GSDTOutput(features=features, layers=layers)
+        return maps
 
     def forward_train(self, prev_images: Tensor, images: Tensor, prev_boxes: Sequence[Tensor]) -> GSDTOutput:
         """Training on pairs (t-1, t): both frames through the shared backbone, tracklets cropped from t-1.

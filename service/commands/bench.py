@@ -93,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from gsdt_core.config import light_config, paper_config
     from gsdt_core.flops import count_flops
+    from gsdt_core.pipeline import StreamOptions
     from gsdt_core.precision import cpu_has_fast_bf16
 
     if args.threads:
@@ -150,16 +151,18 @@ def run(args: argparse.Namespace) -> int:
             frames, weights = light_frames, light_weights
         log(f"{name} {cfg.input_width}x{cfg.input_height}: {frames} frames x {len(variants)} variants")
         engines = make_engines(cfg, variants, weights=weights)
-        gflop = None
+        # Counted once per kind of engine: the eager reference runs every head densely, the fast path three of
+        # the four heads at the peaks only (gsdt_core.flops.count_flops).
+        gflops: dict[bool, float] = {}
         entry: dict[str, Any] = {"input": list(cfg.input_size), "weights": weights or "random init",
                                  "variants": {}}
         for v, engine in engines.items():
             label = v if not v.startswith("auto") else v.replace("auto", f"auto({engine.precision_mode})", 1)
             # Random init: each variant gets the threshold that gives its own network ~15 detections per frame.
             options = None if weights else calibrated_options(engine, decode_jpeg(jpegs[0]))
-            res = bench_engine(engine, jpegs, frames, peak, label, batch=args.batch, gflop_per_frame=gflop,
-                               options=options)
-            gflop = res.gflop_per_frame
+            res = bench_engine(engine, jpegs, frames, peak, label, batch=args.batch,
+                               gflop_per_frame=gflops.get(engine.optimize), options=options)
+            gflops[engine.optimize] = res.gflop_per_frame
             entry["variants"][v] = res.to_dict()
             log(f"  {label}: {res.model_fps:.2f} frames/s, {res.ms_per_frame:.1f} ms/frame")
         fast = variants[-1]
@@ -173,7 +176,8 @@ def run(args: argparse.Namespace) -> int:
             stage_ms=best["stage_ms"],
             variant=best["variant"],
             baseline=entry["variants"]["fp32-eager"],
-            gflop_no_tracklets=count_flops(engines[fast].model, *cfg.input_size) / 1e9,
+            gflop_no_tracklets=count_flops(engines[fast].model, *cfg.input_size,
+                                           sparse_heads_k=StreamOptions().top_k) / 1e9,
         )
         if name == "light":
             state = engines[fast].new_stream()
@@ -258,8 +262,7 @@ def format_report(report: dict[str, Any]) -> str:
         w, h = entry["input"]
         lines.append("")
         lines.append(f"model only: {name} {w}x{h} ({entry['weights']}), {vs[names[0]]['frames']} timed frames, "
-                     f"{vs[names[-1]]['mean_tracks']:.1f} tracks/frame, "
-                     f"{entry['gflop_per_frame']:.1f} GFLOP/frame")
+                     f"{vs[names[-1]]['mean_tracks']:.1f} tracks/frame")
         header = f"  {'':28s}" + "".join(f"{vs[n]['variant']:>16s}" for n in names) + f"{'speed-up':>10s}"
         lines.append(header)
 
@@ -275,6 +278,7 @@ def format_report(report: dict[str, Any]) -> str:
         for stage in ("image_decode", "letterbox", "backbone", "graph_gnn", "heads_decode", "association",
                       "node_cache", "network"):
             row(f"  {stage} ms", [vs[n]["stage_ms"][stage] for n in names], 1, inverse=True)
+        row("GFLOP/frame computed", [vs[n]["gflop_per_frame"] for n in names], 1, ratio=False)
         row("GFLOP/s achieved", [vs[n]["achieved_gflops"] for n in names], 0)
         row("fraction of bf16 peak", [vs[n]["fraction_of_peak"] for n in names], 3)
         row("  network alone", [vs[n]["extra"]["network_fraction_of_peak"] for n in names], 3)

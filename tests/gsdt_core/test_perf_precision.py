@@ -13,11 +13,13 @@ import torch
 
 from gsdt_core.bench import detecting_model
 from gsdt_core.config import light_config, paper_config
-from gsdt_core.fastpath import FastDeformConv, build_inference_net, letterbox_into
+from gsdt_core.decode import decode, top_peaks
+from gsdt_core.fastpath import FastDeformConv, FusedHeadSet, build_inference_net, letterbox_into
 from gsdt_core.letterbox import letterbox_image
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import TrackletBatch
+from gsdt_core.models.heads import HeadSet
 from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
 from gsdt_core.precision import resolve_precision
 from gsdt_core.weights import DEFAULT_WEIGHTS
@@ -71,6 +73,32 @@ def test_fused_fp32_network_equals_the_reference(config, frames: list[np.ndarray
         for name, value in ref.layers[layer].items():
             torch.testing.assert_close(got.layers[layer][name], value, atol=5e-4, rtol=1e-3,
                                        msg=lambda m: f"layer {layer} {name}: {m}")
+
+
+@pytest.mark.parametrize("kernel", [1, 3])
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_sparse_heads_give_the_dense_heads_detections(kernel: int, channels_last: bool) -> None:
+    """FusedHeadSet.detect reads wh / reg / id only at the peaks: the detections equal decode() of the original
+    heads' dense maps, peaks on the border (where the k x k neighbourhood is padded) included."""
+    torch.manual_seed(3)
+    heads = HeadSet(16, 24, 12, kernel=kernel).eval()
+    with torch.no_grad():
+        for m in heads.modules():
+            if isinstance(m, torch.nn.Conv2d):
+                m.bias.normal_(0.0, 0.3)
+    feat = torch.randn(2, 16, 20, 28)
+    if channels_last:
+        feat = feat.contiguous(memory_format=torch.channels_last)
+    fused = FusedHeadSet(heads, torch.float32, channels_last=True)
+    with torch.inference_mode():
+        ref = decode(heads(feat), k=32, down_ratio=4)
+        got = fused.detect(feat, 32, 4)
+    torch.testing.assert_close(got.scores, ref.scores, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(got.boxes, ref.boxes, atol=1e-3, rtol=1e-4)
+    torch.testing.assert_close(got.embeddings, ref.embeddings, atol=1e-4, rtol=1e-4)
+    _, inds = top_peaks(heads.hm(feat), 32)
+    ys, xs = inds // 28, inds % 28
+    assert bool(((ys == 0) | (ys == 19) | (xs == 0) | (xs == 27)).any()), "no peak on the border was tested"
 
 
 @pytest.mark.parametrize("config", [
@@ -259,7 +287,7 @@ def test_mixed_keeps_heads_and_neck_in_fp32(frames: list[np.ndarray]) -> None:
     cfg = light_config().replace(input_width=160, input_height=128, name="t-light")
     engine = Engine(build_model(cfg), precision="bf16", mixed=True)
     net = engine.network()
-    assert net.heads[0].heads.first.weight.dtype == torch.float32
+    assert net.heads[0].hm_first.weight.dtype == net.heads[0].w_rest.dtype == torch.float32
     assert net.backbone.smooth[0].block[0].weight.dtype == torch.float32
     assert net.backbone.features[3].conv[0].weight.dtype == torch.bfloat16
     result = engine.step(engine.new_stream(), frames[0])
@@ -292,6 +320,21 @@ def test_bench_json_quick_prints_the_required_keys(capsys: pytest.CaptureFixture
             <= set(entry["stage_ms"])
         assert set(entry["variants"]) == {"fp32-eager", "bf16", "auto"}
         assert entry["baseline"]["variant"] == "fp32-eager"
+        # the fast path's FLOPs are its own (three heads at the peaks only), not the eager reference's
+        assert entry["variants"]["bf16"]["gflop_per_frame"] < entry["baseline"]["gflop_per_frame"]
+
+
+def test_flops_of_sparse_heads_are_the_dense_ones_less_the_cells_not_read() -> None:
+    from gsdt_core.flops import count_flops
+
+    cfg = light_config().replace(input_width=128, input_height=96, num_gnn_layers=2, name="t-light")
+    model = build_model(cfg).eval()
+    dense = count_flops(model, 128, 96, num_tracklets=3)
+    sparse = count_flops(model, 128, 96, num_tracklets=3, sparse_heads_k=50)
+    heads = model.heads[2]
+    per_cell = sum(getattr(heads, n)[0].weight.numel() + getattr(heads, n)[2].weight.numel()
+                   for n in ("wh", "reg", "id"))
+    assert dense - sparse == 2 * per_cell * (32 * 24 - 50)
 
 
 def test_precision_modes_parse_to_engine_arguments() -> None:
