@@ -1,7 +1,7 @@
 """The inference fast path: a frozen, fused copy of a GSDT network that computes the same function faster.
 
-``build_inference_net(model, precision)`` returns a ``GSDT`` that shares the GNN layers with ``model`` and
-holds its own copies of the backbone and heads, rewritten for inference:
+``build_inference_net(model, precision)`` returns a ``GSDT`` that shares the GNN layers' parameters with
+``model`` and holds its own copies of the backbone and heads, rewritten for inference:
 
 - every BatchNorm that follows a convolution (plain or deformable) is folded into that convolution's weight and
   bias, and a ReLU / ReLU6 after it (and, in DLA's BasicBlock, the residual add before the ReLU) is fused into
@@ -13,10 +13,12 @@ holds its own copies of the backbone and heads, rewritten for inference:
 - a head set computes its heatmap head on the whole map, and its box-size, offset and identity heads only at
   the top-K peaks that decoding reads (``FusedHeadSet.detect``: the same values there, 3/4 of the heads'
   arithmetic never done);
+- a residual GraphConv running in fp32 has the identity folded into its root weight (``ResidualGraphConv``);
 - MobileNetV2's stride-4 output stays channels-last (no copy back to NCHW; the GNN reads it as NHWC rows).
 
-Decoding's arithmetic, association and the Kalman filter are untouched (fp32). The copy is a snapshot: changes made to the
-original backbone or heads afterwards are not seen (``Engine.refresh()`` rebuilds it); the GNN is shared.
+Decoding's arithmetic, association and the Kalman filter are untouched (fp32). The copy is a snapshot: changes
+made to the original backbone, heads or GraphConv root weights afterwards are not seen (``Engine.refresh()``
+rebuilds it).
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from gsdt_core.models.backbones.dla import BasicBlock, NeckConv, Root
 from gsdt_core.models.backbones.mobilenet import _TAPS, InvertedResidual, MobileNetV2Backbone
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.decode import DecodedDetections, assemble, decode, gather_cells, top_peaks
+from gsdt_core.models.gnn_layers import GraphConv
 from gsdt_core.models.gsdt import GSDT
 from gsdt_core.models.heads import HEAD_NAMES, HeadSet
 from gsdt_core.precision import Precision
@@ -520,6 +523,23 @@ class FusedHeadSet(nn.Module):
         return {"hm": self.heatmap(feat), "wh": as_map(wh), "reg": as_map(reg), "id": as_map(ident)}
 
 
+class ResidualGraphConv(nn.Module):
+    """``x + GraphConv(x)`` (``ModelConfig.gnn_residual``) with the identity folded into rho1's weight: one
+    matrix product over every node instead of a product and a full-map add. fp32 only (in bf16 the folded
+    diagonal ``1 + w`` would lose the residual's precision). Shares the layer's rho2 and aggregation.
+    """
+
+    def __init__(self, conv: GraphConv) -> None:
+        super().__init__()
+        self.conv = conv
+        root = conv.lin_root.weight.detach().float()
+        self.register_buffer("weight", root + torch.eye(root.shape[0], device=root.device), persistent=False)
+
+    def forward(self, x: Tensor, src: Tensor, dst: Tensor) -> Tensor:
+        out = F.linear(x, self.weight.to(x.dtype), self.conv.lin_rel.bias.to(x.dtype))  # [N, C]
+        return self.conv.add_neighbours(out, x, src, dst)
+
+
 def detect(heads: nn.Module, feat: Tensor, k: int, down_ratio: int) -> DecodedDetections:
     """Top-``k`` detections of one layer's heads on its map ``feat [N, C, h, w]``: sparse where the heads are
     a ``FusedHeadSet``, else the dense heads and ``decode``."""
@@ -549,7 +569,8 @@ def compiled_backbone(backbone: nn.Module) -> nn.Module:
 
 def build_inference_net(model: GSDT, precision: Precision, compile: bool = False,
                         mixed: bool = False) -> GSDT:
-    """The fused inference copy of ``model`` for ``precision`` (same device; GNN layers shared, not copied);
+    """The fused inference copy of ``model`` for ``precision`` (same device; GNN layers shared, or with the
+    residual folded in where they run in fp32: ``ResidualGraphConv``);
     ``compile``: the backbone is ``compiled_backbone(model.backbone)`` instead of the rewritten copy;
     ``mixed`` (reduced precision only): the heads, and MobileNetV2's FPN neck, stay in fp32 -- the encoder runs
     in bf16; ``Engine.step_batch`` runs the graph and GNN layers in fp32 too (on TUD-Stadtmitte with the bundled
@@ -584,7 +605,12 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
             raise ValueError(f"{len(left)} BatchNorm layers could not be folded: {left[:3]}")
         head_dtype = torch.float32 if mixed else dtype
         heads = nn.ModuleList(FusedHeadSet(h, head_dtype, channels_last) for h in model.heads)
-        return GSDT(backbone, model.gnn, heads, model.config).to(device).eval()
+        gnn, config = model.gnn, model.config
+        fp32_gnn = dtype == torch.float32 or mixed
+        if config.gnn_residual and fp32_gnn and all(isinstance(layer, GraphConv) for layer in gnn):
+            gnn = nn.ModuleList(ResidualGraphConv(layer) for layer in gnn)
+            config = config.replace(gnn_residual=False)  # the residual is inside the layers now
+        return GSDT(backbone, gnn, heads, config).to(device).eval()
 
 
 def letterbox_into(image_bgr: np.ndarray, out: np.ndarray) -> Letterbox:

@@ -345,7 +345,8 @@ class Engine:
         # FLOPs; under bf16 they moved near-threshold scores enough to change tracks)
         mixed = self.mixed and self.precision.dtype is not None
         with autocast_context(self.precision, self.device) if not mixed else contextlib.nullcontext():
-            maps = net.layer_maps(features.float() if mixed else features, tracklets, layers)  # l -> [B,C,h,w]
+            maps = net.layer_maps(features, tracklets, layers,
+                                  dtype=torch.float32 if mixed else None)  # layer -> [B, C, h, w]
             t3 = self._sync_time()
             k = max(s.options.top_k for s in states)
             decoded = {l: detect(net.heads[l], maps[l], k, cfg.down_ratio) for l in layers}
@@ -413,7 +414,7 @@ class Engine:
             index.append(np.full(len(node_ids), b, dtype=np.int64))
         all_boxes = np.concatenate([lb.to_input(bx) for bx, lb in zip(boxes, lbs)]) if boxes else np.zeros((0, 4))
         crops = self.model.crop_tracklets(
-            features.float(),
+            features,  # bf16 stays bf16: roi_align widens the rows it reads
             torch.from_numpy(all_boxes.astype(np.float32)).to(self.device),
             torch.from_numpy(np.concatenate(index)).to(self.device),
         ).cpu().numpy().astype(np.float32)

@@ -66,17 +66,23 @@ class GraphConv(nn.Module):
 
     def forward(self, x: Tensor, src: Tensor, dst: Tensor) -> Tensor:
         out = F.linear(x, self.lin_root.weight, self.lin_rel.bias)  # rho1 of every node [N, C]
+        return self.add_neighbours(out, x, src, dst)
+
+    def add_neighbours(self, out: Tensor, x: Tensor, src: Tensor, dst: Tensor) -> Tensor:
+        """``out [N, C]`` plus the rho2 term of every node's neighbours in ``x [N, C]`` (in place, returned).
+
+        Only the nodes with neighbours (the tracklets and the pixels of their windows, a few % of a frame's
+        pixels) get the term: the sum and the product run over those M rows instead of all N.
+        """
         if dst.numel() == 0:
             return out
-        # Only the nodes with neighbours (the tracklets and the pixels of their windows, a few % of a frame's
-        # pixels) get the rho2 term: the sum and the product run over those M rows instead of all N.
         nodes, slot = torch.unique(dst, return_inverse=True)  # [M], [E]
         agg = x.new_zeros((nodes.numel(), x.shape[1])).index_add_(0, slot, x[src])  # [M, C]
         if self.aggr == "mean":
             degree = torch.bincount(slot, minlength=nodes.numel())  # [M], every one >= 1
             agg = agg / degree.unsqueeze(-1).to(agg.dtype)
         rel = F.linear(agg, self.lin_rel.weight)  # [M, C]
-        return out.index_add(0, nodes, rel.to(out.dtype))
+        return out.index_add_(0, nodes, rel.to(out.dtype))
 
 
 class AGNNConv(nn.Module):

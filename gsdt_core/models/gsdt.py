@@ -120,9 +120,12 @@ class GSDT(nn.Module):
         return GSDTOutput(features=features, layers={l: self.heads[l](m) for l, m in maps.items()})
 
     def layer_maps(self, features: Tensor, tracklets: TrackletBatch | None,
-                   layers: Sequence[int]) -> dict[int, Tensor]:
+                   layers: Sequence[int], dtype: torch.dtype | None = None) -> dict[int, Tensor]:
         """The pixel nodes' features after each of ``layers`` (0: the backbone map itself) as ``[B, C, h, w]``
-        maps, the GNN run only as far as the last one asked for (what the heads of those layers read)."""
+        maps, the GNN run only as far as the last one asked for (what the heads of those layers read).
+
+        ``dtype``: the nodes' dtype in the GNN (default: the map's; mixed precision runs a bf16 map in float32).
+        """
         b, c, h, w = features.shape
         wanted = set(layers)
         bad = sorted(x for x in wanted if not 0 <= x <= self.num_layers)
@@ -139,14 +142,16 @@ class GSDT(nn.Module):
             b, h, w, self.config.window,
         )
         src, dst = graph.directed_edges()
-        pixels = features.permute(0, 2, 3, 1).reshape(b * h * w, c)  # [B*h*w, C]
-        x = torch.cat([pixels, tracklets.features.to(pixels.dtype)], dim=0)  # [N, C], pixels first
+        p = b * h * w
+        x = features.new_empty((p + tracklets.num, c), dtype=dtype or features.dtype)  # [N, C], pixels first
+        x[:p].view(b, h, w, c).copy_(features.permute(0, 2, 3, 1))  # the map's NHWC rows, widened if asked
+        x[p:] = tracklets.features
         for layer, gnn in enumerate(self.gnn, start=1):
             out = gnn(x, src, dst)
             x = x + out if self.config.gnn_residual else out
             if layer in wanted:
                 # A view of the NHWC node rows: channels-last strides, which Conv2d takes as they are.
-                maps[layer] = x[: b * h * w].view(b, h, w, c).permute(0, 3, 1, 2)  # [B, C, h, w]
+                maps[layer] = x[:p].view(b, h, w, c).permute(0, 3, 1, 2)  # [B, C, h, w]
             if layer >= max(wanted):
                 break
         return maps

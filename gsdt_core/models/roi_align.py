@@ -13,7 +13,8 @@ from torch import Tensor
 
 
 def _bilinear_gather(feat: Tensor, batch_idx: Tensor, y: Tensor, x: Tensor) -> Tensor:
-    """Bilinear samples of ``feat [B, C, H, W]`` at points ``y, x [R, P]`` of images ``batch_idx [R]`` -> ``[R, P, C]``."""
+    """Bilinear samples of ``feat [B, C, H, W]`` at points ``y, x [R, P]`` of images ``batch_idx [R]`` -> ``[R, P, C]``
+    (float32 for a reduced-precision ``feat``)."""
     _, c, h, w = feat.shape
     valid = (y >= -1.0) & (y <= h) & (x >= -1.0) & (x <= w)
     y = y.clamp(min=0.0)
@@ -29,9 +30,13 @@ def _bilinear_gather(feat: Tensor, batch_idx: Tensor, y: Tensor, x: Tensor) -> T
     flat = feat.permute(0, 2, 3, 1).reshape(-1, c)  # [B*H*W, C]
     base = (batch_idx.view(-1, 1) * (h * w))
 
+    # Reduced-precision maps are read as they are and only the gathered rows are widened: the same values as
+    # widening the whole map first, without copying it.
+    dtype = torch.promote_types(feat.dtype, torch.float32)
+
     def at(yy: Tensor, xx: Tensor) -> Tensor:
         idx = base + yy.long() * w + xx.long()  # [R, P]
-        return flat[idx.reshape(-1)].view(*idx.shape, c)
+        return flat[idx.reshape(-1)].view(*idx.shape, c).to(dtype)
 
     out = (
         at(y0, x0) * (hy * hx).unsqueeze(-1)
@@ -51,7 +56,7 @@ def roi_align(
     sampling_ratio: int = -1,
     aligned: bool = True,
 ) -> Tensor:
-    """Crop ``[R, C, output_size, output_size]`` features from ``feat [B, C, H, W]``.
+    """Crop ``[R, C, output_size, output_size]`` features from ``feat [B, C, H, W]`` (float32 from a bf16/fp16 map).
 
     Args:
         feat: the feature map.
@@ -65,7 +70,7 @@ def roi_align(
     r = boxes.shape[0]
     c = feat.shape[1]
     if r == 0:
-        return feat.new_zeros((0, c, output_size, output_size))
+        return feat.new_zeros((0, c, output_size, output_size), dtype=torch.promote_types(feat.dtype, torch.float32))
     boxes = boxes.to(torch.float32)
     offset = 0.5 if aligned else 0.0
     x1 = boxes[:, 0] * spatial_scale - offset
