@@ -15,6 +15,7 @@ from service.decoding import ImageLimits
 from service.deps import Runtime
 from service.engine import load_engine, state_factory
 from service.errors import install_error_handlers
+from service.memory import keep_freed_memory
 from service.metrics import ServiceMetrics
 from service.processing import FrameProcessor
 from service.routers import docs, frames, health, metrics, sessions, stream
@@ -49,6 +50,7 @@ def create_app(
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        keep_freed_memory()  # before the model's first allocations: see service.memory
         if settings.torch_threads is not None:
             import torch
 

@@ -8,6 +8,7 @@ import sys
 from collections.abc import Sequence
 
 from gsdt_core import __version__
+from service.memory import keep_freed_memory
 
 # Sub-command modules, each with ``add_parser(subparsers)`` and ``run(args) -> int``.
 COMMANDS = ("info", "track", "eval", "train", "serve", "stream", "bench")
@@ -37,6 +38,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    keep_freed_memory()  # the same allocator settings as the service, so that figures compare (service.memory)
     try:
         return int(args.run(args) or 0)
     except KeyboardInterrupt:
