@@ -20,6 +20,7 @@ from service.metrics import ServiceMetrics
 from service.processing import FrameProcessor
 from service.routers import docs, frames, health, metrics, sessions, stream
 from service.sessions import SessionManager
+from service.threads import run_in_passing_thread
 from service.settings import Settings
 from service.worker import InferenceWorker
 
@@ -56,9 +57,9 @@ def create_app(
 
             torch.set_num_threads(settings.torch_threads)
         if engine is None:
-            model = await asyncio.to_thread(load_engine, settings)
+            model = await run_in_passing_thread(load_engine, settings)
         elif callable(engine) and not hasattr(engine, "step_batch"):
-            model = await asyncio.to_thread(engine, settings)
+            model = await run_in_passing_thread(engine, settings)
         else:
             model = engine  # type: ignore[assignment]
         service_metrics = ServiceMetrics(settings.max_batch)

@@ -331,6 +331,7 @@ def _serve(spec: dict) -> int:
 
     from gsdt_core.bench import make_engines
     from gsdt_core.config import ModelConfig
+    from gsdt_core.pipeline import Engine
     from service.app import create_app
     from service.server import uvicorn_config
     from service.settings import Settings
@@ -338,12 +339,17 @@ def _serve(spec: dict) -> int:
     if spec.get("threads"):
         torch.set_num_threads(int(spec["threads"]))
     cfg = ModelConfig.from_dict(spec["config"])
-    engine = make_engines(cfg, [spec["variant"]], weights=spec.get("weights"))[spec["variant"]]
-    engine.warmup(batch_sizes=tuple(spec.get("warmup_batches", (1,))), frames=2)
+
+    def build(_settings: Settings) -> Engine:
+        # Built by the app's lifespan on a thread that then ends, as the service builds its own (service.threads)
+        engine = make_engines(cfg, [spec["variant"]], weights=spec.get("weights"))[spec["variant"]]
+        engine.warmup(batch_sizes=tuple(spec.get("warmup_batches", (1,))), frames=2)
+        return engine
+
     batch = {"max_batch": int(spec["max_batch"])} if spec.get("max_batch") else {}  # none: the service default
     settings = Settings(host="127.0.0.1", port=int(spec["port"]), **batch,
                         max_sessions=max(64, int(spec.get("max_sessions", 64))), log_level="warning")
-    app = create_app(settings, engine=engine)
+    app = create_app(settings, engine=build)
     server = uvicorn.Server(uvicorn_config(app, settings, log_level="warning"))
 
     def announce() -> None:
