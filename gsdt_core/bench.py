@@ -206,24 +206,16 @@ class ModelBench:
         return asdict(self)
 
 
-def calibrated_options(engine: Engine, image: np.ndarray, target_detections: int = 15,
-                       fps: float = 25.0) -> StreamOptions:
-    """Stream options whose ``det_thresh`` lets about ``target_detections`` peaks of ``engine``'s own network
-    through on ``image`` (in the widest score gap between ranks target/2 and 2*target).
+def fixed_load_options(detections: int = 15, fps: float = 25.0) -> StreamOptions:
+    """Stream options that make every frame give exactly ``detections`` detections: the best peaks, whatever
+    their scores (``top_k = detections``, a threshold of ~0).
 
-    For random-init networks only: their heatmaps are nearly flat, so a rounding difference (bf16) moves every
-    score, and one threshold would give one variant dozens of tracks and another none -- unequal work.
+    For random-init networks only: their heatmaps are nearly flat (the paper configuration's best peaks differ
+    by 1e-5, all on the map's border), so bf16 rounding ties them and any score threshold would give one
+    variant dozens of tracks and another none -- unequal work. A fixed count gives every variant the same
+    graph and association load.
     """
-    scores = torch.from_numpy(engine.peak_scores(image, StreamOptions(fps=fps, det_thresh=0.999)))
-    # Distinct peak scores, best first (bf16-rounded heads give ties); cut in the widest gap past rank target/2.
-    top = torch.unique(scores[: 2 * target_detections + 1].double()).flip(0)
-    lo = max(1, min(target_detections // 2, top.numel() - 1))
-    if top.numel() < 2:
-        return StreamOptions(fps=fps, det_thresh=0.4)
-    gaps = top[lo - 1:-1] - top[lo:]
-    g = int(gaps.argmax())
-    thresh = float((top[lo - 1 + g] + top[lo + g]) / 2)
-    return StreamOptions(fps=fps, det_thresh=min(max(thresh, 1e-4), 0.999))
+    return StreamOptions(fps=fps, det_thresh=1e-6, top_k=detections)
 
 
 def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflops: float, variant: str,

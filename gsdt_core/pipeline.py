@@ -302,14 +302,6 @@ class Engine:
             r.timings_ms = dict(timings)
         return results
 
-    @torch.inference_mode()
-    def peak_scores(self, image: np.ndarray, options: StreamOptions | None = None) -> np.ndarray:
-        """Scores ``[K]`` (float32, best first) of the top-K peaks the network finds on ``image`` as the first
-        frame of a stream with ``options``; nothing is tracked (what a detection threshold is chosen from)."""
-        state = self.new_stream(options)
-        per_layer, *_ = self._detect([state], [image])
-        return per_layer[self._layer_of(state)][0][0].copy()
-
     def _detect(self, states: Sequence[StreamState], images: Sequence[np.ndarray]
                 ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], list[Letterbox], torch.Tensor,
                            dict[str, float]]:

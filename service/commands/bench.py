@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
 
     from gsdt_core.bench import (
         bench_engine,
-        calibrated_options,
+        fixed_load_options,
         compare_decoders,
         decode_jpeg,
         make_engines,
@@ -158,8 +158,8 @@ def run(args: argparse.Namespace) -> int:
                                  "variants": {}}
         for v, engine in engines.items():
             label = v if not v.startswith("auto") else v.replace("auto", f"auto({engine.precision_mode})", 1)
-            # Random init: each variant gets the threshold that gives its own network ~15 detections per frame.
-            options = None if weights else calibrated_options(engine, decode_jpeg(jpegs[0]))
+            # Random init: every variant gets the same load, the 15 best peaks of each frame as detections.
+            options = None if weights else fixed_load_options()
             res = bench_engine(engine, jpegs, frames, peak, label, batch=args.batch,
                                gflop_per_frame=gflops.get(engine.optimize), options=options)
             gflops[engine.optimize] = res.gflop_per_frame
