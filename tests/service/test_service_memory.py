@@ -48,7 +48,8 @@ def _probe(mode: str, env: dict[str, str] | None = None) -> tuple[bool, int]:
 def test_tuned_allocator_reuses_freed_blocks_instead_of_faulting_them_in_again() -> None:
     applied, faults = _probe("tuned")
     assert applied
-    assert faults < 100, f"{faults} page faults per round: freed blocks were not reused"
+    # glibc's defaults: 3,500-7,200 faults per round here; tuned: 0-180 (a few small allocations still fault)
+    assert faults < 1000, f"{faults} page faults per round: freed blocks were not reused"
 
 
 def test_glibc_variables_set_by_the_user_win(monkeypatch: pytest.MonkeyPatch) -> None:
