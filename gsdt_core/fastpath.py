@@ -13,7 +13,9 @@
 - a head set computes its heatmap head on the whole map, and its box-size, offset and identity heads only at
   the top-K peaks that decoding reads (``FusedHeadSet.detect``: the same values there, 3/4 of the heads'
   arithmetic never done);
-- a residual GraphConv running in fp32 has the identity folded into its root weight (``ResidualGraphConv``);
+- a GraphConv GNN running in fp32 has its residual folded into the root weight (``ResidualGraphConv``) and,
+  when only the last layer is read, runs on the tracklet windows' subgraph alone, the rest of the frame through
+  the layers' composed affine map (``CollapsedGNN``);
 - MobileNetV2's stride-4 output stays channels-last (no copy back to NCHW; the GNN reads it as NHWC rows).
 
 Decoding's arithmetic, association and the Kalman filter are untouched (fp32). The copy is a snapshot: changes
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -32,13 +35,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gsdt_core.config import ModelConfig
+from gsdt_core.decode import DecodedDetections, assemble, decode, gather_cells, top_peaks
 from gsdt_core.letterbox import PAD_VALUE, Letterbox, letterbox_params
 from gsdt_core.models.backbones.dla import BasicBlock, NeckConv, Root
 from gsdt_core.models.backbones.mobilenet import _TAPS, InvertedResidual, MobileNetV2Backbone
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
-from gsdt_core.decode import DecodedDetections, assemble, decode, gather_cells, top_peaks
 from gsdt_core.models.gnn_layers import GraphConv
-from gsdt_core.models.gsdt import GSDT
+from gsdt_core.models.graph import build_graph, tracklet_centres
+from gsdt_core.models.gsdt import GSDT, TrackletBatch
 from gsdt_core.models.heads import HEAD_NAMES, HeadSet
 from gsdt_core.precision import Precision
 
@@ -540,6 +545,69 @@ class ResidualGraphConv(nn.Module):
         return self.conv.add_neighbours(out, x, src, dst)
 
 
+def _no_edge_affine(layer: nn.Module) -> tuple[Tensor, Tensor]:
+    """``(W [C, C], b [C])`` with ``layer(x)`` = ``x W^T + b`` at a node without edges (GraphConv's rho1)."""
+    if isinstance(layer, ResidualGraphConv):
+        return layer.weight.detach(), layer.conv.lin_rel.bias.detach()
+    if isinstance(layer, GraphConv):
+        return layer.lin_root.weight.detach(), layer.lin_rel.bias.detach()
+    raise TypeError(f"{type(layer).__name__} is not a GraphConv")
+
+
+class CollapsedGNN(GSDT):
+    """A GSDT whose GNN layers are all GraphConv (residual, if any, folded in: ``ResidualGraphConv``) and whose
+    inference reads the last layer only.
+
+    A pixel outside every tracklet window has no edges, so each layer maps it by the same affine function
+    ``x -> x W_l^T + b_l`` whatever the frame; and such a pixel sends nothing, so no other node depends on it.
+    The last layer's map is then one affine map of those pixels (the layers' product, composed once here) and,
+    for the window pixels and the tracklets, the layers run on their subgraph alone: one ``[P, C] x [C, C]``
+    product over the frame instead of L, and the L layers over a few thousand rows. The same function (up to
+    fp32 rounding of the composed weight); other requests (intermediate layers) take GSDT's layer-by-layer path.
+    """
+
+    def __init__(self, backbone: nn.Module, gnn: nn.ModuleList, heads: nn.ModuleList, config: ModelConfig) -> None:
+        super().__init__(backbone, gnn, heads, config)
+        if config.gnn_residual or not len(gnn) \
+                or not all(isinstance(layer, (GraphConv, ResidualGraphConv)) for layer in gnn):
+            raise ValueError("CollapsedGNN needs GraphConv layers (a residual folded in: ResidualGraphConv)")
+        weight = torch.eye(self.channels, dtype=torch.float64)
+        bias = torch.zeros(self.channels, dtype=torch.float64)
+        for layer in gnn:  # x W1^T + b1 -> (x W1^T + b1) W2^T + b2 -> ...: composed in float64, kept in fp32
+            w, b = (t.double() for t in _no_edge_affine(layer))
+            weight = weight @ w.t()
+            bias = bias @ w.t() + b
+        self.register_buffer("far_weight", weight.float().contiguous(), persistent=False)  # [C, C], x @ it
+        self.register_buffer("far_bias", bias.float(), persistent=False)
+
+    def layer_maps(self, features: Tensor, tracklets: TrackletBatch | None,
+                   layers: Sequence[int], dtype: torch.dtype | None = None) -> dict[int, Tensor]:
+        last = self.num_layers
+        if set(layers) != {last}:
+            return super().layer_maps(features, tracklets, layers, dtype)
+        b, c, h, w = features.shape
+        p = b * h * w
+        dtype = dtype or features.dtype
+        pixels = features.permute(0, 2, 3, 1).reshape(p, c)  # NHWC rows, a view when channels-last
+        out = torch.addmm(self.far_bias.to(dtype), pixels.to(dtype), self.far_weight.to(dtype))  # [P, C]
+        if tracklets is not None and tracklets.num:
+            graph = build_graph(tracklet_centres(tracklets.boxes, self.config.down_ratio), tracklets.batch_index,
+                                b, h, w, self.config.window)
+            window = torch.unique(graph.pixel)  # [M] pixel nodes with edges
+            m, t = window.numel(), tracklets.num
+            # subgraph nodes: the window pixels, then the tracklets
+            slot = torch.full((p + t,), -1, dtype=torch.long, device=features.device)
+            slot[window] = torch.arange(m, device=features.device)
+            slot[p:] = torch.arange(m, m + t, device=features.device)
+            src, dst = graph.directed_edges()
+            x = torch.cat([pixels[window].to(dtype), tracklets.features.to(dtype)], dim=0)  # [M + T, C]
+            sub_src, sub_dst = slot[src], slot[dst]
+            for layer in self.gnn:
+                x = layer(x, sub_src, sub_dst)
+            out[window] = x[:m]
+        return {last: out.view(b, h, w, c).permute(0, 3, 1, 2)}  # [B, C, h, w], channels-last strides
+
+
 def detect(heads: nn.Module, feat: Tensor, k: int, down_ratio: int) -> DecodedDetections:
     """Top-``k`` detections of one layer's heads on its map ``feat [N, C, h, w]``: sparse where the heads are
     a ``FusedHeadSet``, else the dense heads and ``decode``."""
@@ -607,9 +675,11 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
         heads = nn.ModuleList(FusedHeadSet(h, head_dtype, channels_last) for h in model.heads)
         gnn, config = model.gnn, model.config
         fp32_gnn = dtype == torch.float32 or mixed
-        if config.gnn_residual and fp32_gnn and all(isinstance(layer, GraphConv) for layer in gnn):
-            gnn = nn.ModuleList(ResidualGraphConv(layer) for layer in gnn)
-            config = config.replace(gnn_residual=False)  # the residual is inside the layers now
+        if fp32_gnn and len(gnn) and all(isinstance(layer, GraphConv) for layer in gnn):
+            if config.gnn_residual:
+                gnn = nn.ModuleList(ResidualGraphConv(layer) for layer in gnn)
+                config = config.replace(gnn_residual=False)  # the residual is inside the layers now
+            return CollapsedGNN(backbone, gnn, heads, config).to(device).eval()
         return GSDT(backbone, gnn, heads, config).to(device).eval()
 
 

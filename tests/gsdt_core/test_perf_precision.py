@@ -14,7 +14,7 @@ import torch
 from gsdt_core.bench import detecting_model
 from gsdt_core.config import light_config, paper_config
 from gsdt_core.decode import decode, top_peaks
-from gsdt_core.fastpath import FastDeformConv, FusedHeadSet, build_inference_net, letterbox_into
+from gsdt_core.fastpath import CollapsedGNN, FastDeformConv, FusedHeadSet, build_inference_net, letterbox_into
 from gsdt_core.letterbox import letterbox_image
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.models.factory import build_model
@@ -73,6 +73,30 @@ def test_fused_fp32_network_equals_the_reference(config, frames: list[np.ndarray
         for name, value in ref.layers[layer].items():
             torch.testing.assert_close(got.layers[layer][name], value, atol=5e-4, rtol=1e-3,
                                        msg=lambda m: f"layer {layer} {name}: {m}")
+
+
+@pytest.mark.parametrize("residual", [True, False])
+@pytest.mark.parametrize("aggr", ["add", "mean"])
+def test_collapsed_gnn_gives_the_layer_by_layer_last_map(residual: bool, aggr: str) -> None:
+    """CollapsedGNN: pixels outside every window through the composed affine map, the windows' subgraph layer by
+    layer -- the same last-layer map as GSDT's full graph, with tracklets in two images, one at a border."""
+    cfg = light_config().replace(input_width=160, input_height=128, num_gnn_layers=3, gnn_residual=residual,
+                                 gnn_aggr=aggr, name="t-light")
+    torch.manual_seed(1)
+    model = build_model(cfg).eval()
+    net = build_inference_net(model, resolve_precision("fp32", torch.device("cpu")))
+    assert isinstance(net, CollapsedGNN)
+    features = torch.randn(2, model.channels, 32, 40).contiguous(memory_format=torch.channels_last)
+    boxes = torch.tensor([[30.0, 20.0, 60.0, 90.0], [0.0, 0.0, 12.0, 30.0], [100.0, 60.0, 150.0, 128.0]])
+    tracklets = TrackletBatch(torch.randn(3, model.channels), boxes, torch.tensor([0, 0, 1]))
+    with torch.inference_mode():
+        for tr in (tracklets, None):
+            ref = model.layer_maps(features, tr, [3])[3]
+            got = net.layer_maps(features, tr, [3])[3]
+            torch.testing.assert_close(got, ref, atol=1e-4, rtol=1e-4)
+        # an intermediate layer asked for: the layer-by-layer path, the same maps
+        both = net.layer_maps(features, tracklets, [1, 3])
+        torch.testing.assert_close(both[1], model.layer_maps(features, tracklets, [1])[1], atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("kernel", [1, 3])
