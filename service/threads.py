@@ -36,11 +36,13 @@ async def run_in_passing_thread(fn: Callable[..., T], *args: object, name: str =
 
     def run() -> None:
         try:
-            result = fn(*args)
+            outcome: tuple[T | None, BaseException | None] = (fn(*args), None)
         except BaseException as exc:  # noqa: BLE001 - handed to the awaiting coroutine
-            loop.call_soon_threadsafe(settle, None, exc)
-        else:
-            loop.call_soon_threadsafe(settle, result, None)
+            outcome = (None, exc)
+        try:
+            loop.call_soon_threadsafe(settle, *outcome)
+        except RuntimeError:  # the loop has closed (the service stopped while loading): nobody waits
+            pass
 
     thread = threading.Thread(target=run, name=name, daemon=True)
     thread.start()
