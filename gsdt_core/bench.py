@@ -286,6 +286,7 @@ def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflop
         mean_tracks=mean_tracks,
         warmup_s=warmup_s,
         extra={
+            "fps_per_stream": model_fps / batch,
             "network_fps": net_fps,
             "network_gflops": gflop_per_frame * net_fps,
             "network_fraction_of_peak": gflop_per_frame * net_fps / peak_gflops if peak_gflops > 0 else 0.0,

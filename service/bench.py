@@ -342,12 +342,13 @@ def _serve(spec: dict) -> int:
 
     def build(_settings: Settings) -> Engine:
         # Built by the app's lifespan on a thread that then ends, as the service builds its own (service.threads)
-        engine = make_engines(cfg, [spec["variant"]], weights=spec.get("weights"))[spec["variant"]]
+        engine = make_engines(cfg, [spec["variant"]], weights=spec.get("weights"),
+                              device=spec.get("device", "cpu"))[spec["variant"]]
         engine.warmup(batch_sizes=tuple(spec.get("warmup_batches", (1,))), frames=2)
         return engine
 
     batch = {"max_batch": int(spec["max_batch"])} if spec.get("max_batch") else {}  # none: the service default
-    settings = Settings(host="127.0.0.1", port=int(spec["port"]), **batch,
+    settings = Settings(host="127.0.0.1", port=int(spec["port"]), device=spec.get("device", "cpu"), **batch,
                         max_sessions=max(64, int(spec.get("max_sessions", 64))), log_level="warning")
     app = create_app(settings, engine=build)
     server = uvicorn.Server(uvicorn_config(app, settings, log_level="warning"))

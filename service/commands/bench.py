@@ -34,7 +34,8 @@ def _ints(text: str) -> list[int]:
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "bench",
-        help="benchmark the model (per stage, vs the bf16 matmul peak) and the service (1/4/16 streams)",
+        help="benchmark the model (per stage, vs the bf16 or, on a GPU, fp16 matmul peak) and the service (1/4/16 "
+        "streams)",
         description="Model-only frames/s and per-stage ms for the paper configuration (DLA-34 + DCN, 3 GraphConv, "
         "1088x608) and the light default, the achieved GFLOP/s as a fraction of a bf16 matmul peak measured in "
         "the same run, then end-to-end service throughput and p50/p95/p99 latency (a uvicorn server on "
@@ -56,7 +57,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--paper-input", type=_size, default=None, metavar="WxH", help="paper input (default 1088x608)")
     p.add_argument("--weights", default=None,
                    help="light checkpoint (default: the bundled model if present, else random init)")
-    p.add_argument("--batch", type=int, default=1, help="streams per model-only step (default 1)")
+    p.add_argument("--batch", type=int, default=1,
+                   help="streams per model-only step, batched into one forward (default 1); frames/s are given "
+                   "in all and per stream")
+    p.add_argument("--device", default="cpu",
+                   help="torch device of the engines and the server, e.g. cuda or cuda:0 (default cpu); on a GPU "
+                   "the peak is the fp16 matmul peak")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--peak-seconds", type=float, default=2.0, help="time spent measuring the matmul peak")
     p.add_argument("--skip-service", action="store_true", help="model-only figures")
@@ -98,6 +104,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {args.device}: torch {torch.__version__} sees no CUDA device")
+    if args.batch < 1:
+        raise ValueError(f"--batch must be at least 1, got {args.batch}")
+    peak_dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
+    peak_name = "fp16" if device.type == "cuda" else "bf16"
     quick = args.quick
     light_frames = args.frames or (4 if quick else 10)
     paper_frames = args.paper_frames or (1 if quick else 2)
@@ -124,10 +137,13 @@ def run(args: argparse.Namespace) -> int:
 
     started = time.perf_counter()
     jpegs = sample_jpegs()
-    log(f"measuring the bf16 matmul peak ({torch.get_num_threads()} threads)")
-    peak = matmul_peak_gflops(torch.bfloat16, seconds=args.peak_seconds)
-    peak_fp32 = matmul_peak_gflops(torch.float32, seconds=max(0.5, args.peak_seconds / 2))
+    log(f"measuring the {peak_name} matmul peak on {device} ({torch.get_num_threads()} threads)")
+    peak = matmul_peak_gflops(peak_dtype, seconds=args.peak_seconds, device=str(device))
+    peak_fp32 = matmul_peak_gflops(torch.float32, seconds=max(0.5, args.peak_seconds / 2), device=str(device))
     report: dict[str, Any] = {
+        "device": str(device),
+        "batch": args.batch,
+        "peak_dtype": peak_name,
         "peak_gflops": peak,
         "peak_fp32_gflops": peak_fp32,
         "threads": torch.get_num_threads(),
@@ -150,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
                 cfg = cfg.replace(input_width=args.light_input[0], input_height=args.light_input[1])
             frames, weights = light_frames, light_weights
         log(f"{name} {cfg.input_width}x{cfg.input_height}: {frames} frames x {len(variants)} variants")
-        engines = make_engines(cfg, variants, weights=weights)
+        engines = make_engines(cfg, variants, weights=weights, device=str(device))
         # Counted once per kind of engine: the eager reference runs every head densely, the fast path three of
         # the four heads at the peaks only (gsdt_core.flops.count_flops).
         gflops: dict[bool, float] = {}
@@ -189,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
     report["model_peak_rss_mb"] = peak_rss_mb()
     # The peak again after the model runs: another process's burst lowers one measurement; the fractions use
     # the higher of the two (both are in the report).
-    peak_end = matmul_peak_gflops(torch.bfloat16, seconds=args.peak_seconds)
+    peak_end = matmul_peak_gflops(peak_dtype, seconds=args.peak_seconds, device=str(device))
     report["peak_gflops_start_end"] = [peak, peak_end]
     if peak_end > peak:
         report["peak_gflops"] = peak_end
@@ -209,9 +225,11 @@ def run(args: argparse.Namespace) -> int:
                                    "frames_per_stream": service_frames, "variants": {}}
         for v in (variants[0], variants[-1]) if len(variants) > 1 else variants:
             log(f"service ({v}): streams {streams} over {transports}")
+            default_batch = 8 if device.type == "cuda" else 1  # the service's GSDT_MAX_BATCH default
             spec = {"config": cfg.to_dict(), "variant": v, "weights": light_weights, "threads": args.threads,
+                    "device": str(device),
                     "max_batch": args.max_batch,
-                    "warmup_batches": sorted({1, min(args.max_batch or 1, max(streams))})}
+                    "warmup_batches": sorted({1, min(args.max_batch or default_batch, max(streams))})}
             res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames)
             service["variants"][v] = res.to_dict()
         light = report["configs"].get("light")
@@ -245,7 +263,8 @@ def _fmt(v: float, digits: int = 1) -> str:
 def format_report(report: dict[str, Any]) -> str:
     """The tables ``gsdt bench`` prints (fp32 eager baseline column first)."""
     lines = [
-        f"bf16 matmul peak (2048x2048, {report['threads']} threads): {report['peak_gflops']:.0f} GFLOP/s "
+        f"{report.get('peak_dtype', 'bf16')} matmul peak (2048x2048, {report.get('device', 'cpu')}, "
+        f"{report['threads']} threads): {report['peak_gflops']:.0f} GFLOP/s "
         f"(best of the measurements before/after the model runs: "
         f"{', '.join(f'{x:.0f}' for x in report.get('peak_gflops_start_end', [report['peak_gflops']]))}); "
         f"fp32: {report['peak_fp32_gflops']:.0f} GFLOP/s; fast bf16 CPU: {report['cpu_fast_bf16']}; "
@@ -273,14 +292,17 @@ def format_report(report: dict[str, Any]) -> str:
                 extra = f"{(values[0] / values[-1] if inverse else values[-1] / values[0]):>9.2f}x"
             lines.append(f"  {label:28s}{cells}{extra}")
 
-        row("frames/s", [vs[n]["model_fps"] for n in names], 2)
+        row("frames/s" + (f" (in all, {report['batch']} streams)" if report.get("batch", 1) > 1 else ""),
+            [vs[n]["model_fps"] for n in names], 2)
+        if report.get("batch", 1) > 1:
+            row("  frames/s per stream", [vs[n]["extra"]["fps_per_stream"] for n in names], 2)
         row("ms/frame", [vs[n]["ms_per_frame"] for n in names], 1, inverse=True)
         for stage in ("image_decode", "letterbox", "backbone", "graph_gnn", "heads_decode", "association",
                       "node_cache", "network"):
             row(f"  {stage} ms", [vs[n]["stage_ms"][stage] for n in names], 1, inverse=True)
         row("GFLOP/frame computed", [vs[n]["gflop_per_frame"] for n in names], 1, ratio=False)
         row("GFLOP/s achieved", [vs[n]["achieved_gflops"] for n in names], 0)
-        row("fraction of bf16 peak", [vs[n]["fraction_of_peak"] for n in names], 3)
+        row(f"fraction of {report.get('peak_dtype', 'bf16')} peak", [vs[n]["fraction_of_peak"] for n in names], 3)
         row("  network alone", [vs[n]["extra"]["network_fraction_of_peak"] for n in names], 3)
         if "state_bytes_per_session" in entry:
             lines.append(f"  serialised session state: {entry['state_bytes_per_session']} bytes")

@@ -348,6 +348,27 @@ def test_bench_json_quick_prints_the_required_keys(capsys: pytest.CaptureFixture
         assert entry["variants"]["bf16"]["gflop_per_frame"] < entry["baseline"]["gflop_per_frame"]
 
 
+def test_bench_batches_streams_and_gives_frames_per_stream(capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main
+
+    code = main(["bench", "--json", "--skip-service", "--configs", "light", "--light-input", "128x96",
+                 "--variants", "bf16", "--frames", "1", "--batch", "3", "--peak-seconds", "0.2"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["batch"] == 3 and report["device"] == "cpu" and report["peak_dtype"] == "bf16"
+    for res in report["configs"]["light"]["variants"].values():
+        assert res["batch"] == 3
+        assert res["extra"]["fps_per_stream"] == pytest.approx(res["model_fps"] / 3)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_bench_on_a_missing_gpu_says_so(capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main
+
+    assert main(["bench", "--device", "cuda", "--skip-service"]) == 2
+    assert "sees no CUDA device" in capsys.readouterr().err
+
+
 def test_flops_of_sparse_heads_are_the_dense_ones_less_the_cells_not_read() -> None:
     from gsdt_core.flops import count_flops
 
