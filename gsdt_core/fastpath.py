@@ -42,7 +42,6 @@ from gsdt_core.models.backbones.dla import BasicBlock, NeckConv, Root
 from gsdt_core.models.backbones.mobilenet import _TAPS, InvertedResidual, MobileNetV2Backbone
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.models.gnn_layers import GraphConv
-from gsdt_core.models.graph import build_graph, tracklet_centres
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
 from gsdt_core.models.heads import HEAD_NAMES, HeadSet
 from gsdt_core.precision import Precision
@@ -591,8 +590,7 @@ class CollapsedGNN(GSDT):
         pixels = features.permute(0, 2, 3, 1).reshape(p, c)  # NHWC rows, a view when channels-last
         out = torch.addmm(self.far_bias.to(dtype), pixels.to(dtype), self.far_weight.to(dtype))  # [P, C]
         if tracklets is not None and tracklets.num:
-            graph = build_graph(tracklet_centres(tracklets.boxes, self.config.down_ratio), tracklets.batch_index,
-                                b, h, w, self.config.window)
+            graph = self.graph(features, tracklets)
             window = torch.unique(graph.pixel)  # [M] pixel nodes with edges
             m, t = window.numel(), tracklets.num
             # subgraph nodes: the window pixels, then the tracklets

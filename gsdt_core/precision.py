@@ -55,9 +55,9 @@ def resolve_precision(name: str, device: torch.device) -> Precision:
 
 
 # What a user names (CLI --precision, GSDT_PRECISION): a precision, and "-mixed" to keep the graph, the GNN
-# layers, the heads (and MobileNetV2's FPN neck) in fp32 while the encoder runs in bf16/fp16. "auto" is bf16-mixed where bf16 is fast
-# (fp16-mixed on a GPU without bf16), else fp32: on TUD-Stadtmitte all-bf16 heads moved HOTA by more than
-# the 0.5 we allow, the mixed path did not (issue 6 note).
+# layers, the heads (and MobileNetV2's FPN neck) in fp32 while the encoder runs in bf16/fp16. "auto" is
+# bf16-mixed where bf16 is fast (fp16-mixed on a GPU without bf16), else fp32: on TUD-Stadtmitte all-bf16 heads
+# moved HOTA by more than the 0.5 we allow, the mixed path did not (issue 6 note).
 PRECISION_MODES = ("auto", "fp32", "bf16", "bf16-mixed", "fp16", "fp16-mixed")
 
 

@@ -20,8 +20,8 @@ from service.metrics import ServiceMetrics
 from service.processing import FrameProcessor
 from service.routers import docs, frames, health, metrics, sessions, stream
 from service.sessions import SessionManager
-from service.threads import run_in_passing_thread
 from service.settings import Settings
+from service.threads import run_in_passing_thread
 from service.worker import InferenceWorker
 
 if TYPE_CHECKING:

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from gsdt_core.config import ModelConfig
-from gsdt_core.models.graph import build_graph, tracklet_centres
+from gsdt_core.models.graph import BipartiteGraph, build_graph, tracklet_centres
 from gsdt_core.models.roi_align import roi_align
 
 
@@ -137,11 +137,7 @@ class GSDT(nn.Module):
 
         if tracklets is None:
             tracklets = TrackletBatch.empty(c, features.device, features.dtype)
-        graph = build_graph(
-            tracklet_centres(tracklets.boxes, self.config.down_ratio), tracklets.batch_index,
-            b, h, w, self.config.window,
-        )
-        src, dst = graph.directed_edges()
+        src, dst = self.graph(features, tracklets).directed_edges()
         p = b * h * w
         x = features.new_empty((p + tracklets.num, c), dtype=dtype or features.dtype)  # [N, C], pixels first
         x[:p].view(b, h, w, c).copy_(features.permute(0, 2, 3, 1))  # the map's NHWC rows, widened if asked
@@ -155,6 +151,12 @@ class GSDT(nn.Module):
             if layer >= max(wanted):
                 break
         return maps
+
+    def graph(self, features: Tensor, tracklets: TrackletBatch) -> BipartiteGraph:
+        """The tracklet-pixel graph of a batch: ``features [B, C, h, w]`` gives the pixel nodes' grid."""
+        b, _, h, w = features.shape
+        centres = tracklet_centres(tracklets.boxes, self.config.down_ratio)
+        return build_graph(centres, tracklets.batch_index, b, h, w, self.config.window)
 
     def forward_train(self, prev_images: Tensor, images: Tensor, prev_boxes: Sequence[Tensor]) -> GSDTOutput:
         """Training on pairs (t-1, t): both frames through the shared backbone, tracklets cropped from t-1.

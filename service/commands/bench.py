@@ -49,9 +49,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--paper-frames", type=int, default=None, help="timed frames of the paper config (default 2)")
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
     p.add_argument("--variants", default="fp32-eager,bf16,auto",
-                   help="engines to compare; fp32-eager is the unoptimised reference, the precision modes (fp32, bf16, "
-                   "bf16-mixed: bf16 encoder, graph, GNN and heads in fp32, auto: bf16-mixed where bf16 is fast, as the service "
-                   "runs) the fast path, +compile adds torch.compile of the backbone, e.g. bf16+compile; the last one "
+                   help="engines to compare; fp32-eager is the unoptimised reference, the precision modes (fp32, "
+                   "bf16, bf16-mixed: bf16 encoder, graph, GNN and heads in fp32, auto: bf16-mixed where bf16 is "
+                   "fast, as the service runs) the fast path, +compile adds torch.compile of the backbone, e.g. bf16+compile; the last one "
                    "is the headline figure and the one the service part runs (default fp32-eager,bf16,auto)")
     p.add_argument("--light-input", type=_size, default=None, metavar="WxH", help="light input (default: its own)")
     p.add_argument("--paper-input", type=_size, default=None, metavar="WxH", help="paper input (default 1088x608)")
@@ -217,6 +217,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.skip_service:
         from service.bench import bench_service
+        from service.settings import Settings
 
         cfg = light_config()
         if args.light_input:
@@ -225,11 +226,11 @@ def run(args: argparse.Namespace) -> int:
                                    "frames_per_stream": service_frames, "variants": {}}
         for v in (variants[0], variants[-1]) if len(variants) > 1 else variants:
             log(f"service ({v}): streams {streams} over {transports}")
-            default_batch = 8 if device.type == "cuda" else 1  # the service's GSDT_MAX_BATCH default
+            server_batch = args.max_batch or Settings(device=str(device)).max_batch  # unset: the service's default
             spec = {"config": cfg.to_dict(), "variant": v, "weights": light_weights, "threads": args.threads,
                     "device": str(device),
                     "max_batch": args.max_batch,
-                    "warmup_batches": sorted({1, min(args.max_batch or default_batch, max(streams))})}
+                    "warmup_batches": sorted({1, min(server_batch, max(streams))})}
             res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames)
             service["variants"][v] = res.to_dict()
         light = report["configs"].get("light")
