@@ -172,6 +172,8 @@ class FastDeformConv(nn.Module):
     (CUDA) ``grid_sample`` with the mask multiply and one batched product, as the plain implementation.
     """
 
+    BAND_BYTES = 8 << 20  # the gathered columns of one band of output pixels (see _deform_bags)
+
     def __init__(self, dcn: ModulatedDeformConv2d, bn: nn.BatchNorm2d | None, act: nn.Module | None,
                  dtype: torch.dtype, channels_last: bool, sample_dtype: torch.dtype = torch.float32) -> None:
         super().__init__()
@@ -234,10 +236,20 @@ class FastDeformConv(nn.Module):
         if n > 1:
             first += (torch.arange(n, device=x.device, dtype=torch.int32) * (hp * wp)).view(n, 1, 1, 1)
         corners = torch.tensor([0, 1, wp, wp + 1], device=x.device, dtype=torch.int32)
-        index = first.unsqueeze(-1) + corners  # [N, H', W', K, 4], int32 (the table has < 2**31 rows)
-        cols = F.embedding_bag(index.view(-1, 4), table.view(-1, c),
-                               per_sample_weights=weights.view(-1, 4), mode="sum")  # [N*H'*W'*K, C]
-        out = torch.addmm(self.bias, cols.view(n * h_out * w_out, k * c), self.weight_k)  # [N*H'*W', Cout]
+        index = (first.unsqueeze(-1) + corners).view(-1, 4)  # [N*H'*W'*K, 4], int32 (< 2**31 table rows)
+        weights = weights.view(-1, 4)
+        rows = table.view(-1, c)
+        out = torch.empty((n * h_out * w_out, self.weight_k.shape[1]), dtype=dtype, device=x.device)
+        # In bands of output pixels: a band's columns (a few MiB) stay in cache between the gather that writes
+        # them and the product that reads them, and are allocated from memory already mapped; the whole
+        # [N*H'*W', K*C] at once (47 MiB per stride-4 DCN of the paper config) is a fresh mmap on every call,
+        # page-faulted and written through to memory: about 2.5x slower.
+        band = max(1, self.BAND_BYTES // (k * c * dtype.itemsize))  # output pixels per band
+        for start in range(0, out.shape[0], band):
+            stop = min(start + band, out.shape[0])
+            cols = F.embedding_bag(index[start * k:stop * k], rows, per_sample_weights=weights[start * k:stop * k],
+                                   mode="sum")  # [band*K, C]
+            torch.addmm(self.bias, cols.view(stop - start, k * c), self.weight_k, out=out[start:stop])
         if self.relu:
             out = F.relu_(out)
         return out.view(n, h_out, w_out, -1).permute(0, 3, 1, 2)

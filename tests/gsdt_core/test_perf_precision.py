@@ -163,6 +163,8 @@ def test_fast_deformable_conv_matches_the_plain_one(offset_scale: float) -> None
     with torch.inference_mode():
         expected = dcn(x)
         torch.testing.assert_close(fast(x), expected, atol=1e-4, rtol=1e-4)  # embedding_bag sampling (CPU)
+        fast.BAND_BYTES = 7 * 9 * 8 * 4  # bands of 7 output pixels: 286 = 40 x 7 + 6, across rows and images
+        torch.testing.assert_close(fast(x), expected, atol=1e-4, rtol=1e-4)
         om = fast.offset_conv(x)
         torch.testing.assert_close(fast._deform_grid(x, om), expected, atol=1e-4, rtol=1e-4)  # the CUDA path
 
