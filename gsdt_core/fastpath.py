@@ -42,9 +42,11 @@ from gsdt_core.models.backbones.dla import BasicBlock, NeckConv, Root
 from gsdt_core.models.backbones.mobilenet import _TAPS, InvertedResidual, MobileNetV2Backbone
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.models.gnn_layers import GraphConv
+from gsdt_core.models.graph import BipartiteGraph
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
 from gsdt_core.models.heads import HEAD_NAMES, HeadSet
 from gsdt_core.precision import Precision
+from gsdt_core.transfer import to_device
 
 _ACTIVATIONS: dict[type[nn.Module], tuple[str, list[float]]] = {
     nn.ReLU: ("relu", []),
@@ -236,7 +238,7 @@ class FastDeformConv(nn.Module):
         if n > 1:
             first += (torch.arange(n, device=x.device, dtype=torch.int32) * (hp * wp)).view(n, 1, 1, 1)
         corners = torch.tensor([0, 1, wp, wp + 1], device=x.device, dtype=torch.int32)
-        index = (first.unsqueeze(-1) + corners).view(-1, 4)  # [N*H'*W'*K, 4], int32 (< 2**31 table rows)
+        index = (first.unsqueeze(-1) + corners).reshape(-1, 4)  # [N*H'*W'*K, 4], int32 (< 2**31 table rows)
         weights = weights.view(-1, 4)
         rows = table.view(-1, c)
         out = torch.empty((n * h_out * w_out, self.weight_k.shape[1]), dtype=dtype, device=x.device)
@@ -565,6 +567,18 @@ def _no_edge_affine(layer: nn.Module) -> tuple[Tensor, Tensor]:
     raise TypeError(f"{type(layer).__name__} is not a GraphConv")
 
 
+def _window_subgraph(graph: BipartiteGraph) -> tuple[Tensor, Tensor, Tensor]:
+    """``(window [M], src [2E], dst [2E])``: the pixel nodes with edges (sorted) and the graph's directed edges
+    renumbered over the subgraph of those pixels (0..M-1) then the tracklets (M..M+T-1)."""
+    window = torch.unique(graph.pixel)  # [M]
+    m, p, t = window.numel(), graph.num_pixels, graph.num_tracklets
+    slot = torch.full((p + t,), -1, dtype=torch.long, device=window.device)
+    slot[window] = torch.arange(m, device=window.device)
+    slot[p:] = torch.arange(m, m + t, device=window.device)
+    src, dst = graph.directed_edges()
+    return window, slot[src], slot[dst]
+
+
 class CollapsedGNN(GSDT):
     """A GSDT whose GNN layers are all GraphConv (residual, if any, folded in: ``ResidualGraphConv``) and whose
     inference reads the last layer only.
@@ -602,16 +616,11 @@ class CollapsedGNN(GSDT):
         pixels = features.permute(0, 2, 3, 1).reshape(p, c)  # NHWC rows, a view when channels-last
         out = torch.addmm(self.far_bias.to(dtype), pixels.to(dtype), self.far_weight.to(dtype))  # [P, C]
         if tracklets is not None and tracklets.num:
-            graph = self.graph(features, tracklets)
-            window = torch.unique(graph.pixel)  # [M] pixel nodes with edges
-            m, t = window.numel(), tracklets.num
-            # subgraph nodes: the window pixels, then the tracklets
-            slot = torch.full((p + t,), -1, dtype=torch.long, device=features.device)
-            slot[window] = torch.arange(m, device=features.device)
-            slot[p:] = torch.arange(m, m + t, device=features.device)
-            src, dst = graph.directed_edges()
+            # The subgraph's indices on the host (data-dependent sizes: no device sync), then one copy each.
+            window, sub_src, sub_dst = (to_device(i, features.device)
+                                        for i in _window_subgraph(self.host_graph(features.shape, tracklets)))
+            m = window.numel()
             x = torch.cat([pixels[window].to(dtype), tracklets.features.to(dtype)], dim=0)  # [M + T, C]
-            sub_src, sub_dst = slot[src], slot[dst]
             for layer in self.gnn:
                 x = layer(x, sub_src, sub_dst)
             out[window] = x[:m]
@@ -628,6 +637,9 @@ def detect(heads: nn.Module, feat: Tensor, k: int, down_ratio: int) -> DecodedDe
 
 @contextlib.contextmanager
 def _no_autocast(device: torch.device):  # type: ignore[no-untyped-def]
+    if not torch.amp.is_autocast_available(device.type):  # e.g. the meta device: nothing to switch off
+        yield
+        return
     with torch.autocast(device_type=device.type, enabled=False):
         yield
 

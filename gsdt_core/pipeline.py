@@ -28,6 +28,7 @@ from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
 from gsdt_core.precision import Precision, autocast_context, resolve_precision
 from gsdt_core.tracking import Tracker, TrackerConfig, TrackState
+from gsdt_core.transfer import to_device
 from gsdt_core.weights import default_weights_path
 
 STATE_FORMAT = "gsdt-stream-v1"
@@ -106,7 +107,8 @@ class StreamState:
         tracker: ids, Kalman states, embeddings and lifecycle of the stream's tracks.
         node_ids: ``[T]`` int64 ids of the tracks used as graph nodes in the next frame.
         node_boxes: ``[T, 4]`` float32 x1, y1, x2, y2 original pixels of those tracks in the last frame.
-        node_features: ``[T, C]`` float32 RoIAlign crops of the last frame's backbone map at those boxes.
+        node_features: ``[T, C]`` float32 RoIAlign crops of the last frame's backbone map at those boxes, a tensor
+            on the engine's device (kept there between frames: no copy back to the host per frame).
     """
 
     def __init__(self, options: StreamOptions, tracker: Tracker, channels: int) -> None:
@@ -114,7 +116,7 @@ class StreamState:
         self.tracker = tracker
         self.node_ids = np.zeros((0,), dtype=np.int64)
         self.node_boxes = np.zeros((0, 4), dtype=np.float32)
-        self.node_features = np.zeros((0, channels), dtype=np.float32)
+        self.node_features = torch.zeros((0, channels), dtype=torch.float32)
 
     @property
     def frame_index(self) -> int:
@@ -135,7 +137,7 @@ class StreamState:
             "tracker": self.tracker.to_bytes(),
             "node_ids": arr(self.node_ids),
             "node_boxes": arr(self.node_boxes),
-            "node_features": arr(self.node_features),
+            "node_features": arr(self.node_features.detach().float().cpu().numpy()),
         }, use_bin_type=True)
 
     @classmethod
@@ -151,7 +153,7 @@ class StreamState:
         state = cls(StreamOptions(**blob["options"]), Tracker.from_bytes(blob["tracker"]), features.shape[1])
         state.node_ids = arr(blob["node_ids"])
         state.node_boxes = arr(blob["node_boxes"])
-        state.node_features = features
+        state.node_features = torch.from_numpy(features.astype(np.float32, copy=False))
         return state
 
 
@@ -384,15 +386,16 @@ class Engine:
         for b, (s, lb) in enumerate(zip(states, lbs)):
             if len(s.node_ids) == 0:
                 continue
-            feats.append(s.node_features)
-            boxes.append(lb.to_input(s.node_boxes))
+            feats.append(to_device(s.node_features, self.device))  # there already, unless just restored
+            boxes.append(lb.to_input(s.node_boxes).astype(np.float32))
             index.append(np.full(len(s.node_ids), b, dtype=np.int64))
         if not feats:
             return TrackletBatch.empty(self.model.channels, self.device)
+        # Boxes and image indices stay on the host, where the graph is built (GSDT.host_graph).
         return TrackletBatch(
-            features=torch.from_numpy(np.concatenate(feats)).to(self.device),
-            boxes=torch.from_numpy(np.concatenate(boxes)).to(self.device),
-            batch_index=torch.from_numpy(np.concatenate(index)).to(self.device),
+            features=torch.cat(feats),
+            boxes=torch.from_numpy(np.concatenate(boxes)),
+            batch_index=torch.from_numpy(np.concatenate(index)),
         )
 
     def _cache_nodes(self, states: Sequence[StreamState], lbs: Sequence[Letterbox],
@@ -405,11 +408,13 @@ class Engine:
             boxes.append(node_boxes.astype(np.float32))
             index.append(np.full(len(node_ids), b, dtype=np.int64))
         all_boxes = np.concatenate([lb.to_input(bx) for bx, lb in zip(boxes, lbs)]) if boxes else np.zeros((0, 4))
+        # Boxes on the host (roi_align lays out its sampling grid there); the crops stay on the device for the
+        # next frame's graph.
         crops = self.model.crop_tracklets(
             features,  # bf16 stays bf16: roi_align widens the rows it reads
-            torch.from_numpy(all_boxes.astype(np.float32)).to(self.device),
-            torch.from_numpy(np.concatenate(index)).to(self.device),
-        ).cpu().numpy().astype(np.float32)
+            torch.from_numpy(all_boxes.astype(np.float32)),
+            torch.from_numpy(np.concatenate(index)),
+        ).float()  # [T, C]
         start = 0
         for s, node_ids, node_boxes in zip(states, ids, boxes):
             n = len(node_ids)

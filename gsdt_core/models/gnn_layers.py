@@ -68,14 +68,22 @@ class GraphConv(nn.Module):
         out = F.linear(x, self.lin_root.weight, self.lin_rel.bias)  # rho1 of every node [N, C]
         return self.add_neighbours(out, x, src, dst)
 
-    def add_neighbours(self, out: Tensor, x: Tensor, src: Tensor, dst: Tensor) -> Tensor:
+    def add_neighbours(self, out: Tensor, x: Tensor, src: Tensor, dst: Tensor, sparse: bool | None = None) -> Tensor:
         """``out [N, C]`` plus the rho2 term of every node's neighbours in ``x [N, C]`` (in place, returned).
 
-        Only the nodes with neighbours (the tracklets and the pixels of their windows, a few % of a frame's
-        pixels) get the term: the sum and the product run over those M rows instead of all N.
+        ``sparse`` (default: on CPU): only the nodes with neighbours (the tracklets and the pixels of their
+        windows, a few % of a frame's pixels) get the term, the sum and the product over those M rows instead of
+        all N. Finding them (``torch.unique``) has a data-dependent size, which on a GPU is a device-to-host
+        sync, so there the sum runs densely over all N rows (zero where a node has no edges), sync-free.
         """
         if dst.numel() == 0:
             return out
+        if not (x.device.type == "cpu" if sparse is None else sparse):
+            agg = x.new_zeros(x.shape).index_add_(0, dst, x[src])  # [N, C]
+            if self.aggr == "mean":
+                degree = x.new_zeros((x.shape[0],)).index_add_(0, dst, x.new_ones(dst.shape))  # [N]
+                agg = agg / degree.clamp_(min=1.0).unsqueeze(-1)
+            return out.add_(F.linear(agg, self.lin_rel.weight).to(out.dtype))
         nodes, slot = torch.unique(dst, return_inverse=True)  # [M], [E]
         agg = x.new_zeros((nodes.numel(), x.shape[1])).index_add_(0, slot, x[src])  # [M, C]
         if self.aggr == "mean":

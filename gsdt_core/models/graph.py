@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from gsdt_core.transfer import to_device
+
 
 @dataclass(frozen=True)
 class BipartiteGraph:
@@ -38,6 +40,11 @@ class BipartiteGraph:
     @property
     def num_pairs(self) -> int:
         return int(self.pixel.numel())
+
+    def to(self, device: torch.device | str) -> "BipartiteGraph":
+        """The same graph with its index tensors on ``device`` (from the host: pinned, non-blocking on CUDA)."""
+        return BipartiteGraph(self.num_pixels, self.num_tracklets, to_device(self.tracklet, device),
+                              to_device(self.pixel, device))
 
     def directed_edges(self) -> tuple[Tensor, Tensor]:
         """``(src [2E], dst [2E])`` node indices: messages tracklet -> pixel, then pixel -> tracklet."""

@@ -23,9 +23,10 @@ class TrackletBatch:
     """Tracklets of frame t-1 for every image of a batch.
 
     Attributes:
-        features: ``[T, C]`` node features (RoIAlign crops of frame t-1's backbone map).
+        features: ``[T, C]`` node features (RoIAlign crops of frame t-1's backbone map), on the model's device.
         boxes: ``[T, 4]`` float32 x1, y1, x2, y2 in network-input pixels (frame t-1); their centres place the windows.
-        batch_index: ``[T]`` int64, the image of the batch each tracklet belongs to.
+            Best on the host: the graph is built there (``GSDT.host_graph``).
+        batch_index: ``[T]`` int64, the image of the batch each tracklet belongs to (host, as ``boxes``).
     """
 
     features: Tensor
@@ -36,8 +37,8 @@ class TrackletBatch:
     def empty(channels: int, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> "TrackletBatch":
         return TrackletBatch(
             features=torch.zeros((0, channels), device=device, dtype=dtype),
-            boxes=torch.zeros((0, 4), device=device, dtype=torch.float32),
-            batch_index=torch.zeros((0,), device=device, dtype=torch.long),
+            boxes=torch.zeros((0, 4), dtype=torch.float32),
+            batch_index=torch.zeros((0,), dtype=torch.long),
         )
 
     @property
@@ -153,10 +154,21 @@ class GSDT(nn.Module):
         return maps
 
     def graph(self, features: Tensor, tracklets: TrackletBatch) -> BipartiteGraph:
-        """The tracklet-pixel graph of a batch: ``features [B, C, h, w]`` gives the pixel nodes' grid."""
-        b, _, h, w = features.shape
-        centres = tracklet_centres(tracklets.boxes, self.config.down_ratio)
-        return build_graph(centres, tracklets.batch_index, b, h, w, self.config.window)
+        """The tracklet-pixel graph of a batch on the map's device: ``features [B, C, h, w]`` gives the pixel
+        nodes' grid. Built on the host (``host_graph``) and copied over."""
+        return self.host_graph(features.shape, tracklets).to(features.device)
+
+    def host_graph(self, shape: Sequence[int], tracklets: TrackletBatch) -> BipartiteGraph:
+        """The tracklet-pixel graph of a batch whose map has ``shape`` (B, C, h, w), built on the CPU.
+
+        Why on the host: the windows are clipped at the map's borders, so the number of edges depends on where
+        the tracklets are; built on a GPU, every masked selection would wait for the device to learn its size
+        (a device-to-host sync per frame). The boxes come from the tracker, on the host already (the pipeline
+        hands them over as CPU tensors; boxes on a GPU, as in training, are copied back first).
+        """
+        b, _, h, w = shape
+        centres = tracklet_centres(tracklets.boxes.cpu(), self.config.down_ratio)
+        return build_graph(centres, tracklets.batch_index.cpu(), b, h, w, self.config.window)
 
     def forward_train(self, prev_images: Tensor, images: Tensor, prev_boxes: Sequence[Tensor]) -> GSDTOutput:
         """Training on pairs (t-1, t): both frames through the shared backbone, tracklets cropped from t-1.

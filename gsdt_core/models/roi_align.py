@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from gsdt_core.transfer import to_device
+
 
 def _bilinear_gather(feat: Tensor, batch_idx: Tensor, y: Tensor, x: Tensor) -> Tensor:
     """Bilinear samples of ``feat [B, C, H, W]`` at points ``y, x [R, P]`` of images ``batch_idx [R]`` -> ``[R, P, C]``
@@ -60,8 +62,10 @@ def roi_align(
 
     Args:
         feat: the feature map.
-        boxes: ``[R, 4]`` x1, y1, x2, y2 in input coordinates (multiplied by ``spatial_scale`` to reach the map).
-        batch_idx: ``[R]`` int64, the image of ``feat`` each box belongs to.
+        boxes: ``[R, 4]`` x1, y1, x2, y2 in input coordinates (multiplied by ``spatial_scale`` to reach the map);
+            on the host (the sampling grid is laid out there) or on ``feat``'s device (adaptive sampling then
+            reads the largest per-box count back from it).
+        batch_idx: ``[R]`` int64, the image of ``feat`` each box belongs to (beside ``boxes``).
         output_size: bins per side.
         spatial_scale: map pixels per input pixel (1 / stride).
         sampling_ratio: samples per bin side; -1 chooses ``ceil(roi side / output_size)`` per box (adaptive).
@@ -82,7 +86,7 @@ def roi_align(
         roi_w, roi_h = roi_w.clamp(min=1.0), roi_h.clamp(min=1.0)
     bin_w, bin_h = roi_w / output_size, roi_h / output_size
     if sampling_ratio > 0:
-        gw = torch.full((r,), sampling_ratio, device=feat.device, dtype=torch.long)
+        gw = torch.full((r,), sampling_ratio, device=boxes.device, dtype=torch.long)
         gh = gw.clone()
     else:
         gw = torch.ceil(roi_w / output_size).clamp(min=1).long()
@@ -90,9 +94,9 @@ def roi_align(
     g_max_w = int(gw.max().item()) if sampling_ratio <= 0 else sampling_ratio
     g_max_h = int(gh.max().item()) if sampling_ratio <= 0 else sampling_ratio
     # Sample grid [R, S, S', P, P'] padded to the largest per-box count; padded samples get zero weight.
-    p = torch.arange(output_size, device=feat.device, dtype=torch.float32)
-    iy = torch.arange(g_max_h, device=feat.device, dtype=torch.float32)
-    ix = torch.arange(g_max_w, device=feat.device, dtype=torch.float32)
+    p = torch.arange(output_size, device=boxes.device, dtype=torch.float32)
+    iy = torch.arange(g_max_h, device=boxes.device, dtype=torch.float32)
+    ix = torch.arange(g_max_w, device=boxes.device, dtype=torch.float32)
     ys = (y1.view(r, 1, 1) + p.view(1, -1, 1) * bin_h.view(r, 1, 1)
           + (iy.view(1, 1, -1) + 0.5) * (bin_h / gh).view(r, 1, 1))  # [R, out, gh]
     xs = (x1.view(r, 1, 1) + p.view(1, -1, 1) * bin_w.view(r, 1, 1)
@@ -102,10 +106,14 @@ def roi_align(
     yy = ys.view(r, output_size, 1, g_max_h, 1).expand(r, output_size, output_size, g_max_h, g_max_w)
     xx = xs.view(r, 1, output_size, 1, g_max_w).expand(r, output_size, output_size, g_max_h, g_max_w)
     weight = (wy.view(r, 1, 1, g_max_h, 1) * wx.view(r, 1, 1, 1, g_max_w)).expand_as(yy)
-    vals = _bilinear_gather(feat, batch_idx, yy.reshape(r, -1), xx.reshape(r, -1))  # [R, P, C]
+    # The sample grid is computed where the boxes are (on the host in the pipeline: the sample counts above are
+    # read back without a device sync) and goes to the map's device for the gather.
+    dev = feat.device
+    vals = _bilinear_gather(feat, to_device(batch_idx, dev), to_device(yy.reshape(r, -1), dev),
+                            to_device(xx.reshape(r, -1), dev))  # [R, P, C]
     vals = vals.view(r, output_size, output_size, g_max_h * g_max_w, c)
-    weight = weight.reshape(r, output_size, output_size, g_max_h * g_max_w, 1).to(vals.dtype)
-    count = (gh * gw).to(vals.dtype).view(r, 1, 1, 1)
+    weight = to_device(weight.reshape(r, output_size, output_size, g_max_h * g_max_w, 1), dev).to(vals.dtype)
+    count = to_device(gh * gw, dev).to(vals.dtype).view(r, 1, 1, 1)
     out = (vals * weight).sum(dim=3) / count  # [R, out, out, C]
     return out.permute(0, 3, 1, 2).contiguous()
 

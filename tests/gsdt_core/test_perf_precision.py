@@ -14,7 +14,8 @@ import torch
 from gsdt_core.bench import detecting_model
 from gsdt_core.config import light_config, paper_config
 from gsdt_core.decode import decode, top_peaks
-from gsdt_core.fastpath import CollapsedGNN, FastDeformConv, FusedHeadSet, build_inference_net, letterbox_into
+from gsdt_core.fastpath import (CollapsedGNN, FastDeformConv, FusedHeadSet, build_inference_net, detect,
+                               letterbox_into)
 from gsdt_core.letterbox import letterbox_image
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.models.factory import build_model
@@ -394,3 +395,39 @@ def test_precision_modes_parse_to_engine_arguments() -> None:
     assert parse_precision_mode("fp16-mixed") == ("fp16", True)
     with pytest.raises(ValueError, match="expected one of auto, fp32"):
         parse_precision_mode("bf16-fast")
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"], ids=["collapsed-gnn", "layer-by-layer"])
+@pytest.mark.parametrize("config", [
+    light_config().replace(input_width=160, input_height=128, name="t-light"),
+    paper_config().replace(input_width=128, input_height=96, num_gnn_layers=2, head_conv=32, emb_dim=16,
+                           name="t-paper"),
+], ids=["mobilenet", "dla34-dcn"])
+def test_the_device_part_of_a_step_needs_no_value_from_the_device(config, precision: str) -> None:
+    """What a step runs on the model's device -- backbone, graph + GNN with tracklets, heads and peak decoding,
+    the tracklet crops for the next frame -- depends on the host's data only for its shapes: it runs on the
+    meta device, where every operation that must read device values to go on (``.item()``, ``nonzero``,
+    boolean masks, ``unique``, ``bincount``: each a device-to-host sync on a GPU) raises. The graph and RoIAlign's
+    sampling grid are laid out on the host from the tracklet boxes, which the tracker keeps there."""
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    net = build_inference_net(model, resolve_precision(precision, torch.device("cpu"))).to("meta")
+    assert isinstance(net, CollapsedGNN) == (precision == "fp32")
+    meta = torch.device("meta")
+    c, layer = model.channels, config.num_gnn_layers
+    boxes = torch.tensor([[10.0, 8.0, 40.0, 70.0], [-20.0, 30.0, 12.0, 90.0], [90.0, 40.0, 150.0, 126.0]])
+    index = torch.tensor([0, 0, 1])  # host tensors, as the pipeline hands them over
+    tracklets = TrackletBatch(torch.empty(3, c, device=meta), boxes, index)
+    with torch.inference_mode():
+        features = net.backbone(torch.empty(2, 3, config.input_height, config.input_width, device=meta))
+        maps = net.layer_maps(features, tracklets, [layer], dtype=torch.float32)
+        dets = detect(net.heads[layer], maps[layer], 20, config.down_ratio)
+        crops = net.crop_tracklets(features, boxes, index)
+    h, w = config.input_height // config.down_ratio, config.input_width // config.down_ratio
+    assert features.device == meta and tuple(features.shape) == (2, c, h, w)
+    assert dets.scores.device == meta and tuple(dets.scores.shape) == (2, 20)
+    assert tuple(dets.boxes.shape) == (2, 20, 4) and tuple(dets.embeddings.shape) == (2, 20, config.emb_dim)
+    assert crops.device == meta and tuple(crops.shape) == (3, c)
+    # and the checks bite: a data-dependent operation on the device does raise here
+    with pytest.raises((NotImplementedError, RuntimeError)):
+        torch.unique(dets.scores)

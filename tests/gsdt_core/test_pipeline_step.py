@@ -72,7 +72,7 @@ def test_step_runs_end_to_end_and_caches_tracklet_nodes(engine: Engine, images: 
     # The matched tracks become next frame's graph nodes: one C-dim RoIAlign crop each.
     assert len(state.node_ids) > 0
     assert state.node_features.shape == (len(state.node_ids), engine.model.channels)
-    assert np.isfinite(state.node_features).all() and np.abs(state.node_features).sum() > 0
+    assert torch.isfinite(state.node_features).all() and state.node_features.abs().sum() > 0
     second = engine.step(state, images[1])
     assert second.frame_index == 2
     assert {"backbone", "gnn_heads", "decode", "association", "total"} <= set(second.timings_ms)

@@ -82,3 +82,18 @@ def test_graphconv_mean_divides_by_the_number_of_neighbours() -> None:
         torch.testing.assert_close(out[outside], rho1(x[outside]))
     with pytest.raises(ValueError, match="'add' or 'mean'"):
         GraphConv(8, aggr="max")
+
+
+@pytest.mark.parametrize("aggr", ["add", "mean"])
+def test_graphconv_dense_neighbour_sum_equals_the_sparse_one(aggr: str) -> None:
+    # The GPU path sums over every node (no torch.unique, whose data-dependent size would sync the device);
+    # the CPU path over the nodes with edges only. Both on the CPU here: the same values.
+    g, x = _graph()
+    layer = GraphConv(8, aggr=aggr)
+    src, dst = g.directed_edges()
+    with torch.no_grad():
+        root = torch.nn.functional.linear(x, layer.lin_root.weight, layer.lin_rel.bias)
+        sparse = layer.add_neighbours(root.clone(), x, src, dst, sparse=True)
+        dense = layer.add_neighbours(root.clone(), x, src, dst, sparse=False)
+    torch.testing.assert_close(dense, sparse, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(dense, root)  # the neighbour term is there
