@@ -29,7 +29,6 @@ import contextlib
 import copy
 from collections.abc import Sequence
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -37,7 +36,7 @@ from torch import Tensor, nn
 
 from gsdt_core.config import ModelConfig
 from gsdt_core.decode import DecodedDetections, assemble, decode, gather_cells, top_peaks
-from gsdt_core.letterbox import PAD_VALUE, Letterbox, letterbox_params
+from gsdt_core.letterbox import PAD_VALUE, Letterbox, PreparedFrame, prepare_frame
 from gsdt_core.models.backbones.dla import BasicBlock, NeckConv, Root
 from gsdt_core.models.backbones.mobilenet import _TAPS, InvertedResidual, MobileNetV2Backbone
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
@@ -705,25 +704,28 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
         return GSDT(backbone, gnn, heads, config).to(device).eval()
 
 
-def letterbox_into(image_bgr: np.ndarray, out: np.ndarray) -> Letterbox:
-    """Letterbox ``image_bgr`` ([H, W, 3] BGR uint8) into ``out`` ([th, tw, 3] float32, RGB in [0, 1], written).
+def letterbox_into(frame: np.ndarray | PreparedFrame, out: np.ndarray) -> Letterbox:
+    """Letterbox ``frame`` ([H, W, 3] BGR uint8, or one already resized by ``prepare_frame``) into ``out``
+    ([th, tw, 3] float32, RGB in [0, 1], written).
 
     The same values as ``letterbox_image`` (INTER_AREA resize, grey 127.5 padding, / 255), laid out HWC so that
     a batch ``[B, th, tw, 3]`` is the channels-last ``[B, 3, th, tw]`` network input without another copy; only
     the padding bands and the image area are written, once each.
+
+    Raises:
+        ValueError: not a BGR uint8 image, or a frame prepared for another input size.
     """
-    if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
-        raise ValueError(f"expected a BGR uint8 image [H, W, 3], got {image_bgr.dtype} {image_bgr.shape}")
     th, tw = out.shape[:2]
-    h, w = image_bgr.shape[:2]
-    lb, new_w, new_h, left, top = letterbox_params(w, h, tw, th)
+    if not isinstance(frame, PreparedFrame):
+        frame = prepare_frame(frame, tw, th)
+    elif (frame.width, frame.height) != (tw, th):
+        raise ValueError(f"frame prepared for a {frame.width}x{frame.height} input, the network takes {tw}x{th}")
+    new_h, new_w = frame.rgb.shape[:2]
+    left, top = frame.left, frame.top
     pad = np.float32(PAD_VALUE) * np.float32(1 / 255.0)
     out[:top] = pad
     out[top + new_h:] = pad
     out[top:top + new_h, :left] = pad
     out[top:top + new_h, left + new_w:] = pad
-    resized = cv2.resize(image_bgr, (new_w, new_h), interpolation=cv2.INTER_AREA) \
-        if (new_w, new_h) != (w, h) else image_bgr
-    rgb = cv2.cvtColor(resized, cv2.COLOR_BGR2RGB)
-    np.multiply(rgb, np.float32(1 / 255.0), out=out[top:top + new_h, left:left + new_w], casting="unsafe")
-    return lb
+    np.multiply(frame.rgb, np.float32(1 / 255.0), out=out[top:top + new_h, left:left + new_w], casting="unsafe")
+    return frame.letterbox

@@ -50,6 +50,35 @@ def letterbox_params(width: int, height: int, target_w: int, target_h: int) -> t
     return Letterbox(ratio, float(left), float(top), width, height), new_w, new_h, left, top
 
 
+@dataclass(frozen=True)
+class PreparedFrame:
+    """A frame resized for a ``width`` x ``height`` network input but not yet padded or scaled: the part of the
+    letterbox that can run ahead of the batch (on the thread that decoded the frame), 1 byte per value.
+
+    Attributes:
+        rgb: ``[new_h, new_w, 3]`` uint8 RGB, the resized frame, placed at (``left``, ``top``) of the input.
+        letterbox: the transform back to the original frame.
+    """
+
+    rgb: np.ndarray
+    letterbox: Letterbox
+    left: int
+    top: int
+    width: int
+    height: int
+
+
+def prepare_frame(image_bgr: np.ndarray, target_w: int, target_h: int) -> PreparedFrame:
+    """``[H, W, 3]`` BGR uint8 -> the resized RGB frame for a ``target_w`` x ``target_h`` input (INTER_AREA)."""
+    if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
+        raise ValueError(f"expected a BGR uint8 image [H, W, 3], got {image_bgr.dtype} {image_bgr.shape}")
+    h, w = image_bgr.shape[:2]
+    lb, new_w, new_h, left, top = letterbox_params(w, h, target_w, target_h)
+    resized = cv2.resize(image_bgr, (new_w, new_h), interpolation=cv2.INTER_AREA) \
+        if (new_w, new_h) != (w, h) else image_bgr
+    return PreparedFrame(cv2.cvtColor(resized, cv2.COLOR_BGR2RGB), lb, left, top, target_w, target_h)
+
+
 def letterbox_image(image_bgr: np.ndarray, target_w: int, target_h: int) -> tuple[np.ndarray, Letterbox]:
     """``[H, W, 3]`` BGR uint8 -> (``[3, target_h, target_w]`` float32 RGB in [0, 1], transform)."""
     if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:

@@ -22,7 +22,7 @@ import torch
 from gsdt_core.config import ModelConfig
 from gsdt_core.decode import DecodedDetections
 from gsdt_core.fastpath import build_inference_net, detect, letterbox_into
-from gsdt_core.letterbox import Letterbox, letterbox_image
+from gsdt_core.letterbox import Letterbox, PreparedFrame, letterbox_image, prepare_frame
 from gsdt_core.models.checkpoint import load_checkpoint
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
@@ -258,19 +258,30 @@ class Engine:
         tracker = Tracker(options.tracker_config(), frame_rate=options.fps)
         return StreamState(options, tracker, self.model.channels)
 
-    def step(self, state: StreamState, image: np.ndarray) -> FrameResult:
+    def step(self, state: StreamState, image: np.ndarray | PreparedFrame) -> FrameResult:
         return self.step_batch([state], [image])[0]
+
+    def prepare(self, image: np.ndarray) -> PreparedFrame:
+        """The part of a frame's letterbox that can run before its batch (resize, RGB): on the thread that
+        decoded it, say, so that the step itself only pads and scales it into the batch buffer.
+
+        Raises:
+            ValueError: not a BGR uint8 ``[H, W, 3]`` image.
+        """
+        return prepare_frame(image, self.config.input_width, self.config.input_height)
 
     def _layer_of(self, state: StreamState) -> int:
         return self.model.num_layers if state.options.layer is None else state.options.layer
 
     @torch.inference_mode()
-    def step_batch(self, states: Sequence[StreamState], images: Sequence[np.ndarray]) -> list[FrameResult]:
+    def step_batch(self, states: Sequence[StreamState],
+                   images: Sequence[np.ndarray | PreparedFrame]) -> list[FrameResult]:
         """One frame for each stream, with one batched network forward; each state advances by one frame.
 
         Args:
             states: distinct streams (never the same stream twice in one batch).
-            images: one BGR uint8 ``[H, W, 3]`` frame per stream, of any size.
+            images: one BGR uint8 ``[H, W, 3]`` frame per stream, of any size, or the frame already resized
+                by ``prepare``.
         """
         if len(states) != len(images):
             raise ValueError(f"got {len(states)} streams and {len(images)} images")
@@ -304,7 +315,7 @@ class Engine:
             r.timings_ms = dict(timings)
         return results
 
-    def _detect(self, states: Sequence[StreamState], images: Sequence[np.ndarray]
+    def _detect(self, states: Sequence[StreamState], images: Sequence[np.ndarray | PreparedFrame]
                 ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], list[Letterbox], torch.Tensor,
                            dict[str, float]]:
         """The network part of a step: letterbox, backbone, graph + GNN with the states' cached tracklets,
@@ -322,7 +333,12 @@ class Engine:
         else:
             inputs, boxes_lb = [], []
             for img in images:
-                chw, lb = letterbox_image(img, cfg.input_width, cfg.input_height)
+                if isinstance(img, PreparedFrame):
+                    hwc = np.empty((cfg.input_height, cfg.input_width, 3), dtype=np.float32)
+                    lb = letterbox_into(img, hwc)
+                    chw = np.ascontiguousarray(hwc.transpose(2, 0, 1))
+                else:
+                    chw, lb = letterbox_image(img, cfg.input_width, cfg.input_height)
                 inputs.append(chw)
                 boxes_lb.append(lb)
             batch = torch.from_numpy(np.stack(inputs)).to(self.device, non_blocking=True)
@@ -358,7 +374,8 @@ class Engine:
         }
         return per_layer, boxes_lb, features, timings
 
-    def _letterbox_batch(self, images: Sequence[np.ndarray]) -> tuple[torch.Tensor, list[Letterbox]]:
+    def _letterbox_batch(self, images: Sequence[np.ndarray | PreparedFrame]
+                         ) -> tuple[torch.Tensor, list[Letterbox]]:
         """Letterbox every frame straight into one ``[B, H, W, 3]`` float32 host buffer (pinned on CUDA, reused
         across steps of the same batch size) and hand it over as the channels-last ``[B, 3, H, W]`` input."""
         cfg = self.config

@@ -13,7 +13,7 @@ from fastapi import FastAPI
 
 from service.decoding import ImageLimits
 from service.deps import Runtime
-from service.engine import load_engine, state_factory
+from service.engine import frame_preparer, load_engine, state_factory
 from service.errors import install_error_handlers
 from service.memory import keep_freed_memory
 from service.metrics import ServiceMetrics
@@ -88,6 +88,7 @@ def create_app(
             service_metrics,
             decode_pool,
             ImageLimits(max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels),
+            prepare=frame_preparer(model, settings),
         )
         service_metrics.bind(
             live_sessions=session_manager.live_count,

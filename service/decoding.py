@@ -8,6 +8,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from enum import Enum
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -17,6 +18,9 @@ from api_schemas import ChannelOrder, ErrorKind, FrameEnvelope, MsgpackDecodeErr
 from api_schemas.codec import MSGPACK_MEDIA_TYPES
 from service.errors import ApiError
 from service.settings import ENVELOPE_OVERHEAD
+
+if TYPE_CHECKING:
+    from gsdt_core.letterbox import PreparedFrame
 
 JPEG_MAGIC = b"\xff\xd8\xff"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -51,12 +55,22 @@ class ImageLimits:
 
 @dataclass(frozen=True)
 class DecodedFrame:
-    """A frame ready for the tracker."""
+    """A frame ready for the tracker.
+
+    ``prepared``: the frame already resized for the network (``Engine.prepare``, on the decode thread), which the
+    engine then steps on instead of ``image``; ``prepare_ms`` the time that took.
+    """
 
     image: np.ndarray  # BGR uint8 [H, W, 3], C-contiguous
     frame_index: int | None
     timestamp: float | None
     decode_ms: float
+    prepared: PreparedFrame | None = None
+    prepare_ms: float = 0.0
+
+    @property
+    def network_input(self) -> np.ndarray | PreparedFrame:
+        return self.image if self.prepared is None else self.prepared
 
 
 def media_type(content_type: str | None) -> str:

@@ -10,6 +10,9 @@ from service.errors import ApiError
 from service.settings import Settings
 
 if TYPE_CHECKING:
+    import numpy as np
+
+    from gsdt_core.letterbox import PreparedFrame
     from gsdt_core.pipeline import Engine, StreamState
 
 
@@ -55,3 +58,12 @@ def state_factory(engine: Engine) -> Callable[[SessionOptions], StreamState]:
         )
 
     return new_state
+
+
+def frame_preparer(engine: Engine, settings: Settings) -> Callable[[np.ndarray], PreparedFrame] | None:
+    """``engine.prepare`` where frames are to be resized on their decode thread (``GSDT_RESIZE_IN_DECODER``;
+    unset: when the engine runs on a GPU), else None."""
+    wanted = settings.resize_in_decoder
+    if wanted is None:
+        wanted = engine.device.type == "cuda"
+    return engine.prepare if wanted else None

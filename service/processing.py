@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor
 from typing import TYPE_CHECKING
+
+import numpy as np
 
 from api_schemas import ErrorKind, FrameResponse, TrackOut, TrackState
 from service.decoding import BodyKind, DecodedFrame, ImageFormat, ImageLimits, decode_frame
@@ -15,6 +19,7 @@ from service.sessions import Session, SessionManager
 from service.worker import InferenceWorker, JobOutput, WorkerStopped
 
 if TYPE_CHECKING:
+    from gsdt_core.letterbox import PreparedFrame
     from gsdt_core.pipeline import FrameResult
 
 
@@ -31,6 +36,8 @@ def to_response(
 ) -> FrameResponse:
     result: FrameResult = output.result
     timings = {"image_decode": decoded.decode_ms, "queue": output.queue_ms}
+    if decoded.prepared is not None:
+        timings["resize"] = decoded.prepare_ms  # on the decode thread, ahead of the batch
     for stage, ms in result.timings_ms.items():
         if stage in ENGINE_NOT_TIMINGS:
             continue
@@ -64,17 +71,29 @@ class FrameProcessor:
         metrics: ServiceMetrics,
         decode_pool: Executor,
         limits: ImageLimits,
+        prepare: Callable[[np.ndarray], PreparedFrame] | None = None,
     ) -> None:
         self.sessions = sessions
         self.worker = worker
         self.metrics = metrics
         self.decode_pool = decode_pool
         self.limits = limits
+        # prepare: the engine's resize to its input, run on the decode thread right after decoding (off the
+        # worker's critical path); None leaves the whole letterbox to the step.
+        self.prepare = prepare
         self._finishing: set[asyncio.Task[FrameResponse]] = set()
 
     async def decode(self, data: bytes, kind: BodyKind | None, declared: ImageFormat | None) -> DecodedFrame:
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self.decode_pool, decode_frame, data, kind, declared, self.limits)
+        return await loop.run_in_executor(self.decode_pool, self._decode, data, kind, declared)
+
+    def _decode(self, data: bytes, kind: BodyKind | None, declared: ImageFormat | None) -> DecodedFrame:
+        frame = decode_frame(data, kind, declared, self.limits)
+        if self.prepare is None:
+            return frame
+        start = time.perf_counter()
+        prepared = self.prepare(frame.image)
+        return dataclasses.replace(frame, prepared=prepared, prepare_ms=(time.perf_counter() - start) * 1e3)
 
     @staticmethod
     def _order(session: Session, requested: int | None, skipped: int) -> int | FrameResponse:
@@ -140,7 +159,7 @@ class FrameProcessor:
                 assert cached is not None
                 return cached
             try:
-                future = self.worker.submit(session.session_id, session.state, decoded.image)
+                future = self.worker.submit(session.session_id, session.state, decoded.network_input)
             except WorkerStopped as exc:
                 raise ApiError(503, ErrorKind.NOT_READY, str(exc)) from exc
             finish = asyncio.ensure_future(

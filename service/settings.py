@@ -41,6 +41,11 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(default=4096 * 2304, ge=64 * 64)
     ws_queue_size: int = Field(default=4, ge=1, le=1024, description="frames buffered per WebSocket stream")
     decode_threads: int = Field(default=2, ge=1, le=64)
+    resize_in_decoder: bool | None = Field(
+        default=None,
+        description="resize each frame to the network input on its decode thread, ahead of its batch; unset: "
+        "on a GPU (where the step would wait on the host for it), off on a CPU (the same cores do it either way)",
+    )
     torch_threads: int | None = Field(default=None, ge=1, description="torch intra-op threads; unset: torch's")
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field(
         default=(), description="comma-separated keys; empty: no authentication"

@@ -15,13 +15,15 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 if TYPE_CHECKING:
+    from gsdt_core.letterbox import PreparedFrame
     from gsdt_core.pipeline import FrameResult, StreamState
 
 log = logging.getLogger(__name__)
 
 
 class BatchEngine(Protocol):
-    def step_batch(self, states: list[StreamState], images: list[np.ndarray]) -> list[FrameResult]: ...
+    def step_batch(self, states: list[StreamState],
+                   images: list[np.ndarray | PreparedFrame]) -> list[FrameResult]: ...
 
 
 class WorkerState(str, Enum):
@@ -48,7 +50,7 @@ class JobOutput:
 class _Job:
     key: str
     state: StreamState
-    image: np.ndarray
+    image: np.ndarray | PreparedFrame  # BGR uint8 [H, W, 3], or already resized by Engine.prepare
     loop: asyncio.AbstractEventLoop
     future: asyncio.Future[JobOutput]
     submitted: float = field(default_factory=time.perf_counter)
@@ -115,7 +117,8 @@ class InferenceWorker:
         for job in leftover:
             self._resolve(job, None, WorkerStopped("the service is shutting down"))
 
-    def submit(self, key: str, state: StreamState, image: np.ndarray) -> asyncio.Future[JobOutput]:
+    def submit(self, key: str, state: StreamState,
+               image: np.ndarray | PreparedFrame) -> asyncio.Future[JobOutput]:
         """Queue one frame; the future resolves on the calling event loop."""
         loop = asyncio.get_running_loop()
         job = _Job(key=key, state=state, image=image, loop=loop, future=loop.create_future())

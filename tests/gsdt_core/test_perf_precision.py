@@ -16,7 +16,7 @@ from gsdt_core.config import light_config, paper_config
 from gsdt_core.decode import decode, top_peaks
 from gsdt_core.fastpath import (CollapsedGNN, FastDeformConv, FusedHeadSet, build_inference_net, detect,
                                letterbox_into)
-from gsdt_core.letterbox import letterbox_image
+from gsdt_core.letterbox import letterbox_image, prepare_frame
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import TrackletBatch
@@ -178,6 +178,12 @@ def test_letterbox_into_gives_the_reference_values(frames: list[np.ndarray]) -> 
         lb2 = letterbox_into(image, out)
         assert lb2 == lb
         np.testing.assert_array_equal(out.transpose(2, 0, 1), chw)
+        # resized ahead (on a decode thread), padded and scaled in the step: the same input
+        out2 = np.full_like(out, np.nan)
+        assert letterbox_into(prepare_frame(image, tw, th), out2) == lb
+        np.testing.assert_array_equal(out2, out)
+    with pytest.raises(ValueError, match="prepared for a 320x256 input, the network takes 640x480"):
+        letterbox_into(prepare_frame(frames[0], 320, 256), np.empty((480, 640, 3), dtype=np.float32))
 
 
 def test_auto_precision_falls_back_to_fp32_without_fast_bf16(monkeypatch: pytest.MonkeyPatch) -> None:

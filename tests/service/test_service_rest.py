@@ -43,6 +43,24 @@ def test_rest_session_gives_the_same_tracks_as_in_process(
     assert info.live_tracks > 0
 
 
+def test_frames_resized_on_the_decode_thread_give_the_same_tracks(
+    make_server, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    # GSDT_RESIZE_IN_DECODER (the GPU default): the resize runs ahead of the batch; the tracks do not change.
+    live = make_server(resize_in_decoder=True)
+    expected = run_in_process(engine, tud_images[:12], StreamOptions(fps=25))
+    sid = _session(live.url, fps=25)
+    got = []
+    with httpx.Client(base_url=live.url) as http:
+        for jpeg in tud_jpegs[:12]:
+            response = http.post(f"/v1/sessions/{sid}/frames", content=jpeg, headers=JPEG)
+            assert response.status_code == 200, response.text
+            result = FrameResponse.model_validate_json(response.content)
+            assert result.timings_ms["resize"] > 0.0  # done, and on the decode thread
+            got.append(result)
+    assert_same_run(got, expected)
+
+
 def test_msgpack_envelopes_and_results(
     server: LiveServer, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
 ) -> None:
