@@ -108,6 +108,8 @@ class GatedEngine:
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
         self.config = engine.config
+        self.device = engine.device
+        self.prepare = engine.prepare
         self.gate = threading.Event()
         self.gate.set()
         self.entered = threading.Event()
