@@ -14,39 +14,27 @@ from torch import Tensor
 from gsdt_core.transfer import to_device
 
 
-def _bilinear_gather(feat: Tensor, batch_idx: Tensor, y: Tensor, x: Tensor) -> Tensor:
-    """Bilinear samples of ``feat [B, C, H, W]`` at points ``y, x [R, P]`` of images ``batch_idx [R]`` -> ``[R, P, C]``
-    (float32 for a reduced-precision ``feat``)."""
-    _, c, h, w = feat.shape
-    valid = (y >= -1.0) & (y <= h) & (x >= -1.0) & (x <= w)
-    y = y.clamp(min=0.0)
-    x = x.clamp(min=0.0)
-    y0 = y.floor().clamp(max=h - 1)
-    x0 = x.floor().clamp(max=w - 1)
-    y = torch.where(y0 >= h - 1, y0, y)
-    x = torch.where(x0 >= w - 1, x0, x)
-    y1 = (y0 + 1).clamp(max=h - 1)
-    x1 = (x0 + 1).clamp(max=w - 1)
-    ly, lx = y - y0, x - x0
-    hy, hx = 1.0 - ly, 1.0 - lx
-    flat = feat.permute(0, 2, 3, 1).reshape(-1, c)  # [B*H*W, C]
-    base = (batch_idx.view(-1, 1) * (h * w))
-
-    # Reduced-precision maps are read as they are and only the gathered rows are widened: the same values as
-    # widening the whole map first, without copying it.
-    dtype = torch.promote_types(feat.dtype, torch.float32)
-
-    def at(yy: Tensor, xx: Tensor) -> Tensor:
-        idx = base + yy.long() * w + xx.long()  # [R, P]
-        return flat[idx.reshape(-1)].view(*idx.shape, c).to(dtype)
-
-    out = (
-        at(y0, x0) * (hy * hx).unsqueeze(-1)
-        + at(y0, x1) * (hy * lx).unsqueeze(-1)
-        + at(y1, x0) * (ly * hx).unsqueeze(-1)
-        + at(y1, x1) * (ly * lx).unsqueeze(-1)
-    )
-    return out * valid.unsqueeze(-1).to(out.dtype)
+def _axis_weights(pos: Tensor, used: Tensor, size: int) -> tuple[Tensor, Tensor]:
+    """Bilinear weights along one axis of samples at ``pos [R, out, g]`` (map coordinates) on a map ``size``
+    lines long: ``(weights [R, out, S], first [R])`` where ``weights[r, p, s]`` is the summed weight of bin p's
+    samples on line ``first[r] + s`` (S lines cover every box). ``used [R, out, g]``: samples that count (within
+    the box's own sample count); a sample more than one line outside the map weighs 0, one within a line of the
+    border is clamped to it."""
+    used = used & (pos >= -1.0) & (pos <= size)
+    pos = pos.clamp(min=0.0)
+    p0 = pos.floor().clamp(max=size - 1)
+    pos = torch.where(p0 >= size - 1, p0, pos)
+    p1 = (p0 + 1).clamp(max=size - 1)
+    frac = (pos - p0) * used
+    w0, w1 = used.to(pos.dtype) - frac, frac
+    r = pos.shape[0]
+    first = p0.view(r, -1).amin(dim=1)  # [R]
+    span = int((p1.view(r, -1).amax(dim=1) - first).max().item()) + 1 if r else 1
+    local0 = (p0 - first.view(r, 1, 1)).long()
+    local1 = (p1 - first.view(r, 1, 1)).long()
+    weights = pos.new_zeros((r, pos.shape[1], span))
+    weights.scatter_add_(2, local0, w0).scatter_add_(2, local1, w1)
+    return weights, first.long()
 
 
 def roi_align(
@@ -101,19 +89,26 @@ def roi_align(
           + (iy.view(1, 1, -1) + 0.5) * (bin_h / gh).view(r, 1, 1))  # [R, out, gh]
     xs = (x1.view(r, 1, 1) + p.view(1, -1, 1) * bin_w.view(r, 1, 1)
           + (ix.view(1, 1, -1) + 0.5) * (bin_w / gw).view(r, 1, 1))  # [R, out, gw]
-    wy = (iy.view(1, 1, -1) < gh.view(r, 1, 1)).float()
-    wx = (ix.view(1, 1, -1) < gw.view(r, 1, 1)).float()
-    yy = ys.view(r, output_size, 1, g_max_h, 1).expand(r, output_size, output_size, g_max_h, g_max_w)
-    xx = xs.view(r, 1, output_size, 1, g_max_w).expand(r, output_size, output_size, g_max_h, g_max_w)
-    weight = (wy.view(r, 1, 1, g_max_h, 1) * wx.view(r, 1, 1, 1, g_max_w)).expand_as(yy)
-    # The sample grid is computed where the boxes are (on the host in the pipeline: the sample counts above are
-    # read back without a device sync) and goes to the map's device for the gather.
+    # Bilinear sampling is separable and each bin averages its samples, so a bin is a weighted sum of the map's
+    # pixels with weights (rows) x (columns): out[r, :, p, q] = sum_y,x Wy[r, p, y] Wx[r, q, x] feat[:, y, x] / n.
+    # The weights are laid out where the boxes are (on the host in the pipeline: the sizes below are read back
+    # without a device sync); the map is read once per box, over the box's own rows and columns only.
+    wy, y0 = _axis_weights(ys, (iy.view(1, 1, -1) < gh.view(r, 1, 1)).expand_as(ys), feat.shape[2])  # [R, out, Sy]
+    wx, x0 = _axis_weights(xs, (ix.view(1, 1, -1) < gw.view(r, 1, 1)).expand_as(xs), feat.shape[3])  # [R, out, Sx]
+    sy, sx = wy.shape[2], wx.shape[2]
+    h, w = feat.shape[2:]
     dev = feat.device
-    vals = _bilinear_gather(feat, to_device(batch_idx, dev), to_device(yy.reshape(r, -1), dev),
-                            to_device(xx.reshape(r, -1), dev))  # [R, P, C]
-    vals = vals.view(r, output_size, output_size, g_max_h * g_max_w, c)
-    weight = to_device(weight.reshape(r, output_size, output_size, g_max_h * g_max_w, 1), dev).to(vals.dtype)
-    count = to_device(gh * gw, dev).to(vals.dtype).view(r, 1, 1, 1)
-    out = (vals * weight).sum(dim=3) / count  # [R, out, out, C]
+    rows = (y0.view(r, 1) + torch.arange(sy, device=boxes.device)).clamp(max=h - 1)  # [R, Sy] (weight 0 past h)
+    cols = (x0.view(r, 1) + torch.arange(sx, device=boxes.device)).clamp(max=w - 1)  # [R, Sx]
+    cells = (batch_idx.view(r, 1, 1) * h + rows.view(r, sy, 1)) * w + cols.view(r, 1, sx)  # [R, Sy, Sx]
+    flat = feat.permute(0, 2, 3, 1).reshape(-1, c)  # [B*H*W, C], a view when channels-last
+    # Reduced-precision maps are read as they are and only the rows read are widened.
+    dtype = torch.promote_types(feat.dtype, torch.float32)
+    patch = flat[to_device(cells.reshape(-1), dev)].to(dtype).view(r, sy, sx * c)  # [R, Sy, Sx*C]
+    wy, wx = to_device(wy, dev).to(dtype), to_device(wx, dev).to(dtype)
+    by_rows = torch.bmm(wy, patch).view(r, output_size, sx, c)  # [R, P, Sx, C]: rows summed per bin row p
+    by_cols = by_rows.transpose(1, 2).reshape(r, sx, output_size * c)  # [R, Sx, P*C]
+    out = torch.bmm(wx, by_cols).view(r, output_size, output_size, c).transpose(1, 2)  # [R, P, Q, C]
+    out = out / to_device(gh * gw, dev).to(dtype).view(r, 1, 1, 1)
     return out.permute(0, 3, 1, 2).contiguous()
 

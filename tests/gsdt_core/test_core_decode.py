@@ -1,7 +1,8 @@
 import numpy as np
+import pytest
 import torch
 
-from gsdt_core.decode import decode
+from gsdt_core.decode import decode, window_max
 from gsdt_core.letterbox import letterbox_image
 
 
@@ -35,3 +36,12 @@ def test_letterbox_round_trip_to_original_pixels() -> None:
     assert abs(float(chw[0, 0, 0]) - 0.5) < 1e-6  # padding 127.5 / 255
     boxes = np.array([[10.0, 20.0, 110.0, 220.0]], dtype=np.float32)
     np.testing.assert_allclose(lb.to_original(lb.to_input(boxes)), boxes, atol=1e-3)
+
+
+@pytest.mark.parametrize("kernel", [1, 3, 5])
+def test_window_max_is_max_pool(kernel: int) -> None:
+    torch.manual_seed(0)
+    heat = torch.rand(2, 1, 13, 17)
+    heat[0, 0, 0, :] = 2.0  # ties and border maxima
+    expected = torch.nn.functional.max_pool2d(heat, kernel, stride=1, padding=kernel // 2)
+    assert torch.equal(window_max(heat, kernel), expected)
