@@ -376,10 +376,22 @@ class FastMobileNetV2(nn.Module):
         self.register_buffer("std", backbone.std.detach().clone(), persistent=False)
         self.taps = tuple(_TAPS)
 
+    def _normalize(self, x: Tensor) -> Tensor:
+        """``(x - mean) / std`` per channel, channels-last. On a channels-last input (the pipeline's HWC batch
+        buffer) over its rows ``[N*H, W*3]`` with mean and std tiled along a row: the same values, about 10x
+        faster than broadcasting ``[1, 3, 1, 1]`` over an innermost dimension of 3."""
+        mean, std = self.mean.to(x.dtype), self.std.to(x.dtype)
+        if not x.is_contiguous(memory_format=torch.channels_last):
+            return ((x - mean) / std).contiguous(memory_format=torch.channels_last)
+        n, c, h, w = x.shape
+        rows = x.permute(0, 2, 3, 1).reshape(n * h, w * c)  # a view
+        out = (rows - mean.view(c).repeat(w)) / std.view(c).repeat(w)
+        return out.view(n, h, w, c).permute(0, 3, 1, 2)
+
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
             raise ValueError(f"expected [N, 3, H, W] with H, W multiples of 32, got {tuple(x.shape)}")
-        x = ((x - self.mean.to(x.dtype)) / self.std.to(x.dtype)).contiguous(memory_format=torch.channels_last)
+        x = self._normalize(x)
         taps: list[Tensor] = []
         for i, block in enumerate(self.features):
             x = block(x)
