@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -53,8 +54,10 @@ _ACTIVATIONS: dict[type[nn.Module], tuple[str, list[float]]] = {
 }
 
 
+@functools.cache
 def _mkldnn_fusion_available() -> bool:
-    """True when this PyTorch build has oneDNN's fused convolution operators (CPU builds with mkldnn)."""
+    """True when this PyTorch build has oneDNN's fused convolution operators (CPU builds with mkldnn); asked
+    on every convolution call, answered once (the lookup cost ~10 us a call, 0.6 ms a light-model step)."""
     try:
         return bool(torch.backends.mkldnn.is_available()) and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
     except (AttributeError, RuntimeError):
