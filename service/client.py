@@ -232,8 +232,10 @@ class StreamClient:
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
         url = websocket_url(base_url, session_id, fmt)
         try:
+            # compression=None: frames are compressed images already (see service.server: deflate only costs CPU)
             connection = ws_connect(
-                url, additional_headers=headers, open_timeout=open_timeout_s, max_size=max_message_bytes
+                url, additional_headers=headers, open_timeout=open_timeout_s, max_size=max_message_bytes,
+                compression=None,
             )
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
             raise ServiceUnavailable(f"cannot open a WebSocket to {url}: {type(exc).__name__}: {exc}") from exc

@@ -52,6 +52,16 @@ def test_ws_session_gives_the_same_tracks_as_in_process(
     assert_same_run(results, expected)
 
 
+def test_ws_declines_permessage_deflate(server: LiveServer, tud_jpegs: list[bytes]) -> None:
+    # The client offers deflate (websockets' default); frames are compressed images, so the server says no.
+    sid = _new_session(server.url)
+    with connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
+        assert "permessage-deflate" in (ws.request.headers.get("Sec-WebSocket-Extensions") or "")
+        assert ws.response.headers.get("Sec-WebSocket-Extensions") is None
+        ws.send(tud_jpegs[0])
+        assert isinstance(parse_stream_message(ws.recv(timeout=60)), FrameResponse)
+
+
 def test_stream_client_with_envelopes_and_rest_after_the_stream(
     server: LiveServer, engine: Engine, tud_images: list[np.ndarray], tud_jpegs: list[bytes]
 ) -> None:
