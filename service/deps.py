@@ -1,4 +1,8 @@
-"""FastAPI dependencies, as ``Annotated`` aliases."""
+"""FastAPI dependencies, as ``Annotated`` aliases.
+
+All ``async def``: they only read the app state, the headers and the session table, and FastAPI runs a plain
+``def`` dependency on its thread pool -- a thread hop each, ~8 per frame request, on a loaded 2-core machine.
+"""
 
 from __future__ import annotations
 
@@ -31,7 +35,7 @@ class Runtime:
     metrics: ServiceMetrics
 
 
-def get_runtime(conn: HTTPConnection) -> Runtime:
+async def get_runtime(conn: HTTPConnection) -> Runtime:
     runtime: Runtime | None = getattr(conn.app.state, "runtime", None)
     if runtime is None:
         raise RuntimeError("the service runtime is not started (lifespan not run)")
@@ -41,14 +45,14 @@ def get_runtime(conn: HTTPConnection) -> Runtime:
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
 
-def get_settings(conn: HTTPConnection) -> Settings:
+async def get_settings(conn: HTTPConnection) -> Settings:
     return conn.app.state.settings
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-def require_api_key(request: Request, settings: SettingsDep) -> None:
+async def require_api_key(request: Request, settings: SettingsDep) -> None:
     error = authorization_error(request, settings.api_keys)
     if error is not None:
         raise error
@@ -57,28 +61,28 @@ def require_api_key(request: Request, settings: SettingsDep) -> None:
 Authorized = Depends(require_api_key)
 
 
-def get_sessions(runtime: RuntimeDep) -> SessionManager:
+async def get_sessions(runtime: RuntimeDep) -> SessionManager:
     return runtime.sessions
 
 
 SessionsDep = Annotated[SessionManager, Depends(get_sessions)]
 
 
-def get_session(session_id: str, sessions: SessionsDep) -> Session:
+async def get_session(session_id: str, sessions: SessionsDep) -> Session:
     return sessions.get(session_id)
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
 
 
-def get_processor(runtime: RuntimeDep) -> FrameProcessor:
+async def get_processor(runtime: RuntimeDep) -> FrameProcessor:
     return runtime.processor
 
 
 ProcessorDep = Annotated[FrameProcessor, Depends(get_processor)]
 
 
-def get_metrics(runtime: RuntimeDep) -> ServiceMetrics:
+async def get_metrics(runtime: RuntimeDep) -> ServiceMetrics:
     return runtime.metrics
 
 
@@ -91,7 +95,7 @@ def wants_msgpack(accept: str | None) -> bool:
     return any(part.split(";", 1)[0].strip().lower() in MSGPACK_MEDIA_TYPES for part in accept.split(","))
 
 
-def get_result_format(accept: Annotated[str | None, Header()] = None) -> ResultFormat:
+async def get_result_format(accept: Annotated[str | None, Header()] = None) -> ResultFormat:
     return ResultFormat.MSGPACK if wants_msgpack(accept) else ResultFormat.JSON
 
 
