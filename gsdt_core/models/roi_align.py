@@ -29,7 +29,7 @@ def _axis_weights(pos: Tensor, used: Tensor, size: int) -> tuple[Tensor, Tensor]
     w0, w1 = used.to(pos.dtype) - frac, frac
     r = pos.shape[0]
     first = p0.view(r, -1).amin(dim=1)  # [R]
-    span = int((p1.view(r, -1).amax(dim=1) - first).max().item()) + 1 if r else 1
+    span = int((p1.view(r, -1).amax(dim=1) - first).max().item()) + 1  # r > 0: roi_align returns early
     local0 = (p0 - first.view(r, 1, 1)).long()
     local1 = (p1 - first.view(r, 1, 1)).long()
     weights = pos.new_zeros((r, pos.shape[1], span))
