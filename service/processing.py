@@ -9,8 +9,6 @@ from collections.abc import Callable
 from concurrent.futures import Executor
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from api_schemas import ErrorKind, FrameResponse, TrackOut, TrackState
 from service.decoding import BodyKind, DecodedFrame, ImageFormat, ImageLimits, decode_frame
 from service.errors import ApiError, session_not_found
@@ -19,6 +17,8 @@ from service.sessions import Session, SessionManager
 from service.worker import InferenceWorker, JobOutput, WorkerStopped
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from gsdt_core.letterbox import PreparedFrame
     from gsdt_core.pipeline import FrameResult
 
