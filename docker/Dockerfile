@@ -22,7 +22,7 @@ ARG REQUIRE_MODEL=0
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_ROOT_USER_ACTION=ignore
 COPY ${WHEELHOUSE}/ /wheelhouse/
 COPY docker/requirements.txt /tmp/requirements.txt
-# The pinned closure, checked for consistency, then TrackEval without its declared dependencies (it declares
+# The pinned closure (--no-deps: pip resolves nothing, the lock is the whole closure), checked for consistency, then TrackEval without its declared dependencies (it declares
 # opencv-python, a second and GUI OpenCV; .ci/setup does the same).
 RUN set -eu; \
     if ls /wheelhouse/*.whl >/dev/null 2>&1; then \
@@ -33,7 +33,7 @@ RUN set -eu; \
         set -- --extra-index-url "${TORCH_INDEX_URL}"; \
     fi; \
     python3 -m venv /opt/gsdt; \
-    /opt/gsdt/bin/pip install -q "$@" -r /tmp/requirements.txt; \
+    /opt/gsdt/bin/pip install -q "$@" --no-deps -r /tmp/requirements.txt; \
     /opt/gsdt/bin/pip check; \
     /opt/gsdt/bin/pip install -q "$@" --no-deps trackeval==1.3.0
 COPY pyproject.toml README.md* /src/

@@ -55,11 +55,25 @@ def _instructions(path: Path) -> list[tuple[str, str]]:
     return out
 
 
-def test_lock_is_the_environments_runtime_closure():
+def test_the_environment_is_the_lock():
+    """.ci/setup installs the lock with --no-deps; the lock must be exactly the runtime (and dev) closure."""
     lock = _load("lock")
     assert (DOCKER / "requirements.txt").read_text() == lock.render(lock.runtime_closure()), (
-        "docker/requirements.txt is out of date: run .venv/bin/python docker/lock.py"
+        "the environment is not docker/requirements.txt: bash .ci/setup, or renew it: python3 docker/lock.py --renew"
     )
+    assert (DOCKER / "requirements-dev.txt").read_text() == lock.render(lock.dev_closure(), lock.DEV_HEADER)
+
+
+def test_every_install_takes_the_lock_without_resolving():
+    """An upstream release must change nothing: setup and both images install the lock with --no-deps."""
+    setup = (ROOT / ".ci" / "setup").read_text()
+    assert "--no-deps -r docker/requirements.txt -r docker/requirements-dev.txt" in setup
+    assert re.search(r"pip install -q pip==[\w.]+", setup), "pip itself is pinned"
+    for line in setup.splitlines():
+        if "pip install" in line and not line.lstrip().startswith("#"):
+            assert "--no-deps" in line or "pip==" in line, f"resolves dependencies: {line.strip()}"
+    for dockerfile in DOCKERFILES:
+        assert re.search(r'pip install -q "\$@" --no-deps -r /tmp/requirements', dockerfile.read_text()), dockerfile
 
 
 def test_lock_agrees_with_pyproject_pins():
