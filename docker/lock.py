@@ -55,15 +55,27 @@ def _canonical(name: str) -> str:
     return str(canonicalize_name(name))
 
 
+def _wanted(req, extra: str) -> bool:  # req: a packaging Requirement of a distribution
+    """Whether a distribution's requirement applies: unconditional (or its marker holds) for no extra,
+    and marked with this extra for an extra."""
+    if extra == "":
+        return req.marker is None or req.marker.evaluate({"extra": ""})
+    return req.marker is not None and req.marker.evaluate({"extra": extra})
+
+
 def closure(project: str = PROJECT, extra: str = "") -> dict[str, str]:
-    """Canonical name -> installed version of every distribution the project needs with ``extra`` ("" = none)."""
+    """Canonical name -> installed version of every distribution the project needs with ``extra`` ("" = none).
+
+    A requirement's own extras count (``urllib3[socks]`` needs what urllib3's ``socks`` extra names)."""
     seen: dict[str, str] = {}
+    expanded: set[tuple[str, str]] = set()  # (distribution, extra) whose requirements are on the stack
     stack = [r for r in map(_requirement, md.requires(project) or [])
              if r.marker is None or r.marker.evaluate({"extra": extra})]
     while stack:
         req = stack.pop()
         name = _canonical(req.name)
-        if name in seen:
+        extras = [""] + sorted(req.extras)
+        if all((name, e) in expanded for e in extras):
             continue
         try:
             dist = md.distribution(req.name)
@@ -72,8 +84,11 @@ def closure(project: str = PROJECT, extra: str = "") -> dict[str, str]:
         if not req.specifier.contains(dist.version, prereleases=True):
             raise SystemExit(f"{req.name} {dist.version} is installed but {project} needs {req}")
         seen[name] = dist.version
-        stack.extend(r for r in map(_requirement, dist.requires or [])
-                     if r.marker is None or r.marker.evaluate({"extra": ""}))
+        for e in extras:
+            if (name, e) in expanded:
+                continue
+            expanded.add((name, e))
+            stack.extend(r for r in map(_requirement, dist.requires or []) if _wanted(r, e))
     return seen
 
 
