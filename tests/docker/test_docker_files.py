@@ -64,6 +64,13 @@ def test_the_environment_is_the_lock():
     assert (DOCKER / "requirements-dev.txt").read_text() == lock.render(lock.dev_closure(), lock.DEV_HEADER)
 
 
+def test_the_lock_follows_requirement_extras():
+    """selenium (dev) needs urllib3[socks]: the closure must hold what urllib3's socks extra names (PySocks)."""
+    lock = _load("lock")
+    assert "pysocks" in lock.dev_closure()
+    assert "pysocks==" in (DOCKER / "requirements-dev.txt").read_text()
+
+
 def test_every_install_takes_the_lock_without_resolving():
     """An upstream release must change nothing: setup and both images install the lock with --no-deps."""
     setup = (ROOT / ".ci" / "setup").read_text()
