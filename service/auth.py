@@ -1,7 +1,13 @@
-"""Optional API-key authentication: ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``."""
+"""Optional API-key authentication: ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``.
+
+A browser cannot set headers on a WebSocket, so a WebSocket may instead offer the key as a subprotocol,
+``gsdt.key.<key, base64url without padding>``, beside ``gsdt.v1`` (the one the server accepts and echoes: the
+key itself is never echoed). Unlike a query parameter, the subprotocol header is not written to access logs.
+"""
 
 from __future__ import annotations
 
+import base64
 import hmac
 
 from starlette.requests import HTTPConnection
@@ -9,19 +15,48 @@ from starlette.requests import HTTPConnection
 from api_schemas import ErrorKind
 from service.errors import ApiError
 
+WS_SUBPROTOCOL = "gsdt.v1"  # what a WebSocket client offering a key subprotocol must also offer
+WS_KEY_PREFIX = "gsdt.key."
+
+
+def _subprotocol_key(conn: HTTPConnection) -> str | None:
+    """The key offered as a ``gsdt.key.<base64url>`` subprotocol of a WebSocket; "" when it does not decode."""
+    if conn.scope.get("type") != "websocket":
+        return None
+    for offered in conn.scope.get("subprotocols") or ():
+        if offered.startswith(WS_KEY_PREFIX):
+            encoded = offered[len(WS_KEY_PREFIX):]
+            try:
+                raw = base64.b64decode(encoded + "=" * (-len(encoded) % 4), altchars=b"-_", validate=True)
+                key = raw.decode("utf-8")
+            except ValueError:  # binascii.Error and UnicodeDecodeError are ValueErrors
+                return ""
+            return key.strip()
+    return None
+
 
 def presented_key(conn: HTTPConnection) -> str | None:
+    """The key the client presented (headers first, then a WebSocket's key subprotocol); None: none at all."""
     header = conn.headers.get("authorization")
     if header:
         scheme, _, token = header.partition(" ")
         if scheme.lower() == "bearer" and token.strip():
             return token.strip()
     key = conn.headers.get("x-api-key")
-    return key.strip() if key and key.strip() else None
+    if key and key.strip():
+        return key.strip()
+    return _subprotocol_key(conn)
+
+
+def accepted_subprotocol(conn: HTTPConnection) -> str | None:
+    """The subprotocol to accept a WebSocket with: ``gsdt.v1`` when offered (a browser fails the handshake
+    when it offered subprotocols and none is echoed), else none."""
+    offered = conn.scope.get("subprotocols") or ()
+    return WS_SUBPROTOCOL if WS_SUBPROTOCOL in offered else None
 
 
 def key_is_valid(key: str | None, keys: tuple[str, ...]) -> bool:
-    if key is None:
+    if not key:
         return False
     found = False
     for candidate in keys:  # compare with every key, in constant time, whatever matches

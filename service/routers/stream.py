@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, WebSocket
 
 from api_schemas import ErrorKind, ResultFormat
-from service.auth import authorization_error
+from service.auth import accepted_subprotocol, authorization_error
 from service.deps import RuntimeDep
 from service.errors import (
     WS_CLOSE_CONFLICT,
@@ -24,10 +24,12 @@ async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> 
     """Binary messages: JPEG/PNG bytes or msgpack envelopes. Text: ``{"type": "end"}``.
 
     Query ``format=json`` (default: results as JSON text) or ``format=msgpack`` (binary results).
+    A browser, which cannot set headers here, offers the API key as the subprotocol ``gsdt.key.<base64url>``
+    beside ``gsdt.v1`` (see service.auth).
     Close codes: 1000 end, 1009 message too large, 4401 unauthorized, 4404 unknown session,
     4409 another stream is attached, 1003 bad query.
     """
-    await websocket.accept()
+    await websocket.accept(subprotocol=accepted_subprotocol(websocket))
     error = authorization_error(websocket, runtime.settings.api_keys)
     if error is not None:
         runtime.metrics.error(error.kind)

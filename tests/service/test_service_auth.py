@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 
 import httpx
@@ -9,6 +10,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
+from service.auth import WS_KEY_PREFIX, WS_SUBPROTOCOL
 from service.client import ServiceError, TrackingClient
 from service_helpers import LiveServer
 
@@ -73,3 +75,43 @@ def test_with_keys_every_route_but_health_needs_one(make_server: object, tud_jpe
     with TrackingClient(live.url) as client, pytest.raises(ServiceError) as refused:
         client.list_sessions()
     assert refused.value.status == 401 and refused.value.body is not None
+
+
+def key_protocol(key: str) -> str:
+    return WS_KEY_PREFIX + base64.urlsafe_b64encode(key.encode()).decode().rstrip("=")
+
+
+def test_websocket_key_subprotocol(make_server: object, tud_jpegs: list[bytes]) -> None:
+    """What the viewer does (a browser sets no headers on a WebSocket): it offers gsdt.v1 and
+    gsdt.key.<base64url key>; the server echoes gsdt.v1 only, never the key."""
+    live: LiveServer = make_server(api_keys=("k-one", "ключ"))  # type: ignore[operator]
+    with httpx.Client(base_url=live.url, timeout=30) as http:
+        sid = http.post("/v1/sessions", headers={"X-API-Key": "k-one"}).json()["session_id"]
+    url = f"{live.ws_url}/v1/sessions/{sid}/stream"
+    for key in ("k-one", "ключ"):  # any text: base64url carries UTF-8 in subprotocol token characters
+        with connect(url, subprotocols=[WS_SUBPROTOCOL, key_protocol(key)]) as ws:  # type: ignore[list-item]
+            assert ws.subprotocol == WS_SUBPROTOCOL
+            ws.send(tud_jpegs[0])
+            message = json.loads(ws.recv(timeout=60))
+            assert message["type"] == "result", message
+    refused = [
+        [WS_SUBPROTOCOL, key_protocol("k-three")],  # an unknown key
+        [WS_SUBPROTOCOL, WS_KEY_PREFIX + "k-one"],  # not base64url of the key ("k-one" does not decode)
+        [WS_SUBPROTOCOL, WS_KEY_PREFIX + "!!!"],  # not base64 at all
+        [WS_SUBPROTOCOL],  # no key
+    ]
+    for protocols in refused:
+        with connect(url, subprotocols=protocols) as ws:  # type: ignore[arg-type]
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=30)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 4401, protocols
+        assert json.loads(closed.value.rcvd.reason)["error"] == "unauthorized"
+
+
+def test_without_a_subprotocol_offered_none_is_echoed(server: LiveServer, tud_jpegs: list[bytes]) -> None:
+    with httpx.Client(base_url=server.url, timeout=30) as http:
+        sid = http.post("/v1/sessions").json()["session_id"]
+    with connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
+        assert ws.subprotocol is None
+        ws.send(tud_jpegs[0])
+        assert json.loads(ws.recv(timeout=60))["type"] == "result"
