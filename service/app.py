@@ -18,7 +18,7 @@ from service.errors import install_error_handlers
 from service.memory import keep_freed_memory
 from service.metrics import ServiceMetrics
 from service.processing import FrameProcessor
-from service.routers import docs, frames, health, metrics, sessions, stream
+from service.routers import docs, frames, health, metrics, sessions, stream, viewer
 from service.sessions import SessionManager
 from service.settings import Settings
 from service.threads import run_in_passing_thread
@@ -132,6 +132,6 @@ def create_app(
     app.state.runtime = None
     app.state.metrics = None
     install_error_handlers(app)
-    for module in (health, sessions, frames, stream, metrics, docs):
+    for module in (health, sessions, frames, stream, metrics, docs, viewer):
         app.include_router(module.router)
     return app

@@ -1,0 +1,526 @@
+// gsdt live viewer: frames from a <video> (webcam or local file) go to the tracking service over its WebSocket as
+// JPEG; each result's boxes, ids and trails are drawn over the video. Plain JS, no build step, same origin only.
+"use strict";
+
+(() => {
+  const IN_FLIGHT = 1; // frames sent and not yet answered: one, so frames never pile up in the server's queue
+  const TRAIL_POINTS = 30; // centres kept per id
+  const TRAIL_FORGET = 90; // results after which an id not seen again is forgotten (keeps the map bounded)
+  const STATS_WINDOW = 30; // results over which results/s and latencies are averaged
+  const MAX_SIDE = 960; // frames are scaled down to this longest side before JPEG encoding
+  const JPEG_QUALITY = 0.85;
+  const SUBPROTOCOL = "gsdt.v1";
+  const KEY_PREFIX = "gsdt.key.";
+  const CLOSE_MEANINGS = {
+    1000: "the stream ended",
+    1003: "the server refused the stream's query",
+    1006: "the connection was lost (server down, or the handshake was refused)",
+    1009: "a frame was too large for the server",
+    1011: "the server failed on a frame",
+    4401: "unauthorized: enter a valid API key",
+    4404: "the session is gone (deleted, or evicted after being idle)",
+    4409: "another stream is already attached to this session",
+  };
+
+  const $ = (id) => document.getElementById(id);
+  const ui = {
+    camera: $("camera"), file: $("file"), pause: $("pause"), stop: $("stop"),
+    threshold: $("threshold"), thresholdValue: $("threshold-value"), thresholdReset: $("threshold-reset"),
+    key: $("key"), error: $("error"), video: $("video"), overlay: $("overlay"), state: $("state"),
+    fps: $("fps"), rtt: $("rtt"), serverMs: $("server-ms"), tracks: $("tracks"), frameIndex: $("frame-index"),
+    session: $("session"), note: $("note"),
+  };
+  const overlay = ui.overlay.getContext("2d");
+  const capture = document.createElement("canvas");
+  const captureCtx = capture.getContext("2d");
+
+  const viewer = {
+    source: null, // "camera" | "file" | null
+    media: null, // the webcam's MediaStream
+    fileUrl: null,
+    sessionId: null,
+    ws: null,
+    generation: 0, // bumped by every (re)start and stop: callbacks of an older stream see a stale number
+    paused: false,
+    ending: false, // the file ended and {"type": "end"} was sent
+    encoding: false,
+    inFlight: [], // {sentAt, width, height} of each frame sent and not answered, oldest first
+    threshold: null, // null: the model's own threshold
+    results: 0, boxesDrawn: 0, frameErrors: 0, tracksDrawn: 0, dropped: 0,
+    lastResult: null, // the result drawn now
+    idsSeen: new Set(),
+    trails: new Map(), // id -> {points: [[x, y], ...], lastSeen: result number}
+    resultTimes: [], rtts: [], serverMs: [],
+  };
+
+  // -- colours: a stable, distinct colour per id (golden-angle hues) ---------------------------------------------
+
+  const colours = new Map();
+  function colourFor(id) {
+    let rgb = colours.get(id);
+    if (rgb === undefined) {
+      const h = ((id * 137.508) % 360) / 360, s = 0.9, l = 0.55;
+      const q = l < 0.5 ? l * (1 + s) : l + s - l * s, p = 2 * l - q;
+      const channel = (t) => {
+        t = (t + 1) % 1;
+        const v = t < 1 / 6 ? p + (q - p) * 6 * t : t < 1 / 2 ? q : t < 2 / 3 ? p + (q - p) * (2 / 3 - t) * 6 : p;
+        return Math.round(v * 255);
+      };
+      rgb = [channel(h + 1 / 3), channel(h), channel(h - 1 / 3)];
+      colours.set(id, rgb);
+    }
+    return rgb;
+  }
+  const css = (rgb, alpha = 1) => `rgba(${rgb[0]}, ${rgb[1]}, ${rgb[2]}, ${alpha})`;
+
+  // -- display ---------------------------------------------------------------------------------------------------
+
+  function setState(state) {
+    document.body.dataset.state = state;
+    ui.state.textContent = state;
+    const running = viewer.source !== null;
+    ui.pause.disabled = !running;
+    ui.stop.disabled = !running;
+    ui.pause.textContent = viewer.paused ? "Resume" : "Pause";
+  }
+
+  function showError(message) {
+    ui.error.textContent = message;
+    ui.error.hidden = false;
+  }
+
+  function clearError() {
+    ui.error.textContent = "";
+    ui.error.hidden = true;
+  }
+
+  function publishCounters() {
+    const d = document.body.dataset;
+    d.results = String(viewer.results);
+    d.tracksDrawn = String(viewer.tracksDrawn);
+    d.boxesDrawn = String(viewer.boxesDrawn);
+    d.idsSeen = String(viewer.idsSeen.size);
+    d.frameErrors = String(viewer.frameErrors);
+  }
+
+  const mean = (xs) => xs.reduce((a, b) => a + b, 0) / xs.length;
+  function pushBounded(list, value) {
+    list.push(value);
+    if (list.length > STATS_WINDOW) list.shift();
+  }
+
+  function showStats(result) {
+    const times = viewer.resultTimes;
+    if (times.length >= 2) {
+      const span = (times[times.length - 1] - times[0]) / 1000;
+      ui.fps.textContent = span > 0 ? ((times.length - 1) / span).toFixed(1) : "–";
+    }
+    ui.rtt.textContent = viewer.rtts.length ? `${mean(viewer.rtts).toFixed(0)} ms` : "–";
+    ui.serverMs.textContent = viewer.serverMs.length ? `${mean(viewer.serverMs).toFixed(0)} ms` : "–";
+    ui.tracks.textContent = String(result.tracks.length);
+    ui.frameIndex.textContent = String(result.frame_index);
+  }
+
+  function resetStats() {
+    viewer.resultTimes = [];
+    viewer.rtts = [];
+    viewer.serverMs = [];
+    viewer.trails.clear();
+    viewer.lastResult = null;
+    for (const el of [ui.fps, ui.rtt, ui.serverMs, ui.tracks, ui.frameIndex]) el.textContent = "–";
+    overlay.clearRect(0, 0, ui.overlay.width, ui.overlay.height);
+  }
+
+  function fitOverlay() {
+    const w = ui.video.videoWidth, h = ui.video.videoHeight;
+    if (w && h && (ui.overlay.width !== w || ui.overlay.height !== h)) {
+      ui.overlay.width = w;
+      ui.overlay.height = h;
+    }
+  }
+
+  function draw(result, frame) {
+    fitOverlay();
+    const W = ui.overlay.width, H = ui.overlay.height;
+    const sx = W / frame.width, sy = H / frame.height;
+    const line = Math.max(2, Math.round(W / 320));
+    const font = Math.max(12, Math.round(W / 45));
+    overlay.clearRect(0, 0, W, H);
+    // trails first, under the boxes
+    for (const t of result.tracks) {
+      const [x1, y1, x2, y2] = t.box;
+      let trail = viewer.trails.get(t.track_id);
+      if (trail === undefined) {
+        trail = { points: [] };
+        viewer.trails.set(t.track_id, trail);
+      }
+      trail.points.push([((x1 + x2) / 2) * sx, y2 * sy]); // the feet: where a person walks
+      if (trail.points.length > TRAIL_POINTS) trail.points.shift();
+      trail.lastSeen = viewer.results;
+    }
+    for (const [id, trail] of viewer.trails) {
+      if (viewer.results - trail.lastSeen > TRAIL_FORGET) viewer.trails.delete(id);
+    }
+    overlay.lineCap = "round";
+    overlay.lineJoin = "round";
+    for (const t of result.tracks) {
+      const points = viewer.trails.get(t.track_id).points;
+      const rgb = colourFor(t.track_id);
+      for (let i = 1; i < points.length; i++) {
+        overlay.strokeStyle = css(rgb, 0.25 + 0.6 * (i / points.length));
+        overlay.lineWidth = line;
+        overlay.beginPath();
+        overlay.moveTo(points[i - 1][0], points[i - 1][1]);
+        overlay.lineTo(points[i][0], points[i][1]);
+        overlay.stroke();
+      }
+    }
+    overlay.font = `600 ${font}px system-ui, sans-serif`;
+    overlay.textBaseline = "top";
+    for (const t of result.tracks) {
+      const rgb = colourFor(t.track_id);
+      const x = t.box[0] * sx, y = t.box[1] * sy, w = (t.box[2] - t.box[0]) * sx, h = (t.box[3] - t.box[1]) * sy;
+      overlay.setLineDash(t.state === "tentative" ? [line * 3, line * 2] : []);
+      overlay.strokeStyle = css(rgb);
+      overlay.lineWidth = line;
+      overlay.strokeRect(x, y, w, h);
+      overlay.setLineDash([]);
+      const label = `${t.track_id}  ${t.score.toFixed(2)}`;
+      const tw = overlay.measureText(label).width + 8, th = font + 6;
+      const ly = y - th >= 0 ? y - th : y;
+      overlay.fillStyle = css(rgb);
+      overlay.fillRect(x - line / 2, ly, tw, th);
+      overlay.fillStyle = "#111";
+      overlay.fillText(label, x + 4 - line / 2, ly + 3);
+      viewer.idsSeen.add(t.track_id);
+    }
+    viewer.tracksDrawn = result.tracks.length;
+    viewer.boxesDrawn += result.tracks.length;
+    viewer.lastResult = result;
+  }
+
+  // -- the service -----------------------------------------------------------------------------------------------
+
+  const apiKey = () => ui.key.value.trim();
+
+  async function api(method, path, body) {
+    const headers = {};
+    const key = apiKey();
+    if (key) headers["Authorization"] = `Bearer ${key}`;
+    if (body !== undefined) headers["Content-Type"] = "application/json";
+    let response;
+    try {
+      response = await fetch(new URL(path, document.baseURI), {
+        method, headers, body: body === undefined ? undefined : JSON.stringify(body),
+        keepalive: method === "DELETE", // a session closed as the page goes away is still deleted
+      });
+    } catch (err) {
+      throw new Error(`${method} /${path}: the server cannot be reached (${err.message})`);
+    }
+    if (!response.ok) {
+      let detail = response.statusText;
+      try {
+        const e = await response.json();
+        detail = `${e.error}: ${e.detail}`;
+      } catch (_) { /* not JSON: keep the status text */ }
+      throw new Error(`${method} /${path} -> ${response.status} ${detail}`);
+    }
+    return response.status === 204 ? null : response.json();
+  }
+
+  function base64url(text) {
+    let binary = "";
+    for (const byte of new TextEncoder().encode(text)) binary += String.fromCharCode(byte);
+    return btoa(binary).replace(/\+/g, "-").replace(/\//g, "_").replace(/=+$/, "");
+  }
+
+  function streamUrl(sessionId) {
+    const url = new URL(`v1/sessions/${encodeURIComponent(sessionId)}/stream`, document.baseURI);
+    url.protocol = url.protocol === "https:" ? "wss:" : "ws:";
+    return url;
+  }
+
+  function dropStream() {
+    // Forget the current stream and its session (the server forgets it too: DELETE, errors ignored).
+    const ws = viewer.ws, sessionId = viewer.sessionId;
+    viewer.ws = null;
+    viewer.sessionId = null;
+    viewer.inFlight = [];
+    viewer.ending = false;
+    if (ws !== null) {
+      ws.onopen = ws.onmessage = ws.onclose = ws.onerror = null;
+      if (ws.readyState === WebSocket.OPEN || ws.readyState === WebSocket.CONNECTING) ws.close(1000, "viewer");
+    }
+    if (sessionId !== null) {
+      api("DELETE", `v1/sessions/${encodeURIComponent(sessionId)}`).catch(() => {});
+    }
+    ui.session.textContent = "–";
+  }
+
+  async function openStream() {
+    const generation = ++viewer.generation;
+    dropStream();
+    resetStats();
+    clearError();
+    setState("connecting");
+    const options = viewer.threshold === null ? {} : { det_thresh: viewer.threshold };
+    let info;
+    try {
+      info = await api("POST", "v1/sessions", options);
+    } catch (err) {
+      if (generation === viewer.generation) fail(err.message);
+      return;
+    }
+    if (generation !== viewer.generation) { // stopped or restarted meanwhile
+      api("DELETE", `v1/sessions/${encodeURIComponent(info.session_id)}`).catch(() => {});
+      return;
+    }
+    viewer.sessionId = info.session_id;
+    ui.session.textContent = info.session_id.slice(0, 8);
+    const protocols = [SUBPROTOCOL];
+    const key = apiKey();
+    if (key) protocols.push(KEY_PREFIX + base64url(key));
+    const ws = new WebSocket(streamUrl(info.session_id), protocols);
+    ws.binaryType = "arraybuffer";
+    viewer.ws = ws;
+    ws.onopen = () => {
+      setState(viewer.paused ? "paused" : "streaming");
+      pump();
+    };
+    ws.onmessage = (event) => onMessage(event);
+    ws.onclose = (event) => onClose(event);
+  }
+
+  function onMessage(event) {
+    if (typeof event.data !== "string") return; // results are JSON text (the default format)
+    let message;
+    try {
+      message = JSON.parse(event.data);
+    } catch (_) {
+      showError(`the server sent a message that is not JSON: ${event.data.slice(0, 80)}`);
+      return;
+    }
+    const now = performance.now();
+    if (message.type === "result") {
+      const dropped = (message.dropped_frames || []).length; // none while IN_FLIGHT <= the server's queue
+      viewer.dropped += dropped;
+      for (let i = 0; i < dropped; i++) viewer.inFlight.shift();
+      const frame = viewer.inFlight.shift();
+      if (frame === undefined) return;
+      viewer.results += 1;
+      pushBounded(viewer.resultTimes, now);
+      pushBounded(viewer.rtts, now - frame.sentAt);
+      if (message.timings_ms && message.timings_ms.total !== undefined) {
+        pushBounded(viewer.serverMs, message.timings_ms.total);
+      }
+      draw(message, frame);
+      showStats(message);
+    } else if (message.type === "error") {
+      viewer.inFlight.shift();
+      viewer.frameErrors += 1;
+      showError(`frame refused: ${message.error}: ${message.detail}`);
+    } else if (message.type === "end") {
+      ui.note.textContent = `stream ended: ${message.frames_processed} frames processed, ` +
+        `${message.frames_dropped} dropped`;
+    }
+    publishCounters();
+    pump();
+  }
+
+  function onClose(event) {
+    const ended = viewer.ending && event.code === 1000;
+    viewer.ws = null;
+    viewer.inFlight = [];
+    if (ended) {
+      setState("ended");
+      return;
+    }
+    const meaning = CLOSE_MEANINGS[event.code] || "";
+    let reason = event.reason;
+    try {
+      const parsed = JSON.parse(reason);
+      reason = Object.entries(parsed).map(([k, v]) => `${k}=${v}`).join(" ");
+    } catch (_) { /* a plain reason */ }
+    fail(`WebSocket closed: code ${event.code}${reason ? ` (${reason})` : ""}${meaning ? ` - ${meaning}` : ""}`);
+  }
+
+  function fail(message) {
+    showError(message);
+    setState("error");
+  }
+
+  // -- frames ----------------------------------------------------------------------------------------------------
+
+  function pump() {
+    const ws = viewer.ws, video = ui.video;
+    if (ws === null || ws.readyState !== WebSocket.OPEN || viewer.paused || viewer.ending || viewer.encoding) return;
+    if (viewer.inFlight.length >= IN_FLIGHT) return;
+    if (viewer.source === "file" && video.ended) {
+      viewer.ending = true;
+      ws.send(JSON.stringify({ type: "end" })); // the server answers what is queued, says "end", closes
+      return;
+    }
+    if (video.readyState < HTMLMediaElement.HAVE_CURRENT_DATA || !video.videoWidth) {
+      setTimeout(pump, 30); // no picture yet
+      return;
+    }
+    const scale = Math.min(1, MAX_SIDE / Math.max(video.videoWidth, video.videoHeight));
+    const width = Math.round(video.videoWidth * scale), height = Math.round(video.videoHeight * scale);
+    if (capture.width !== width || capture.height !== height) {
+      capture.width = width;
+      capture.height = height;
+    }
+    captureCtx.drawImage(video, 0, 0, width, height);
+    viewer.encoding = true;
+    const generation = viewer.generation;
+    capture.toBlob((blob) => {
+      viewer.encoding = false;
+      if (generation !== viewer.generation || viewer.ws !== ws || ws.readyState !== WebSocket.OPEN) return;
+      if (blob === null) {
+        fail("the browser could not encode the frame as JPEG");
+        return;
+      }
+      viewer.inFlight.push({ sentAt: performance.now(), width, height });
+      ws.send(blob);
+    }, "image/jpeg", JPEG_QUALITY);
+  }
+
+  // -- sources ---------------------------------------------------------------------------------------------------
+
+  function stopSource() {
+    if (viewer.media !== null) {
+      for (const track of viewer.media.getTracks()) track.stop();
+      viewer.media = null;
+    }
+    ui.video.pause();
+    ui.video.srcObject = null;
+    ui.video.removeAttribute("src");
+    ui.video.controls = false;
+    if (viewer.fileUrl !== null) {
+      URL.revokeObjectURL(viewer.fileUrl);
+      viewer.fileUrl = null;
+    }
+    viewer.source = null;
+  }
+
+  async function startCamera() {
+    stop();
+    clearError();
+    if (!navigator.mediaDevices || !navigator.mediaDevices.getUserMedia) {
+      fail("this browser gives no camera here: the webcam needs a secure context (https, or http on localhost); " +
+        "a video file works anyway");
+      return;
+    }
+    try {
+      viewer.media = await navigator.mediaDevices.getUserMedia({
+        video: { width: { ideal: 640 }, height: { ideal: 480 } }, audio: false,
+      });
+    } catch (err) {
+      fail(`the webcam could not be opened: ${err.name}: ${err.message}`);
+      return;
+    }
+    viewer.source = "camera";
+    ui.video.srcObject = viewer.media;
+    try {
+      await ui.video.play();
+    } catch (err) {
+      fail(`the webcam does not play: ${err.message}`);
+      return;
+    }
+    await openStream();
+  }
+
+  async function startFile(file) {
+    stop();
+    clearError();
+    viewer.source = "file";
+    viewer.fileUrl = URL.createObjectURL(file);
+    ui.video.src = viewer.fileUrl;
+    ui.video.controls = true;
+    try {
+      await ui.video.play();
+    } catch (err) {
+      const detail = ui.video.error ? ui.video.error.message || `media error ${ui.video.error.code}` : err.message;
+      fail(`${file.name} does not play in this browser: ${detail}`);
+      return;
+    }
+    await openStream();
+  }
+
+  function stop() {
+    viewer.generation += 1;
+    dropStream();
+    stopSource();
+    viewer.paused = false;
+    resetStats();
+    ui.note.textContent = "";
+    setState("idle");
+  }
+
+  function togglePause() {
+    if (viewer.source === null) return;
+    viewer.paused = !viewer.paused;
+    if (viewer.source === "file") {
+      if (viewer.paused) ui.video.pause(); else ui.video.play().catch(() => {});
+    }
+    if (!viewer.paused && viewer.ws === null) {
+      openStream(); // the stream closed meanwhile (e.g. the idle session was evicted): a new session
+      return;
+    }
+    setState(viewer.paused ? "paused" : "streaming");
+    pump();
+  }
+
+  // -- controls --------------------------------------------------------------------------------------------------
+
+  function showThreshold() {
+    ui.thresholdValue.textContent = viewer.threshold === null ? "model default" : viewer.threshold.toFixed(2);
+  }
+
+  function applyThreshold(value) {
+    // The threshold is the tracker's (det_thresh: detections at or below it neither start nor continue tracks),
+    // fixed per session: a change opens a new session, so ids start again.
+    viewer.threshold = value;
+    showThreshold();
+    if (viewer.source !== null) {
+      openStream();
+      ui.note.textContent = `threshold ${value === null ? "model default" : value.toFixed(2)}: new session, ids restart`;
+    }
+  }
+
+  ui.camera.addEventListener("click", () => { startCamera(); });
+  ui.file.addEventListener("change", () => {
+    const file = ui.file.files && ui.file.files[0];
+    if (file) startFile(file);
+  });
+  ui.pause.addEventListener("click", togglePause);
+  ui.stop.addEventListener("click", stop);
+  ui.threshold.addEventListener("input", () => {
+    ui.thresholdValue.textContent = Number(ui.threshold.value).toFixed(2);
+  });
+  ui.threshold.addEventListener("change", () => applyThreshold(Number(ui.threshold.value)));
+  ui.thresholdReset.addEventListener("click", () => applyThreshold(null));
+  ui.video.addEventListener("loadedmetadata", fitOverlay);
+  ui.video.addEventListener("playing", pump);
+  ui.video.addEventListener("ended", pump);
+  ui.video.addEventListener("play", () => {
+    // a file played again after its stream ended: a new stream
+    if (viewer.source === "file" && viewer.ws === null && document.body.dataset.state === "ended") openStream();
+  });
+  ui.video.addEventListener("error", () => {
+    if (viewer.source === "file") {
+      const e = ui.video.error;
+      fail(`the video cannot be decoded: ${e ? e.message || `media error ${e.code}` : "unknown error"}`);
+    }
+  });
+  window.addEventListener("pagehide", () => {
+    viewer.generation += 1;
+    dropStream();
+  });
+
+  showThreshold();
+  setState("idle");
+  publishCounters();
+  // for tests and the curious: the colour an id is drawn in, and the live state
+  window.gsdtViewer = { colourFor, viewer };
+})();
