@@ -376,6 +376,7 @@
     capture.toBlob((blob) => {
       viewer.encoding = false;
       if (generation !== viewer.generation || viewer.ws !== ws || ws.readyState !== WebSocket.OPEN) return;
+      if (viewer.paused) return; // paused while encoding: this frame is not sent
       if (blob === null) {
         fail("the browser could not encode the frame as JPEG");
         return;
