@@ -239,7 +239,9 @@ def test_webcam_mode_tracks_and_draws_live(viewer_server: LiveServer, camera_cli
         assert float(driver.find_element(By.ID, "fps").text) > 0
         save_screenshot(driver, tmp_path / "viewer.png")
         wanted = os.environ.get("GSDT_VIEWER_SCREENSHOT")
-        if wanted:
+        if wanted:  # a little later: longer trails
+            wait_until(driver, lambda: counter(driver, "results") >= 30 and counter(driver, "tracks-drawn") >= 3,
+                       "30 results, the last with 3 tracks")
             save_screenshot(driver, Path(wanted), scale=0.75, levels=32)
         # the server saw one stream of the page's frames, none dropped (one frame in flight at a time)
         (session,) = live_sessions(viewer_server)
