@@ -30,6 +30,8 @@ def test_the_page_and_its_files(server: LiveServer) -> None:
         csp = page.headers["content-security-policy"]
         assert "default-src 'none'" in csp and "connect-src 'self'" in csp and "script-src 'self'" in csp
         assert page.headers["x-content-type-options"] == "nosniff"
+        slash = http.get("/viewer/")
+        assert slash.status_code == 307 and slash.headers["location"].endswith("/viewer")  # relative URLs hold
         # the page names its script and style relative to itself (a path prefix in front of the service works)
         assert 'src="viewer/viewer.js"' in page.text and 'href="viewer/viewer.css"' in page.text
         for name, media in (("viewer.js", "text/javascript"), ("viewer.css", "text/css")):

@@ -296,8 +296,15 @@ def test_threshold_opens_a_session_with_it_and_pause_stops_frames(
         wait_until(driver, lambda: live_sessions(viewer_server)[0]["frames_processed"] >= paused_at + 3,
                    "frames again after resume")
 
+        driver.find_element(By.ID, "threshold-reset").click()  # back to the model's own threshold
+        assert driver.find_element(By.ID, "threshold-value").text == "model default"
+        wait_until(driver, lambda: [s["options"]["det_thresh"] for s in live_sessions(viewer_server)
+                                    if s["session_id"] != second["session_id"] and s["frames_processed"]] == [None],
+                   "a session with the model's threshold")
+
         driver.find_element(By.ID, "stop").click()
         wait_until(driver, lambda: not live_sessions(viewer_server), "stop to delete the session", 30)
+        assert driver.find_element(By.TAG_NAME, "body").get_attribute("data-state") == "idle"
 
 
 def test_video_file_mode_runs_to_the_end(viewer_server: LiveServer, webm_clip: Path) -> None:

@@ -44,6 +44,7 @@
     paused: false,
     ending: false, // the file ended and {"type": "end"} was sent
     encoding: false,
+    retry: null, // the timer of pump() waiting for the video's first picture
     inFlight: [], // {sentAt, width, height} of each frame sent and not answered, oldest first
     threshold: null, // null: the model's own threshold
     results: 0, boxesDrawn: 0, frameErrors: 0, tracksDrawn: 0, dropped: 0,
@@ -361,7 +362,9 @@
       return;
     }
     if (video.readyState < HTMLMediaElement.HAVE_CURRENT_DATA || !video.videoWidth) {
-      setTimeout(pump, 30); // no picture yet
+      if (viewer.retry === null) { // no picture yet: look again soon (one timer, however often pump is called)
+        viewer.retry = setTimeout(() => { viewer.retry = null; pump(); }, 30);
+      }
       return;
     }
     const scale = Math.min(1, MAX_SIDE / Math.max(video.videoWidth, video.videoHeight));
