@@ -42,6 +42,12 @@ def check_imports() -> None:
     import service.app  # noqa: F401
 
     ok(f"imports: torch {torch.__version__}, gsdt {md.version('gsdt')}, trackeval {md.version('trackeval')}")
+    from service.routers.docs import DocsAsset, assets_dir
+
+    missing = [a.value for a in DocsAsset if not (assets_dir() / a.value).is_file()]
+    if missing:
+        fail(f"Swagger UI files missing from {assets_dir()}: {missing} (/docs would be blank)")
+    ok(f"Swagger UI files for /docs: {assets_dir()}")
 
 
 def check_model(required: bool) -> bool:

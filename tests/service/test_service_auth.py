@@ -22,6 +22,7 @@ PROTECTED = [
     ("GET", "/metrics"),
     ("GET", "/docs"),
     ("GET", "/openapi.json"),
+    ("GET", "/docs/assets/swagger-ui-bundle.js"),
 ]
 
 
