@@ -17,6 +17,7 @@ from service.engine import frame_preparer, load_engine, state_factory
 from service.errors import install_error_handlers
 from service.memory import keep_freed_memory
 from service.metrics import ServiceMetrics
+from service.openapi import service_openapi
 from service.processing import FrameProcessor
 from service.routers import docs, frames, health, metrics, sessions, stream
 from service.sessions import SessionManager
@@ -128,6 +129,7 @@ def create_app(
         redoc_url=None,
         openapi_url=None,
     )
+    app.openapi = lambda: service_openapi(app)  # type: ignore[method-assign]
     app.state.settings = settings
     app.state.runtime = None
     app.state.metrics = None

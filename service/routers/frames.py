@@ -8,12 +8,12 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request, Response
 from starlette.requests import ClientDisconnect
 
-from api_schemas import ErrorBody, ErrorKind, FrameResponse
+from api_schemas import ErrorKind, FrameResponse
 from service.decoding import ACCEPTED_CONTENT_TYPES, classify_content_type
 from service.deps import Authorized, ProcessorDep, ResultFormatDep, SessionDep, SettingsDep
 from service.errors import ApiError
 from service.metrics import Transport
-from service.responses import MSGPACK_RESPONSE_DOC, encode
+from service.responses import SESSION_NOT_FOUND_DOC, UNAUTHORIZED_DOC, encode, error_doc, negotiated_doc
 
 router = APIRouter(prefix="/v1/sessions", tags=["frames"], dependencies=[Authorized])
 
@@ -66,13 +66,18 @@ def _too_large(size: int, limit: int) -> ApiError:
     summary="Track one frame",
     openapi_extra=_BODY_DOC,
     responses={
-        200: MSGPACK_RESPONSE_DOC,
-        400: {"model": ErrorBody, "description": "not an image, truncated, empty, malformed msgpack"},
-        401: {"model": ErrorBody, "description": "missing or invalid API key"},
-        404: {"model": ErrorBody, "description": "unknown session"},
-        409: {"model": ErrorBody, "description": "frame_index out of order (body has expected_frame_index)"},
-        413: {"model": ErrorBody, "description": "image over the byte or pixel limit"},
-        415: {"model": ErrorBody, "description": "unsupported Content-Type"},
+        200: negotiated_doc(FrameResponse, "the frame's tracks"),
+        400: error_doc("not an image, truncated, empty, malformed msgpack or envelope, client went away"),
+        401: UNAUTHORIZED_DOC,
+        404: SESSION_NOT_FOUND_DOC,
+        409: error_doc(
+            "frame_index out of order (the body has expected_frame_index), or a WebSocket stream is attached"
+        ),
+        413: error_doc("body or image over the byte or pixel limit"),
+        415: error_doc("unsupported Content-Type, or one that does not match the image bytes"),
+        422: error_doc("frame_index is not an integer >= 1"),
+        500: error_doc("the tracker failed on this frame (the session's state is unchanged)"),
+        503: error_doc("the service is shutting down (the inference worker is not running)"),
     },
 )
 async def post_frame(

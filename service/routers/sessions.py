@@ -6,16 +6,11 @@ from typing import Annotated
 
 from fastapi import APIRouter, Body, Response
 
-from api_schemas import ErrorBody, SessionInfo, SessionList, SessionOptions
+from api_schemas import SessionInfo, SessionList, SessionOptions
 from service.deps import Authorized, MetricsDep, ResultFormatDep, RuntimeDep, SessionDep, SessionsDep
-from service.responses import MSGPACK_RESPONSE_DOC, encode
+from service.responses import SESSION_NOT_FOUND_DOC, UNAUTHORIZED_DOC, encode, error_doc, negotiated_doc
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Authorized])
-
-ERRORS = {
-    401: {"model": ErrorBody, "description": "missing or invalid API key"},
-    404: {"model": ErrorBody, "description": "unknown session"},
-}
 
 
 @router.post(
@@ -23,20 +18,32 @@ ERRORS = {
     status_code=201,
     response_model=SessionInfo,
     summary="Open a tracking session",
-    responses={200: MSGPACK_RESPONSE_DOC, 429: {"model": ErrorBody, "description": "too many sessions"}, **ERRORS},
+    responses={
+        201: negotiated_doc(SessionInfo, "the new session"),
+        401: UNAUTHORIZED_DOC,
+        422: error_doc("the options break a bound (see the SessionOptions schema), or name a layer the model lacks"),
+        429: error_doc("the server holds its maximum of live sessions (Retry-After says when to retry)"),
+    },
 )
 async def create_session(
     runtime: RuntimeDep,
     metrics: MetricsDep,
     fmt: ResultFormatDep,
-    options: Annotated[SessionOptions | None, Body()] = None,
+    # Not Optional: "SessionOptions | None" would document anyOf [SessionOptions, null]; no body (or an empty
+    # one) still gives the defaults, and the documented schema is exactly the validated one.
+    options: Annotated[SessionOptions, Body(default_factory=SessionOptions)],
 ) -> Response:
-    session = runtime.sessions.create(options or SessionOptions())
+    session = runtime.sessions.create(options)
     metrics.sessions_created.inc()
     return encode(session.info(runtime.sessions.ttl_s), fmt, status_code=201)
 
 
-@router.get("", response_model=SessionList, summary="List live sessions", responses=ERRORS)
+@router.get(
+    "",
+    response_model=SessionList,
+    summary="List live sessions",
+    responses={200: negotiated_doc(SessionList, "the live sessions"), 401: UNAUTHORIZED_DOC},
+)
 async def list_sessions(sessions: SessionsDep, fmt: ResultFormatDep) -> Response:
     body = SessionList(
         sessions=[s.info(sessions.ttl_s) for s in sessions.list()],
@@ -45,12 +52,22 @@ async def list_sessions(sessions: SessionsDep, fmt: ResultFormatDep) -> Response
     return encode(body, fmt)
 
 
-@router.get("/{session_id}", response_model=SessionInfo, summary="Describe a session", responses=ERRORS)
+@router.get(
+    "/{session_id}",
+    response_model=SessionInfo,
+    summary="Describe a session",
+    responses={200: negotiated_doc(SessionInfo, "the session"), 401: UNAUTHORIZED_DOC, 404: SESSION_NOT_FOUND_DOC},
+)
 async def get_session(session: SessionDep, sessions: SessionsDep, fmt: ResultFormatDep) -> Response:
     return encode(session.info(sessions.ttl_s), fmt)
 
 
-@router.delete("/{session_id}", status_code=204, summary="Close a session", responses=ERRORS)
+@router.delete(
+    "/{session_id}",
+    status_code=204,
+    summary="Close a session",
+    responses={204: {"description": "closed"}, 401: UNAUTHORIZED_DOC, 404: SESSION_NOT_FOUND_DOC},
+)
 async def delete_session(session_id: str, sessions: SessionsDep) -> Response:
     sessions.delete(session_id)
     return Response(status_code=204)
