@@ -12,7 +12,7 @@ from api_schemas.codec import (
     to_msgpack,
     unpack,
 )
-from api_schemas.enums import ChannelOrder, ErrorKind, ResultFormat, StreamMessageType, TrackState
+from api_schemas.enums import ChannelOrder, ErrorKind, OnFull, ResultFormat, StreamMessageType, TrackState
 from api_schemas.errors import ErrorBody
 from api_schemas.frames import Box, FrameEnvelope, FrameResponse, TrackOut
 from api_schemas.health import Health, Readiness
@@ -31,6 +31,7 @@ __all__ = [
     "FrameResponse",
     "Health",
     "MsgpackDecodeError",
+    "OnFull",
     "Readiness",
     "ResultFormat",
     "SessionInfo",

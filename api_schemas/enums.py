@@ -19,6 +19,13 @@ class ResultFormat(str, Enum):
     MSGPACK = "msgpack"
 
 
+class OnFull(str, Enum):
+    """What a WebSocket stream does when a frame arrives and its queue is full (query ``on_full``)."""
+
+    DROP = "drop"  # drop the oldest queued frame (reported in the next result's dropped_frames): live cameras
+    WAIT = "wait"  # stop reading the socket until there is room (TCP back-pressure): files, every frame a result
+
+
 class ChannelOrder(str, Enum):
     """Channel order of a raw 3- or 4-channel array sent in a msgpack envelope."""
 

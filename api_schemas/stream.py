@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from api_schemas.enums import StreamMessageType
+from api_schemas.enums import OnFull, StreamMessageType
 from api_schemas.errors import ErrorBody
 
 
@@ -24,7 +24,8 @@ class StreamEnd(BaseModel):
     type: StreamMessageType = StreamMessageType.END
     session_id: str
     frames_processed: int = Field(description="frames processed over this connection")
-    frames_dropped: int = Field(description="frames dropped over this connection (queue full)")
+    frames_dropped: int = Field(description="frames dropped over this connection (queue full, on_full=drop)")
+    on_full: OnFull = Field(default=OnFull.DROP, description="the stream's policy for a full queue")
     last_frame_index: int
 
 

@@ -32,6 +32,7 @@ from api_schemas import (
     ErrorBody,
     FrameResponse,
     Health,
+    OnFull,
     Readiness,
     ResultFormat,
     SessionInfo,
@@ -189,13 +190,13 @@ class TrackingClient:
         return self._parse(response, FrameResponse)
 
 
-def websocket_url(base_url: str, session_id: str, fmt: ResultFormat) -> str:
+def websocket_url(base_url: str, session_id: str, fmt: ResultFormat, on_full: OnFull = OnFull.DROP) -> str:
     parts = urlsplit(base_url.rstrip("/"))
     scheme = {"http": "ws", "https": "wss", "ws": "ws", "wss": "wss"}.get(parts.scheme)
     if scheme is None:
         raise ValueError(f"expected an http(s):// or ws(s):// URL, got {base_url!r}")
     path = f"{parts.path}/v1/sessions/{session_id}/stream"
-    return urlunsplit((scheme, parts.netloc, path, f"format={fmt.value}", ""))
+    return urlunsplit((scheme, parts.netloc, path, f"format={fmt.value}&on_full={on_full.value}", ""))
 
 
 StreamMessage = FrameResponse | StreamError | StreamEnd
@@ -228,9 +229,13 @@ class StreamClient:
         fmt: ResultFormat = ResultFormat.MSGPACK,
         open_timeout_s: float = 30.0,
         max_message_bytes: int = 64 * 1024 * 1024,
+        on_full: OnFull = OnFull.DROP,
     ) -> StreamClient:
+        """Open the stream. ``on_full``: :attr:`OnFull.DROP` for a live source (a full server queue drops its
+        oldest frame), :attr:`OnFull.WAIT` for a file (the server reads no faster than it tracks, every frame
+        gets a result; :meth:`send` then blocks while the server is behind)."""
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
-        url = websocket_url(base_url, session_id, fmt)
+        url = websocket_url(base_url, session_id, fmt, on_full)
         try:
             # compression=None: frames are compressed images already (see service.server: deflate only costs CPU)
             connection = ws_connect(

@@ -1,4 +1,9 @@
-"""One WebSocket stream of a session: a bounded frame queue (drop oldest) feeding the frame processor."""
+"""One WebSocket stream of a session: a bounded frame queue feeding the frame processor.
+
+A full queue drops its oldest frame (``on_full=drop``, the default: a live camera wants the newest frames) or
+stops reading the socket until there is room (``on_full=wait``: a file upload wants every frame; the kernel's
+socket buffers fill and TCP slows the sender).
+"""
 
 from __future__ import annotations
 
@@ -12,7 +17,7 @@ from enum import Enum
 from pydantic import ValidationError
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
-from api_schemas import EndControl, ErrorKind, ResultFormat, StreamEnd, StreamError
+from api_schemas import EndControl, ErrorKind, OnFull, ResultFormat, StreamEnd, StreamError
 from api_schemas.errors import ErrorBody
 from service.errors import (
     WS_CLOSE_INTERNAL,
@@ -44,8 +49,9 @@ def close_reason(error: ErrorKind, **extra: object) -> str:
 class StreamConnection:
     """Reads frames into a bounded queue and processes them one at a time, in order.
 
-    When the queue is full the oldest waiting frame is dropped; the next result lists the indices dropped
-    since the previous one (``dropped_frames``), so a slow client or a burst never grows memory.
+    When the queue is full, with :attr:`OnFull.DROP` the oldest waiting frame is dropped and the next result
+    lists the indices dropped since the previous one (``dropped_frames``); with :attr:`OnFull.WAIT` the next
+    message is not read until a frame has left the queue. Either way a slow client or a burst never grows memory.
     """
 
     def __init__(
@@ -57,6 +63,7 @@ class StreamConnection:
         fmt: ResultFormat,
         queue_size: int,
         max_message_bytes: int,
+        on_full: OnFull = OnFull.DROP,
     ) -> None:
         self.ws = websocket
         self.session = session
@@ -65,9 +72,11 @@ class StreamConnection:
         self.fmt = fmt
         self.queue_size = queue_size
         self.max_message_bytes = max_message_bytes
+        self.on_full = on_full
         self.phase = StreamPhase.OPEN
         self._queue: deque[tuple[bytes, float]] = deque()
-        self._wake = asyncio.Event()
+        self._wake = asyncio.Event()  # the processor: a frame was queued, or the phase changed
+        self._room = asyncio.Event()  # the receiver (on_full=wait): a frame left the queue, or the phase changed
         self._send_lock = asyncio.Lock()
         self._skipped = 0
         self.frames_processed = 0
@@ -121,6 +130,7 @@ class StreamConnection:
             return
         self.phase = StreamPhase.CLOSED
         self._wake.set()
+        self._room.set()
         async with self._send_lock:
             if self.ws.application_state is WebSocketState.CONNECTED:
                 try:
@@ -131,11 +141,18 @@ class StreamConnection:
     def _gone(self) -> None:
         self.phase = StreamPhase.CLOSED
         self._wake.set()
+        self._room.set()
 
     # -- receiving --------------------------------------------------------------------------------------
 
     async def _receive(self) -> None:
         while self.phase is StreamPhase.OPEN:
+            if self.on_full is OnFull.WAIT:
+                while len(self._queue) >= self.queue_size and self.phase is StreamPhase.OPEN:
+                    self._room.clear()
+                    await self._room.wait()
+                if self.phase is not StreamPhase.OPEN:
+                    return
             try:
                 message = await self.ws.receive()
             except (WebSocketDisconnect, RuntimeError):
@@ -200,6 +217,7 @@ class StreamConnection:
                 continue
             data, received_at = self._queue.popleft()
             self.metrics.ws_queue_depth.dec()
+            self._room.set()
             skipped, self._skipped = self._skipped, 0
             try:
                 if not self.session.is_open:
@@ -234,6 +252,7 @@ class StreamConnection:
             frames_processed=self.frames_processed,
             frames_dropped=self.frames_dropped,
             last_frame_index=self.session.last_index,
+            on_full=self.on_full,
         )
         await self._send(encode_bytes(end, self.fmt))
         await self.close(WS_CLOSE_NORMAL, "end")

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from enum import Enum
+from typing import TypeVar
+
 from fastapi import APIRouter, WebSocket
 
-from api_schemas import ErrorKind, ResultFormat
+from api_schemas import ErrorKind, OnFull, ResultFormat
 from service.auth import authorization_error
 from service.deps import RuntimeDep
 from service.errors import (
@@ -18,14 +21,38 @@ from service.streaming import StreamConnection, close_reason
 
 router = APIRouter(tags=["stream"])
 
+E = TypeVar("E", bound=Enum)
+
+
+class _BadQuery(ValueError):
+    def __init__(self, name: str, expected: str, received: str) -> None:
+        super().__init__(f"{name}: expected {expected}, got {received!r}")
+        self.name = name
+        self.expected = expected
+        self.received = received[:24]  # the close reason has 123 bytes
+
+
+def _query_choice(websocket: WebSocket, name: str, default: E) -> E:
+    """The enum member a query parameter names (case-insensitive), ``default`` when it is absent."""
+    choices = type(default)
+    raw = websocket.query_params.get(name)
+    if raw is None:
+        return default
+    try:
+        return choices(raw.lower())
+    except ValueError:
+        raise _BadQuery(name, "|".join(str(c.value) for c in choices), raw) from None
+
 
 @router.websocket("/v1/sessions/{session_id}/stream")
 async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> None:
     """Binary messages: JPEG/PNG bytes or msgpack envelopes. Text: ``{"type": "end"}``.
 
-    Query ``format=json`` (default: results as JSON text) or ``format=msgpack`` (binary results).
-    Close codes: 1000 end, 1009 message too large, 4401 unauthorized, 4404 unknown session,
-    4409 another stream is attached, 1003 bad query.
+    Query ``format=json`` (default: results as JSON text) or ``format=msgpack`` (binary results);
+    ``on_full=drop`` (default: a full queue drops its oldest frame, reported) or ``on_full=wait`` (the server
+    stops reading until there is room: every frame gets a result). The README has the whole protocol.
+    Close codes: 1000 end, 1003 bad query, 1009 message too large, 1011 internal error, 4401 unauthorized,
+    4404 unknown (or deleted) session, 4409 another stream is attached.
     """
     await websocket.accept()
     error = authorization_error(websocket, runtime.settings.api_keys)
@@ -33,13 +60,14 @@ async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> 
         runtime.metrics.error(error.kind)
         await websocket.close(WS_CLOSE_UNAUTHORIZED, close_reason(error.kind))
         return
-    raw_format = websocket.query_params.get("format", ResultFormat.JSON.value).lower()
     try:
-        fmt = ResultFormat(raw_format)
-    except ValueError:
+        fmt = _query_choice(websocket, "format", ResultFormat.JSON)
+        on_full = _query_choice(websocket, "on_full", OnFull.DROP)
+    except _BadQuery as exc:
         runtime.metrics.error(ErrorKind.INVALID_REQUEST)
         await websocket.close(
-            WS_CLOSE_UNSUPPORTED, close_reason(ErrorKind.INVALID_REQUEST, expected="json|msgpack")
+            WS_CLOSE_UNSUPPORTED,
+            close_reason(ErrorKind.INVALID_REQUEST, param=exc.name, expected=exc.expected, received=exc.received),
         )
         return
     try:
@@ -62,6 +90,7 @@ async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> 
             fmt,
             queue_size=runtime.settings.ws_queue_size,
             max_message_bytes=runtime.settings.max_message_bytes,
+            on_full=on_full,
         )
         await connection.run()
     finally:

@@ -10,7 +10,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from api_schemas import FrameResponse, ResultFormat, SessionOptions, StreamEnd, StreamError, pack
+from api_schemas import FrameResponse, OnFull, ResultFormat, SessionOptions, StreamEnd, StreamError, pack
 from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import StreamClient, TrackingClient, parse_stream_message
 from service_helpers import GatedEngine, LiveServer, assert_same_run, metrics, run_in_process, wait_for
@@ -197,3 +197,62 @@ def test_deleting_a_session_closes_its_stream(server: LiveServer, tud_jpegs: lis
         with pytest.raises(ConnectionClosed) as closed:
             ws.recv(timeout=60)
     assert closed.value.rcvd is not None and closed.value.rcvd.code == 4404
+
+
+def _burst(url: str, frames: list[bytes]) -> tuple[list[FrameResponse], StreamEnd]:
+    """Send every frame at once, then end; collect the results up to the end message."""
+    results: list[FrameResponse] = []
+    with connect(url, compression=None) as ws:
+        for jpeg in frames:
+            ws.send(jpeg)
+        ws.send(json.dumps({"type": "end"}))
+        while True:
+            message = parse_stream_message(ws.recv(timeout=120))
+            if isinstance(message, StreamEnd):
+                return results, message
+            assert isinstance(message, FrameResponse), message
+            results.append(message)
+
+
+def test_on_full_wait_gives_every_frame_a_result_and_drop_reports_the_drops(
+    server: LiveServer, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    frames = (tud_jpegs * 3)[:20]
+    assert server.settings.ws_queue_size < len(frames) // 2
+    sid = _new_session(server.url)
+    results, end = _burst(f"{server.ws_url}/v1/sessions/{sid}/stream?on_full=wait", frames)
+    assert [r.frame_index for r in results] == list(range(1, 21))
+    assert all(not r.dropped_frames for r in results)
+    assert end.frames_processed == 20 and end.frames_dropped == 0 and end.on_full.value == "wait"
+    expected = run_in_process(engine, (tud_images * 3)[:20], StreamOptions(fps=25))
+    assert_same_run(results, expected)
+
+    for query in ("", "?on_full=drop", "?on_full=DROP&format=json"):  # the default is drop
+        sid = _new_session(server.url)
+        results, end = _burst(f"{server.ws_url}/v1/sessions/{sid}/stream{query}", frames)
+        assert len(results) < 20 and end.frames_dropped == 20 - len(results) and end.on_full.value == "drop"
+        dropped = [i for r in results for i in r.dropped_frames]
+        assert end.frames_dropped == len(dropped) > 0
+        assert sorted(dropped + [r.frame_index for r in results]) == list(range(1, 21))  # each index accounted for
+        assert [r.frame_index for r in results] == sorted(r.frame_index for r in results)
+        assert results[-1].frame_index == 20 == end.last_frame_index  # the newest frame is never the one dropped
+
+
+def test_on_full_unknown_value_closes_with_1003(server: LiveServer) -> None:
+    sid = _new_session(server.url)
+    code, reason = _close_of(f"{server.ws_url}/v1/sessions/{sid}/stream?on_full=block")
+    assert code == 1003
+    assert reason == {"error": "invalid_request", "param": "on_full", "expected": "drop|wait", "received": "block"}
+    code, reason = _close_of(f"{server.ws_url}/v1/sessions/{sid}/stream?format=xml&on_full=wait")
+    assert code == 1003 and reason["param"] == "format" and reason["expected"] == "json|msgpack"
+
+
+def test_stream_client_on_full_wait(server: LiveServer, tud_jpegs: list[bytes]) -> None:
+    sid = _new_session(server.url)
+    with StreamClient.connect(server.url, sid, on_full=OnFull.WAIT) as stream:
+        for jpeg in tud_jpegs:
+            stream.send(jpeg)
+        stream.end()
+        messages = [stream.recv(120) for _ in range(len(tud_jpegs) + 1)]
+    assert [m.frame_index for m in messages[:-1]] == list(range(1, len(tud_jpegs) + 1))  # type: ignore[union-attr]
+    assert isinstance(messages[-1], StreamEnd) and messages[-1].frames_dropped == 0
