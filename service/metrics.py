@@ -1,11 +1,27 @@
-"""Prometheus metrics of one app instance (its own registry: no process-global collectors)."""
+"""Prometheus metrics of one app instance (its own registry: no process-global collectors).
+
+Besides the service's own series the registry has the process (CPU seconds, resident memory, open and maximum file
+descriptors, start time), the Python platform (``python_info``) and the garbage collector. Counters and histograms
+carry no ``*_created`` series: a sample per series whose value is a start timestamp, which Prometheus' text format
+stores as one more series each and dashboards do not read (``process_start_time_seconds`` says when counting began).
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from enum import Enum
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    GCCollector,
+    Histogram,
+    PlatformCollector,
+    ProcessCollector,
+    disable_created_metrics,
+    generate_latest,
+)
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 from api_schemas import ErrorKind
@@ -26,7 +42,12 @@ class ServiceMetrics:
     content_type = CONTENT_TYPE_LATEST
 
     def __init__(self, max_batch: int) -> None:
+        # prometheus_client's switch is module-wide (read when a scrape collects): this process serves one app.
+        disable_created_metrics()
         self.registry = CollectorRegistry(auto_describe=True)
+        ProcessCollector(registry=self.registry)
+        PlatformCollector(registry=self.registry)
+        GCCollector(registry=self.registry)
         self.frames = Counter(
             "gsdt_frames", "Frames tracked, by transport", ["transport"], registry=self.registry
         )
