@@ -14,7 +14,7 @@ from api_schemas.codec import (
 )
 from api_schemas.enums import ChannelOrder, ErrorKind, OnFull, ResultFormat, StreamMessageType, TrackState
 from api_schemas.errors import ErrorBody
-from api_schemas.frames import Box, FrameEnvelope, FrameResponse, TrackOut
+from api_schemas.frames import Box, FrameEnvelope, FrameResponse, FrameSizeChange, TrackOut
 from api_schemas.health import Health, Readiness
 from api_schemas.sessions import SessionInfo, SessionList, SessionOptions
 from api_schemas.stream import EndControl, StreamEnd, StreamError
@@ -29,6 +29,7 @@ __all__ = [
     "ErrorKind",
     "FrameEnvelope",
     "FrameResponse",
+    "FrameSizeChange",
     "Health",
     "MsgpackDecodeError",
     "OnFull",

@@ -46,6 +46,7 @@ class ErrorKind(str, Enum):
     INVALID_IMAGE = "invalid_image"
     TRUNCATED_IMAGE = "truncated_image"
     IMAGE_TOO_LARGE = "image_too_large"
+    IMAGE_TOO_SMALL = "image_too_small"
     MALFORMED_MSGPACK = "malformed_msgpack"
     INVALID_ENVELOPE = "invalid_envelope"
     INVALID_REQUEST = "invalid_request"

@@ -18,6 +18,20 @@ class TrackOut(BaseModel):
     state: TrackState
 
 
+class FrameSizeChange(BaseModel):
+    """This frame's size differs from the session's previous frame's.
+
+    The session's tracks are reset (``tracks_reset``): their boxes, their motion (Kalman) states and the GNN's
+    tracklet nodes are in the previous frames' pixel coordinates, which in a frame of another size (another
+    resolution, or another camera) point at other places, so matching against them would link unrelated objects.
+    The frame index and the id counter go on: tracks after the change get ids that no earlier track had.
+    """
+
+    previous: tuple[int, int] = Field(description="width, height of the session's previous frame")
+    current: tuple[int, int] = Field(description="width, height of this frame")
+    tracks_reset: bool = Field(default=True, description="the tracks before this frame were ended")
+
+
 class FrameResponse(BaseModel):
     """The tracker's output for one frame."""
 
@@ -34,6 +48,11 @@ class FrameResponse(BaseModel):
         "because the session's queue was full",
     )
     timestamp: float | None = Field(default=None, description="the timestamp sent with the frame, echoed")
+    frame_size_changed: FrameSizeChange | None = Field(
+        default=None,
+        description="set when this frame's width x height differs from the session's previous frame's (the "
+        "tracks were reset); null otherwise",
+    )
 
 
 class FrameEnvelope(BaseModel):

@@ -127,6 +127,14 @@ class StreamState:
     def num_live_tracks(self) -> int:
         return self.tracker.num_tracks
 
+    def forget_tracks(self) -> None:
+        """Drop every track and the graph's tracklet nodes (e.g. when the frames change size: their boxes and
+        motion are in the old frames' pixels); the frame count and the id counter go on."""
+        self.tracker.clear()
+        self.node_ids = np.zeros((0,), dtype=np.int64)
+        self.node_boxes = np.zeros((0, 4), dtype=np.float32)
+        self.node_features = self.node_features[:0]
+
     def to_bytes(self) -> bytes:
         def arr(a: np.ndarray) -> dict:
             return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}

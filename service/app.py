@@ -88,7 +88,11 @@ def create_app(
             worker,
             service_metrics,
             decode_pool,
-            ImageLimits(max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels),
+            ImageLimits(
+                max_bytes=settings.max_image_bytes,
+                max_pixels=settings.max_image_pixels,
+                min_side=settings.min_image_side,
+            ),
             prepare=frame_preparer(model, settings),
         )
         service_metrics.bind(

@@ -51,6 +51,7 @@ _IMAGE_TYPES = {"image/jpeg": ImageFormat.JPEG, "image/jpg": ImageFormat.JPEG, "
 class ImageLimits:
     max_bytes: int
     max_pixels: int
+    min_side: int = 1  # width and height at least this (GSDT_MIN_IMAGE_SIDE)
 
 
 @dataclass(frozen=True)
@@ -143,6 +144,14 @@ def _truncated(fmt: str, why: str) -> ApiError:
 def _check_pixels(width: int, height: int, limits: ImageLimits) -> None:
     if width <= 0 or height <= 0:
         raise ApiError(400, ErrorKind.INVALID_IMAGE, f"image has an empty size {width}x{height}")
+    if width < limits.min_side or height < limits.min_side:
+        raise ApiError(
+            422,
+            ErrorKind.IMAGE_TOO_SMALL,
+            f"image is {width}x{height}, smaller than the {limits.min_side}x{limits.min_side} the tracker needs",
+            expected=f"width and height at least {limits.min_side} pixels",
+            received=f"{width}x{height}",
+        )
     if width * height > limits.max_pixels:
         raise ApiError(
             413,

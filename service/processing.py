@@ -9,7 +9,7 @@ from collections.abc import Callable
 from concurrent.futures import Executor
 from typing import TYPE_CHECKING
 
-from api_schemas import ErrorKind, FrameResponse, TrackOut, TrackState
+from api_schemas import ErrorKind, FrameResponse, FrameSizeChange, TrackOut, TrackState
 from service.decoding import BodyKind, DecodedFrame, ImageFormat, ImageLimits, decode_frame
 from service.errors import ApiError, session_not_found
 from service.metrics import ServiceMetrics, Transport
@@ -33,6 +33,7 @@ def to_response(
     output: JobOutput,
     decoded: DecodedFrame,
     dropped: list[int],
+    size_change: FrameSizeChange | None = None,
 ) -> FrameResponse:
     result: FrameResult = output.result
     timings = {"image_decode": decoded.decode_ms, "queue": output.queue_ms}
@@ -58,7 +59,14 @@ def to_response(
         batch_size=output.batch_size,
         dropped_frames=dropped,
         timestamp=decoded.timestamp,
+        frame_size_changed=size_change,
     )
+
+
+def frame_size(decoded: DecodedFrame) -> tuple[int, int]:
+    """Width, height of the frame as sent (before any resize for the network)."""
+    height, width = decoded.image.shape[:2]
+    return int(width), int(height)
 
 
 class FrameProcessor:
@@ -158,12 +166,17 @@ class FrameProcessor:
                 cached = self.replay(session, requested)
                 assert cached is not None
                 return cached
+            size = frame_size(decoded)
+            size_change = None
+            if session.frame_size is not None and session.frame_size != size:
+                size_change = FrameSizeChange(previous=session.frame_size, current=size)
+                session.state.forget_tracks()  # under the session lock: no step of this session is running
             try:
                 future = self.worker.submit(session.session_id, session.state, decoded.network_input)
             except WorkerStopped as exc:
                 raise ApiError(503, ErrorKind.NOT_READY, str(exc)) from exc
             finish = asyncio.ensure_future(
-                self._finish(session, future, order, decoded, skipped, transport, started)
+                self._finish(session, future, order, decoded, skipped, transport, started, size_change)
             )
             handed_off = True
         finally:
@@ -182,6 +195,7 @@ class FrameProcessor:
         skipped: int,
         transport: Transport,
         started: float,
+        size_change: FrameSizeChange | None,
     ) -> FrameResponse:
         try:
             try:
@@ -193,7 +207,8 @@ class FrameProcessor:
                     500, ErrorKind.ENGINE_ERROR, f"the tracker failed on this frame: {type(exc).__name__}: {exc}"
                 ) from exc
             dropped = list(range(session.last_index + 1, frame_index))
-            response = to_response(session, frame_index, output, decoded, dropped)
+            response = to_response(session, frame_index, output, decoded, dropped, size_change)
+            session.frame_size = frame_size(decoded)
             session.last_index = frame_index
             session.last_response = response
             self.sessions.touch(session)

@@ -41,6 +41,7 @@ class Session:
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     last_index: int = 0
     last_response: FrameResponse | None = None
+    frame_size: tuple[int, int] | None = None  # width, height of the last frame processed
     streaming: bool = False
     status: SessionStatus = SessionStatus.OPEN
 

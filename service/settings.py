@@ -39,6 +39,13 @@ class Settings(BaseSettings):
     )
     max_image_bytes: int = Field(default=16 * 1024 * 1024, ge=1024)
     max_image_pixels: int = Field(default=4096 * 2304, ge=64 * 64)
+    min_image_side: int = Field(
+        default=32,
+        ge=1,
+        le=1024,
+        description="frames narrower or lower than this many pixels are refused (422): the backbone's coarsest map "
+        "has a stride of 32, so a smaller frame is less than one cell of it, all upsampled padding",
+    )
     ws_queue_size: int = Field(default=4, ge=1, le=1024, description="frames buffered per WebSocket stream")
     decode_threads: int = Field(default=2, ge=1, le=64)
     resize_in_decoder: bool | None = Field(

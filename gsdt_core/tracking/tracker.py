@@ -171,6 +171,11 @@ class Tracker:
         ids = np.array([t.track_id for t in chosen], dtype=np.int64)
         return ids, self._boxes(chosen).astype(np.float32)
 
+    def clear(self) -> None:
+        """Forget every track. The frame count goes on and ids are never reused: a track after this gets an id
+        no track before it had."""
+        self._tracks = []
+
     # ------------------------------------------------------------------ serialisation
     def to_bytes(self) -> bytes:
         """msgpack bytes of the complete state; :meth:`from_bytes` restores it bit-exactly."""

@@ -75,7 +75,7 @@ def _too_large(size: int, limit: int) -> ApiError:
         ),
         413: error_doc("body or image over the byte or pixel limit"),
         415: error_doc("unsupported Content-Type, or one that does not match the image bytes"),
-        422: error_doc("frame_index is not an integer >= 1"),
+        422: error_doc("frame_index is not an integer >= 1, or the image is smaller than GSDT_MIN_IMAGE_SIDE"),
         500: error_doc("the tracker failed on this frame (the session's state is unchanged)"),
         503: error_doc("the service is shutting down (the inference worker is not running)"),
     },

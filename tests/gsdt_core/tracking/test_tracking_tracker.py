@@ -302,3 +302,18 @@ def test_lost_track_keeps_its_height_while_predicted():
     assert after["state"] == "lost"
     assert after["mean"][3] == pytest.approx(before["mean"][3] + before["mean"][7])  # one step, then frozen
     assert after["mean"][0] == pytest.approx(before["mean"][0] + 10 * before["mean"][4])  # centre still moves
+
+
+def test_clear_forgets_the_tracks_but_not_the_ids_or_the_frame_count():
+    rng = np.random.default_rng(11)
+    a = Person(unit_vector(rng), (100, 100))
+    b = Person(unit_vector(rng), (300, 100))
+    tracker = Tracker()
+    run(tracker, [a, b], range(1, 3))
+    assert tracker.num_tracks == 2 and tracker.next_track_id == 3
+    tracker.clear()
+    assert tracker.num_tracks == 0 and tracker.next_track_id == 3 and tracker.frame_id == 2
+    out = run(tracker, [a, b], range(3, 5))
+    assert out[3] == []  # new tracks after a clear are tentative, as on any frame after the first
+    assert [o.track_id for o in out[4]] == [3, 4]  # confirmed on their second hit, with ids never used before
+    assert tracker.frame_id == 4
