@@ -21,6 +21,7 @@ from service.openapi import service_openapi
 from service.processing import FrameProcessor
 from service.routers import docs, frames, health, metrics, sessions, stream
 from service.sessions import SessionManager
+from service.startup import log_startup
 from service.settings import Settings
 from service.threads import run_in_passing_thread
 from service.worker import InferenceWorker
@@ -110,9 +111,9 @@ def create_app(
             processor=processor,
             metrics=service_metrics,
         )
-        log.info("gsdt service ready (model %s, precision %s, max_batch=%d, max_sessions=%d)",
-                 getattr(model, "weights_description", "?"), getattr(model, "precision_mode", "?"),
-                 settings.max_batch, settings.max_sessions)
+        import torch
+
+        log_startup(log, settings, model, torch.get_num_threads())
         try:
             yield
         finally:

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import copy
+from typing import Any
+
 import uvicorn
 from fastapi import FastAPI
+from uvicorn.config import LOGGING_CONFIG
 
 from service.settings import Settings
 
@@ -15,6 +19,7 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: object) -> uvi
     No permessage-deflate on WebSockets: frames are JPEG/PNG (compressed already) and results are a few hundred
     bytes, so deflating them only costs CPU -- measured on 2 cores, one stream of 95 KB JPEG frames: 8.0-9.4 ms a
     round trip beyond the step with it, 1.9-2.6 ms without (REST: 6.5-7.7)."""
+    log_level = str(overrides.get("log_level", settings.log_level))
     options: dict[str, object] = {
         "host": settings.host,
         "port": settings.port,
@@ -26,6 +31,17 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: object) -> uvi
         "ws_per_message_deflate": False,
         "timeout_graceful_shutdown": 10,
         "proxy_headers": True,
+        "log_config": log_config(log_level),
     }
     options.update(overrides)
     return uvicorn.Config(app, **options)  # type: ignore[arg-type]
+
+
+def log_config(level: str) -> dict[str, Any]:
+    """uvicorn's logging, and the service's and the model's loggers (``service.*``, ``gsdt_core.*``) on the same
+    handler at ``level``: without them their records reach only Python's last-resort handler (warnings and up),
+    so the start-up report and the sweeper's evictions were never printed."""
+    config = copy.deepcopy(LOGGING_CONFIG)
+    for name in ("service", "gsdt_core"):
+        config["loggers"][name] = {"handlers": ["default"], "level": level.upper(), "propagate": False}
+    return config
