@@ -256,3 +256,31 @@ def test_stream_client_on_full_wait(server: LiveServer, tud_jpegs: list[bytes]) 
         messages = [stream.recv(120) for _ in range(len(tud_jpegs) + 1)]
     assert [m.frame_index for m in messages[:-1]] == list(range(1, len(tud_jpegs) + 1))  # type: ignore[union-attr]
     assert isinstance(messages[-1], StreamEnd) and messages[-1].frames_dropped == 0
+
+
+def test_on_full_wait_stops_reading_instead_of_dropping(
+    make_server: object, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    """With the worker held still, the queue fills to its size and stays there: nothing is dropped, the rest of
+    the frames wait unread (in the socket) until the worker moves again."""
+    gated = GatedEngine(engine)
+    live: LiveServer = make_server(gated, ws_queue_size=2)  # type: ignore[operator]
+    sid = _new_session(live.url)
+    gated.gate.clear()
+    with StreamClient.connect(live.url, sid, fmt=ResultFormat.JSON, on_full=OnFull.WAIT) as stream:
+        stream.send(tud_jpegs[0])
+        assert gated.entered.wait(60), "frame 1 never reached the engine"
+        for jpeg in tud_jpegs[1:]:  # 7 more frames: 2 fit the queue, 5 wait unread
+            stream.send(jpeg)
+        wait_for(lambda: metrics(live.url)["gsdt_ws_queue_depth"] == 2, "a full queue")
+        counts = metrics(live.url)
+        assert counts["gsdt_ws_queue_depth"] == 2 and counts["gsdt_frames_dropped_total"] == 0
+        gated.gate.set()
+        results = [stream.recv(60) for _ in tud_jpegs]
+        stream.end()
+        end = stream.recv(60)
+    assert [r.frame_index for r in results] == list(range(1, len(tud_jpegs) + 1))  # type: ignore[union-attr]
+    assert all(not r.dropped_frames for r in results)  # type: ignore[union-attr]
+    assert isinstance(end, StreamEnd) and end.frames_dropped == 0 and end.frames_processed == len(tud_jpegs)
+    assert_same_run(results, run_in_process(engine, tud_images, StreamOptions(fps=25)))  # type: ignore[arg-type]
+    assert metrics(live.url)["gsdt_frames_dropped_total"] == 0
