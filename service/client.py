@@ -16,6 +16,7 @@ WebSocket::
 from __future__ import annotations
 
 import json
+import threading
 from types import TracebackType
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
@@ -24,12 +25,14 @@ import httpx
 import numpy as np
 from pydantic import BaseModel, ValidationError
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+from websockets.protocol import State
 from websockets.sync.client import ClientConnection
 from websockets.sync.client import connect as ws_connect
 
 from api_schemas import (
     MSGPACK_MEDIA_TYPE,
     ErrorBody,
+    ErrorKind,
     FrameResponse,
     Health,
     OnFull,
@@ -215,10 +218,20 @@ def parse_stream_message(data: bytes | str) -> StreamMessage:
 
 
 class StreamClient:
-    """A WebSocket stream of one session (synchronous; send and recv may run in different threads)."""
+    """A WebSocket stream of one session (synchronous; send and recv may run in different threads).
 
-    def __init__(self, connection: ClientConnection) -> None:
+    ``max_in_flight``: at most this many frames sent and not yet answered; :meth:`send` blocks until :meth:`recv`
+    (in another thread) has received the answer of an earlier one -- a result, an error, or its index in a result's
+    ``dropped_frames``. With ``on_full=wait`` keep it at or below the server's queue size + 1 (5 by default): a
+    backlog the server does not read also holds back the keepalive pings and pongs behind it, and the server
+    closes a connection whose pong is 20 s late.
+    """
+
+    def __init__(self, connection: ClientConnection, max_in_flight: int | None = None) -> None:
+        if max_in_flight is not None and max_in_flight < 1:
+            raise ValueError(f"max_in_flight must be at least 1, got {max_in_flight}")
         self._ws = connection
+        self._credits = threading.Semaphore(max_in_flight) if max_in_flight is not None else None
 
     @classmethod
     def connect(
@@ -230,10 +243,11 @@ class StreamClient:
         open_timeout_s: float = 30.0,
         max_message_bytes: int = 64 * 1024 * 1024,
         on_full: OnFull = OnFull.DROP,
+        max_in_flight: int | None = None,
     ) -> StreamClient:
         """Open the stream. ``on_full``: :attr:`OnFull.DROP` for a live source (a full server queue drops its
         oldest frame), :attr:`OnFull.WAIT` for a file (the server reads no faster than it tracks, every frame
-        gets a result; :meth:`send` then blocks while the server is behind)."""
+        gets a result; :meth:`send` then blocks while the server is behind); ``max_in_flight``: see the class."""
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
         url = websocket_url(base_url, session_id, fmt, on_full)
         try:
@@ -244,7 +258,7 @@ class StreamClient:
             )
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
             raise ServiceUnavailable(f"cannot open a WebSocket to {url}: {type(exc).__name__}: {exc}") from exc
-        return cls(connection.__enter__())
+        return cls(connection.__enter__(), max_in_flight)
 
     def __enter__(self) -> StreamClient:
         return self
@@ -267,6 +281,10 @@ class StreamClient:
 
     def send(self, frame: Frame, frame_index: int | None = None, timestamp: float | None = None) -> None:
         body, _ = frame_payload(frame, frame_index, timestamp)
+        if self._credits is not None:
+            while not self._credits.acquire(timeout=0.2):  # an answer frees one (recv, in another thread)
+                if self._ws.state is State.CLOSED:
+                    raise StreamClosed("the stream closed while a frame waited to be sent", None, "")
         try:
             self._ws.send(body)
         except ConnectionClosed as exc:
@@ -274,9 +292,19 @@ class StreamClient:
 
     def recv(self, timeout_s: float | None = None) -> StreamMessage:
         try:
-            return parse_stream_message(self._ws.recv(timeout=timeout_s))
+            message = parse_stream_message(self._ws.recv(timeout=timeout_s))
         except ConnectionClosed as exc:
             raise self._closed(exc) from exc
+        if self._credits is not None:
+            if isinstance(message, FrameResponse):
+                answered = 1 + len(message.dropped_frames)  # this frame, and those dropped before it
+            elif isinstance(message, StreamError):
+                answered = 0 if message.error is ErrorKind.BAD_CONTROL_MESSAGE else 1
+            else:
+                answered = 0
+            for _ in range(answered):
+                self._credits.release()
+        return message
 
     def end(self) -> None:
         """Ask the server to finish the queued frames, send the end message and close."""

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import threading
+import time
 
 import httpx
 import numpy as np
@@ -13,6 +15,7 @@ from websockets.sync.client import connect
 from api_schemas import FrameResponse, OnFull, ResultFormat, SessionOptions, StreamEnd, StreamError, pack
 from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import StreamClient, TrackingClient, parse_stream_message
+from service.settings import Settings
 from service_helpers import GatedEngine, LiveServer, assert_same_run, metrics, run_in_process, wait_for
 
 
@@ -284,3 +287,40 @@ def test_on_full_wait_stops_reading_instead_of_dropping(
     assert isinstance(end, StreamEnd) and end.frames_dropped == 0 and end.frames_processed == len(tud_jpegs)
     assert_same_run(results, run_in_process(engine, tud_images, StreamOptions(fps=25)))  # type: ignore[arg-type]
     assert metrics(live.url)["gsdt_frames_dropped_total"] == 0
+
+
+def test_on_full_wait_with_a_bounded_window_survives_a_stall_longer_than_the_keepalive(
+    engine: Engine, tud_jpegs: list[bytes]
+) -> None:
+    """A server that pings every 0.5 s and closes after 0.5 s without a pong; the worker stalls for 3 s. With the
+    client's window at the queue size + 1 the server never stops reading, so the pongs get through, and all 40
+    frames are answered once the worker moves again."""
+    gated = GatedEngine(engine)
+    settings = Settings(ws_queue_size=2)
+    with LiveServer(settings, gated, ws_ping_interval=0.5, ws_ping_timeout=0.5) as live:
+        sid = _new_session(live.url)
+        gated.gate.clear()
+        frames = (tud_jpegs * 5)[:40]
+        with StreamClient.connect(live.url, sid, on_full=OnFull.WAIT, max_in_flight=3) as stream:
+            failures: list[BaseException] = []
+
+            def send_all() -> None:
+                try:
+                    for jpeg in frames:
+                        stream.send(jpeg)
+                    stream.end()
+                except BaseException as exc:  # reported by the test thread
+                    failures.append(exc)
+
+            sender = threading.Thread(target=send_all)
+            sender.start()
+            assert gated.entered.wait(60)
+            time.sleep(3.0)  # six keepalive timeouts
+            gated.gate.set()
+            messages = []
+            while not isinstance(message := stream.recv(60), StreamEnd):
+                messages.append(message)
+            sender.join(60)
+    assert not failures, failures
+    assert [m.frame_index for m in messages] == list(range(1, 41))  # type: ignore[union-attr]
+    assert message.frames_processed == 40 and message.frames_dropped == 0
