@@ -17,9 +17,11 @@ from service.engine import frame_preparer, load_engine, state_factory
 from service.errors import install_error_handlers
 from service.memory import keep_freed_memory
 from service.metrics import ServiceMetrics
+from service.openapi import service_openapi
 from service.processing import FrameProcessor
 from service.routers import docs, frames, health, metrics, sessions, stream, viewer
 from service.sessions import SessionManager
+from service.startup import log_startup
 from service.settings import Settings
 from service.threads import run_in_passing_thread
 from service.worker import InferenceWorker
@@ -87,7 +89,11 @@ def create_app(
             worker,
             service_metrics,
             decode_pool,
-            ImageLimits(max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels),
+            ImageLimits(
+                max_bytes=settings.max_image_bytes,
+                max_pixels=settings.max_image_pixels,
+                min_side=settings.min_image_side,
+            ),
             prepare=frame_preparer(model, settings),
         )
         service_metrics.bind(
@@ -105,9 +111,9 @@ def create_app(
             processor=processor,
             metrics=service_metrics,
         )
-        log.info("gsdt service ready (model %s, precision %s, max_batch=%d, max_sessions=%d)",
-                 getattr(model, "weights_description", "?"), getattr(model, "precision_mode", "?"),
-                 settings.max_batch, settings.max_sessions)
+        import torch
+
+        log_startup(log, settings, model, torch.get_num_threads())
         try:
             yield
         finally:
@@ -128,6 +134,7 @@ def create_app(
         redoc_url=None,
         openapi_url=None,
     )
+    app.openapi = lambda: service_openapi(app)  # type: ignore[method-assign]
     app.state.settings = settings
     app.state.runtime = None
     app.state.metrics = None

@@ -24,6 +24,7 @@ PROTECTED = [
     ("GET", "/metrics"),
     ("GET", "/docs"),
     ("GET", "/openapi.json"),
+    ("GET", "/docs/assets/swagger-ui-bundle.js"),
 ]
 
 
