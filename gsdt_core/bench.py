@@ -82,7 +82,7 @@ def compare_decoders(jpegs: Sequence[bytes], rounds: int = 3) -> dict[str, dict[
                 fn(d)  # type: ignore[operator]
             best = min(best, (time.perf_counter() - start) / len(jpegs) * 1e3)
         diff = max(int(np.abs(fn(d).astype(np.int16) - r.astype(np.int16)).max())  # type: ignore[operator]
-                   for d, r in zip(jpegs, reference))
+                   for d, r in zip(jpegs, reference, strict=True))
         out[name] = {"ms_per_frame": best, "max_abs_diff_vs_cv2": float(diff)}
     return out
 

@@ -293,7 +293,7 @@ class Engine:
 
         t4 = time.perf_counter()
         results: list[FrameResult] = []
-        for b, (state, lb) in enumerate(zip(states, boxes_lb)):
+        for b, (state, lb) in enumerate(zip(states, boxes_lb, strict=True)):
             scores, boxes, embs = per_layer[self._layer_of(state)]
             k = state.options.top_k
             sc, bx, em = scores[b, :k], boxes[b, :k], embs[b, :k]
@@ -400,7 +400,7 @@ class Engine:
 
     def _tracklets(self, states: Sequence[StreamState], lbs: Sequence[Letterbox]) -> TrackletBatch:
         feats, boxes, index = [], [], []
-        for b, (s, lb) in enumerate(zip(states, lbs)):
+        for b, (s, lb) in enumerate(zip(states, lbs, strict=True)):
             if len(s.node_ids) == 0:
                 continue
             feats.append(to_device(s.node_features, self.device))  # there already, unless just restored
@@ -419,12 +419,12 @@ class Engine:
                      features: torch.Tensor) -> None:
         """Crop frame t's backbone map at the boxes of the tracks matched in frame t, for frame t+1."""
         ids, boxes, index = [], [], []
-        for b, (s, lb) in enumerate(zip(states, lbs)):
+        for b, s in enumerate(states):
             node_ids, node_boxes = s.tracker.node_tracks()
             ids.append(node_ids)
             boxes.append(node_boxes.astype(np.float32))
             index.append(np.full(len(node_ids), b, dtype=np.int64))
-        all_boxes = np.concatenate([lb.to_input(bx) for bx, lb in zip(boxes, lbs)]) if boxes else np.zeros((0, 4))
+        all_boxes = np.concatenate([lb.to_input(bx) for bx, lb in zip(boxes, lbs, strict=True)]) if boxes else np.zeros((0, 4))
         # Boxes on the host (roi_align lays out its sampling grid there); the crops stay on the device for the
         # next frame's graph.
         crops = self.model.crop_tracklets(
@@ -433,7 +433,7 @@ class Engine:
             torch.from_numpy(np.concatenate(index)),
         ).float()  # [T, C]
         start = 0
-        for s, node_ids, node_boxes in zip(states, ids, boxes):
+        for s, node_ids, node_boxes in zip(states, ids, boxes, strict=True):
             n = len(node_ids)
             s.node_ids = node_ids.astype(np.int64)
             s.node_boxes = node_boxes

@@ -149,7 +149,7 @@ class InferenceWorker:
         if self._live_streams is not None:
             try:
                 return len(chosen) >= self._live_streams()
-            except Exception:  # a probe must never stop the worker
+            except Exception:  # noqa: BLE001 - a probe must never stop the worker
                 return False
         return False
 

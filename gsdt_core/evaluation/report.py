@@ -132,9 +132,9 @@ class EvalReport:
         headers = [_TABLE_HEADERS.get(c, c) for c in columns]
         cells = [[cell(c, metrics.get(c)) for c in columns] for _, metrics in rows]
         widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(headers)]
-        lines = ["  ".join([f"{'Sequence':<{name_width}}"] + [f"{h:>{w}}" for h, w in zip(headers, widths)])]
-        for (name, _), row in zip(rows, cells):
+        lines = ["  ".join([f"{'Sequence':<{name_width}}"] + [f"{h:>{w}}" for h, w in zip(headers, widths, strict=True)])]
+        for (name, _), row in zip(rows, cells, strict=True):
             if name == COMBINED:
                 lines.append("-" * len(lines[0]))
-            lines.append("  ".join([f"{name:<{name_width}}"] + [f"{v:>{w}}" for v, w in zip(row, widths)]))
+            lines.append("  ".join([f"{name:<{name_width}}"] + [f"{v:>{w}}" for v, w in zip(row, widths, strict=True)]))
         return "\n".join(lines)

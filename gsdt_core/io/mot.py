@@ -310,7 +310,7 @@ class MotResultWriter:
                 f"expected ids [K], boxes [K,4] and scores [K] of one length, got {ids_arr.shape[0]}, "
                 f"{boxes_arr.shape[0]} and {scores_arr.shape[0]}"
             )
-        lines = [format_mot_row(frame, i, b, s) for i, b, s in zip(ids_arr.tolist(), boxes_arr, scores_arr.tolist())]
+        lines = [format_mot_row(frame, i, b, s) for i, b, s in zip(ids_arr.tolist(), boxes_arr, scores_arr.tolist(), strict=True)]
         if lines:
             self._handle.write("\n".join(lines) + "\n")
             self.rows_written += len(lines)

@@ -58,7 +58,7 @@ class FrameSource(ABC):
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(frame_index, image)`` from the first frame; ``frame_index`` counts from 1."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - an optional hook: sources that hold nothing inherit the no-op
         """Release held resources (a video capture); harmless to call twice."""
 
     def __enter__(self) -> FrameSource:

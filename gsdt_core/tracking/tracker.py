@@ -281,7 +281,7 @@ class Tracker:
                                   det_xyah[det_idx])
         smoothed = smooth_embeddings(np.array([t.embedding for t in tracks]), embeddings[det_idx],
                                      self._config.embedding_momentum)
-        for i, (t, d) in enumerate(zip(tracks, det_idx)):
+        for i, (t, d) in enumerate(zip(tracks, det_idx, strict=True)):
             t.mark_matched(mean[i], cov[i], smoothed[i], float(scores[d]), self._frame_id)
 
     def _start_tracks(self, det_idx: np.ndarray, det_xyah: np.ndarray, embeddings: np.ndarray,
@@ -303,7 +303,7 @@ class Tracker:
         rows, cols = np.nonzero(iou_distance(self._boxes(active), self._boxes(lost))
                                 < self._config.duplicate_iou_dist)
         doomed: dict[int, Track] = {}  # by track id: a track can lose several pairs
-        for p, q in zip(rows, cols):
+        for p, q in zip(rows, cols, strict=True):
             a, b = active[p], lost[q]
             loser = b if a.history_length > b.history_length else a
             doomed[loser.track_id] = loser
@@ -319,4 +319,4 @@ class Tracker:
         ratio = np.divide(w, h, out=np.full_like(w, np.inf), where=h > 0)
         show = (w * h > cfg.min_box_area) & (ratio <= cfg.max_aspect_ratio)
         return [TrackOutput(t.track_id, (float(b[0]), float(b[1]), float(b[2]), float(b[3])), t.score, t.state)
-                for t, b, s in zip(chosen, boxes, show) if s]
+                for t, b, s in zip(chosen, boxes, show, strict=True) if s]

@@ -345,7 +345,7 @@ class PairAugmenter:
             sx = int(round(out_w * rng.uniform(0.3, 0.7)))
             sy = int(round(out_h * rng.uniform(0.3, 0.7)))
             corners = [(0, 0, sx, sy), (sx, 0, out_w, sy), (0, sy, sx, out_h), (sx, sy, out_w, out_h)]
-            tiles = [((x0, y0), self._tile(src, (x1 - x0, y1 - y0), rng)) for src, (x0, y0, x1, y1) in zip(sources, corners)]
+            tiles = [((x0, y0), self._tile(src, (x1 - x0, y1 - y0), rng)) for src, (x0, y0, x1, y1) in zip(sources, corners, strict=True)]
         else:
             raise ValueError(f"PairAugmenter expects 1 pair or 4 (mosaic), got {len(sources)}")
         canvas: dict[str, np.ndarray] = {}
@@ -400,8 +400,8 @@ class PairAugmenter:
         h, w = canvas["cur_image"].shape[:2]
         cur_b, cur_i = boxes["cur_boxes"].reshape(-1, 4), boxes["cur_ids"]
         prev_b, prev_i = boxes["prev_boxes"].reshape(-1, 4), boxes["prev_ids"]
-        prev_of = {int(i): b for b, i in zip(prev_b, prev_i) if i >= 0}
-        sources = [(b, prev_of[int(i)]) for b, i in zip(cur_b, cur_i)
+        prev_of = {int(i): b for b, i in zip(prev_b, prev_i, strict=True) if i >= 0}
+        sources = [(b, prev_of[int(i)]) for b, i in zip(cur_b, cur_i, strict=True)
                    if i >= 0 and int(i) in prev_of and b[3] - b[1] >= s.paste_min_source_height
                    and self._whole(b, canvas["cur_valid"]) and self._whole(prev_of[int(i)], canvas["prev_valid"])]
         if not sources:

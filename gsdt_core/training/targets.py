@@ -143,7 +143,7 @@ def build_image_targets(
     reg = np.zeros((k_max, 2), dtype=np.float32)
     out_ids = np.full((k_max,), -1, dtype=np.int64)
     slot = 0
-    for (x1, y1, x2, y2), ident in zip(boxes, ids):
+    for (x1, y1, x2, y2), ident in zip(boxes, ids, strict=True):
         bw, bh = (x2 - x1) / r, (y2 - y1) / r
         if bw <= 0 or bh <= 0:
             continue
@@ -191,5 +191,5 @@ def build_targets(
         )
     if len(boxes) == 0:
         raise ValueError("build_targets expects at least one image, got none")
-    per_image = [build_image_targets(b, i, g, input_size, settings) for b, i, g in zip(boxes, ids, ignore)]
+    per_image = [build_image_targets(b, i, g, input_size, settings) for b, i, g in zip(boxes, ids, ignore, strict=True)]
     return {key: torch.from_numpy(np.stack([t[key] for t in per_image])) for key in per_image[0]}

@@ -242,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
                 one = [r for r in res["runs"] if r["streams"] == 1]
                 res["one_stream_vs_inprocess"] = {r["transport"]: r["throughput_fps"] / inproc[v]
                                                   for r in one if inproc.get(v)}
-        for v, res in service["variants"].items():
+        for res in service["variants"].values():
             # The same ratio against the server's own step time in that run (not confounded by load drift).
             res["one_stream_vs_server_step"] = {
                 r["transport"]: r["throughput_fps"] * r["server_step_ms"] / 1000.0

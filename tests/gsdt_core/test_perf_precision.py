@@ -73,7 +73,7 @@ def test_fused_fp32_network_equals_the_reference(config, frames: list[np.ndarray
     for layer in ref.layers:
         for name, value in ref.layers[layer].items():
             torch.testing.assert_close(got.layers[layer][name], value, atol=5e-4, rtol=1e-3,
-                                       msg=lambda m: f"layer {layer} {name}: {m}")
+                                       msg=lambda m, layer=layer, name=name: f"layer {layer} {name}: {m}")
 
 
 @pytest.mark.parametrize("residual", [True, False])
@@ -222,16 +222,16 @@ def assert_same_tracks(a: list[list[tuple]], b: list[list[tuple]], box_tol: floa
     for i, (x, y) in enumerate(zip(a, b, strict=True)):
         unused = list(y)
         for tid, state, box, score in x:
-            near = [t for t in unused if t[1] == state and max(abs(p - q) for p, q in zip(t[2], box)) <= box_tol]
+            near = [t for t in unused if t[1] == state and max(abs(p - q) for p, q in zip(t[2], box, strict=True)) <= box_tol]
             if not near:
                 assert score < det_thresh + margin, \
                     f"frame {i + 1}: track {tid} {state} {box} ({score:.3f}) has no counterpart in {unused}"
                 continue
-            other = min(near, key=lambda t: max(abs(p - q) for p, q in zip(t[2], box)))
+            other = min(near, key=lambda t: max(abs(p - q) for p, q in zip(t[2], box, strict=True)))
             unused.remove(other)
             assert abs(other[3] - score) <= score_tol, f"frame {i + 1}: score {score} vs {other[3]}"
             assert id_map.setdefault(tid, other[0]) == other[0], f"frame {i + 1}: track {tid} changed identity"
-        for tid, state, box, score in unused:
+        for tid, _state, box, score in unused:
             assert score < det_thresh + margin, f"frame {i + 1}: extra track {tid} {box} ({score:.3f})"
     assert len(set(id_map.values())) == len(id_map), "two tracks of one run map onto one of the other"
 
@@ -245,9 +245,9 @@ def track_agreement(a: list[list[tuple]], b: list[list[tuple]], box_tol: float) 
     for x, y in zip(a, b, strict=True):
         unused = list(y)
         for tid, _state, box, _score in x:
-            near = [t for t in unused if max(abs(p - q) for p, q in zip(t[2], box)) <= box_tol]
+            near = [t for t in unused if max(abs(p - q) for p, q in zip(t[2], box, strict=True)) <= box_tol]
             if near:
-                other = min(near, key=lambda t: max(abs(p - q) for p, q in zip(t[2], box)))
+                other = min(near, key=lambda t: max(abs(p - q) for p, q in zip(t[2], box, strict=True)))
                 unused.remove(other)
                 pairs.append((tid, other[0]))
         total += len(x) + len(y)

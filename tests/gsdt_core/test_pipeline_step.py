@@ -53,7 +53,7 @@ def _run(engine: Engine, state: StreamState, images: list[np.ndarray]) -> list[l
 def _assert_same_tracks(got: list[list[tuple]], want: list[list[tuple]]) -> None:
     """Same ids and states frame by frame, boxes equal to 0.01 px (batching changes float rounding only)."""
     assert len(got) == len(want)
-    for frame, (g, w) in enumerate(zip(got, want)):
+    for frame, (g, w) in enumerate(zip(got, want, strict=True)):
         assert [t[:2] for t in g] == [t[:2] for t in w], f"frame {frame}: different tracks"
         np.testing.assert_allclose(np.array([t[2] for t in g]).reshape(-1, 4),
                                    np.array([t[2] for t in w]).reshape(-1, 4), atol=0.01)
@@ -97,7 +97,7 @@ def test_batched_streams_equal_sequential_and_state_round_trips(engine: Engine, 
     rev = _run(engine, engine.new_stream(_options()), images[::-1])
     s1, s2 = engine.new_stream(_options()), engine.new_stream(_options())
     batched1, batched2 = [], []
-    for fa, fb in zip(images, images[::-1]):
+    for fa, fb in zip(images, images[::-1], strict=True):
         r1, r2 = engine.step_batch([s1, s2], [fa, fb])
         batched1.append([(t.track_id, t.state, tuple(round(v, 3) for v in t.box)) for t in r1.tracks])
         batched2.append([(t.track_id, t.state, tuple(round(v, 3) for v in t.box)) for t in r2.tracks])

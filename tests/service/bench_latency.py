@@ -16,7 +16,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -70,9 +72,9 @@ def main(which: str = "small", frames: int = 30) -> None:
     served: dict[str, list[dict[str, float]]] = {p: [] for p in PATHS}
     pool = ThreadPoolExecutor(1)
 
-    def timed(path: str, call: object) -> None:
+    def timed(path: str, call: Callable[[], object]) -> None:
         start = time.perf_counter()
-        result = call()  # type: ignore[operator]
+        result = call()
         wall[path].append((time.perf_counter() - start) * 1000.0)
         if hasattr(result, "timings_ms"):
             served[path].append(result.timings_ms)
@@ -87,19 +89,18 @@ def main(which: str = "small", frames: int = 30) -> None:
                     stream.send(jpeg)
                     return stream.recv(120)
 
-                for index, (jpeg, image) in enumerate(zip(jpegs, images), start=1):
-                    timed(PATHS[0], lambda: engine.step(main_state, image))
-                    timed(
-                        PATHS[1],
-                        lambda: pool.submit(
-                            lambda: engine.step(
-                                thread_state, cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-                            )
-                        ).result(),
-                    )
-                    timed(PATHS[2], lambda: client.track(rest_jpeg, jpeg, frame_index=index))
-                    timed(PATHS[3], lambda: client.track(rest_raw, image, frame_index=index))
-                    timed(PATHS[4], lambda: over_ws(jpeg))
+                def in_thread(jpeg: bytes) -> object:
+                    return pool.submit(
+                        lambda: engine.step(thread_state, cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
+                    ).result()
+
+                # Each call is bound to this frame's data (partial), not to the loop variables.
+                for index, (jpeg, image) in enumerate(zip(jpegs, images, strict=True), start=1):
+                    timed(PATHS[0], partial(engine.step, main_state, image))
+                    timed(PATHS[1], partial(in_thread, jpeg))
+                    timed(PATHS[2], partial(client.track, rest_jpeg, jpeg, frame_index=index))
+                    timed(PATHS[3], partial(client.track, rest_raw, image, frame_index=index))
+                    timed(PATHS[4], partial(over_ws, jpeg))
     finally:
         server.terminate()
         server.wait(30)

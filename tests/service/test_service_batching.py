@@ -26,7 +26,7 @@ def test_eight_concurrent_sessions_are_batched_and_match_sequential_runs(
         tud_images[::2],
     ]
     fps = [25.0, 25.0, 25.0, 25.0, 14.0, 25.0, 14.0, 12.5]
-    expected = [run_in_process(engine, s, StreamOptions(fps=f)) for s, f in zip(sequences, fps)]
+    expected = [run_in_process(engine, s, StreamOptions(fps=f)) for s, f in zip(sequences, fps, strict=True)]
     live: LiveServer = make_server(max_batch=8, max_batch_wait_ms=1000)  # type: ignore[operator]
     with TrackingClient(live.url) as client:
         sids = [client.create_session(SessionOptions(fps=f)).session_id for f in fps]
@@ -52,7 +52,7 @@ def test_eight_concurrent_sessions_are_batched_and_match_sequential_runs(
     def run(i: int) -> None:
         try:
             (over_ws if i % 2 else over_rest)(i)
-        except BaseException as exc:  # reported below
+        except BaseException as exc:  # noqa: BLE001 - a thread's failure, reported below
             errors.append(exc)
             barrier.abort()
 

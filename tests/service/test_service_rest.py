@@ -69,7 +69,7 @@ def test_msgpack_envelopes_and_results(
     sid = _session(server.url)
     got = []
     with httpx.Client(base_url=server.url, headers={"Accept": "application/msgpack"}) as http:
-        for index, (jpeg, image) in enumerate(zip(tud_jpegs[:4], tud_images[:4]), start=1):
+        for index, (jpeg, image) in enumerate(zip(tud_jpegs[:4], tud_images[:4], strict=True), start=1):
             if index % 2:
                 envelope = {"array": image.tobytes(), "shape": list(image.shape), "frame_index": index}
             else:
@@ -165,7 +165,7 @@ def test_two_parallel_sessions_are_independent(
             with TrackingClient(server.url) as client:
                 session = client.create_session(SessionOptions(fps=fps))
                 got[name] = [client.track(session.session_id, f, frame_index=i) for i, f in enumerate(frames, 1)]
-        except BaseException as exc:  # reported below
+        except BaseException as exc:  # noqa: BLE001 - a thread's failure, reported below
             errors.append(exc)
 
     threads = [threading.Thread(target=feed, args=(name,)) for name in inputs]
@@ -196,7 +196,7 @@ def test_grey_and_four_channel_images_are_converted(
     for as_array in (False, True):
         sid = _session(server.url)
         got = []
-        for (png, ctype), array in zip(cases, (grey, bgra)):
+        for (png, ctype), array in zip(cases, (grey, bgra), strict=True):
             if as_array:
                 body, ctype = pack({"array": array.tobytes(), "shape": list(array.shape)}), "application/msgpack"
             else:
@@ -204,7 +204,7 @@ def test_grey_and_four_channel_images_are_converted(
             response = httpx.post(f"{server.url}/v1/sessions/{sid}/frames", content=body, headers={"Content-Type": ctype})
             assert response.status_code == 200, response.text
             got.append(FrameResponse.model_validate_json(response.content))
-        for g, e in zip(got, expected):
+        for g, e in zip(got, expected, strict=True):
             assert_same_tracks(g.tracks, e.tracks)
     assert sum(len(e.tracks) for e in expected) > 0
 

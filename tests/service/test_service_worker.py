@@ -42,7 +42,7 @@ def test_never_two_frames_of_one_session_in_a_batch(engine: Engine, tud_images: 
     assert gated.batch_sizes == [1, 3, 1]  # [a1], [a2, b1, c1], [a3]
     assert [o.batch_size for o in outputs["a"]] == [1, 3, 1]  # type: ignore[attr-defined]
     expected = run_in_process(engine, tud_images[:3])
-    for got, want in zip(outputs["a"], expected):
+    for got, want in zip(outputs["a"], expected, strict=True):
         assert got.result.frame_index == want.frame_index  # type: ignore[attr-defined]
         assert_same_tracks(got.result.tracks, want.tracks)  # type: ignore[attr-defined]
     assert_same_tracks(outputs["b"][0].result.tracks, expected[0].tracks)  # type: ignore[attr-defined]

@@ -158,7 +158,7 @@ def test_video_file_yields_its_frames(tmp_path: Path) -> None:
     assert source.name == "clip" and source.fps == pytest.approx(10.0) and source.num_frames == 8
     frames = list(source)
     assert [index for index, _ in frames] == list(range(1, 9))
-    for (_, image), original in zip(frames, written):
+    for (_, image), original in zip(frames, written, strict=True):
         assert image.shape == (48, 64, 3) and image.dtype == np.uint8
         # mp4v is lossy: compare the mean of each channel
         assert np.abs(image.reshape(-1, 3).mean(axis=0) - original.reshape(-1, 3).mean(axis=0)).max() < 8

@@ -42,7 +42,7 @@ def test_mot17_ground_truth_keeps_conf_class_visibility() -> None:
     assert gt.layout is GroundTruthLayout.MOT17
     assert len(gt) == 73
     classes, counts = np.unique(gt.classes, return_counts=True)
-    assert dict(zip(classes.tolist(), counts.tolist())) == {1: 45, 2: 2, 3: 12, 4: 2, 8: 6, 9: 6}
+    assert dict(zip(classes.tolist(), counts.tolist(), strict=True)) == {1: 45, 2: 2, 3: 12, 4: 2, 8: 6, 9: 6}
     # every pedestrian row has conf 1, every other class conf 0 in this sequence
     assert np.all(gt.conf[gt.classes == 1] == 1) and np.all(gt.conf[gt.classes != 1] == 0)
     assert gt.visibility.min() >= 0.0 and gt.visibility.max() <= 1.0

@@ -8,7 +8,7 @@ def test_window_edges_count_and_positions_inside_the_map() -> None:
     g = build_graph(torch.tensor([[10, 8]]), torch.tensor([0]), batch=1, height=20, width=30, window=5)
     assert g.num_pairs == 25
     ys, xs = g.pixel // 30, g.pixel % 30
-    assert set(zip(ys.tolist(), xs.tolist())) == {(y, x) for y in range(6, 11) for x in range(8, 13)}
+    assert set(zip(ys.tolist(), xs.tolist(), strict=True)) == {(y, x) for y in range(6, 11) for x in range(8, 13)}
     assert g.num_nodes == 20 * 30 + 1
 
 

@@ -86,12 +86,12 @@ def test_roi_align_matches_a_sample_by_sample_reference(out: int, ratio: int) ->
              [10.0, 10.0, 10.5, 11.0]]  # inside, over the top-left border, over the bottom-right, outside, tiny
     index = [0, 1, 1, 0, 1]
     got = roi_align(feat, torch.tensor(boxes), torch.tensor(index), out, 0.25, ratio)
-    for r, (box, b) in enumerate(zip(boxes, index)):
+    for r, (box, b) in enumerate(zip(boxes, index, strict=True)):
         torch.testing.assert_close(got[r].double(), _reference(feat, box, b, out, 0.25, ratio), atol=1e-5, rtol=1e-5)
     # a bf16 map is read as it is and widened: the reference on the same (rounded) values
     half = feat.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
     got = roi_align(half, torch.tensor(boxes), torch.tensor(index), out, 0.25, ratio)
     assert got.dtype == torch.float32
-    for r, (box, b) in enumerate(zip(boxes, index)):
+    for r, (box, b) in enumerate(zip(boxes, index, strict=True)):
         torch.testing.assert_close(got[r].double(), _reference(half.float(), box, b, out, 0.25, ratio),
                                    atol=1e-5, rtol=1e-5)

@@ -115,7 +115,7 @@ def test_simulated_tracklets() -> None:
         assert (t[:, [0, 2]] >= 0).all() and (t[:, [0, 2]] <= 640).all() and (t[:, [1, 3]] <= 480).all()
         spurious += int((t_ids == -1).sum())
         dropped += 3 - int((t_ids >= 0).sum())
-        for box, i in zip(t[t_ids >= 0], t_ids[t_ids >= 0]):
+        for box, i in zip(t[t_ids >= 0], t_ids[t_ids >= 0], strict=True):
             gt = boxes[list(ids).index(i)]
             inter = np.prod(np.clip(np.minimum(box[2:], gt[2:]) - np.maximum(box[:2], gt[:2]), 0, None))
             union = np.prod(box[2:] - box[:2]) + np.prod(gt[2:] - gt[:2]) - inter
@@ -139,7 +139,7 @@ def test_real_pairs_are_deterministic_and_batch(shared_data: Path) -> None:
     picks = [3, 25, 40, 58]
     a = [ds[i] for i in picks]
     b = [ds[i] for i in picks]
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         assert torch.equal(x.image, y.image) and torch.equal(x.prev_image, y.prev_image)
         np.testing.assert_array_equal(x.prev_boxes, y.prev_boxes)
     ds.set_epoch(1)
@@ -187,7 +187,7 @@ def test_copy_paste_adds_small_people_to_both_frames_in_sync(painted_sequence: P
             _assert_box_is_painted(pair.image, src[0], check_outside=False)
             copies, copies_prev = pair.boxes[pair.ids < 0], pair.prev_boxes[pair.prev_ids < 0]
             assert len(copies) == len(copies_prev) <= 2
-            for box, box_prev in zip(copies, copies_prev):
+            for box, box_prev in zip(copies, copies_prev, strict=True):
                 pasted += 1
                 h = box[3] - box[1]
                 assert 16 - 1e-3 <= h <= min(40, src[0, 3] - src[0, 1]) + 1e-3
