@@ -106,10 +106,10 @@ class GSDTLoss(nn.Module):
         det_sum = None
         id_sum = None
         stats: dict[str, float] = {}
-        for l, out in sorted(layers.items()):
+        for layer, out in sorted(layers.items()):
             terms = self.layer_losses(out, targets)
             for k, v in terms.items():
-                stats[f"l{l}/{k}"] = float(v.detach())
+                stats[f"l{layer}/{k}"] = float(v.detach())
             det_sum = terms["det"] if det_sum is None else det_sum + terms["det"]
             id_sum = terms["id"] if id_sum is None else id_sum + terms["id"]
         if det_sum is None or id_sum is None:

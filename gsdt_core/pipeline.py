@@ -359,9 +359,9 @@ class Engine:
                                   dtype=torch.float32 if mixed else None)  # layer -> [B, C, h, w]
             t3 = self._sync_time()
             k = max(s.options.top_k for s in states)
-            decoded = {l: detect(net.heads[l], maps[l], k, cfg.down_ratio) for l in layers}
+            decoded = {layer: detect(net.heads[layer], maps[layer], k, cfg.down_ratio) for layer in layers}
             t4 = self._sync_time()
-        per_layer = {l: _to_host(d) for l, d in decoded.items()}
+        per_layer = {layer: _to_host(d) for layer, d in decoded.items()}
         t5 = time.perf_counter()
         timings = {
             "letterbox": (t1 - t0) * 1e3,
@@ -424,7 +424,8 @@ class Engine:
             ids.append(node_ids)
             boxes.append(node_boxes.astype(np.float32))
             index.append(np.full(len(node_ids), b, dtype=np.int64))
-        all_boxes = np.concatenate([lb.to_input(bx) for bx, lb in zip(boxes, lbs, strict=True)]) if boxes else np.zeros((0, 4))
+        all_boxes = (np.concatenate([lb.to_input(bx) for bx, lb in zip(boxes, lbs, strict=True)]) if boxes
+                     else np.zeros((0, 4)))
         # Boxes on the host (roi_align lays out its sampling grid there); the crops stay on the device for the
         # next frame's graph.
         crops = self.model.crop_tracklets(

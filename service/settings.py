@@ -7,7 +7,6 @@ from typing import Annotated
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-
 ENVELOPE_OVERHEAD = 4096  # bytes a msgpack envelope may add around one image
 
 

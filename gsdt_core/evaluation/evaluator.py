@@ -123,7 +123,8 @@ def _check_frames(pair: SequencePair, gt: MotGroundTruth, pred_rows: np.ndarray)
     for file, largest in ((pair.gt_file, gt_max), (pair.pred_file, pred_max)):
         if largest > pair.seq_length:
             raise ValueError(
-                f"{file}: expected frames 1..{pair.seq_length} (seqLength of sequence {pair.name}), found frame {largest}"
+                f"{file}: expected frames 1..{pair.seq_length} (seqLength of sequence {pair.name}), "
+                f"found frame {largest}"
             )
     return pair.seq_length
 

@@ -108,7 +108,9 @@ def pair_sequences(gt: Path | str, pred: Path | str) -> list[SequencePair]:
         name, gt_file, seq_length = sequences[0]
         return [SequencePair(name=name, gt_file=gt_file, pred_file=pred, seq_length=seq_length)]
     if not pred.is_dir():
-        raise FileNotFoundError(f"expected predictions at {pred} (a result file or a folder of <seq>.txt), found nothing")
+        raise FileNotFoundError(
+            f"expected predictions at {pred} (a result file or a folder of <seq>.txt), found nothing"
+        )
     pairs = []
     missing = []
     for name, gt_file, seq_length in sequences:

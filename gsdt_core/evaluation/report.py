@@ -50,7 +50,9 @@ COUNT_METRICS: tuple[str, ...] = (
 )
 METRIC_NAMES: tuple[str, ...] = PERCENT_METRICS + COUNT_METRICS
 
-TABLE_COLUMNS: tuple[str, ...] = ("HOTA", "DetA", "AssA", "MOTA", "MOTP", "IDF1", "Recall", "Precision", "IDSW", "FP", "FN")
+TABLE_COLUMNS: tuple[str, ...] = (
+    "HOTA", "DetA", "AssA", "MOTA", "MOTP", "IDF1", "Recall", "Precision", "IDSW", "FP", "FN"
+)
 _TABLE_HEADERS = {"Recall": "Rcll", "Precision": "Prcn"}
 
 
@@ -132,7 +134,8 @@ class EvalReport:
         headers = [_TABLE_HEADERS.get(c, c) for c in columns]
         cells = [[cell(c, metrics.get(c)) for c in columns] for _, metrics in rows]
         widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(headers)]
-        lines = ["  ".join([f"{'Sequence':<{name_width}}"] + [f"{h:>{w}}" for h, w in zip(headers, widths, strict=True)])]
+        header = [f"{h:>{w}}" for h, w in zip(headers, widths, strict=True)]
+        lines = ["  ".join([f"{'Sequence':<{name_width}}"] + header)]
         for (name, _), row in zip(rows, cells, strict=True):
             if name == COMBINED:
                 lines.append("-" * len(lines[0]))

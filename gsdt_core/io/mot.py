@@ -310,7 +310,8 @@ class MotResultWriter:
                 f"expected ids [K], boxes [K,4] and scores [K] of one length, got {ids_arr.shape[0]}, "
                 f"{boxes_arr.shape[0]} and {scores_arr.shape[0]}"
             )
-        lines = [format_mot_row(frame, i, b, s) for i, b, s in zip(ids_arr.tolist(), boxes_arr, scores_arr.tolist(), strict=True)]
+        lines = [format_mot_row(frame, i, b, s)
+                 for i, b, s in zip(ids_arr.tolist(), boxes_arr, scores_arr.tolist(), strict=True)]
         if lines:
             self._handle.write("\n".join(lines) + "\n")
             self.rows_written += len(lines)
@@ -343,7 +344,8 @@ def write_mot_results(path: Path | str, tracks: MotTracks) -> Path:
             f"boxes {tracks.boxes.shape}, scores {tracks.scores.shape}"
         )
     order = np.lexsort((tracks.ids, tracks.frames))
-    lines = [format_mot_row(int(tracks.frames[k]), int(tracks.ids[k]), tracks.boxes[k], float(tracks.scores[k])) for k in order]
+    lines = [format_mot_row(int(tracks.frames[k]), int(tracks.ids[k]), tracks.boxes[k], float(tracks.scores[k]))
+             for k in order]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("".join(line + "\n" for line in lines), encoding="utf-8")

@@ -130,7 +130,8 @@ class MotSequenceSource(FrameSource):
             if missing:
                 shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
                 raise FileNotFoundError(
-                    f"expected {self.info.seq_length} frames (seqLength) in {image_dir}, missing {len(missing)}: {shown}"
+                    f"expected {self.info.seq_length} frames (seqLength) in {image_dir}, "
+                    f"missing {len(missing)}: {shown}"
                 )
         else:
             self.files = sorted(

@@ -118,7 +118,7 @@ class GSDT(nn.Module):
         """Graph, GNN and heads on a backbone map ``[B, C, h, w]`` already computed."""
         wanted = range(self.num_layers + 1) if head_layers is None else head_layers
         maps = self.layer_maps(features, tracklets, wanted)
-        return GSDTOutput(features=features, layers={l: self.heads[l](m) for l, m in maps.items()})
+        return GSDTOutput(features=features, layers={layer: self.heads[layer](m) for layer, m in maps.items()})
 
     def layer_maps(self, features: Tensor, tracklets: TrackletBatch | None,
                    layers: Sequence[int], dtype: torch.dtype | None = None) -> dict[int, Tensor]:

@@ -56,7 +56,9 @@ def loads(data: bytes) -> dict[str, Any]:
     try:
         envelope = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
     except (msgpack.UnpackException, ValueError, TypeError) as exc:
-        raise ValueError(f"tracker state: expected msgpack bytes from Tracker.to_bytes, could not unpack: {exc}") from exc
+        raise ValueError(
+            f"tracker state: expected msgpack bytes from Tracker.to_bytes, could not unpack: {exc}"
+        ) from exc
     if not isinstance(envelope, dict) or envelope.get("format") != FORMAT_NAME:
         got = envelope.get("format") if isinstance(envelope, dict) else type(envelope).__name__
         raise ValueError(f"tracker state: expected format {FORMAT_NAME!r}, got {got!r}")

@@ -90,8 +90,9 @@ class Track:
 
     def _transition(self, new_state: TrackState) -> None:
         if new_state not in ALLOWED_TRANSITIONS[self._state]:
+            allowed = sorted(s.value for s in ALLOWED_TRANSITIONS[self._state])
             raise RuntimeError(f"Track {self.track_id}: transition {self._state.value} -> {new_state.value} "
-                               f"is not allowed; expected one of {sorted(s.value for s in ALLOWED_TRANSITIONS[self._state])}")
+                               f"is not allowed; expected one of {allowed}")
         self._state = new_state
 
     def set_prediction(self, mean: np.ndarray, covariance: np.ndarray) -> None:

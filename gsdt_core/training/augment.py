@@ -6,8 +6,9 @@ size (centred near a random person most of the time), and a horizontal flip. Pho
 frames): colour jitter (brightness, contrast, saturation, hue), Gaussian blur, JPEG re-encoding at a random
 quality. Copy-paste (``paste_prob``): people of the assembled pair are copied, shrunk to ``paste_height_range``
 pixels, and pasted elsewhere into both frames alike (the t-1 copy keeps the person's motion, scaled), with a
-feathered elliptical mask, so that small people are seen more often than the data holds them. Outputs are RGB float ``[3, H, W]`` tensors in [0, 1] with the letterbox padding exactly 0.5, and boxes
-``x1, y1, x2, y2`` in network-input pixels.
+feathered elliptical mask, so that small people are seen more often than the data holds them. Outputs are RGB
+float ``[3, H, W]`` tensors in [0, 1] with the letterbox padding exactly 0.5, and boxes ``x1, y1, x2, y2`` in
+network-input pixels.
 
 With ``AugmentSettings.train = False`` the map is the deterministic letterbox (fit, centred, no flip, no photometry),
 as at inference.
@@ -267,7 +268,8 @@ class PairAugmenter:
             borderValue=(_PAD_U8, _PAD_U8, _PAD_U8),
         )
         ones = np.ones(image.shape[:2], dtype=np.uint8)
-        valid = cv2.warpAffine(ones, m, out_size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        valid = cv2.warpAffine(ones, m, out_size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                               borderValue=0)
         return warped, valid.astype(bool)
 
     def _tile(self, source: PairSource, out_size: tuple[int, int], rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -345,11 +347,14 @@ class PairAugmenter:
             sx = int(round(out_w * rng.uniform(0.3, 0.7)))
             sy = int(round(out_h * rng.uniform(0.3, 0.7)))
             corners = [(0, 0, sx, sy), (sx, 0, out_w, sy), (0, sy, sx, out_h), (sx, sy, out_w, out_h)]
-            tiles = [((x0, y0), self._tile(src, (x1 - x0, y1 - y0), rng)) for src, (x0, y0, x1, y1) in zip(sources, corners, strict=True)]
+            tiles = [((x0, y0), self._tile(src, (x1 - x0, y1 - y0), rng))
+                     for src, (x0, y0, x1, y1) in zip(sources, corners, strict=True)]
         else:
             raise ValueError(f"PairAugmenter expects 1 pair or 4 (mosaic), got {len(sources)}")
         canvas: dict[str, np.ndarray] = {}
-        parts: dict[str, list[np.ndarray]] = {k: [] for k in ("prev_boxes", "prev_ids", "cur_boxes", "cur_ids", "cur_ignore")}
+        parts: dict[str, list[np.ndarray]] = {
+            k: [] for k in ("prev_boxes", "prev_ids", "cur_boxes", "cur_ids", "cur_ignore")
+        }
         for tag in ("prev", "cur"):
             canvas[f"{tag}_image"] = np.full((out_h, out_w, 3), _PAD_U8, dtype=np.uint8)
             canvas[f"{tag}_valid"] = np.zeros((out_h, out_w), dtype=bool)

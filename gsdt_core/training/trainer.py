@@ -183,7 +183,8 @@ class Trainer:
         g.manual_seed(self.settings.seed * 1000 + self.epoch)
         self.dataset.set_epoch(self.epoch)
         return DataLoader(
-            self.dataset, batch_size=self.settings.batch_size, shuffle=True, drop_last=len(self.dataset) > self.settings.batch_size,
+            self.dataset, batch_size=self.settings.batch_size, shuffle=True,
+            drop_last=len(self.dataset) > self.settings.batch_size,
             num_workers=self.settings.workers, collate_fn=PairCollator(), generator=g,
             worker_init_fn=_worker_init, persistent_workers=False,
         )
@@ -195,7 +196,8 @@ class Trainer:
     def train_step(self, batch: dict[str, Any]) -> dict[str, float]:
         self.model.train()
         dev = self.device
-        targets = {k: v.to(dev) for k, v in batch.items() if isinstance(v, torch.Tensor) and k not in ("prev_image", "image")}
+        targets = {k: v.to(dev) for k, v in batch.items()
+                   if isinstance(v, torch.Tensor) and k not in ("prev_image", "image")}
         prev = batch["prev_image"].to(dev)
         cur = batch["image"].to(dev)
         if self.precision.channels_last:
@@ -229,8 +231,9 @@ class Trainer:
                 for batch in self._loader():
                     stats = self.train_step(batch)
                     bar.update(1)
-                    bar.set_postfix(loss=f"{stats['total']:.3f}", hm=f"{stats.get(f'l{self.model.num_layers}/hm', 0):.3f}",
-                                    id=f"{stats['id']:.2f}", lr=f"{lr:.1e}")
+                    hm = stats.get(f"l{self.model.num_layers}/hm", 0)
+                    bar.set_postfix(loss=f"{stats['total']:.3f}", hm=f"{hm:.3f}", id=f"{stats['id']:.2f}",
+                                    lr=f"{lr:.1e}")
                     if self.step % s.log_every == 0:
                         self._log({"step": self.step, "epoch": self.epoch + 1, "lr": lr,
                                    "seconds": round(time.perf_counter() - start, 1), **stats})
@@ -242,7 +245,8 @@ class Trainer:
                         break
                 self.epoch += 1
                 self.save()
-                if self.validate is not None and (self.epoch % self.validate_every == 0 or stop or self.epoch == s.epochs):
+                due = self.epoch % self.validate_every == 0 or stop or self.epoch == s.epochs
+                if self.validate is not None and due:
                     metrics = self.validate(self.model, self.epoch)
                     self._log({"step": self.step, "epoch": self.epoch, "validation": metrics})
                     print(f"gsdt train: epoch {self.epoch} validation " +

@@ -11,6 +11,7 @@ def default_weights_path() -> Path:
     """Path of the bundled default checkpoint; a clear error when the package was installed without it."""
     if not DEFAULT_WEIGHTS.is_file():
         raise FileNotFoundError(
-            f"the bundled default model {DEFAULT_WEIGHTS} is missing; pass --weights PATH (GSDT_WEIGHTS for the service)"
+            f"the bundled default model {DEFAULT_WEIGHTS} is missing; "
+            "pass --weights PATH (GSDT_WEIGHTS for the service)"
         )
     return DEFAULT_WEIGHTS

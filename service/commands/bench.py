@@ -51,7 +51,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--variants", default="fp32-eager,bf16,auto",
                    help="engines to compare; fp32-eager is the unoptimised reference, the precision modes (fp32, "
                    "bf16, bf16-mixed: bf16 encoder, graph, GNN and heads in fp32, auto: bf16-mixed where bf16 is "
-                   "fast, as the service runs) the fast path, +compile adds torch.compile of the backbone, e.g. bf16+compile; the last one "
+                   "fast, as the service runs) the fast path, +compile adds torch.compile of the backbone, "
+                   "e.g. bf16+compile; the last one "
                    "is the headline figure and the one the service part runs (default fp32-eager,bf16,auto)")
     p.add_argument("--light-input", type=_size, default=None, metavar="WxH", help="light input (default: its own)")
     p.add_argument("--paper-input", type=_size, default=None, metavar="WxH", help="paper input (default 1088x608)")
@@ -88,9 +89,9 @@ def run(args: argparse.Namespace) -> int:
 
     from gsdt_core.bench import (
         bench_engine,
-        fixed_load_options,
         compare_decoders,
         decode_jpeg,
+        fixed_load_options,
         make_engines,
         matmul_peak_gflops,
         parse_variant,
@@ -332,7 +333,9 @@ def format_report(report: dict[str, Any]) -> str:
                 if r["errors"]:
                     cells += f" ({r['errors']} errors)"
             lines.append(f"  {key[0]:>9s} {key[1]:>10d}" + cells)
-        lines.append("  server-side step (engine + JPEG decode, from the responses) and the rest of the round trip, ms:")
+        lines.append(
+            "  server-side step (engine + JPEG decode, from the responses) and the rest of the round trip, ms:"
+        )
         for key in runs[names[0]]:
             cells = "".join(f"   {n}: step {runs[n][key]['server_step_ms']:7.1f} + overhead "
                             f"{runs[n][key]['overhead_ms']:7.1f}" for n in names if key in runs[n])

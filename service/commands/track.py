@@ -34,7 +34,6 @@ def run(args: argparse.Namespace) -> int:
     from gsdt_core.offline import track_source
     from gsdt_core.pipeline import Engine, StreamOptions
     from gsdt_core.precision import parse_precision_mode
-
     from service.commands.info import parse_size
 
     size = parse_size(args.input_size) if args.input_size else None

@@ -44,7 +44,8 @@ def test_envelope_needs_exactly_one_payload_and_a_matching_shape() -> None:
 
 def test_session_options_ranges() -> None:
     assert SessionOptions().fps == 30.0 and SessionOptions().layer is None
-    for bad in ({"fps": 0}, {"fps": 1000}, {"det_thresh": 0}, {"iou_thresh": 1.5}, {"layer": -1}, {"max_lost_seconds": 0}):
+    for bad in ({"fps": 0}, {"fps": 1000}, {"det_thresh": 0}, {"iou_thresh": 1.5}, {"layer": -1},
+                {"max_lost_seconds": 0}):
         with pytest.raises(ValidationError):
             SessionOptions.model_validate(bad)
 

@@ -41,7 +41,7 @@ def test_probe_url(healthcheck, monkeypatch, host, port, url):
 
 
 class _Handler(http.server.BaseHTTPRequestHandler):
-    def do_GET(self):  # noqa: N802
+    def do_GET(self):  # the name http.server dispatches GET to
         status = 200 if self.path == "/healthz" and self.server.healthy else 503
         self.send_response(status)
         self.send_header("Content-Length", "2")

@@ -13,7 +13,8 @@ def test_decode_recovers_known_boxes_from_a_synthetic_heatmap() -> None:
     reg = torch.zeros(1, 2, h, w)
     emb = torch.randn(1, d, h, w)
     # Two objects: centre cells (5, 4) and (12, 10), offsets, sizes (in feature-map pixels).
-    for (x, y), (ox, oy), (bw, bh), s in [((5, 4), (0.25, 0.5), (4.0, 8.0), 0.9), ((12, 10), (0.0, 0.75), (2.0, 6.0), 0.7)]:
+    objects = [((5, 4), (0.25, 0.5), (4.0, 8.0), 0.9), ((12, 10), (0.0, 0.75), (2.0, 6.0), 0.7)]
+    for (x, y), (ox, oy), (bw, bh), s in objects:
         hm[0, 0, y, x] = float(np.log(s / (1 - s)))
         hm[0, 0, y, x + 1] = float(np.log(0.5 / 0.5))  # a weaker neighbour, suppressed by the 3x3 NMS
         reg[0, :, y, x] = torch.tensor([ox, oy])
@@ -22,8 +23,10 @@ def test_decode_recovers_known_boxes_from_a_synthetic_heatmap() -> None:
     assert det.scores.shape == (1, 4) and det.boxes.shape == (1, 4, 4) and det.embeddings.shape == (1, 4, d)
     torch.testing.assert_close(det.scores[0, :2], torch.tensor([0.9, 0.7]))
     # Box = ((x + ox) +- w/2, (y + oy) +- h/2) * 4.
-    torch.testing.assert_close(det.boxes[0, 0], torch.tensor([(5.25 - 2) * 4, (4.5 - 4) * 4, (5.25 + 2) * 4, (4.5 + 4) * 4]))
-    torch.testing.assert_close(det.boxes[0, 1], torch.tensor([(12 - 1) * 4, (10.75 - 3) * 4, (12 + 1) * 4.0, (10.75 + 3) * 4]))
+    torch.testing.assert_close(det.boxes[0, 0],
+                               torch.tensor([(5.25 - 2) * 4, (4.5 - 4) * 4, (5.25 + 2) * 4, (4.5 + 4) * 4]))
+    torch.testing.assert_close(det.boxes[0, 1],
+                               torch.tensor([(12 - 1) * 4, (10.75 - 3) * 4, (12 + 1) * 4.0, (10.75 + 3) * 4]))
     assert float(det.scores[0, 2]) < 0.01  # the neighbours at 0.5 were suppressed
     torch.testing.assert_close(det.embeddings[0, 0], torch.nn.functional.normalize(emb[0, :, 4, 5], dim=0))
 

@@ -14,8 +14,7 @@ import torch
 from gsdt_core.bench import detecting_model
 from gsdt_core.config import light_config, paper_config
 from gsdt_core.decode import decode, top_peaks
-from gsdt_core.fastpath import (CollapsedGNN, FastDeformConv, FusedHeadSet, build_inference_net, detect,
-                               letterbox_into)
+from gsdt_core.fastpath import CollapsedGNN, FastDeformConv, FusedHeadSet, build_inference_net, detect, letterbox_into
 from gsdt_core.letterbox import letterbox_image, prepare_frame
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.models.factory import build_model
@@ -222,7 +221,8 @@ def assert_same_tracks(a: list[list[tuple]], b: list[list[tuple]], box_tol: floa
     for i, (x, y) in enumerate(zip(a, b, strict=True)):
         unused = list(y)
         for tid, state, box, score in x:
-            near = [t for t in unused if t[1] == state and max(abs(p - q) for p, q in zip(t[2], box, strict=True)) <= box_tol]
+            near = [t for t in unused
+                    if t[1] == state and max(abs(p - q) for p, q in zip(t[2], box, strict=True)) <= box_tol]
             if not near:
                 assert score < det_thresh + margin, \
                     f"frame {i + 1}: track {tid} {state} {box} ({score:.3f}) has no counterpart in {unused}"

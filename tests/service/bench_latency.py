@@ -31,7 +31,7 @@ from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import StreamClient, TrackingClient
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from service_helpers import SMALL_CONFIG, TUD, detecting_engine, sequence_files  # noqa: E402
+from service_helpers import SMALL_CONFIG, TUD, detecting_engine, sequence_files
 
 WARM_UP = 5
 PATHS = (

@@ -10,6 +10,7 @@ import torch
 
 from gsdt_core.pipeline import Engine
 from service.settings import Settings
+
 from service_helpers import (
     MOT17_05,
     TUD,

@@ -13,5 +13,6 @@ def test_gsdt_version_and_info_print_parameters_and_gflops() -> None:
     assert info["input"] == [1088, 608]
     assert 20_000_000 < info["parameters"] < 25_000_000
     assert 100 < info["gflops"] < 300
-    bad = subprocess.run([sys.executable, "-m", "service.cli", "info", "--size", "100x50"], capture_output=True, text=True)
+    bad = subprocess.run([sys.executable, "-m", "service.cli", "info", "--size", "100x50"],
+                         capture_output=True, text=True)
     assert bad.returncode == 2 and "multiples of 32" in bad.stderr

@@ -10,6 +10,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from service.client import ServiceError, TrackingClient
+
 from service_helpers import LiveServer
 
 KEYS = "k-one,k-two"
@@ -41,7 +42,8 @@ def test_with_keys_every_route_but_health_needs_one(make_server: object, tud_jpe
         assert http.get("/healthz").status_code == 200
         assert http.get("/readyz").status_code == 200
         for method, path in PROTECTED:
-            for headers in ({}, {"Authorization": "Bearer wrong"}, {"X-API-Key": "k-three"}, {"Authorization": "k-one"}):
+            wrong = ({}, {"Authorization": "Bearer wrong"}, {"X-API-Key": "k-three"}, {"Authorization": "k-one"})
+            for headers in wrong:
                 response = http.request(method, path, headers=headers)
                 assert response.status_code == 401, (method, path, headers)
                 assert response.json()["error"] == "unauthorized"

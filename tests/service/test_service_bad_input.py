@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from api_schemas import FrameResponse, pack
-from gsdt_core.pipeline import Engine, StreamOptions
+from gsdt_core.pipeline import Engine
+
 from service_helpers import LARGE_JPEG, LiveServer, assert_same_run, metrics, run_in_process, wait_for
 
 MAX_BYTES = 300_000
@@ -55,9 +56,11 @@ def _bad_inputs(jpeg: bytes, image: np.ndarray) -> list[tuple[str, bytes, str | 
         ("envelope without image", pack({"frame_index": 1}), MSGPACK, 400, "invalid_envelope"),
         ("envelope with unknown key", pack({"image": jpeg, "colour": "red"}), MSGPACK, 400, "invalid_envelope"),
         ("array without shape", pack({"array": b"\x00" * 12}), MSGPACK, 400, "invalid_envelope"),
-        ("array of the wrong size", pack({"array": b"\x00" * 11, "shape": [2, 2, 3]}), MSGPACK, 400, "invalid_envelope"),
+        ("array of the wrong size", pack({"array": b"\x00" * 11, "shape": [2, 2, 3]}), MSGPACK, 400,
+         "invalid_envelope"),
         ("array with 2 channels", pack({"array": b"\x00" * 8, "shape": [2, 2, 2]}), MSGPACK, 400, "invalid_envelope"),
-        ("float array", pack({"array": b"\x00" * 16, "shape": [2, 2], "dtype": "float32"}), MSGPACK, 400, "invalid_envelope"),
+        ("float array", pack({"array": b"\x00" * 16, "shape": [2, 2], "dtype": "float32"}), MSGPACK, 400,
+         "invalid_envelope"),
         ("envelope image not an image", pack({"image": b"hello"}), MSGPACK, 400, "invalid_image"),
         ("envelope frame_index 0", pack({"image": jpeg, "frame_index": 0}), MSGPACK, 400, "invalid_envelope"),
     ]
@@ -110,7 +113,8 @@ def test_specific_error_bodies(limited: LiveServer, tud_jpegs: list[bytes]) -> N
             f"/v1/sessions/{sid}/frames", content=LARGE_JPEG.read_bytes(), headers={"Content-Type": "image/jpeg"}
         ).json()
         assert pixels["received"] == "1920x1080" and str(MAX_PIXELS) in pixels["expected"]
-        unknown = http.post("/v1/sessions/does-not-exist/frames", content=tud_jpegs[0], headers={"Content-Type": "image/jpeg"})
+        unknown = http.post("/v1/sessions/does-not-exist/frames", content=tud_jpegs[0],
+                            headers={"Content-Type": "image/jpeg"})
         assert unknown.status_code == 404 and unknown.json()["error"] == "session_not_found"
         assert unknown.json()["received"] == "does-not-exist"
         assert http.get("/v1/nothing-here").json()["error"] == "not_found"

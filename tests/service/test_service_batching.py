@@ -9,6 +9,7 @@ import numpy as np
 from api_schemas import FrameResponse, ResultFormat, SessionOptions
 from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import StreamClient, TrackingClient
+
 from service_helpers import LiveServer, assert_same_run, metrics, run_in_process
 
 

@@ -11,6 +11,7 @@ from gsdt_core.models.checkpoint import save_checkpoint
 from gsdt_core.pipeline import Engine
 from service.engine import load_engine
 from service.settings import Settings
+
 from service_helpers import TUD, detecting_engine, read_bgr, sequence_files
 
 

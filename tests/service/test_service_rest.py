@@ -11,6 +11,7 @@ import numpy as np
 from api_schemas import FrameResponse, SessionInfo, SessionOptions, pack, unpack
 from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import TrackingClient
+
 from service_helpers import LiveServer, assert_same_run, assert_same_tracks, run_in_process
 
 JPEG = {"Content-Type": "image/jpeg"}
@@ -138,7 +139,8 @@ def test_frame_order_409_and_idempotent_replay(server: LiveServer, tud_jpegs: li
         assert third.status_code == 200 and third.json()["frame_index"] == 3
         # the envelope's index counts the same as the query parameter
         fourth = http.post(
-            url, content=pack({"image": tud_jpegs[3], "frame_index": 5}), headers={"Content-Type": "application/msgpack"}
+            url, content=pack({"image": tud_jpegs[3], "frame_index": 5}),
+            headers={"Content-Type": "application/msgpack"},
         )
         assert fourth.status_code == 409 and fourth.json()["expected_frame_index"] == 4
 
@@ -201,7 +203,8 @@ def test_grey_and_four_channel_images_are_converted(
                 body, ctype = pack({"array": array.tobytes(), "shape": list(array.shape)}), "application/msgpack"
             else:
                 body = png
-            response = httpx.post(f"{server.url}/v1/sessions/{sid}/frames", content=body, headers={"Content-Type": ctype})
+            response = httpx.post(f"{server.url}/v1/sessions/{sid}/frames", content=body,
+                                  headers={"Content-Type": ctype})
             assert response.status_code == 200, response.text
             got.append(FrameResponse.model_validate_json(response.content))
         for g, e in zip(got, expected, strict=True):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import httpx
 
 from service.client import TrackingClient
+
 from service_helpers import LiveServer, metrics, wait_for
 
 

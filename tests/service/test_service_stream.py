@@ -13,6 +13,7 @@ from websockets.sync.client import connect
 from api_schemas import FrameResponse, ResultFormat, SessionOptions, StreamEnd, StreamError, pack
 from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import StreamClient, TrackingClient, parse_stream_message
+
 from service_helpers import GatedEngine, LiveServer, assert_same_run, metrics, run_in_process, wait_for
 
 

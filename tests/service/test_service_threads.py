@@ -12,6 +12,7 @@ import pytest
 from gsdt_core.pipeline import Engine
 from service.settings import Settings
 from service.threads import run_in_passing_thread
+
 from service_helpers import TUD, LiveServer, detecting_engine, sequence_files
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from gsdt_core.pipeline import Engine, StreamOptions
 from service.worker import InferenceWorker, WorkerState, WorkerStopped
+
 from service_helpers import GatedEngine, assert_same_tracks, run_in_process
 
 

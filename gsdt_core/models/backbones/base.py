@@ -19,7 +19,7 @@ class Backbone(Protocol):
 
     def __call__(self, x: Tensor) -> Tensor: ...
 
-    def modules(self): ...  # noqa: D102 - nn.Module provides it
+    def modules(self): ...  # nn.Module provides it
 
 
 def is_backbone(module: nn.Module) -> bool:

@@ -12,7 +12,8 @@ from gsdt_core.evaluation.report import COMBINED, METRIC_NAMES, PERCENT_METRICS,
 
 def _metrics(scale: float) -> dict[str, float | int]:
     return {
-        name: (scale * (k + 1) if name in PERCENT_METRICS else int(10 * scale) + k) for k, name in enumerate(METRIC_NAMES)
+        name: (scale * (k + 1) if name in PERCENT_METRICS else int(10 * scale) + k)
+        for k, name in enumerate(METRIC_NAMES)
     }
 
 
@@ -33,7 +34,9 @@ def test_table_rows_and_formats() -> None:
     seq["MOTP"] = math.nan
     report = EvalReport(sequences={"MOT17-05-FRCNN": seq}, combined=_metrics(2.0))
     lines = report.format_table().splitlines()
-    assert lines[0].split() == ["Sequence", "HOTA", "DetA", "AssA", "MOTA", "MOTP", "IDF1", "Rcll", "Prcn", "IDSW", "FP", "FN"]
+    assert lines[0].split() == [
+        "Sequence", "HOTA", "DetA", "AssA", "MOTA", "MOTP", "IDF1", "Rcll", "Prcn", "IDSW", "FP", "FN"
+    ]
     assert lines[1].split()[:4] == ["MOT17-05-FRCNN", "1.000", "2.000", "3.000"]
     assert lines[1].split()[5] == "-"  # NaN MOTP
     assert set(lines[2]) == {"-"}

@@ -21,8 +21,8 @@ def tiny_gsdt(kind: GNNType, layers: int, c: int = 16, emb: int = 8) -> GSDT:
 
 
 def _tracklets(c: int) -> TrackletBatch:
-    return TrackletBatch(torch.randn(3, c), torch.tensor([[4.0, 4.0, 20.0, 28.0], [30.0, 2.0, 50.0, 30.0], [0.0, 0.0, 8.0, 8.0]]),
-                         torch.tensor([0, 1, 1]))
+    boxes = torch.tensor([[4.0, 4.0, 20.0, 28.0], [30.0, 2.0, 50.0, 30.0], [0.0, 0.0, 8.0, 8.0]])
+    return TrackletBatch(torch.randn(3, c), boxes, torch.tensor([0, 1, 1]))
 
 
 @pytest.mark.parametrize("kind", list(GNNType))
@@ -58,12 +58,14 @@ def test_gradients_reach_the_backbone_from_every_layer_loss() -> None:
     model = tiny_gsdt(GNNType.GRAPH_CONV, 3).train()
     loss_fn = GSDTLoss(num_identities=5, emb_dim=8)
     prev, cur = torch.rand(2, 3, 32, 64), torch.rand(2, 3, 32, 64)
-    out = model.forward_train(prev, cur, [torch.tensor([[4.0, 4.0, 20.0, 28.0]]), torch.tensor([[30.0, 2.0, 50.0, 30.0]])])
+    out = model.forward_train(prev, cur,
+                              [torch.tensor([[4.0, 4.0, 20.0, 28.0]]), torch.tensor([[30.0, 2.0, 50.0, 30.0]])])
     hm = torch.zeros(2, 1, 8, 16)
     hm[0, 0, 4, 3] = 1.0
     hm[1, 0, 4, 10] = 1.0
     targets = {"hm": hm, "ind": torch.tensor([[4 * 16 + 3], [4 * 16 + 10]]), "mask": torch.tensor([[True], [True]]),
-               "wh": torch.tensor([[[4.0, 6.0]], [[5.0, 7.0]]]), "reg": torch.zeros(2, 1, 2), "ids": torch.tensor([[1], [3]])}
+               "wh": torch.tensor([[[4.0, 6.0]], [[5.0, 7.0]]]), "reg": torch.zeros(2, 1, 2),
+               "ids": torch.tensor([[1], [3]])}
     first_conv = model.backbone.net[0].weight
     for layer in range(4):
         model.zero_grad()
@@ -78,7 +80,8 @@ def test_paper_configuration_builds_dla34_dcn_with_three_graphconv_layers() -> N
     model = build_model(cfg).eval()
     assert len(model.gnn) == 3 and all(type(g).__name__ == "GraphConv" for g in model.gnn)
     with torch.no_grad():
-        out = model(torch.rand(1, 3, 64, 128), TrackletBatch(torch.randn(1, 64), torch.tensor([[40.0, 10.0, 60.0, 60.0]]),
-                                                             torch.tensor([0])), head_layers=[3])
+        x = torch.rand(1, 3, 64, 128)
+        tracklets = TrackletBatch(torch.randn(1, 64), torch.tensor([[40.0, 10.0, 60.0, 60.0]]), torch.tensor([0]))
+        out = model(x, tracklets, head_layers=[3])
     assert list(out.layers) == [3] and out.layers[3]["id"].shape == (1, 512, 16, 32)
     assert out.features.shape == (1, 64, 16, 32)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from gsdt_core.tracking import Tracker, TrackerConfig, TrackOutput, TrackState, state_codec
+
 from tracking_synth import EMB_DIM, Person, frame_detections, nearest_id, unit_vector
 
 

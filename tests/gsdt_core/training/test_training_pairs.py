@@ -14,7 +14,6 @@ from gsdt_core.training.collate import PairCollator
 from gsdt_core.training.datasets import ConcatTrackingDataset, FrameRange, MOTDataset, find_mot_sequences
 from gsdt_core.training.pairs import PairDataset, PairSettings, simulate_tracklets
 
-
 GEOMETRY_ONLY = dict(colour_prob=0.0, blur_prob=0.0, jpeg_prob=0.0)
 NO_NOISE = PairSettings(max_frame_gap=2, jitter_scale=0.0, jitter_shift=0.0, drop_prob=0.0, spurious_max=0)
 

@@ -99,7 +99,8 @@ def test_real_mot17_frame_targets(shared_data: Path) -> None:
     seq = MOTDataset([shared_data / "MOT17-mini" / "train" / "MOT17-02-FRCNN"]).sequences[0]
     rec = seq.frames[0]
     assert len(rec.boxes) > 5 and len(rec.ignore) > 0
-    pair = PairAugmenter(AugmentSettings(output_size=(768, 576), train=False))([PairSource(rec, rec)], np.random.default_rng(0))
+    augment = PairAugmenter(AugmentSettings(output_size=(768, 576), train=False))
+    pair = augment([PairSource(rec, rec)], np.random.default_rng(0))
     t = build_targets([pair.boxes], [pair.ids], [pair.ignore], (768, 576))
     n = int(t["mask"].sum())
     assert n == len(pair.boxes) == len(rec.boxes)

@@ -17,6 +17,7 @@ from gsdt_core.models.checkpoint import save_checkpoint
 from gsdt_core.pipeline import Engine
 from service.cli import main
 from service.settings import Settings
+
 from service_helpers import TUD, LiveServer
 
 REPO = Path(__file__).resolve().parents[3]
@@ -65,12 +66,15 @@ def test_stream_says_clearly_when_there_is_no_server(tmp_path: Path, capsys: pyt
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    code = main(["stream", str(TUD), "--url", f"http://127.0.0.1:{port}", "-o", str(tmp_path / "x.txt"), "--no-progress"])
+    code = main(["stream", str(TUD), "--url", f"http://127.0.0.1:{port}", "-o", str(tmp_path / "x.txt"),
+                 "--no-progress"])
     err = capsys.readouterr().err
     assert code == 3 and "cannot reach the tracking service" in err and "gsdt serve" in err
 
 
-def test_stream_says_clearly_when_refused(make_server: object, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_stream_says_clearly_when_refused(
+    make_server: object, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     live: LiveServer = make_server(api_keys="secret")  # type: ignore[operator]
     args = ["stream", str(TUD), "--url", live.url, "-o", str(tmp_path / "x.txt"), "--no-progress"]
     assert main(args) == 4
@@ -128,7 +132,8 @@ def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -
         sessions = httpx.get(f"{url}/v1/sessions").json()
         assert sessions["max_sessions"] == 3
         sid = httpx.post(f"{url}/v1/sessions").json()["session_id"]
-        frame = httpx.post(f"{url}/v1/sessions/{sid}/frames", content=tud_jpegs[0], headers={"Content-Type": "image/jpeg"})
+        frame = httpx.post(f"{url}/v1/sessions/{sid}/frames", content=tud_jpegs[0],
+                           headers={"Content-Type": "image/jpeg"})
         assert frame.status_code == 200 and frame.json()["frame_index"] == 1
     finally:
         proc.send_signal(signal.SIGTERM)  # what a container runtime sends

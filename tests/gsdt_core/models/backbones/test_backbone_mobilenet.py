@@ -64,7 +64,8 @@ def test_shape_mismatch_is_refused(tmp_path: Path) -> None:
     torch.save(source, bad)
     net = MobileNetV2Backbone()
     untouched = net.features[0][0].weight.clone()
-    with pytest.raises(ValueError, match=r"features\.4\.conv\.0\.weight: expected \(144, 24, 1, 1\), got \(144, 24, 3, 3\)"):
+    expected = r"features\.4\.conv\.0\.weight: expected \(144, 24, 1, 1\), got \(144, 24, 3, 3\)"
+    with pytest.raises(ValueError, match=expected):
         net.load_imagenet_weights(bad)
     assert torch.equal(net.features[0][0].weight, untouched)
     del source["features.4.conv.0.weight"]
