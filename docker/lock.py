@@ -25,6 +25,10 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from packaging.requirements import Requirement
 
 PROJECT = "gsdt"
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,7 +47,7 @@ DEV_HEADER = """\
 """
 
 
-def _requirement(text: str):  # -> packaging.requirements.Requirement (packaging is in the locked closure)
+def _requirement(text: str) -> Requirement:  # packaging is in the locked closure, not always in python3's
     from packaging.requirements import Requirement
 
     return Requirement(text)

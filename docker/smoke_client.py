@@ -26,6 +26,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +70,8 @@ def check_result(result: dict[str, Any], expected_index: int, where: str) -> lis
     check(result.get("frame_index") == expected_index,
           f"{where}: frame_index {result.get('frame_index')!r}, expected {expected_index}")
     tracks = result.get("tracks")
-    check(isinstance(tracks, list), f"{where}: 'tracks' is not a list: {tracks!r}")
+    if not isinstance(tracks, list):
+        raise SmokeFailure(f"{where}: 'tracks' is not a list: {tracks!r}")
     out = []
     for t in tracks:
         check(isinstance(t, dict) and {"track_id", "box", "score", "state"} <= set(t),
@@ -92,7 +94,7 @@ def new_session(client: httpx.Client) -> str:
     r = client.post("/v1/sessions", json=SESSION_OPTIONS) if SESSION_OPTIONS else client.post("/v1/sessions")
     check(r.status_code == 201, f"POST /v1/sessions: HTTP {r.status_code} {r.text[:300]}")
     sid = r.json().get("session_id")
-    check(isinstance(sid, str) and sid, f"POST /v1/sessions: no session_id in {r.text[:300]}")
+    check(isinstance(sid, str) and bool(sid), f"POST /v1/sessions: no session_id in {r.text[:300]}")
     return sid
 
 
@@ -123,7 +125,8 @@ def run_ws(client: httpx.Client, base: str, frames: list[bytes]) -> list[list[tu
         for i, jpeg in enumerate(frames, 1):
             ws.send(jpeg)
             message = ws.recv(timeout=60)
-            check(isinstance(message, str), f"WebSocket frame {i}: expected a JSON text result, got binary")
+            if not isinstance(message, str):
+                raise SmokeFailure(f"WebSocket frame {i}: expected a JSON text result, got binary")
             result = json.loads(message)
             check(result.get("type", "result") == "result", f"WebSocket frame {i}: not a result: {message[:300]}")
             check(not result.get("dropped_frames"), f"WebSocket frame {i}: frames dropped in lock step: {result}")
@@ -185,7 +188,7 @@ def stop_with_frame_in_flight(client: httpx.Client, frames: list[bytes], stop_cm
     sent = threading.Event()
 
     class Marking(httpx.ByteStream):
-        def __iter__(self):  # type: ignore[override]
+        def __iter__(self) -> Iterator[bytes]:
             yield from super().__iter__()
             sent.set()  # the whole body has been handed to the socket: the frame is in flight
 

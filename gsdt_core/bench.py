@@ -15,6 +15,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
@@ -24,6 +25,7 @@ from gsdt_core.config import ModelConfig
 from gsdt_core.flops import count_flops
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT
+from gsdt_core.models.heads import HeadSet, conv_bias
 from gsdt_core.pipeline import Engine, StreamOptions
 from gsdt_core.precision import PRECISION_MODES, parse_precision_mode
 
@@ -148,9 +150,11 @@ def detecting_model(config: ModelConfig, seed: int = 0, target_detections: int =
     logit_thresh = float(np.log(det_thresh / (1.0 - det_thresh)))
     with torch.inference_mode():
         out = model(torch.from_numpy(chw)[None], None)  # every layer's heads, no tracklets
-        for layer, head in enumerate(model.heads):
-            head.wh[2].weight.mul_(0.1)
-            head.wh[2].bias.copy_(torch.tensor([6.0, 14.0]))
+        for layer, module in enumerate(model.heads):
+            head = cast(HeadSet, module)
+            wh_last, hm_last = cast(torch.nn.Conv2d, head.wh[2]), cast(torch.nn.Conv2d, head.hm[2])
+            wh_last.weight.mul_(0.1)
+            conv_bias(wh_last).copy_(torch.tensor([6.0, 14.0]))
             logits = out.layers[layer]["hm"]  # [1, 1, h, w]; scaling hm's last conv scales these exactly
             scale = 4.0 / float(logits.std().clamp(min=1e-6))
             peaks = heatmap_nms(logits * scale - (logits * scale).min() + 1.0).flatten()  # > 0 at local maxima
@@ -165,8 +169,8 @@ def detecting_model(config: ModelConfig, seed: int = 0, target_detections: int =
                 cut = float((top[lo - 1 + g] + top[lo + g]) / 2)
             else:
                 cut = float(top[-1]) - 1.0
-            head.hm[2].weight.mul_(scale)
-            head.hm[2].bias.mul_(scale).add_(logit_thresh - cut)
+            hm_last.weight.mul_(scale)
+            conv_bias(hm_last).mul_(scale).add_(logit_thresh - cut)
     return model
 
 

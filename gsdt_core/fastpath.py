@@ -29,6 +29,7 @@ import contextlib
 import copy
 import functools
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 import torch
@@ -44,7 +45,7 @@ from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.models.gnn_layers import GraphConv
 from gsdt_core.models.graph import BipartiteGraph
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
-from gsdt_core.models.heads import HEAD_NAMES, HeadSet
+from gsdt_core.models.heads import HEAD_NAMES, HeadSet, conv_bias
 from gsdt_core.precision import Precision
 from gsdt_core.transfer import to_device
 
@@ -107,12 +108,14 @@ class FusedConv2d(nn.Module):
         self.bias = nn.Parameter(b.to(dtype) if b is not None else torch.zeros(w.shape[0], dtype=dtype),
                                  requires_grad=False)
         self.stride = list(conv.stride)
-        self.padding = list(conv.padding)  # type: ignore[arg-type]
+        self.padding = list(conv.padding)
         self.dilation = list(conv.dilation)
         self.groups = conv.groups
         self.channels_last = channels_last
         # oneDNN-blocked copies of the weight, one per input shape (reordered once, not on every call).
         self._packed: dict[tuple[int, ...], Tensor] = {}
+        self.attr: str
+        self.scalars: list[float]
         if act is None:
             self.attr, self.scalars = "none", []
         elif type(act) in _ACTIVATIONS:
@@ -293,6 +296,8 @@ class Fp32ConvTranspose2d(nn.Module):
         super().__init__()
         self.weight = nn.Parameter(up.weight.detach().float().clone(), requires_grad=False)
         self.bias = None if up.bias is None else nn.Parameter(up.bias.detach().float().clone(), requires_grad=False)
+        if isinstance(up.padding, str):  # ConvTranspose2d takes explicit padding only
+            raise ValueError(f"expected explicit padding, got {up.padding!r}")
         self.stride, self.padding = up.stride, up.padding
         self.output_padding, self.groups, self.dilation = up.output_padding, up.groups, up.dilation
 
@@ -332,11 +337,11 @@ class FastNeckConv(nn.Module):
 
     def __init__(self, block: NeckConv, dtype: torch.dtype, channels_last: bool) -> None:
         super().__init__()
-        bn, act = block.actf[0], block.actf[1]
+        bn, act = cast(nn.BatchNorm2d, block.actf[0]), block.actf[1]  # NeckConv's actf: BatchNorm2d, ReLU
         if isinstance(block.conv, ModulatedDeformConv2d):
             self.conv: nn.Module = FastDeformConv(block.conv, bn, act, dtype, channels_last)
         else:
-            self.conv = FusedConv2d(block.conv, bn, act, dtype, channels_last)
+            self.conv = FusedConv2d(cast(nn.Conv2d, block.conv), bn, act, dtype, channels_last)  # plain: Conv2d
 
     def forward(self, x: Tensor) -> Tensor:
         return self.conv(x)
@@ -367,14 +372,18 @@ class FastMobileNetV2(nn.Module):
     contiguous copy, which the GNN then transposes back into NHWC rows: two full-map copies saved).
     """
 
+    mean: Tensor  # buffers
+    std: Tensor
+
     def __init__(self, backbone: MobileNetV2Backbone, dtype: torch.dtype, channels_last: bool,
                  fp32_upsampling: bool, neck_dtype: torch.dtype | None = None) -> None:
         super().__init__()
         self.out_channels = backbone.out_channels
         neck_dtype = neck_dtype or dtype
-        self.features = _rewrite(backbone.features, dtype, channels_last, fp32_upsampling)
-        self.lateral = _rewrite(backbone.lateral, neck_dtype, channels_last, fp32_upsampling)
-        self.smooth = _rewrite(backbone.smooth, neck_dtype, channels_last, fp32_upsampling)
+        # _rewrite gives a Sequential for a Sequential and rewrites a ModuleList in place.
+        self.features = cast(nn.Sequential, _rewrite(backbone.features, dtype, channels_last, fp32_upsampling))
+        self.lateral = cast(nn.ModuleList, _rewrite(backbone.lateral, neck_dtype, channels_last, fp32_upsampling))
+        self.smooth = cast(nn.ModuleList, _rewrite(backbone.smooth, neck_dtype, channels_last, fp32_upsampling))
         self.register_buffer("mean", backbone.mean.detach().clone(), persistent=False)
         self.register_buffer("std", backbone.std.detach().clone(), persistent=False)
         self.taps = tuple(_TAPS)
@@ -417,7 +426,8 @@ def _fuse_sequential(seq: nn.Sequential, dtype: torch.dtype, channels_last: bool
         m = items[i]
         if isinstance(m, nn.Conv2d) and not isinstance(m, nn.ConvTranspose2d) and m.padding_mode == "zeros" \
                 and not isinstance(m.padding, str):
-            bn = items[i + 1] if i + 1 < len(items) and isinstance(items[i + 1], nn.BatchNorm2d) else None
+            following = items[i + 1] if i + 1 < len(items) else None
+            bn = following if isinstance(following, nn.BatchNorm2d) else None
             j = i + 1 + (bn is not None)
             act = items[j] if j < len(items) and type(items[j]) in _ACTIVATIONS else None
             out.append(FusedConv2d(m, bn, act, dtype, channels_last))
@@ -474,14 +484,24 @@ class FusedHeadSet(nn.Module):
     """
 
     SPARSE = ("wh", "reg", "id")
+    # buffers (set from ``params`` below)
+    w_hm: Tensor
+    b_hm: Tensor
+    w_rest: Tensor
+    b_rest: Tensor
+    w_small: Tensor
+    b_small: Tensor
+    w_id: Tensor
+    b_id: Tensor
 
     def __init__(self, heads: HeadSet, dtype: torch.dtype, channels_last: bool) -> None:
         super().__init__()
         if sorted(("hm", *self.SPARSE)) != sorted(HEAD_NAMES):
             raise ValueError(f"unexpected head names {HEAD_NAMES}")
-        hm_first, hm_last = heads.hm[0], heads.hm[2]
-        firsts = [getattr(heads, name)[0] for name in self.SPARSE]
-        lasts = [getattr(heads, name)[2] for name in self.SPARSE]
+        # Each head is Conv2d(k x k) -> ReLU -> Conv2d(1 x 1), both with a bias (heads._head).
+        hm_first, hm_last = cast(nn.Conv2d, heads.hm[0]), cast(nn.Conv2d, heads.hm[2])
+        firsts = [cast(nn.Conv2d, getattr(heads, name)[0]) for name in self.SPARSE]
+        lasts = [cast(nn.Conv2d, getattr(heads, name)[2]) for name in self.SPARSE]
         self.kernel = k = hm_first.kernel_size[0]
         self.hidden = hidden = hm_first.out_channels
         if any(c.kernel_size[0] != k or c.out_channels != hidden for c in firsts):
@@ -490,7 +510,7 @@ class FusedHeadSet(nn.Module):
         rest = nn.Conv2d(hm_first.in_channels, 3 * hidden, k, padding=k // 2, bias=True)
         with torch.no_grad():
             rest.weight.copy_(torch.cat([c.weight for c in firsts], dim=0))
-            rest.bias.copy_(torch.cat([c.bias for c in firsts], dim=0))
+            conv_bias(rest).copy_(torch.cat([conv_bias(c) for c in firsts], dim=0))
         self.rest_first = FusedConv2d(rest, None, nn.ReLU(), dtype, channels_last)  # the dense path only
         # [3h, C, k, k] -> [k, k, C, 3h] -> [k*k*C, 3h]: rows in the order of the gathered neighbourhoods.
         w_rest = rest.weight.detach().float().permute(2, 3, 1, 0).reshape(-1, 3 * hidden)
@@ -500,10 +520,10 @@ class FusedHeadSet(nn.Module):
         w_small[hidden:, wh_last.out_channels:] = _linear_weight(reg_last)
         self.wh_size = wh_last.out_channels
         params = {
-            "w_hm": _linear_weight(hm_last), "b_hm": hm_last.bias.detach(),
-            "w_rest": w_rest, "b_rest": rest.bias.detach(),
-            "w_small": w_small, "b_small": torch.cat([wh_last.bias.detach(), reg_last.bias.detach()]),
-            "w_id": _linear_weight(id_last), "b_id": id_last.bias.detach(),
+            "w_hm": _linear_weight(hm_last), "b_hm": conv_bias(hm_last).detach(),
+            "w_rest": w_rest, "b_rest": conv_bias(rest).detach(),
+            "w_small": w_small, "b_small": torch.cat([conv_bias(wh_last).detach(), conv_bias(reg_last).detach()]),
+            "w_id": _linear_weight(id_last), "b_id": conv_bias(id_last).detach(),
         }
         for name, value in params.items():
             self.register_buffer(name, value.float().contiguous().to(dtype), persistent=False)
@@ -561,6 +581,8 @@ class ResidualGraphConv(nn.Module):
     diagonal ``1 + w`` would lose the residual's precision). Shares the layer's rho2 and aggregation.
     """
 
+    weight: Tensor  # buffer
+
     def __init__(self, conv: GraphConv) -> None:
         super().__init__()
         self.conv = conv
@@ -604,6 +626,9 @@ class CollapsedGNN(GSDT):
     product over the frame instead of L, and the L layers over a few thousand rows. The same function (up to
     fp32 rounding of the composed weight); other requests (intermediate layers) take GSDT's layer-by-layer path.
     """
+
+    far_weight: Tensor  # buffers
+    far_bias: Tensor
 
     def __init__(self, backbone: nn.Module, gnn: nn.ModuleList, heads: nn.ModuleList, config: ModelConfig) -> None:
         super().__init__(backbone, gnn, heads, config)
@@ -691,10 +716,12 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
         if compile:
             backbone = compiled_backbone(model.backbone)
         else:
-            mixed_neck = mixed and dtype != torch.float32 and isinstance(model.backbone, MobileNetV2Backbone)
-            backbone = (FastMobileNetV2(copy.deepcopy(model.backbone), dtype, channels_last, fp32_upsampling,
-                                        neck_dtype=torch.float32) if mixed_neck
-                        else _rewrite(copy.deepcopy(model.backbone), dtype, channels_last, fp32_upsampling))
+            source = model.backbone
+            if mixed and dtype != torch.float32 and isinstance(source, MobileNetV2Backbone):  # mixed neck
+                backbone = FastMobileNetV2(copy.deepcopy(source), dtype, channels_last, fp32_upsampling,
+                                           neck_dtype=torch.float32)
+            else:
+                backbone = _rewrite(copy.deepcopy(source), dtype, channels_last, fp32_upsampling)
         if dtype != torch.float32 and not compile:
             # What is left unfused (e.g. MobileNet's mean/std buffers) in the compute dtype as well, except the
             # fp32 transposed convolutions.
@@ -708,12 +735,12 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
         if left:
             raise ValueError(f"{len(left)} BatchNorm layers could not be folded: {left[:3]}")
         head_dtype = torch.float32 if mixed else dtype
-        heads = nn.ModuleList(FusedHeadSet(h, head_dtype, channels_last) for h in model.heads)
+        heads = nn.ModuleList(FusedHeadSet(cast(HeadSet, h), head_dtype, channels_last) for h in model.heads)
         gnn, config = model.gnn, model.config
         fp32_gnn = dtype == torch.float32 or mixed
         if fp32_gnn and len(gnn) and all(isinstance(layer, GraphConv) for layer in gnn):
             if config.gnn_residual:
-                gnn = nn.ModuleList(ResidualGraphConv(layer) for layer in gnn)
+                gnn = nn.ModuleList(ResidualGraphConv(cast(GraphConv, layer)) for layer in gnn)  # checked above
                 config = config.replace(gnn_residual=False)  # the residual is inside the layers now
             return CollapsedGNN(backbone, gnn, heads, config).to(device).eval()
         return GSDT(backbone, gnn, heads, config).to(device).eval()

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
+from gsdt_core.models.heads import HeadSet
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -35,7 +38,7 @@ def count_flops(model: GSDT, width: int, height: int, num_tracklets: int = 0,
     with torch.inference_mode(), counter:
         maps = model.layer_maps(model.backbone(x), tracklets, layers)
         for layer, fmap in maps.items():
-            heads = model.heads[layer]
+            heads = cast(HeadSet, model.heads[layer])
             if sparse_heads_k is None:
                 heads(fmap)
             else:

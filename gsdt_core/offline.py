@@ -20,7 +20,7 @@ from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
 def id_colour(track_id: int) -> tuple[int, int, int]:
     """A stable, well-spread BGR colour for a track id (golden-ratio hue steps)."""
     hue = int((track_id * 0.618033988749895 % 1.0) * 179)
-    hsv = np.uint8([[[hue, 220, 255]]])
+    hsv = np.array([[[hue, 220, 255]]], dtype=np.uint8)
     b, g, r = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0, 0]
     return int(b), int(g), int(r)
 
@@ -77,7 +77,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                     if writer_video is None:
                         h, w = image.shape[:2]
                         save_video.parent.mkdir(parents=True, exist_ok=True)
-                        writer_video = cv2.VideoWriter(str(save_video), cv2.VideoWriter_fourcc(*"mp4v"),
+                        writer_video = cv2.VideoWriter(str(save_video), cv2.VideoWriter.fourcc(*"mp4v"),
                                                        options.fps, (w, h))
                         if not writer_video.isOpened():
                             raise ValueError(f"cannot write video {save_video} (mp4v codec)")

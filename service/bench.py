@@ -22,6 +22,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -347,7 +348,8 @@ def _serve(spec: dict) -> int:
         engine.warmup(batch_sizes=tuple(spec.get("warmup_batches", (1,))), frames=2)
         return engine
 
-    batch = {"max_batch": int(spec["max_batch"])} if spec.get("max_batch") else {}  # none: the service default
+    # Passed only when set: an unset max_batch is the service's own default (1 on a CPU, 8 on a GPU).
+    batch: dict[str, Any] = {"max_batch": int(spec["max_batch"])} if spec.get("max_batch") else {}
     settings = Settings(host="127.0.0.1", port=int(spec["port"]), device=spec.get("device", "cpu"), **batch,
                         max_sessions=max(64, int(spec.get("max_sessions", 64))), log_level="warning")
     app = create_app(settings, engine=build)

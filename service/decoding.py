@@ -89,7 +89,7 @@ def classify_content_type(content_type: str | None) -> tuple[BodyKind, ImageForm
         415,
         ErrorKind.UNSUPPORTED_MEDIA_TYPE,
         "a frame must be sent as image/jpeg, image/png or an application/msgpack envelope",
-        expected=ACCEPTED_CONTENT_TYPES,
+        expected=[*ACCEPTED_CONTENT_TYPES],  # copied as list[JsonScalar] (list is invariant in its items)
         received=mtype or "(no Content-Type)",
     )
 
@@ -259,8 +259,8 @@ def parse_envelope(data: bytes, limits: ImageLimits) -> FrameEnvelope:
             400,
             ErrorKind.INVALID_ENVELOPE,
             f"invalid msgpack frame envelope: {problems}",
-            expected=sorted(FrameEnvelope.model_fields),
-            received=sorted(str(k) for k in raw)[:16],
+            expected=[*sorted(FrameEnvelope.model_fields)],
+            received=[*sorted(str(k) for k in raw)[:16]],
         ) from exc
 
 

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from pydantic import BaseModel
 from starlette.responses import Response
 
 from api_schemas import JSON_MEDIA_TYPE, MSGPACK_MEDIA_TYPE, ResultFormat, to_json, to_msgpack
 
-MSGPACK_RESPONSE_DOC = {"content": {MSGPACK_MEDIA_TYPE: {}}, "description": "msgpack when asked (Accept)"}
+MSGPACK_RESPONSE_DOC: dict[str, Any] = {  # an entry of FastAPI's `responses`
+    "content": {MSGPACK_MEDIA_TYPE: {}}, "description": "msgpack when asked (Accept)"
+}
 
 
 def encode(model: BaseModel, fmt: ResultFormat, status_code: int = 200) -> Response:

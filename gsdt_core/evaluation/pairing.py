@@ -77,7 +77,9 @@ def list_gt_sequences(gt: Path | str) -> list[tuple[str, Path, int | None]]:
     sequences = [_sequence_dir(child) for child in sorted(gt.iterdir()) if (child / GT_RELATIVE_PATH).is_file()]
     if sequences:
         return sequences
-    files = [(child.stem, child, None) for child in sorted(gt.iterdir()) if child.is_file() and child.suffix == ".txt"]
+    files: list[tuple[str, Path, int | None]] = [
+        (child.stem, child, None) for child in sorted(gt.iterdir()) if child.is_file() and child.suffix == ".txt"
+    ]
     if files:
         return files
     raise ValueError(

@@ -12,6 +12,7 @@ from __future__ import annotations
 import configparser
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 SEQINFO_FILENAME = "seqinfo.ini"
 
@@ -39,7 +40,17 @@ class SequenceInfo:
     im_ext: str = ".jpg"
 
 
-def _optional_number(section: configparser.SectionProxy, key: str, kind: type, path: Path) -> float | int | None:
+_Number = TypeVar("_Number", int, float)
+
+
+class _CaseKeepingParser(configparser.ConfigParser):
+    """Keeps camelCase keys (imDir, frameRate, ...) as written (ConfigParser lower-cases them by default)."""
+
+    def optionxform(self, optionstr: str) -> str:
+        return optionstr
+
+
+def _optional_number(section: configparser.SectionProxy, key: str, kind: type[_Number], path: Path) -> _Number | None:
     raw = section.get(key)
     if raw is None or raw.strip() == "":
         return None
@@ -70,8 +81,7 @@ def read_seqinfo(path: Path | str) -> SequenceInfo:
         path = path / SEQINFO_FILENAME
     if not path.is_file():
         raise FileNotFoundError(f"expected a MOTChallenge {SEQINFO_FILENAME} file at {path}, found none")
-    parser = configparser.ConfigParser(interpolation=None)
-    parser.optionxform = str  # keep camelCase keys (imDir, frameRate, ...) as written
+    parser = _CaseKeepingParser(interpolation=None)
     try:
         parser.read(path, encoding="utf-8")
     except (configparser.Error, UnicodeDecodeError) as err:

@@ -99,7 +99,9 @@ class ModulatedDeformConv2d(nn.Module):
         nn.init.uniform_(self.weight, -bound, bound)
         nn.init.zeros_(self.bias)
         nn.init.zeros_(self.conv_offset_mask.weight)
-        nn.init.zeros_(self.conv_offset_mask.bias)
+        offset_bias = self.conv_offset_mask.bias
+        if offset_bias is not None:  # always: the offset conv is built with bias=True
+            nn.init.zeros_(offset_bias)
 
     def forward(self, x: Tensor) -> Tensor:
         """``[N, C_in, H, W] -> [N, C_out, H, W]``."""

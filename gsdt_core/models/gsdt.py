@@ -9,11 +9,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 from torch import Tensor, nn
 
 from gsdt_core.config import ModelConfig
+from gsdt_core.models.backbones.base import Backbone
 from gsdt_core.models.graph import BipartiteGraph, build_graph, tracklet_centres
 from gsdt_core.models.roi_align import roi_align
 
@@ -85,7 +87,7 @@ class GSDT(nn.Module):
 
     @property
     def channels(self) -> int:
-        return int(self.backbone.out_channels)
+        return int(cast(Backbone, self.backbone).out_channels)
 
     def crop_tracklets(self, features: Tensor, boxes: Tensor, batch_index: Tensor) -> Tensor:
         """RoIAlign node features ``[T, C]`` of boxes ``[T, 4]`` (input pixels) from ``features [B, C, h, w]``.

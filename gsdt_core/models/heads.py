@@ -20,8 +20,15 @@ def _head(in_channels: int, hidden: int, out_channels: int, bias_fill: float | N
         if isinstance(m, nn.Conv2d) and m.bias is not None:
             nn.init.zeros_(m.bias)
     if bias_fill is not None:
-        nn.init.constant_(head[2].bias, bias_fill)
+        nn.init.constant_(conv_bias(head[2]), bias_fill)
     return head
+
+
+def conv_bias(conv: nn.Module) -> Tensor:
+    """The bias of one of the heads' convolutions (indices 0 and 2 of a head; all are built with a bias)."""
+    if not isinstance(conv, nn.Conv2d) or conv.bias is None:
+        raise TypeError(f"expected a head's Conv2d with a bias, got {type(conv).__name__}")
+    return conv.bias
 
 
 class HeadSet(nn.Module):

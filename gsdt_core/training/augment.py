@@ -332,8 +332,9 @@ class PairAugmenter:
             image = cv2.GaussianBlur(image, (0, 0), params["blur"])
         if "jpeg" in params:
             ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(params["jpeg"])])
-            if ok:
-                image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            decoded = cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else None
+            if decoded is not None:
+                image = decoded
         return image
 
     # --------------------------------------------------------------------------------------------- assembling

@@ -27,12 +27,12 @@ class ImageCache:
         self.misses = 0
         self._items: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
 
-    def __getstate__(self) -> dict[str, object]:
+    def __getstate__(self) -> dict[str, int]:
         """Pickling (a ``DataLoader`` worker started by spawn) carries the budget, not the images."""
         return {"max_bytes": self.max_bytes}
 
-    def __setstate__(self, state: dict[str, object]) -> None:
-        self.__init__(int(state["max_bytes"]))  # type: ignore[misc]
+    def __setstate__(self, state: dict[str, int]) -> None:
+        ImageCache.__init__(self, int(state["max_bytes"]))
 
     def __len__(self) -> int:
         return len(self._items)

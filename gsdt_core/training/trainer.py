@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from gsdt_core.config import BackboneType, ModelConfig
 from gsdt_core.losses import GSDTLoss
+from gsdt_core.models.backbones.mobilenet import MobileNetV2Backbone
 from gsdt_core.models.checkpoint import FORMAT_TAG, load_state_strict, save_checkpoint
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT
@@ -128,7 +129,7 @@ class Trainer:
         self.precision = resolve_precision(settings.precision, self.device)
         self.model = build_model(config)
         if settings.imagenet_init and config.backbone is BackboneType.MOBILENET_V2:
-            loaded = self.model.backbone.load_imagenet_weights()
+            loaded = cast(MobileNetV2Backbone, self.model.backbone).load_imagenet_weights()
             print(f"gsdt train: ImageNet MobileNetV2 initialisation, {len(loaded)} tensors loaded", file=sys.stderr)
         self.model.to(self.device)
         self.loss = GSDTLoss(dataset.num_identities, config.emb_dim).to(self.device)

@@ -232,8 +232,8 @@ def run(args: argparse.Namespace) -> int:
                     "device": str(device),
                     "max_batch": args.max_batch,
                     "warmup_batches": sorted({1, min(server_batch, max(streams))})}
-            res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames)
-            service["variants"][v] = res.to_dict()
+            service_res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames)
+            service["variants"][v] = service_res.to_dict()
         light = report["configs"].get("light")
         if light is not None:
             inproc = {v: 1000.0 / (r["stage_ms"]["total"] + r["stage_ms"]["image_decode"])

@@ -79,13 +79,13 @@ def run(args: argparse.Namespace) -> int:
         changes["input_width"], changes["input_height"] = _size(args.infer_size)
     if changes:
         cfg = cfg.replace(**changes)
-    sources = []
+    sources: list[MOTDataset | JDEDataset] = []
     for spec in args.data:
         path, first, last = parse_range_spec(spec)
         seqs = find_mot_sequences(path)
         if not seqs:
             raise FileNotFoundError(f"--data {spec}: no MOT sequence (seqinfo.ini + img1/) under {path}")
-        keep = FrameRange(first, last) if first is not None else None
+        keep = FrameRange(first, last) if first is not None and last is not None else None
         sources.append(MOTDataset(seqs, min_visibility=args.min_visibility, keep=keep, name=path.name))
     for lst in args.jde:
         sources.append(JDEDataset(Path(lst)))
@@ -102,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
     val_seqs = []
     for spec in args.val:
         path, first, last = parse_range_spec(spec)
-        if first is None:
+        if first is None or last is None:  # no range (parse_range_spec gives both or neither)
             val_seqs.append(path)
         else:
             val_seqs.append(make_subsequence(path, first, last, args.out / "val"))

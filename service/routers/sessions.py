@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Response
 
@@ -12,7 +12,7 @@ from service.responses import MSGPACK_RESPONSE_DOC, encode
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Authorized])
 
-ERRORS = {
+ERRORS: dict[int | str, dict[str, Any]] = {  # FastAPI's `responses`
     401: {"model": ErrorBody, "description": "missing or invalid API key"},
     404: {"model": ErrorBody, "description": "unknown session"},
 }

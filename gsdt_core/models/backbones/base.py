@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Protocol, runtime_checkable
 
 from torch import Tensor, nn
@@ -19,7 +20,7 @@ class Backbone(Protocol):
 
     def __call__(self, x: Tensor) -> Tensor: ...
 
-    def modules(self): ...  # nn.Module provides it
+    def modules(self) -> Iterator[nn.Module]: ...  # nn.Module provides it
 
 
 def is_backbone(module: nn.Module) -> bool:

@@ -138,6 +138,9 @@ class MobileNetV2Backbone(nn.Module):
         smooth: separable 3x3 block per merged level (strides 4, 8, 16).
     """
 
+    mean: Tensor  # buffers: ImageNet normalisation, [1, 3, 1, 1]
+    std: Tensor
+
     def __init__(self, out_channels: int = 64) -> None:
         super().__init__()
         if out_channels < 1:
