@@ -12,7 +12,7 @@ from __future__ import annotations
 import resource
 import statistics
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import cast
@@ -52,9 +52,9 @@ def decode_jpeg(data: bytes) -> np.ndarray:
     return image
 
 
-def _decoders() -> dict[str, object]:
+def _decoders() -> dict[str, Callable[[bytes], np.ndarray]]:
     """JPEG -> BGR uint8 decoders that are importable here: OpenCV always; simplejpeg and PyTurboJPEG if present."""
-    out: dict[str, object] = {"cv2.imdecode": decode_jpeg}
+    out: dict[str, Callable[[bytes], np.ndarray]] = {"cv2.imdecode": decode_jpeg}
     try:
         import simplejpeg
 
@@ -81,9 +81,9 @@ def compare_decoders(jpegs: Sequence[bytes], rounds: int = 3) -> dict[str, dict[
         for _ in range(rounds):
             start = time.perf_counter()
             for d in jpegs:
-                fn(d)  # type: ignore[operator]
+                fn(d)
             best = min(best, (time.perf_counter() - start) / len(jpegs) * 1e3)
-        diff = max(int(np.abs(fn(d).astype(np.int16) - r.astype(np.int16)).max())  # type: ignore[operator]
+        diff = max(int(np.abs(fn(d).astype(np.int16) - r.astype(np.int16)).max())
                    for d, r in zip(jpegs, reference, strict=True))
         out[name] = {"ms_per_frame": best, "max_abs_diff_vs_cv2": float(diff)}
     return out

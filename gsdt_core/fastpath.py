@@ -28,7 +28,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import functools
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import cast
 
 import numpy as np
@@ -675,7 +675,7 @@ def detect(heads: nn.Module, feat: Tensor, k: int, down_ratio: int) -> DecodedDe
 
 
 @contextlib.contextmanager
-def _no_autocast(device: torch.device):  # type: ignore[no-untyped-def]
+def _no_autocast(device: torch.device) -> Iterator[None]:
     if not torch.amp.is_autocast_available(device.type):  # e.g. the meta device: nothing to switch off
         yield
         return
@@ -693,7 +693,8 @@ def compiled_backbone(backbone: nn.Module) -> nn.Module:
     import torch._inductor.config as inductor_config
 
     inductor_config.freezing = True
-    return torch.compile(copy.deepcopy(backbone).eval(), dynamic=False)  # type: ignore[return-value]
+    # torch.compile types its result as a callable; for a Module it is an OptimizedModule, an nn.Module.
+    return cast(nn.Module, torch.compile(copy.deepcopy(backbone).eval(), dynamic=False))
 
 
 def build_inference_net(model: GSDT, precision: Precision, compile: bool = False,

@@ -61,7 +61,7 @@ def create_app(
         elif callable(engine) and not hasattr(engine, "step_batch"):
             model = await run_in_passing_thread(engine, settings)
         else:
-            model = engine  # type: ignore[assignment]
+            model = engine  # type: ignore[assignment]  # duck-typed: whatever has step_batch serves as the engine
         service_metrics = ServiceMetrics(settings.max_batch)
         session_manager = SessionManager(
             settings.max_sessions,

@@ -273,7 +273,9 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
         for i in range(streams)
     ]
     before = server.rss_mb()
-    with _RssSampler(server.proc.pid) as sampler:  # type: ignore[union-attr]
+    if server.proc is None:
+        raise RuntimeError("the bench server is not running (use it as a context manager)")
+    with _RssSampler(server.proc.pid) as sampler:
         for t in threads:
             t.start()
         for t in threads:

@@ -48,7 +48,7 @@ def to_response(
         tracks=[
             TrackOut(
                 track_id=int(t.track_id),
-                box=tuple(float(v) for v in t.box),  # type: ignore[arg-type]
+                box=tuple(float(v) for v in t.box),  # type: ignore[arg-type]  # 4 items: TrackOutput.box
                 score=float(t.score),
                 state=TrackState(t.state),
             )

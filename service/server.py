@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import uvicorn
 from fastapi import FastAPI
 
@@ -15,7 +17,7 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: object) -> uvi
     No permessage-deflate on WebSockets: frames are JPEG/PNG (compressed already) and results are a few hundred
     bytes, so deflating them only costs CPU -- measured on 2 cores, one stream of 95 KB JPEG frames: 8.0-9.4 ms a
     round trip beyond the step with it, 1.9-2.6 ms without (REST: 6.5-7.7)."""
-    options: dict[str, object] = {
+    options: dict[str, Any] = {  # uvicorn.Config's keyword arguments
         "host": settings.host,
         "port": settings.port,
         "workers": 1,
@@ -28,4 +30,4 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: object) -> uvi
         "proxy_headers": True,
     }
     options.update(overrides)
-    return uvicorn.Config(app, **options)  # type: ignore[arg-type]
+    return uvicorn.Config(app, **options)

@@ -32,7 +32,7 @@ async def run_in_passing_thread(fn: Callable[..., T], *args: object, name: str =
         if error is not None:
             done.set_exception(error)
         else:
-            done.set_result(result)  # type: ignore[arg-type]
+            done.set_result(result)  # type: ignore[arg-type]  # a T: result is None only with an error
 
     def run() -> None:
         try:

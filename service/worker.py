@@ -216,7 +216,7 @@ class InferenceWorker:
             if error is not None:
                 job.future.set_exception(error)
             else:
-                job.future.set_result(output)  # type: ignore[arg-type]
+                job.future.set_result(output)  # type: ignore[arg-type]  # output is None only with an error
 
         try:
             job.loop.call_soon_threadsafe(settle)
