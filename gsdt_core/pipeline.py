@@ -301,7 +301,7 @@ class Engine:
 
         t4 = time.perf_counter()
         results: list[FrameResult] = []
-        for b, (state, lb) in enumerate(zip(states, boxes_lb)):
+        for b, (state, lb) in enumerate(zip(states, boxes_lb, strict=True)):
             scores, boxes, embs = per_layer[self._layer_of(state)]
             k = state.options.top_k
             sc, bx, em = scores[b, :k], boxes[b, :k], embs[b, :k]
@@ -367,9 +367,9 @@ class Engine:
                                   dtype=torch.float32 if mixed else None)  # layer -> [B, C, h, w]
             t3 = self._sync_time()
             k = max(s.options.top_k for s in states)
-            decoded = {l: detect(net.heads[l], maps[l], k, cfg.down_ratio) for l in layers}
+            decoded = {layer: detect(net.heads[layer], maps[layer], k, cfg.down_ratio) for layer in layers}
             t4 = self._sync_time()
-        per_layer = {l: _to_host(d) for l, d in decoded.items()}
+        per_layer = {layer: _to_host(d) for layer, d in decoded.items()}
         t5 = time.perf_counter()
         timings = {
             "letterbox": (t1 - t0) * 1e3,
@@ -408,7 +408,7 @@ class Engine:
 
     def _tracklets(self, states: Sequence[StreamState], lbs: Sequence[Letterbox]) -> TrackletBatch:
         feats, boxes, index = [], [], []
-        for b, (s, lb) in enumerate(zip(states, lbs)):
+        for b, (s, lb) in enumerate(zip(states, lbs, strict=True)):
             if len(s.node_ids) == 0:
                 continue
             feats.append(to_device(s.node_features, self.device))  # there already, unless just restored
@@ -427,12 +427,13 @@ class Engine:
                      features: torch.Tensor) -> None:
         """Crop frame t's backbone map at the boxes of the tracks matched in frame t, for frame t+1."""
         ids, boxes, index = [], [], []
-        for b, (s, lb) in enumerate(zip(states, lbs)):
+        for b, s in enumerate(states):
             node_ids, node_boxes = s.tracker.node_tracks()
             ids.append(node_ids)
             boxes.append(node_boxes.astype(np.float32))
             index.append(np.full(len(node_ids), b, dtype=np.int64))
-        all_boxes = np.concatenate([lb.to_input(bx) for bx, lb in zip(boxes, lbs)]) if boxes else np.zeros((0, 4))
+        all_boxes = (np.concatenate([lb.to_input(bx) for bx, lb in zip(boxes, lbs, strict=True)]) if boxes
+                     else np.zeros((0, 4)))
         # Boxes on the host (roi_align lays out its sampling grid there); the crops stay on the device for the
         # next frame's graph.
         crops = self.model.crop_tracklets(
@@ -441,7 +442,7 @@ class Engine:
             torch.from_numpy(np.concatenate(index)),
         ).float()  # [T, C]
         start = 0
-        for s, node_ids, node_boxes in zip(states, ids, boxes):
+        for s, node_ids, node_boxes in zip(states, ids, boxes, strict=True):
             n = len(node_ids)
             s.node_ids = node_ids.astype(np.int64)
             s.node_boxes = node_boxes

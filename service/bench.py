@@ -22,6 +22,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -272,7 +273,9 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
         for i in range(streams)
     ]
     before = server.rss_mb()
-    with _RssSampler(server.proc.pid) as sampler:  # type: ignore[union-attr]
+    if server.proc is None:
+        raise RuntimeError("the bench server is not running (use it as a context manager)")
+    with _RssSampler(server.proc.pid) as sampler:
         for t in threads:
             t.start()
         for t in threads:
@@ -347,7 +350,8 @@ def _serve(spec: dict) -> int:
         engine.warmup(batch_sizes=tuple(spec.get("warmup_batches", (1,))), frames=2)
         return engine
 
-    batch = {"max_batch": int(spec["max_batch"])} if spec.get("max_batch") else {}  # none: the service default
+    # Passed only when set: an unset max_batch is the service's own default (1 on a CPU, 8 on a GPU).
+    batch: dict[str, Any] = {"max_batch": int(spec["max_batch"])} if spec.get("max_batch") else {}
     settings = Settings(host="127.0.0.1", port=int(spec["port"]), device=spec.get("device", "cpu"), **batch,
                         max_sessions=max(64, int(spec.get("max_sessions", 64))), log_level="warning")
     app = create_app(settings, engine=build)

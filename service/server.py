@@ -20,7 +20,7 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: object) -> uvi
     bytes, so deflating them only costs CPU -- measured on 2 cores, one stream of 95 KB JPEG frames: 8.0-9.4 ms a
     round trip beyond the step with it, 1.9-2.6 ms without (REST: 6.5-7.7)."""
     log_level = str(overrides.get("log_level", settings.log_level))
-    options: dict[str, object] = {
+    options: dict[str, Any] = {  # uvicorn.Config's keyword arguments
         "host": settings.host,
         "port": settings.port,
         "workers": 1,
@@ -34,7 +34,7 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: object) -> uvi
         "log_config": log_config(log_level),
     }
     options.update(overrides)
-    return uvicorn.Config(app, **options)  # type: ignore[arg-type]
+    return uvicorn.Config(app, **options)
 
 
 def log_config(level: str) -> dict[str, Any]:

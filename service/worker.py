@@ -149,7 +149,7 @@ class InferenceWorker:
         if self._live_streams is not None:
             try:
                 return len(chosen) >= self._live_streams()
-            except Exception:  # a probe must never stop the worker
+            except Exception:  # noqa: BLE001 - a probe must never stop the worker
                 return False
         return False
 
@@ -216,7 +216,7 @@ class InferenceWorker:
             if error is not None:
                 job.future.set_exception(error)
             else:
-                job.future.set_result(output)  # type: ignore[arg-type]
+                job.future.set_result(output)  # type: ignore[arg-type]  # output is None only with an error
 
         try:
             job.loop.call_soon_threadsafe(settle)

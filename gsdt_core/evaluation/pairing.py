@@ -77,7 +77,9 @@ def list_gt_sequences(gt: Path | str) -> list[tuple[str, Path, int | None]]:
     sequences = [_sequence_dir(child) for child in sorted(gt.iterdir()) if (child / GT_RELATIVE_PATH).is_file()]
     if sequences:
         return sequences
-    files = [(child.stem, child, None) for child in sorted(gt.iterdir()) if child.is_file() and child.suffix == ".txt"]
+    files: list[tuple[str, Path, int | None]] = [
+        (child.stem, child, None) for child in sorted(gt.iterdir()) if child.is_file() and child.suffix == ".txt"
+    ]
     if files:
         return files
     raise ValueError(
@@ -108,7 +110,9 @@ def pair_sequences(gt: Path | str, pred: Path | str) -> list[SequencePair]:
         name, gt_file, seq_length = sequences[0]
         return [SequencePair(name=name, gt_file=gt_file, pred_file=pred, seq_length=seq_length)]
     if not pred.is_dir():
-        raise FileNotFoundError(f"expected predictions at {pred} (a result file or a folder of <seq>.txt), found nothing")
+        raise FileNotFoundError(
+            f"expected predictions at {pred} (a result file or a folder of <seq>.txt), found nothing"
+        )
     pairs = []
     missing = []
     for name, gt_file, seq_length in sequences:

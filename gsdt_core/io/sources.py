@@ -58,7 +58,7 @@ class FrameSource(ABC):
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(frame_index, image)`` from the first frame; ``frame_index`` counts from 1."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - an optional hook: sources that hold nothing inherit the no-op
         """Release held resources (a video capture); harmless to call twice."""
 
     def __enter__(self) -> FrameSource:
@@ -130,7 +130,8 @@ class MotSequenceSource(FrameSource):
             if missing:
                 shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
                 raise FileNotFoundError(
-                    f"expected {self.info.seq_length} frames (seqLength) in {image_dir}, missing {len(missing)}: {shown}"
+                    f"expected {self.info.seq_length} frames (seqLength) in {image_dir}, "
+                    f"missing {len(missing)}: {shown}"
                 )
         else:
             self.files = sorted(

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import torch
 from torch import Tensor, nn
 
 from gsdt_core.config import ModelConfig
+from gsdt_core.models.backbones.base import Backbone
 from gsdt_core.models.graph import BipartiteGraph, build_graph, tracklet_centres
 from gsdt_core.models.roi_align import roi_align
 
@@ -85,7 +87,7 @@ class GSDT(nn.Module):
 
     @property
     def channels(self) -> int:
-        return int(self.backbone.out_channels)
+        return int(cast(Backbone, self.backbone).out_channels)
 
     def crop_tracklets(self, features: Tensor, boxes: Tensor, batch_index: Tensor) -> Tensor:
         """RoIAlign node features ``[T, C]`` of boxes ``[T, 4]`` (input pixels) from ``features [B, C, h, w]``.
@@ -118,7 +120,7 @@ class GSDT(nn.Module):
         """Graph, GNN and heads on a backbone map ``[B, C, h, w]`` already computed."""
         wanted = range(self.num_layers + 1) if head_layers is None else head_layers
         maps = self.layer_maps(features, tracklets, wanted)
-        return GSDTOutput(features=features, layers={l: self.heads[l](m) for l, m in maps.items()})
+        return GSDTOutput(features=features, layers={layer: self.heads[layer](m) for layer, m in maps.items()})
 
     def layer_maps(self, features: Tensor, tracklets: TrackletBatch | None,
                    layers: Sequence[int], dtype: torch.dtype | None = None) -> dict[int, Tensor]:
