@@ -23,6 +23,7 @@ import importlib.metadata as md
 import os
 import subprocess
 import sys
+import sysconfig
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -59,12 +60,23 @@ def _canonical(name: str) -> str:
     return str(canonicalize_name(name))
 
 
-def _wanted(req, extra: str) -> bool:  # req: a packaging Requirement of a distribution
+def _wanted(req: Requirement, extra: str) -> bool:
     """Whether a distribution's requirement applies: unconditional (or its marker holds) for no extra,
     and marked with this extra for an extra."""
     if extra == "":
         return req.marker is None or req.marker.evaluate({"extra": ""})
     return req.marker is not None and req.marker.evaluate({"extra": extra})
+
+
+def _installed(name: str) -> md.Distribution:
+    """The distribution installed in this interpreter's site-packages.
+
+    Not ``md.distribution``, which takes the first one on ``sys.path``: run from the repository root, that can be a
+    stale ``gsdt.egg-info`` left there by an earlier editable build, with an earlier list of requirements."""
+    paths = list(dict.fromkeys(sysconfig.get_paths()[key] for key in ("purelib", "platlib")))
+    for dist in md.distributions(name=name, path=paths):
+        return dist
+    raise md.PackageNotFoundError(name)
 
 
 def closure(project: str = PROJECT, extra: str = "") -> dict[str, str]:
@@ -73,7 +85,7 @@ def closure(project: str = PROJECT, extra: str = "") -> dict[str, str]:
     A requirement's own extras count (``urllib3[socks]`` needs what urllib3's ``socks`` extra names)."""
     seen: dict[str, str] = {}
     expanded: set[tuple[str, str]] = set()  # (distribution, extra) whose requirements are on the stack
-    stack = [r for r in map(_requirement, md.requires(project) or [])
+    stack = [r for r in map(_requirement, _installed(project).requires or [])
              if r.marker is None or r.marker.evaluate({"extra": extra})]
     while stack:
         req = stack.pop()
@@ -82,7 +94,7 @@ def closure(project: str = PROJECT, extra: str = "") -> dict[str, str]:
         if all((name, e) in expanded for e in extras):
             continue
         try:
-            dist = md.distribution(req.name)
+            dist = _installed(req.name)
         except md.PackageNotFoundError:
             raise SystemExit(f"{req.name} is not installed but {project} needs {req}") from None
         if not req.specifier.contains(dist.version, prereleases=True):
