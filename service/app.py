@@ -21,8 +21,8 @@ from service.openapi import service_openapi
 from service.processing import FrameProcessor
 from service.routers import docs, frames, health, metrics, sessions, stream, viewer
 from service.sessions import SessionManager
-from service.startup import log_startup
 from service.settings import Settings
+from service.startup import log_startup
 from service.threads import run_in_passing_thread
 from service.worker import InferenceWorker
 

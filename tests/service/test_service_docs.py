@@ -9,6 +9,7 @@ from typing import Any
 import httpx
 
 from gsdt_core.pipeline import Engine
+
 from service_helpers import LiveServer
 
 ASSET_TYPES = {".js": "text/javascript", ".css": "text/css", ".png": "image/png"}

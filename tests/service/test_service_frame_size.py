@@ -13,6 +13,7 @@ from websockets.sync.client import connect
 from api_schemas import FrameResponse, StreamError, pack
 from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import parse_stream_message
+
 from service_helpers import LiveServer, assert_same_run, run_in_process
 
 JPEG = {"Content-Type": "image/jpeg"}

@@ -16,6 +16,7 @@ from api_schemas import FrameResponse, OnFull, ResultFormat, SessionOptions, Str
 from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import StreamClient, TrackingClient, parse_stream_message
 from service.settings import Settings
+
 from service_helpers import GatedEngine, LiveServer, assert_same_run, metrics, run_in_process, wait_for
 
 
@@ -309,7 +310,7 @@ def test_on_full_wait_with_a_bounded_window_survives_a_stall_longer_than_the_kee
                     for jpeg in frames:
                         stream.send(jpeg)
                     stream.end()
-                except BaseException as exc:  # reported by the test thread
+                except BaseException as exc:  # noqa: BLE001 -- any failure of the sender thread is re-raised by the test thread
                     failures.append(exc)
 
             sender = threading.Thread(target=send_all)

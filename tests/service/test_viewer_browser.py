@@ -30,6 +30,7 @@ from selenium.webdriver.remote.webdriver import WebDriver
 from gsdt_core.pipeline import Engine
 from service.engine import load_engine
 from service.settings import Settings
+
 from service_helpers import LiveServer, metrics
 
 ROOT = Path(__file__).resolve().parents[2]
