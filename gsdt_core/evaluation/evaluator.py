@@ -29,7 +29,15 @@ import numpy as np
 
 from gsdt_core.evaluation.pairing import SequencePair, pair_sequences
 from gsdt_core.evaluation.report import COMBINED, METRIC_NAMES, EvalReport
-from gsdt_core.io.mot import GroundTruthLayout, MotGroundTruth, read_mot_ground_truth, read_mot_rows
+from gsdt_core.io.mot import (
+    MOT_PEDESTRIAN_CLASS,
+    GroundTruthLayout,
+    MotGroundTruth,
+    ResultLayout,
+    detect_result_layout,
+    read_mot_ground_truth,
+    read_mot_rows,
+)
 
 TRACKEVAL_INSTALL = "pip install --no-deps trackeval==1.3.0"
 _TRACKER_NAME = "pred"
@@ -52,7 +60,7 @@ def import_trackeval() -> ModuleType:
     """
     try:
         with contextlib.redirect_stdout(io.StringIO()):
-            import trackeval
+            import trackeval  # type: ignore[import-untyped]
     except ImportError as err:
         raise ImportError(
             f"expected the TrackEval package for evaluation, could not import it ({err}); install it with "
@@ -84,17 +92,33 @@ def _write_gt(path: Path, gt: MotGroundTruth) -> None:
             )
 
 
-def _write_pred(path: Path, rows: np.ndarray) -> None:
+def _prediction_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, ResultLayout]:
+    """Result rows ``[N, C]`` -> (rows ``[M, C]`` to score, their class ids ``[M]`` as TrackEval reads them, layout).
+
+    The class is -1 (pedestrian) unless column 8 is a class id (:func:`~gsdt_core.io.mot.detect_result_layout`):
+    MOT15 world coordinates ``x,y,z`` in columns 8-10 are not classes. A file in the MOT16/17/20 ground-truth layout
+    (``conf,class[,visibility]``) is scored on its ``conf != 0`` pedestrian rows, the boxes such ground truth asks a
+    tracker to find.
+    """
+    layout = detect_result_layout(rows)
+    if rows.shape[0] == 0 or layout in (ResultLayout.PLAIN, ResultLayout.WORLD):
+        return rows, np.full(rows.shape[0], -1.0), layout
+    if layout is ResultLayout.GROUND_TRUTH:
+        keep = (rows[:, 6] != 0) & (rows[:, 7] == MOT_PEDESTRIAN_CLASS)
+        return rows[keep], np.full(int(keep.sum()), -1.0), layout
+    return rows, rows[:, 7].copy(), layout
+
+
+def _write_pred(path: Path, rows: np.ndarray, classes: np.ndarray) -> None:
     """10-column result rows ``frame,id,left,top,width,height,score,class,-1,-1``.
 
-    ``score`` is 1 where the file had no 7th column and ``class`` is the file's 8th column (-1 where it had none),
-    which TrackEval checks is at most 1 (pedestrian).
+    ``score`` is 1 where the file had no 7th column; ``classes`` ``[N]`` is what TrackEval checks is at most 1
+    (pedestrian), -1 where the file has no class column (see :func:`_prediction_rows`).
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", encoding="utf-8") as handle:
-        for row in rows:
+        for row, cls in zip(rows, classes, strict=True):
             score = row[6] if row.shape[0] > 6 else 1.0
-            cls = row[7] if row.shape[0] > 7 else -1.0
             handle.write(
                 f"{int(row[0])},{int(row[1])},{_num(row[2])},{_num(row[3])},{_num(row[4])},{_num(row[5])},"
                 f"{_num(score)},{_num(cls)},-1,-1\n"
@@ -123,7 +147,8 @@ def _check_frames(pair: SequencePair, gt: MotGroundTruth, pred_rows: np.ndarray)
     for file, largest in ((pair.gt_file, gt_max), (pair.pred_file, pred_max)):
         if largest > pair.seq_length:
             raise ValueError(
-                f"{file}: expected frames 1..{pair.seq_length} (seqLength of sequence {pair.name}), found frame {largest}"
+                f"{file}: expected frames 1..{pair.seq_length} (seqLength of sequence {pair.name}), "
+                f"found frame {largest}"
             )
     return pair.seq_length
 
@@ -186,14 +211,23 @@ def evaluate(gt: Path | str, pred: Path | str) -> EvalReport:
         groups: dict[str, dict[str, int]] = {}
         for pair in pairs:
             gt_data = read_mot_ground_truth(pair.gt_file)
-            pred_rows = read_mot_rows(pair.pred_file)
+            pred_rows, pred_classes, pred_layout = _prediction_rows(read_mot_rows(pair.pred_file))
             seq_length = _check_frames(pair, gt_data, pred_rows)
             benchmark = _benchmark_for(pair.name)
             _write_gt(root / benchmark / "gt" / pair.name / "gt" / "gt.txt", gt_data)
-            _write_pred(root / benchmark / "trackers" / _TRACKER_NAME / "data" / f"{pair.name}.txt", pred_rows)
+            _write_pred(
+                root / benchmark / "trackers" / _TRACKER_NAME / "data" / f"{pair.name}.txt", pred_rows, pred_classes
+            )
             groups.setdefault(benchmark, {})[pair.name] = seq_length
             if gt_data.layout is not GroundTruthLayout.MOT17:
                 notes.append(f"{pair.name}: {gt_data.layout.value} ground truth, every row counted as a pedestrian")
+            if pred_layout is ResultLayout.WORLD:
+                notes.append(f"{pair.name}: predictions' columns 8-10 read as MOT15 world coordinates x,y,z, no class")
+            elif pred_layout is ResultLayout.GROUND_TRUTH:
+                notes.append(
+                    f"{pair.name}: predictions in the MOT17 ground-truth layout (conf,class,visibility): "
+                    f"scored their {pred_rows.shape[0]} conf != 0 pedestrian rows"
+                )
 
         for benchmark, seq_info in groups.items():
             dataset = trackeval.datasets.MotChallenge2DBox(

@@ -186,6 +186,37 @@ def detect_ground_truth_layout(num_columns: int) -> GroundTruthLayout:
     )
 
 
+class ResultLayout(str, Enum):
+    """What the columns after ``frame,id,left,top,width,height,score`` of a result (prediction) file mean."""
+
+    WORLD = "world"  # 10 columns ``score,x,y,z``: MOT15-style world coordinates (-1 when unknown), no class
+    CLASS = "class"  # ``score,class,...``: TrackEval's reading of column 8 as the class id (1 or -1: pedestrian)
+    GROUND_TRUTH = "mot17-gt"  # 8-9 columns ``conf,class[,visibility]``: a MOT16/17/20 ground-truth file
+    PLAIN = "plain"  # 6-7 columns: box[,score]
+
+
+def detect_result_layout(table: np.ndarray) -> ResultLayout:
+    """The layout of a result file from its rows ``[N, C]`` (see :class:`ResultLayout`).
+
+    * 6-7 columns: plain;
+    * 8-9 columns: MOT16/17/20 ground truth (``conf,class[,visibility]``);
+    * 10 columns: MOT15 world coordinates ``x,y,z`` when column 9 or 10 holds anything but -1 or column 8 holds a
+      non-whole number (a MOT15 ground-truth file such as TUD-Stadtmitte's); otherwise column 8 is a class id,
+      as TrackEval reads it (a tracker's ``score,-1,-1,-1`` or ``score,1,-1,-1``);
+    * more than 10 columns: column 8 is a class id.
+    """
+    num_columns = table.shape[1] if table.ndim == 2 else 0
+    if num_columns <= 7:
+        return ResultLayout.PLAIN
+    if num_columns <= 9:
+        return ResultLayout.GROUND_TRUTH
+    if num_columns == 10:
+        col8 = table[:, 7]
+        if np.any(table[:, 8:10] != -1) or np.any(col8 != np.round(col8)):
+            return ResultLayout.WORLD
+    return ResultLayout.CLASS
+
+
 def read_mot_ground_truth(path: Path | str, layout: GroundTruthLayout | str | None = None) -> MotGroundTruth:
     """Read a MOTChallenge ground-truth file (see :class:`MotGroundTruth`).
 
@@ -310,7 +341,8 @@ class MotResultWriter:
                 f"expected ids [K], boxes [K,4] and scores [K] of one length, got {ids_arr.shape[0]}, "
                 f"{boxes_arr.shape[0]} and {scores_arr.shape[0]}"
             )
-        lines = [format_mot_row(frame, i, b, s) for i, b, s in zip(ids_arr.tolist(), boxes_arr, scores_arr.tolist())]
+        rows = zip(ids_arr.tolist(), boxes_arr, scores_arr.tolist(), strict=True)
+        lines = [format_mot_row(frame, i, b, s) for i, b, s in rows]
         if lines:
             self._handle.write("\n".join(lines) + "\n")
             self.rows_written += len(lines)
@@ -343,7 +375,10 @@ def write_mot_results(path: Path | str, tracks: MotTracks) -> Path:
             f"boxes {tracks.boxes.shape}, scores {tracks.scores.shape}"
         )
     order = np.lexsort((tracks.ids, tracks.frames))
-    lines = [format_mot_row(int(tracks.frames[k]), int(tracks.ids[k]), tracks.boxes[k], float(tracks.scores[k])) for k in order]
+    lines = [
+        format_mot_row(int(tracks.frames[k]), int(tracks.ids[k]), tracks.boxes[k], float(tracks.scores[k]))
+        for k in order
+    ]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("".join(line + "\n" for line in lines), encoding="utf-8")

@@ -360,3 +360,40 @@ def test_report_serialises(tmp_path: Path) -> None:
     table = report.format_table()
     assert "MOT17-05-FRCNN" in table and COMBINED in table and "HOTA" in table
     assert f"{report.combined['HOTA']:.3f}" in table
+
+
+SHARED_TUD = Path("/work/shared/data/TUD-Stadtmitte")
+
+
+@pytest.mark.parametrize(
+    "gt_file",
+    [TUD / "gt" / "gt.txt", SHARED_TUD / "gt" / "gt.txt"],
+    ids=["tests-data", "shared"],
+)
+def test_raw_mot15_ground_truth_file_as_prediction_is_perfect(gt_file: Path) -> None:
+    """Columns 8-10 of TUD-Stadtmitte's gt are world coordinates (e.g. 4.4852,5.5016,0), not a class (16)."""
+    if not gt_file.is_file():
+        pytest.skip(f"{gt_file} is not on this machine")
+    report = evaluate(gt_file.parent.parent, gt_file)
+    _assert_perfect(report.combined)
+    assert report.combined["TP"] == 1156 and report.combined["MOTP"] == pytest.approx(100.0)
+    assert any("world coordinates" in note for note in report.notes)
+
+
+def test_raw_mot17_ground_truth_file_as_prediction_scores_its_pedestrian_rows(tmp_path: Path) -> None:
+    gt_dir = _copy_sequences(tmp_path / "gt", MOT17_05)
+    report = evaluate(gt_dir / MOT17_05.name, MOT17_05 / "gt" / "gt.txt")
+    _assert_perfect(report.combined)
+    assert report.combined["TP"] == 45
+    assert any("ground-truth layout" in note and "45" in note for note in report.notes)
+
+
+def test_tracker_rows_with_a_class_in_column_8_are_still_checked(tmp_path: Path) -> None:
+    """``score,1,-1,-1`` is pedestrian (TrackEval reads column 8 as the class); world coordinates need y or z."""
+    gt = read_mot_ground_truth(MOT17_05 / "gt" / "gt.txt")
+    rows = _pedestrians(gt)
+    pred = tmp_path / "MOT17-05-FRCNN.txt"
+    pred.write_text("".join(
+        f"{gt.frames[k]},{gt.ids[k]},{','.join(f'{v:g}' for v in gt.boxes[k])},1,1,-1,-1\n" for k in rows
+    ))
+    _assert_perfect(evaluate(MOT17_05, pred).combined)

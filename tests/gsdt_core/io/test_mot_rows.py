@@ -11,6 +11,8 @@ from gsdt_core.io.mot import (
     GroundTruthLayout,
     MotResultWriter,
     MotTracks,
+    ResultLayout,
+    detect_result_layout,
     format_mot_row,
     read_mot_ground_truth,
     read_mot_results,
@@ -42,7 +44,7 @@ def test_mot17_ground_truth_keeps_conf_class_visibility() -> None:
     assert gt.layout is GroundTruthLayout.MOT17
     assert len(gt) == 73
     classes, counts = np.unique(gt.classes, return_counts=True)
-    assert dict(zip(classes.tolist(), counts.tolist())) == {1: 45, 2: 2, 3: 12, 4: 2, 8: 6, 9: 6}
+    assert dict(zip(classes.tolist(), counts.tolist(), strict=True)) == {1: 45, 2: 2, 3: 12, 4: 2, 8: 6, 9: 6}
     # every pedestrian row has conf 1, every other class conf 0 in this sequence
     assert np.all(gt.conf[gt.classes == 1] == 1) and np.all(gt.conf[gt.classes != 1] == 0)
     assert gt.visibility.min() >= 0.0 and gt.visibility.max() <= 1.0
@@ -170,3 +172,16 @@ def test_ground_truth_with_unknown_column_count_is_rejected(tmp_path: Path) -> N
 def test_missing_file_is_named(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="nothere.txt"):
         read_mot_results(tmp_path / "nothere.txt")
+
+
+def test_result_layout_tells_world_coordinates_from_a_class_column() -> None:
+    tud = read_mot_rows(DATA / "TUD-Stadtmitte" / "gt" / "gt.txt")  # 1,1,88,99,61.08,218.56,1,4.4852,5.5016,0
+    assert tud.shape[1] == 10 and detect_result_layout(tud) is ResultLayout.WORLD
+    mot17 = read_mot_rows(DATA / "MOT17-05-FRCNN" / "gt" / "gt.txt")  # conf,class,visibility
+    assert detect_result_layout(mot17) is ResultLayout.GROUND_TRUTH
+    tracker = np.array([[1, 1, 10, 20, 30, 40, 0.9, -1, -1, -1], [1, 2, 10, 20, 30, 40, 0.8, 3, -1, -1]])
+    assert detect_result_layout(tracker) is ResultLayout.CLASS
+    assert detect_result_layout(tracker[:, :7]) is ResultLayout.PLAIN
+    world_x_only = tracker.copy()
+    world_x_only[:, 7] = 4.25  # a world x that is not a whole number, y and z unknown
+    assert detect_result_layout(world_x_only) is ResultLayout.WORLD

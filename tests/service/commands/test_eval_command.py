@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +14,8 @@ import pytest
 from gsdt_core.io.mot import MotTracks, read_mot_ground_truth, write_mot_results
 from service.commands import eval as eval_command
 
-DATA = Path(__file__).resolve().parents[2] / "data"
+REPO = Path(__file__).resolve().parents[3]
+DATA = REPO / "tests" / "data"
 MOT17_05 = DATA / "MOT17-05-FRCNN"
 
 
@@ -71,3 +74,25 @@ def test_gsdt_cli_dispatches_eval(tmp_path: Path, capsys: pytest.CaptureFixture[
     pred = _prediction(tmp_path)
     assert main(["eval", "--gt", str(MOT17_05), "--pred", str(pred)]) == 0
     assert "COMBINED" in capsys.readouterr().out
+
+
+SHARED_TUD = Path("/work/shared/data/TUD-Stadtmitte")
+
+
+@pytest.mark.parametrize("sequence", [DATA / "TUD-Stadtmitte", SHARED_TUD], ids=["tests-data", "shared"])
+def test_gsdt_eval_mot15_ground_truth_against_itself_is_perfect(sequence: Path, tmp_path: Path) -> None:
+    """``gsdt eval --gt GT --pred GT`` on MOT15 files (columns 8-10 world coordinates), as a real process."""
+    if not sequence.is_dir():
+        pytest.skip(f"{sequence} is not on this machine")
+    gt = sequence / "gt" / "gt.txt"
+    out = tmp_path / "metrics.json"
+    done = subprocess.run(
+        [sys.executable, "-m", "service.cli", "eval", "--gt", str(gt), "--pred", str(gt), "--json", str(out)],
+        capture_output=True, text=True, timeout=120, cwd=REPO,
+    )
+    assert done.returncode == 0, done.stderr
+    combined = json.loads(out.read_text())["combined"]
+    for key in ("HOTA", "MOTA", "IDF1"):
+        assert combined[key] == pytest.approx(100.0), key
+    assert combined["TP"] == 1156 and combined["FP"] == combined["FN"] == combined["IDSW"] == 0
+    assert "TUD-Stadtmitte  100.000  100.000  100.000  100.000" in done.stdout
