@@ -11,6 +11,7 @@ state), and they are reported.
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -77,13 +78,44 @@ def _shape(t: Tensor) -> str:
     return "x".join(map(str, t.shape)) if t.dim() else "scalar"
 
 
-def load_state_strict(model: GSDT, state: dict[str, Tensor], describe: str) -> None:
-    """``model.load_state_dict`` with every key and shape checked, and an error that lists all mismatches."""
+def _spell(checkpoint_key: str, ours: str) -> str:
+    """``hm_0.2.bias (ours: heads.0.hm.2.bias)``, or the one name when both spell it alike."""
+    return ours if checkpoint_key == ours else f"{checkpoint_key} (ours: {ours})"
+
+
+def _checkpoint_prefix(keys: list[str]) -> str:
+    """The prefix (``module.model.``, ``model.``, ``module.`` or none) most of a checkpoint's keys carry."""
+    counts: dict[str, int] = {}
+    for key in keys:
+        prefix = next((p for p in _PREFIXES if key.startswith(p)), "")
+        counts[prefix] = counts.get(prefix, 0) + 1
+    return max(counts, key=lambda p: counts[p]) if counts else ""
+
+
+def load_state_strict(model: GSDT, state: dict[str, Tensor], describe: str,
+                      checkpoint_names: dict[str, str] | None = None,
+                      spell_missing: Callable[[str], str] | None = None) -> None:
+    """``model.load_state_dict`` with every key and shape checked, and an error that lists all mismatches.
+
+    Args:
+        model: the model to fill.
+        state: its keys spelled as the model spells them (``heads.0.hm.2.bias``).
+        describe: what the state is, for the error (``released checkpoint /x/gsdt.pth``).
+        checkpoint_names: for each key of ``state``, the key as the checkpoint file spells it
+            (``module.model.hm_0.2.bias``); the error names both. ``None``: the same spelling.
+        spell_missing: how the checkpoint would spell a model key it lacks; ``None``: as the model does.
+
+    Raises:
+        CheckpointError: missing, unexpected or mis-shaped keys (up to 20 of each, in both spellings).
+    """
+    names = checkpoint_names or {}
     expected = model.state_dict()
-    missing = sorted(k for k in expected if k not in state)
-    unexpected = sorted(k for k in state if k not in expected)
+    missing = sorted(
+        _spell(spell_missing(k) if spell_missing else k, k) for k in expected if k not in state
+    )
+    unexpected = sorted(_spell(names.get(k, k), k) for k in state if k not in expected)
     wrong = sorted(
-        f"{k} (checkpoint {_shape(state[k])}, model {_shape(expected[k])})"
+        f"{_spell(names.get(k, k), k)}: checkpoint {_shape(state[k])}, model {_shape(expected[k])}"
         for k in expected if k in state and tuple(state[k].shape) != tuple(expected[k].shape)
     )
     if missing or unexpected or wrong:
@@ -121,10 +153,18 @@ def load_checkpoint(path: str | Path, config: ModelConfig | None = None,
         raise CheckpointError(f"{path}: expected a state_dict of tensors (or {{'state_dict': ...}})")
     cfg = config or official_config()
     model = build_model(cfg)
-    stripped = {_strip_prefix(k): v for k, v in state.items()}
+    stripped = {_strip_prefix(k): (k, v) for k, v in state.items()}
     skipped = sorted(k for k in stripped if KNOWN_EXTRAS.match(k))
-    mapped = {official_to_ours(k, cfg.num_gnn_layers): v for k, v in stripped.items() if k not in skipped}
-    load_state_strict(model, mapped, f"released checkpoint {path}")
+    mapped: dict[str, Tensor] = {}
+    spelled: dict[str, str] = {}  # our key -> the key as the checkpoint spells it
+    for key, (original, value) in stripped.items():
+        if key not in skipped:
+            ours = official_to_ours(key, cfg.num_gnn_layers)
+            mapped[ours] = value
+            spelled[ours] = original
+    prefix = _checkpoint_prefix(list(state))
+    load_state_strict(model, mapped, f"released checkpoint {path}", checkpoint_names=spelled,
+                      spell_missing=lambda ours: prefix + ours_to_official(ours, cfg.num_gnn_layers))
     return model, LoadReport(cfg, "released-gsdt", skipped)
 
 

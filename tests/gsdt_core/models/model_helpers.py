@@ -8,7 +8,12 @@ import torch
 from torch import nn
 
 REPO = Path(__file__).resolve().parents[3]
-OFFICIAL_KEYS = REPO.parent / "shared" / "gsdt_official_state_dict_keys.tsv"
+# shared/ beside the checkout (/work/main -> /work/shared) or above it (a worktree /work/wt/NAME -> /work/shared)
+OFFICIAL_KEYS = next(
+    (p / "shared" / "gsdt_official_state_dict_keys.tsv" for p in REPO.parents
+     if (p / "shared" / "gsdt_official_state_dict_keys.tsv").is_file()),
+    REPO.parent / "shared" / "gsdt_official_state_dict_keys.tsv",
+)
 
 
 class TinyBackbone(nn.Module):

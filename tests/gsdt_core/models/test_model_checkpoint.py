@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from gsdt_core.config import official_config
-from gsdt_core.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from gsdt_core.models.checkpoint import CheckpointError, load_checkpoint, ours_to_official, save_checkpoint
 from gsdt_core.models.factory import build_model
 
 from model_helpers import official_key_shapes
@@ -50,8 +50,8 @@ def test_missing_key_wrong_shape_and_unknown_key_fail_naming_them(tmp_path: Path
     with pytest.raises(CheckpointError) as err:
         load_checkpoint(tmp_path / "bad.pth")
     msg = str(err.value)
-    assert "backbone.ida_up.node_2.conv.bias" in msg and "missing" in msg
-    assert "heads.1.wh.2.weight (checkpoint 4x256x1x1, model 2x256x1x1)" in msg
+    assert "missing keys (1): module.model.ida_up.node_2.conv.bias (ours: backbone.ida_up.node_2.conv.bias)" in msg
+    assert "module.model.wh.2.weight (ours: heads.1.wh.2.weight): checkpoint 4x256x1x1, model 2x256x1x1" in msg
 
     state = _fabricated("")
     state["gnn.0.lin_rel.weight"] = torch.randn(64, 64)
@@ -68,3 +68,33 @@ def test_our_checkpoint_carries_its_configuration(tmp_path: Path) -> None:
     assert report.config == cfg and loaded.config == cfg
     for k, v in model.state_dict().items():
         assert torch.equal(v, loaded.state_dict()[k])
+
+
+@pytest.mark.parametrize("prefix", ["module.model.", ""])
+def test_checkpoint_that_does_not_fit_names_keys_as_the_checkpoint_spells_them(
+    tmp_path: Path, prefix: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A released-layout state dict of the real model with one key removed and one shape changed."""
+    from service.cli import main
+
+    cfg = official_config()
+    model = build_model(cfg)
+    state = {prefix + ours_to_official(k, cfg.num_gnn_layers): v for k, v in model.state_dict().items()}
+    official = official_key_shapes()  # the released code's own names and shapes
+    assert {k[len(prefix):]: tuple(v.shape) for k, v in state.items()} == official
+    del state[prefix + "hm_0.2.bias"]
+    state[prefix + "reg.2.weight"] = torch.zeros(3, *state[prefix + "reg.2.weight"].shape[1:])
+    state[prefix + "hm_0.9.weight"] = torch.zeros(1)
+    path = tmp_path / "gsdt_mot17.pth"
+    torch.save({"epoch": 30, "state_dict": state}, path)
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(path)
+    msg = str(err.value)
+    assert f"missing keys (1): {prefix}hm_0.2.bias (ours: heads.0.hm.2.bias)" in msg
+    assert f"unexpected keys (1): {prefix}hm_0.9.weight (ours: heads.0.hm.9.weight)" in msg
+    assert f"shape mismatches (1): {prefix}reg.2.weight (ours: heads.1.reg.2.weight): checkpoint 3x256x1x1, " \
+        "model 2x256x1x1" in msg
+
+    assert main(["info", "--weights", str(path)]) == 2  # the command line says the same, exit code 2
+    err_text = capsys.readouterr().err
+    assert f"{prefix}hm_0.2.bias (ours: heads.0.hm.2.bias)" in err_text and str(path) in err_text
