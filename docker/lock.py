@@ -43,7 +43,7 @@ DEV_HEADER = """\
 """
 
 
-def _requirement(text: str):  # -> packaging.requirements.Requirement (packaging is in the locked closure)
+def _requirement(text: str):  # -> packaging.requirements.Requirement (packaging: in the dev lock)
     from packaging.requirements import Requirement
 
     return Requirement(text)

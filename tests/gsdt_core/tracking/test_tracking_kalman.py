@@ -1,8 +1,12 @@
 """Kalman filter against hand-computed values (h = 100: position std 5, velocity std 0.625)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+from filterpy.kalman import KalmanFilter
 
+from gsdt_core.io.mot import read_mot_ground_truth
 from gsdt_core.tracking import kalman
 from gsdt_core.tracking.config import CHI2_95_4DOF
 from gsdt_core.tracking.matching import fuse_motion
@@ -79,3 +83,84 @@ def test_shape_errors_name_expected_and_got():
         kalman.initiate(np.zeros((1, 3)))
     with pytest.raises(ValueError, match="one measurement per track"):
         kalman.update(mean, cov, np.zeros((2, 4)))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# filterpy's KalmanFilter as the reference, step for step, over real tracks of TUD-Stadtmitte's ground truth.
+
+TUD_GT = Path(__file__).resolve().parents[2] / "data" / "TUD-Stadtmitte" / "gt" / "gt.txt"
+WP, WV = 1.0 / 20.0, 1.0 / 160.0  # deep_sort's std weights (position, velocity), relative to the box height
+
+
+def _tud_tracks(min_length: int) -> tuple[list[int], np.ndarray]:
+    """Ids and measurements ``[T, N, 4]`` (cx, cy, a, h) of the first ``min_length`` boxes of every TUD
+    ground-truth track at least that long (boxes ``left, top, width, height`` in the file)."""
+    gt = read_mot_ground_truth(TUD_GT)
+    ids = [int(i) for i in np.unique(gt.ids) if np.count_nonzero(gt.ids == i) >= min_length]
+    per_track = []
+    for track_id in ids:
+        rows = np.flatnonzero(gt.ids == track_id)
+        rows = rows[np.argsort(gt.frames[rows], kind="stable")][:min_length]
+        left, top, width, height = gt.boxes[rows].T
+        per_track.append(np.stack([left + width / 2, top + height / 2, width / height, height], axis=1))
+    return ids, np.stack(per_track, axis=1)
+
+
+def _reference_filter(z0: np.ndarray) -> KalmanFilter:
+    """A filterpy filter started as deep_sort starts a track from measurement ``z0`` (cx, cy, a, h)."""
+    kf = KalmanFilter(dim_x=8, dim_z=4)
+    kf.F = np.eye(8)
+    kf.F[:4, 4:] = np.eye(4)  # constant velocity, dt = 1 frame
+    kf.H = np.eye(4, 8)
+    kf.x = np.concatenate([z0, np.zeros(4)]).reshape(8, 1)
+    h = z0[3]
+    kf.P = np.diag(np.square([2 * WP * h, 2 * WP * h, 1e-2, 2 * WP * h, 10 * WV * h, 10 * WV * h, 1e-5, 10 * WV * h]))
+    return kf
+
+
+def _q(height: float) -> np.ndarray:
+    """Process noise for one step, from the height of the state before the step (deep_sort)."""
+    return np.diag(np.square([WP * height, WP * height, 1e-2, WP * height, WV * height, WV * height, 1e-5,
+                              WV * height]))
+
+
+def _r(height: float) -> np.ndarray:
+    """Measurement noise, from the height of the predicted state (deep_sort's project)."""
+    return np.diag(np.square([WP * height, WP * height, 1e-1, WP * height]))
+
+
+def test_batched_filter_matches_filterpy_step_for_step_on_real_tracks() -> None:
+    ids, z = _tud_tracks(min_length=60)
+    steps, n = z.shape[:2]
+    assert n >= 5, f"expected at least 5 TUD tracks of 60 boxes, got {ids}"
+    mean, cov = kalman.initiate(z[0])
+    refs = [_reference_filter(z[0, i]) for i in range(n)]
+    for i, kf in enumerate(refs):
+        np.testing.assert_allclose(mean[i], kf.x[:, 0], rtol=1e-12)
+        np.testing.assert_allclose(cov[i], kf.P, rtol=1e-12)
+    for t in range(1, steps):
+        heights = mean[:, 3].copy()
+        mean, cov = kalman.predict(mean, cov)
+        for i, kf in enumerate(refs):
+            kf.predict(Q=_q(heights[i]))
+            np.testing.assert_allclose(mean[i], kf.x[:, 0], rtol=1e-10, atol=1e-9, err_msg=f"predict t={t} id={ids[i]}")
+            np.testing.assert_allclose(cov[i], kf.P, rtol=1e-10, atol=1e-9, err_msg=f"predict t={t} id={ids[i]}")
+        # some steps update only every other track (the rest coast on prediction, as missed tracks do)
+        rows = np.arange(n) if t % 7 != 3 else np.arange(0, n, 2)
+        gate = kalman.gating_distance(mean[rows], cov[rows], z[t, rows])
+        _, s = kalman.project(mean[rows], cov[rows])
+        new_mean, new_cov = kalman.update(mean[rows], cov[rows], z[t, rows])
+        for j, i in enumerate(rows):
+            kf = refs[i]
+            kf.update(z[t, i].reshape(4, 1), R=_r(kf.x[3, 0]))
+            what = f"update t={t} id={ids[i]}"
+            np.testing.assert_allclose(s[j], kf.S, rtol=1e-10, atol=1e-9, err_msg=what)
+            # filterpy's own mahalanobis property calls float() on a 1x1 array, which numpy 2 refuses
+            assert gate[j, j] == pytest.approx((kf.y.T @ kf.SI @ kf.y).item(), rel=1e-8), what
+            np.testing.assert_allclose(new_mean[j], kf.x[:, 0], rtol=1e-9, atol=1e-8, err_msg=what)
+            np.testing.assert_allclose(new_cov[j], kf.P, rtol=1e-7, atol=1e-8, err_msg=what)
+        mean[rows], cov[rows] = new_mean, new_cov
+    # the comparison covered real motion (people walking tens of pixels), not a filter at rest
+    travelled = np.abs(z[-1, :, 0] - z[0, :, 0])
+    assert np.count_nonzero(travelled > 20) >= n // 2, travelled
+    assert np.count_nonzero(np.abs(mean[:, 4]) > 0.3) >= n // 2, mean[:, 4]
