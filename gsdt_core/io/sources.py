@@ -1,4 +1,8 @@
-"""Frame sources: a video file, a folder of images, or a MOTChallenge sequence folder.
+"""Frame sources: a video file, a folder of images, a MOTChallenge sequence folder, a network stream or a camera.
+
+:func:`source_kind` tells them apart from what the user typed (:class:`SourceKind`): ``rtsp://``, ``rtsps://``,
+``rtmp://``, ``http://`` and ``https://`` URLs are network streams (opened with OpenCV's FFmpeg backend), a plain
+number is a camera index (``0``: the first camera), anything else is a path.
 
 Every source is iterable over ``(frame_index, image)`` with ``frame_index`` counting from 1 and ``image`` a BGR
 uint8 array ``[H, W, 3]``, and is a context manager that releases what it holds::
@@ -10,9 +14,14 @@ uint8 array ``[H, W, 3]``, and is a context manager that releases what it holds:
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
+import sys
+import tempfile
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
+from enum import Enum
 from pathlib import Path
 from types import TracebackType
 
@@ -24,6 +33,98 @@ from gsdt_core.io.seqinfo import SEQINFO_FILENAME, SequenceInfo, read_seqinfo
 IMAGE_EXTENSIONS: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp")
 
 _DIGITS = re.compile(r"(\d+)")
+_URL = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
+STREAM_SCHEMES: tuple[str, ...] = ("rtsp", "rtsps", "rtmp", "http", "https")
+
+
+class SourceKind(str, Enum):
+    """What a ``SOURCE`` argument names (see :func:`source_kind`)."""
+
+    MOT_SEQUENCE = "mot-sequence"  # a folder with seqinfo.ini and its image folder
+    IMAGE_FOLDER = "image-folder"  # a folder of .jpg/.png/.bmp images
+    VIDEO_FILE = "video-file"  # a file OpenCV decodes
+    STREAM = "stream"  # rtsp://, rtsps://, rtmp://, http://, https:// (OpenCV's FFmpeg backend)
+    CAMERA = "camera"  # a camera index: 0, 1, ... (OpenCV's camera backends, V4L2 on Linux)
+
+    @property
+    def live(self) -> bool:
+        """Frames arrive as they are made: no frame count, read once, stopped by the user."""
+        return self in (SourceKind.STREAM, SourceKind.CAMERA)
+
+
+def source_kind(source: str | Path) -> SourceKind:
+    """The kind of source ``source`` names, from its text and, for a path, what is there.
+
+    A ``str`` of digits only is a camera index (a file or folder named ``0`` is ``./0``); a ``scheme://`` prefix is
+    a network stream. A :class:`~pathlib.Path` is always a path.
+
+    Raises:
+        ValueError: a URL whose scheme is not one of :data:`STREAM_SCHEMES`.
+        FileNotFoundError: a path where nothing exists.
+    """
+    if isinstance(source, str):
+        text = source.strip()
+        if text.isdigit():
+            return SourceKind.CAMERA
+        match = _URL.match(text)
+        if match:
+            if match.group(1).lower() in STREAM_SCHEMES:
+                return SourceKind.STREAM
+            raise ValueError(
+                f"expected a stream URL with one of the schemes {', '.join(s + '://' for s in STREAM_SCHEMES)}, "
+                f"got {text!r}"
+            )
+    path = Path(source)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"expected a video file, an image folder, a MOTChallenge sequence folder, a stream URL "
+            f"({', '.join(s + '://' for s in STREAM_SCHEMES)}) or a camera index at {path}, found nothing"
+        )
+    if path.is_dir():
+        return SourceKind.MOT_SEQUENCE if (path / SEQINFO_FILENAME).is_file() else SourceKind.IMAGE_FOLDER
+    return SourceKind.VIDEO_FILE
+
+
+@contextlib.contextmanager
+def native_stderr_captured() -> Iterator[list[str]]:
+    """Capture what native code (OpenCV, FFmpeg) writes to file descriptor 2 inside the block.
+
+    OpenCV and FFmpeg print their warnings straight to fd 2 (``[ WARN:0@2.7] global cap_v4l.cpp:914 open ...``,
+    ``[tcp @ 0x...] Connection to tcp://... failed``), past ``sys.stderr``. The list yielded is filled, when the
+    block ends, with the non-empty lines captured, for an error message to quote; nothing reaches the terminal.
+    """
+    lines: list[str] = []
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no fd 2 (a daemon): nothing to capture
+        yield lines
+        return
+    with tempfile.TemporaryFile(mode="w+b") as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            text = sink.read().decode("utf-8", errors="replace")
+            lines.extend(line.strip() for line in text.splitlines() if line.strip())
+
+
+# OpenCV's "[ WARN:0@2.7] global cap_v4l.cpp:914 " and FFmpeg's "[tcp @ 0x55d0c1a2b3c0] " line prefixes
+_NATIVE_PREFIX = re.compile(
+    r"^(?:\[\s*(?:WARN|ERROR|INFO)[^\]]*\]\s*(?:global\s+\S+\s+)?|\[[\w ,-]+ @ 0x[0-9a-fA-F]+\]\s*)"
+)
+
+
+def backend_messages(lines: list[str], limit: int = 3) -> str:
+    """The last ``limit`` native messages, without OpenCV's ``[ WARN:0@1.2] global file.cpp:123`` prefix, joined
+    for an error message ("" when there are none)."""
+    cleaned = [_NATIVE_PREFIX.sub("", line) for line in lines]
+    unique = list(dict.fromkeys(c for c in cleaned if c))
+    return "; ".join(unique[-limit:])
 
 
 def _natural_key(path: Path) -> tuple[tuple[int, int | str], ...]:
@@ -47,8 +148,10 @@ class FrameSource(ABC):
         fps: frames per second when known, else ``None``.
         num_frames: number of frames when known, else ``None``.
         path: where the frames come from.
+        live: frames arrive as they are made (a stream or a camera): no length, read once.
     """
 
+    live: bool = False
     name: str
     fps: float | None
     num_frames: int | None
@@ -58,7 +161,7 @@ class FrameSource(ABC):
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(frame_index, image)`` from the first frame; ``frame_index`` counts from 1."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (a no-op by default: most sources hold nothing)
         """Release held resources (a video capture); harmless to call twice."""
 
     def __enter__(self) -> FrameSource:
@@ -130,7 +233,8 @@ class MotSequenceSource(FrameSource):
             if missing:
                 shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
                 raise FileNotFoundError(
-                    f"expected {self.info.seq_length} frames (seqLength) in {image_dir}, missing {len(missing)}: {shown}"
+                    f"expected {self.info.seq_length} frames (seqLength) in {image_dir}, "
+                    f"missing {len(missing)}: {shown}"
                 )
         else:
             self.files = sorted(
@@ -207,24 +311,139 @@ class VideoFileSource(FrameSource):
             self._capture = None
 
 
-def open_source(path: Path | str) -> FrameSource:
-    """Open a frame source, choosing its kind from what ``path`` is.
+class SourceOpenError(ValueError):
+    """A stream or camera that could not be opened: the message names it and what was tried."""
+
+
+def _redact(url: str) -> str:
+    """``rtsp://user:secret@host/x`` -> ``rtsp://***@host/x``: credentials stay out of messages and names."""
+    return re.sub(r"^([A-Za-z][A-Za-z0-9+.-]*://)[^/@]*@", r"\1***@", url)
+
+
+def _stream_name(url: str) -> str:
+    """A file-name-safe short name for a stream: the last path element's stem, else the host."""
+    rest = _redact(url).split("://", 1)[-1].split("?", 1)[0].split("#", 1)[0]
+    host, _, path = rest.partition("/")
+    last = Path(path).stem if path.strip("/") else ""
+    name = last or host.split("@")[-1]
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "stream"
+
+
+class LiveSource(FrameSource):
+    """A network stream (``rtsp://``, ``http://``, ...) or a camera, read with ``cv2.VideoCapture`` as frames come.
+
+    Opening reads the first frame, so a source that cannot deliver fails here, with :class:`SourceOpenError`,
+    before anything else is set up. ``num_frames`` is ``None`` (a live source has no length); ``fps`` is
+    ``CAP_PROP_FPS`` when the stream or camera gives one. Frames count from 1; the source is read once (a second
+    iteration raises ValueError); iteration ends when the stream ends or a read fails (a timeout included).
+
+    Attributes:
+        kind: :attr:`SourceKind.STREAM` or :attr:`SourceKind.CAMERA`.
+        location: the URL (credentials replaced by ``***``) or ``camera N``.
+    """
+
+    live = True
+
+    def __init__(self, source: str | int, open_timeout_s: float = 10.0, read_timeout_s: float = 10.0) -> None:
+        """Raises SourceOpenError naming the source and what was tried when it gives no frame."""
+        text = str(source).strip()
+        self.kind = SourceKind.CAMERA if isinstance(source, int) or text.isdigit() else SourceKind.STREAM
+        self.fps = None
+        self.num_frames = None
+        self._iterated = False
+        self._first: np.ndarray | None = None
+        if self.kind is SourceKind.CAMERA:
+            index = int(text)
+            self.location = f"camera {index}"
+            self.name = f"camera{index}"
+            self.path = Path(f"/dev/video{index}")
+            device = self.path if sys.platform.startswith("linux") else None
+            tried = f"cv2.VideoCapture({index}) (OpenCV's camera backends"
+            if device is not None:
+                tried += f"; V4L2 device {device}: {'present' if device.exists() else 'no such device'}"
+            tried += ")"
+        else:
+            self.location = _redact(text)
+            self.name = _stream_name(text)
+            self.path = Path(self.name)
+            tried = (
+                f"cv2.VideoCapture with OpenCV's FFmpeg backend ({open_timeout_s:g} s to open, "
+                f"{read_timeout_s:g} s per frame)"
+            )
+            if not cv2.videoio_registry.hasBackend(cv2.CAP_FFMPEG):
+                raise SourceOpenError(
+                    f"could not open the stream {self.location}: this OpenCV build has no FFmpeg backend, which "
+                    "stream URLs need"
+                )
+        with native_stderr_captured() as messages:
+            if self.kind is SourceKind.CAMERA:
+                capture = cv2.VideoCapture(index)
+            else:
+                capture = cv2.VideoCapture(
+                    text, cv2.CAP_FFMPEG,
+                    [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(open_timeout_s * 1000),
+                     cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(read_timeout_s * 1000)],
+                )
+            opened = capture.isOpened()
+            ok, first = capture.read() if opened else (False, None)
+        said = backend_messages(messages)
+        said = f"; OpenCV/FFmpeg said: {said}" if said else ""
+        if not opened or not ok or first is None:
+            capture.release()
+            what = "could not open" if not opened else "opened but got no frame from"
+            raise SourceOpenError(f"{what} {self.location}: tried {tried}{said}")
+        self._capture: cv2.VideoCapture | None = capture
+        self._first = first
+        fps = float(capture.get(cv2.CAP_PROP_FPS))
+        self.fps = fps if np.isfinite(fps) and 0 < fps <= 1000 else None
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        if self._capture is None:
+            raise ValueError(f"expected an open source, {self.location} is already closed")
+        if self._iterated:
+            raise ValueError(f"expected a live source to be read once, {self.location} was read already")
+        self._iterated = True
+        index = 0
+        image = self._first
+        self._first = None
+        while image is not None:
+            index += 1
+            yield index, cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
+            if self._capture is None:
+                return
+            ok, image = self._capture.read()
+            if not ok:
+                return
+
+    def close(self) -> None:
+        if self._capture is not None:
+            self._capture.release()
+            self._capture = None
+
+    def __repr__(self) -> str:
+        return f"LiveSource(location={self.location!r}, name={self.name!r}, fps={self.fps!r})"
+
+
+def open_source(source: Path | str, open_timeout_s: float = 10.0, read_timeout_s: float = 10.0) -> FrameSource:
+    """Open a frame source of the kind :func:`source_kind` gives.
 
     * a folder with a ``seqinfo.ini``: :class:`MotSequenceSource`;
     * any other folder: :class:`ImageFolderSource`;
-    * a file: :class:`VideoFileSource`.
+    * a file: :class:`VideoFileSource`;
+    * a stream URL or a camera index (a ``str``): :class:`LiveSource` (the timeouts apply to it).
 
     Raises:
-        FileNotFoundError: ``path`` does not exist (or a MOT sequence misses its image folder or frames).
-        ValueError: the input exists but holds no readable frames.
+        FileNotFoundError: ``source`` is a path where nothing exists (or a MOT sequence misses its image folder or
+            frames).
+        SourceOpenError: a stream or camera that gives no frame (a ValueError).
+        ValueError: the input exists but holds no readable frames, or a URL of another scheme.
     """
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(
-            f"expected a video file, an image folder or a MOTChallenge sequence folder at {path}, found nothing"
-        )
-    if path.is_dir():
-        if (path / SEQINFO_FILENAME).is_file():
-            return MotSequenceSource(path)
+    kind = source_kind(source)
+    if kind.live:
+        return LiveSource(str(source), open_timeout_s=open_timeout_s, read_timeout_s=read_timeout_s)
+    path = Path(source)
+    if kind is SourceKind.MOT_SEQUENCE:
+        return MotSequenceSource(path)
+    if kind is SourceKind.IMAGE_FOLDER:
         return ImageFolderSource(path)
     return VideoFileSource(path)

@@ -6,7 +6,6 @@ import argparse
 import os
 import sys
 from collections.abc import Iterator
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -129,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         frames: Frames = (
             (index, encode_frame(image, args.encoding, args.jpeg_quality)) for index, image in source
         )
-        progress = Progress(source.num_frames, not args.no_progress, Path(args.source).name)
+        progress = Progress(source.num_frames, not args.no_progress, source.name)
         try:
             with MotResultWriter(args.output) as writer:
                 if args.ws:

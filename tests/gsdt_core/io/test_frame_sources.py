@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import re
 import shutil
+import time
 from pathlib import Path
 
 import cv2
@@ -12,10 +14,15 @@ import pytest
 from gsdt_core.io.seqinfo import SequenceInfo, read_seqinfo, write_seqinfo
 from gsdt_core.io.sources import (
     ImageFolderSource,
+    LiveSource,
     MotSequenceSource,
+    SourceKind,
+    SourceOpenError,
     VideoFileSource,
     open_source,
+    source_kind,
 )
+from media_server import MediaServer
 
 DATA = Path(__file__).resolve().parents[2] / "data"
 MOT17_05 = DATA / "MOT17-05-FRCNN"
@@ -158,7 +165,7 @@ def test_video_file_yields_its_frames(tmp_path: Path) -> None:
     assert source.name == "clip" and source.fps == pytest.approx(10.0) and source.num_frames == 8
     frames = list(source)
     assert [index for index, _ in frames] == list(range(1, 9))
-    for (_, image), original in zip(frames, written):
+    for (_, image), original in zip(frames, written, strict=True):
         assert image.shape == (48, 64, 3) and image.dtype == np.uint8
         # mp4v is lossy: compare the mean of each channel
         assert np.abs(image.reshape(-1, 3).mean(axis=0) - original.reshape(-1, 3).mean(axis=0)).max() < 8
@@ -182,3 +189,113 @@ def test_missing_path_is_named(tmp_path: Path) -> None:
         open_source(tmp_path / "nowhere")
     with pytest.raises(FileNotFoundError, match="nowhere.mp4"):
         VideoFileSource(tmp_path / "nowhere.mp4")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Live sources: stream URLs served for real on 127.0.0.1, and cameras.
+
+SERVICE_TUD = DATA / "service" / "TUD-Stadtmitte" / "img1"
+
+
+def _tud_frames() -> list[Path]:
+    return sorted(SERVICE_TUD.glob("*.jpg"))
+
+
+def _write_mjpg_avi(path: Path, frames: list[Path]) -> list[np.ndarray]:
+    """A real Motion-JPEG AVI of the TUD frames (MJPG: every OpenCV build writes and reads it)."""
+    images = [cv2.imread(str(f)) for f in frames]
+    h, w = images[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 25.0, (w, h))
+    assert writer.isOpened()
+    for image in images:
+        writer.write(image)
+    writer.release()
+    return images
+
+
+@pytest.mark.parametrize(
+    ("text", "kind"),
+    [
+        ("rtsp://127.0.0.1:8554/cam", SourceKind.STREAM),
+        ("RTSP://user:pw@10.0.0.2/live", SourceKind.STREAM),
+        ("rtsps://host/x", SourceKind.STREAM),
+        ("rtmp://host/app/key", SourceKind.STREAM),
+        ("http://127.0.0.1:8000/video.mjpg", SourceKind.STREAM),
+        ("https://example.org/clip.webm", SourceKind.STREAM),
+        ("0", SourceKind.CAMERA),
+        ("7", SourceKind.CAMERA),
+        (str(MOT17_05), SourceKind.MOT_SEQUENCE),
+        (str(SERVICE_TUD), SourceKind.IMAGE_FOLDER),
+    ],
+)
+def test_source_kind_tells_urls_cameras_and_paths_apart(text: str, kind: SourceKind) -> None:
+    assert source_kind(text) is kind
+    assert kind.live == (kind in (SourceKind.STREAM, SourceKind.CAMERA))
+
+
+def test_source_kind_of_a_video_file_and_of_other_schemes(tmp_path: Path) -> None:
+    _write_mjpg_avi(tmp_path / "clip.avi", _tud_frames()[:2])
+    assert source_kind(str(tmp_path / "clip.avi")) is SourceKind.VIDEO_FILE
+    with pytest.raises(ValueError, match=r"rtsp://.*got 'ftp://host/x.mp4'"):
+        source_kind("ftp://host/x.mp4")
+    with pytest.raises(FileNotFoundError, match="camera index"):
+        source_kind(str(tmp_path / "nothing.mp4"))
+
+
+def test_http_video_reads_the_frames_of_the_file(tmp_path: Path) -> None:
+    files = _tud_frames()
+    _write_mjpg_avi(tmp_path / "clip.avi", files)
+    with VideoFileSource(tmp_path / "clip.avi") as local:
+        expected = list(local)
+    with MediaServer(tmp_path, [f.read_bytes() for f in files]) as server:
+        url = server.url("clip.avi")
+        source = open_source(url)
+        assert isinstance(source, LiveSource) and source.live and source.kind is SourceKind.STREAM
+        assert source.name == "clip" and source.num_frames is None and source.fps == pytest.approx(25.0)
+        with source:
+            got = list(source)
+            with pytest.raises(ValueError, match="read once"):
+                list(source)
+    assert [i for i, _ in got] == list(range(1, len(files) + 1))
+    for (_, image), (_, want) in zip(got, expected, strict=True):
+        assert np.array_equal(image, want)
+
+
+def test_live_mjpeg_stream_gives_frames_until_closed(tmp_path: Path) -> None:
+    jpegs = [f.read_bytes() for f in _tud_frames()]
+    with MediaServer(tmp_path, jpegs) as server, open_source(server.live_url) as source:
+        assert source.live and source.name == "live"
+        frames = []
+        for index, image in source:
+            frames.append(index)
+            assert image.shape == (480, 640, 3)
+            if index == 2 * len(jpegs):  # past the end of the frame list: the stream goes on
+                break
+    assert frames == list(range(1, 2 * len(jpegs) + 1))
+
+
+def test_unreachable_stream_names_it_and_what_was_tried() -> None:
+    start = time.perf_counter()
+    with pytest.raises(SourceOpenError) as err:
+        open_source("rtsp://viewer:secret@127.0.0.1:1/x", open_timeout_s=3.0)
+    msg = str(err.value)
+    assert "rtsp://***@127.0.0.1:1/x" in msg and "secret" not in msg
+    assert "FFmpeg backend" in msg and "Connection refused" in msg
+    assert time.perf_counter() - start < 5.0
+
+
+def test_http_url_without_a_video_is_refused(tmp_path: Path) -> None:
+    with MediaServer(tmp_path, []) as server:
+        url = server.url("missing.avi")
+        with pytest.raises(SourceOpenError, match=re.escape(url)):
+            open_source(url, open_timeout_s=3.0)
+
+
+def test_missing_camera_names_the_index_and_the_device() -> None:
+    if Path("/dev/video7").exists():
+        pytest.skip("this machine has a /dev/video7")
+    with pytest.raises(SourceOpenError) as err:
+        open_source("7")
+    msg = str(err.value)
+    assert msg.startswith("could not open camera 7: tried cv2.VideoCapture(7)")
+    assert "/dev/video7: no such device" in msg
