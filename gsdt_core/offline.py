@@ -10,17 +10,18 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
+from tqdm import tqdm  # type: ignore[import-untyped]
 
 from gsdt_core.io.mot import MotResultWriter
 from gsdt_core.io.sources import FrameSource
+from gsdt_core.io.video import AnnotatedVideoWriter
 from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
 
 
 def id_colour(track_id: int) -> tuple[int, int, int]:
     """A stable, well-spread BGR colour for a track id (golden-ratio hue steps)."""
     hue = int((track_id * 0.618033988749895 % 1.0) * 179)
-    hsv = np.uint8([[[hue, 220, 255]]])
+    hsv = np.array([[[hue, 220, 255]]], dtype=np.uint8)
     b, g, r = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0, 0]
     return int(b), int(g), int(r)
 
@@ -39,57 +40,96 @@ def draw_tracks(image: np.ndarray, result: FrameResult) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TrackingSummary:
+    """What :func:`track_source` did: frames tracked, MOT rows written, wall time, distinct track ids, and
+    whether Ctrl-C stopped it (the files are complete up to the last frame tracked either way)."""
+
     frames: int
     rows: int
     seconds: float
     unique_ids: int
+    interrupted: bool = False
 
     @property
     def fps(self) -> float:
         return self.frames / self.seconds if self.seconds > 0 else 0.0
 
 
+class Progress:
+    """Progress on stderr: a tqdm bar on a terminal (with a total when the source has a length, frames/s always);
+    elsewhere (a log, a pipe) one whole line every ``interval_s`` seconds instead of a bar's carriage returns."""
+
+    def __init__(self, name: str, total: int | None, enabled: bool, interval_s: float = 10.0) -> None:
+        self.name = name
+        self.enabled = enabled
+        self.interval_s = interval_s
+        self.frames = 0
+        self._start = time.perf_counter()
+        self._last_line = self._start
+        self._bar: tqdm | None = None
+        if enabled and sys.stderr.isatty():
+            self._bar = tqdm(total=total, desc=name, unit="frame", file=sys.stderr, dynamic_ncols=True)
+
+    def update(self, tracks: int) -> None:
+        """One more frame, with ``tracks`` live tracks in it."""
+        self.frames += 1
+        now = time.perf_counter()
+        fps = self.frames / max(now - self._start, 1e-9)
+        if self._bar is not None:
+            self._bar.update(1)
+            self._bar.set_postfix(fps=f"{fps:.1f}", tracks=tracks)
+        elif self.enabled and now - self._last_line >= self.interval_s:
+            self._last_line = now
+            print(f"{self.name}: {self.frames} frames, {fps:.1f} frames/s, {tracks} tracks", file=sys.stderr,
+                  flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
 def track_source(engine: Engine, source: FrameSource, output: Path, options: StreamOptions,
                  save_video: Path | None = None, progress: bool = True,
-                 on_result: Callable[[FrameResult], None] | None = None) -> TrackingSummary:
+                 on_result: Callable[[FrameResult], None] | None = None,
+                 stop_on_interrupt: bool = False) -> TrackingSummary:
     """Track every frame of ``source`` in order, writing MOT rows ``frame,id,left,top,width,height,score,-1,-1,-1``.
 
-    Frame numbers in the file are the source's own (from 1).
+    Frame numbers in the file are the source's own (from 1). ``save_video`` also writes each frame with its boxes
+    and ids drawn, with the codec its extension names (:mod:`gsdt_core.io.video`; checked before the first
+    frame). With ``stop_on_interrupt``, Ctrl-C (KeyboardInterrupt) ends the loop instead of propagating: the
+    rows and the video hold every frame tracked so far, whole, and the summary says ``interrupted``.
     """
     state = engine.new_stream(options)
-    writer_video: cv2.VideoWriter | None = None
+    video = AnnotatedVideoWriter(save_video, options.fps) if save_video is not None else None
     ids: set[int] = set()
-    frames = 0
+    interrupted = False
     start = time.perf_counter()
-    bar = tqdm(total=source.num_frames, desc=source.name, unit="frame", file=sys.stderr, disable=not progress,
-               dynamic_ncols=True)
+    bar = Progress(source.name, source.num_frames, progress)
     try:
         with MotResultWriter(output) as writer:
-            for frame_index, image in source:
-                result = engine.step(state, image)
-                frames += 1
-                boxes = np.array([t.box for t in result.tracks], dtype=np.float64).reshape(-1, 4)
-                ltwh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
-                writer.write_frame(frame_index, np.array([t.track_id for t in result.tracks], dtype=np.int64),
-                                   ltwh, np.array([t.score for t in result.tracks]))
-                ids.update(t.track_id for t in result.tracks)
-                if save_video is not None:
-                    if writer_video is None:
-                        h, w = image.shape[:2]
-                        save_video.parent.mkdir(parents=True, exist_ok=True)
-                        writer_video = cv2.VideoWriter(str(save_video), cv2.VideoWriter_fourcc(*"mp4v"),
-                                                       options.fps, (w, h))
-                        if not writer_video.isOpened():
-                            raise ValueError(f"cannot write video {save_video} (mp4v codec)")
-                    writer_video.write(draw_tracks(image, result))
-                if on_result is not None:
-                    on_result(result)
-                bar.update(1)
-                elapsed = time.perf_counter() - start
-                bar.set_postfix(fps=f"{frames / elapsed:.1f}", tracks=len(result.tracks))
+            try:
+                for frame_index, image in source:
+                    result = engine.step(state, image)
+                    boxes = np.array([t.box for t in result.tracks], dtype=np.float64).reshape(-1, 4)
+                    ltwh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
+                    writer.write_frame(frame_index, np.array([t.track_id for t in result.tracks], dtype=np.int64),
+                                       ltwh, np.array([t.score for t in result.tracks]))
+                    if source.live:
+                        writer.flush()  # a live run has no end to wait for: its rows are readable as they come
+                    ids.update(t.track_id for t in result.tracks)
+                    if video is not None:
+                        video.write(draw_tracks(image, result))
+                    if on_result is not None:
+                        on_result(result)
+                    bar.update(len(result.tracks))
+            except KeyboardInterrupt:
+                if not stop_on_interrupt:
+                    raise
+                interrupted = True
             rows = writer.rows_written
     finally:
         bar.close()
-        if writer_video is not None:
-            writer_video.release()
-    return TrackingSummary(frames=frames, rows=rows, seconds=time.perf_counter() - start, unique_ids=len(ids))
+        if video is not None:
+            video.close()
+    return TrackingSummary(frames=bar.frames, rows=rows, seconds=time.perf_counter() - start, unique_ids=len(ids),
+                           interrupted=interrupted)

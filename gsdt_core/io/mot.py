@@ -347,6 +347,11 @@ class MotResultWriter:
             self._handle.write("\n".join(lines) + "\n")
             self.rows_written += len(lines)
 
+    def flush(self) -> None:
+        """Push the rows written so far to the file (a live source's rows can be read while it runs)."""
+        if self._handle is not None:
+            self._handle.flush()
+
     def close(self) -> None:
         """Flush and close the file (calling it twice is harmless)."""
         if self._handle is not None:

@@ -1,18 +1,46 @@
-"""``gsdt track``: track a video, an image folder or a MOT sequence offline and write MOT rows."""
+"""``gsdt track``: track a video, an image folder, a MOT sequence, a stream URL or a camera and write MOT rows.
+
+The source is opened (its first frame read) and the outputs are checked before the model is loaded, so a wrong
+URL, a missing camera, a result file that exists or a video codec this OpenCV cannot write fails in well under a
+second, with exit code 2. Without ``-o`` the results go to a new run folder ``runs/track/exp``, ``exp2``, ...
+(as Ultralytics names them), never over an earlier run.
+"""
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from gsdt_core.io.video import DEFAULT_VIDEO_EXTENSION
 from gsdt_core.precision import PRECISION_MODES
+
+if TYPE_CHECKING:
+    from gsdt_core.io.sources import FrameSource
+
+AUTO = "auto"
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("track", help="track a video / image folder / MOT sequence, write MOT-format rows")
-    p.add_argument("source", help="video file, folder of images, or MOT sequence folder (seqinfo.ini + img1/)")
-    p.add_argument("-o", "--output", required=True, help="MOT result file to write")
+    p = subparsers.add_parser(
+        "track",
+        help="track a video / image folder / MOT sequence / stream URL / camera, write MOT-format rows",
+        description="Track SOURCE and write MOTChallenge rows frame,id,left,top,width,height,score,-1,-1,-1. "
+        "Ctrl-C stops cleanly: the files hold every frame tracked so far.",
+    )
+    p.add_argument("source", help="video file, folder of images, MOT sequence folder (seqinfo.ini + img1/), "
+                   "stream URL (rtsp://, rtsps://, rtmp://, http://, https://) or camera index (0, 1, ...)")
+    p.add_argument("-o", "--output", type=Path, default=None,
+                   help="MOT result file to write (default: PROJECT/NAME[N]/<source name>.txt, a new folder)")
+    p.add_argument("--project", type=Path, default=Path("runs/track"),
+                   help="where run folders go without -o (default runs/track)")
+    p.add_argument("--name", default="exp", help="run folder name without -o: NAME, then NAME2, NAME3, ... "
+                   "(default exp)")
+    p.add_argument("--exist-ok", action="store_true",
+                   help="overwrite an existing -o / --save-video file instead of refusing")
     p.add_argument("--weights", help="checkpoint (default: the bundled model)")
     p.add_argument("--fps", type=float, default=None, help="frame rate (default: from the source, else 30)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -22,39 +50,119 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--det-thresh", type=float, default=None,
                    help="detection score threshold (default: the model's, chosen on validation frames; else 0.4)")
     p.add_argument("--input-size", default=None, metavar="WxH", help="network input size (default: the model's)")
-    p.add_argument("--save-video", type=Path, default=None, help="also write a video with boxes and ids")
-    p.add_argument("--eval", nargs="?", const="auto", default=None, metavar="GT",
+    p.add_argument("--save-video", nargs="?", const=AUTO, default=None, metavar="OUT.webm",
+                   help="also write a video with boxes and ids; the extension picks the codec: .webm VP8 (plays in "
+                   "every browser; the default, next to the results), .mp4 H.264 (where this OpenCV can encode "
+                   "it), .mkv VP8, .avi MJPG")
+    p.add_argument("--eval", nargs="?", const=AUTO, default=None, metavar="GT",
                    help="score the result against ground truth (default: SOURCE/gt/gt.txt of a MOT sequence)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--timeout", type=float, default=10.0,
+                   help="stream/camera: seconds to wait for it to open, and for each frame (default 10)")
+    p.add_argument("--quiet", action="store_true", help="no progress")
     p.set_defaults(run=run)
 
 
+def next_run_dir(project: Path, name: str) -> Path:
+    """Create and return ``project/name``, or ``name2``, ``name3``, ... : the first that does not exist yet."""
+    project.mkdir(parents=True, exist_ok=True)
+    k = 1
+    while True:
+        candidate = project / (name if k == 1 else f"{name}{k}")
+        try:
+            candidate.mkdir()
+            return candidate
+        except FileExistsError:
+            k += 1
+
+
+def _stop(signum: int, frame: object) -> None:
+    """SIGTERM handler: stop the way Ctrl-C does (KeyboardInterrupt), so the files are closed whole."""
+    raise KeyboardInterrupt
+
+
+def _refuse_existing(path: Path, what: str, exist_ok: bool) -> None:
+    if path.exists() and not exist_ok:
+        raise ValueError(f"{what} {path} exists already (an earlier run?): pass --exist-ok to overwrite it, or "
+                         "leave -o out for a new run folder")
+
+
 def run(args: argparse.Namespace) -> int:
-    from gsdt_core.io.sources import open_source
-    from gsdt_core.offline import track_source
-    from gsdt_core.pipeline import Engine, StreamOptions
+    from gsdt_core.io.sources import SourceKind, open_source, source_kind
+    from gsdt_core.io.video import check_video_output
     from gsdt_core.precision import parse_precision_mode
 
     from service.commands.info import parse_size
 
     size = parse_size(args.input_size) if args.input_size else None
     precision, mixed = parse_precision_mode(args.precision)
-    engine = Engine.load(args.weights, device=args.device, input_size=size, precision=precision, mixed=mixed)
-    print(f"gsdt track: model {engine.weights_description}; input {engine.config.input_width}x"
-          f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device}", file=sys.stderr)
-    output = Path(args.output)
-    with open_source(args.source) as source:
-        fps = args.fps or source.fps or 30.0
-        options = StreamOptions(fps=fps, layer=args.layer, det_thresh=args.det_thresh)
-        summary = track_source(engine, source, output, options, args.save_video, progress=not args.quiet)
-    print(f"gsdt track: {summary.frames} frames, {summary.rows} rows, {summary.unique_ids} ids, "
-          f"{summary.fps:.2f} frames/s -> {output}", file=sys.stderr)
+    kind = source_kind(args.source)
+    gt: Path | None = None
     if args.eval is not None:
+        if args.eval == AUTO and kind is not SourceKind.MOT_SEQUENCE:
+            raise ValueError(f"--eval without GT needs a MOT sequence folder (SOURCE/gt/gt.txt); {args.source} is a "
+                             f"{kind.value}: give the ground truth, --eval GT")
+        gt = Path(args.source) / "gt" / "gt.txt" if args.eval == AUTO else Path(args.eval)
+        if not gt.is_file():
+            raise FileNotFoundError(f"--eval: expected a ground-truth file at {gt}, found none")
+    if args.output is not None:
+        _refuse_existing(args.output, "the result file", args.exist_ok)
+    if args.save_video not in (None, AUTO):
+        _refuse_existing(Path(args.save_video), "the video", args.exist_ok)
+        check_video_output(args.save_video)
+    elif args.save_video == AUTO:
+        check_video_output(f"video{DEFAULT_VIDEO_EXTENSION}")
+
+    with open_source(args.source, open_timeout_s=args.timeout, read_timeout_s=args.timeout) as source:
+        if args.output is not None:
+            output: Path = args.output
+            run_dir = output.parent
+        else:
+            run_dir = next_run_dir(args.project, args.name)
+            output = run_dir / f"{source.name}.txt"
+        video: Path | None = None
+        if args.save_video == AUTO:
+            video = output.with_suffix(DEFAULT_VIDEO_EXTENSION)
+            _refuse_existing(video, "the video", args.exist_ok)
+        elif args.save_video is not None:
+            video = Path(args.save_video)
+        return _track(args, source, output, video, gt, size, precision, mixed)
+
+
+def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: Path | None, gt: Path | None,
+           size: tuple[int, int] | None, precision: str, mixed: bool) -> int:
+    """Load the model, track ``source`` into ``output`` (and ``video``), print where, score against ``gt``.
+
+    Returns the exit code: 0, or 130 when Ctrl-C stopped a source that has an end (a live one ends so)."""
+    from gsdt_core.offline import track_source
+    from gsdt_core.pipeline import Engine, StreamOptions
+
+    engine = Engine.load(args.weights, device=args.device, input_size=size, precision=precision, mixed=mixed)
+    live = source.live
+    print(f"gsdt track: model {engine.weights_description}; input {engine.config.input_width}x"
+          f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device}; source "
+          f"{source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
+    fps = args.fps or source.fps or 30.0
+    options = StreamOptions(fps=fps, layer=args.layer, det_thresh=args.det_thresh)
+    previous = signal.getsignal(signal.SIGTERM)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _stop)  # SIGTERM (docker stop, systemd, kill) stops as Ctrl-C does
+    try:
+        summary = track_source(engine, source, output, options, video, progress=not args.quiet,
+                               stop_on_interrupt=True)
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, previous)
+    if summary.interrupted:
+        print(f"gsdt track: stopped by Ctrl-C after {summary.frames} frames; the files hold every frame tracked",
+              file=sys.stderr)
+    print(f"gsdt track: {summary.frames} frames, {summary.rows} rows, {summary.unique_ids} ids, "
+          f"{summary.fps:.2f} frames/s", file=sys.stderr)
+    print(f"gsdt track: results -> {output}", file=sys.stderr)
+    if video is not None:
+        print(f"gsdt track: video -> {video}", file=sys.stderr)
+    if gt is not None and not summary.interrupted:
         from gsdt_core.evaluation import evaluate
 
-        gt = Path(args.source) / "gt" / "gt.txt" if args.eval == "auto" else Path(args.eval)
-        if not gt.is_file():
-            raise FileNotFoundError(f"--eval: no ground truth at {gt}")
         report = evaluate(gt, output)
         print(report.format_table())
-    return 0
+    return 130 if summary.interrupted and not live else 0

@@ -1,0 +1,183 @@
+"""``gsdt track`` as a user runs it: stream URLs served on 127.0.0.1, a camera index, Ctrl-C, run folders, video.
+
+The network is the small test model (``detecting_engine``, saved as a checkpoint), so a frame takes milliseconds;
+every run is the real command, in process or as a real ``gsdt`` process.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import pytest
+
+from gsdt_core.io.mot import read_mot_results
+from gsdt_core.io.video import fourcc_text, probe_codec
+from gsdt_core.models.checkpoint import save_checkpoint
+from gsdt_core.pipeline import Engine
+from media_server import MediaServer
+from service.cli import main
+from service_helpers import TUD, sequence_files
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+@pytest.fixture(scope="module")
+def weights(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("weights") / "track-test.pt"
+    save_checkpoint(engine.model, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def jpegs() -> list[bytes]:
+    return [p.read_bytes() for p in sequence_files(TUD)]
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real Motion-JPEG AVI of the test sequence's frames."""
+    path = tmp_path_factory.mktemp("media") / "tud.avi"
+    images = [cv2.imread(str(p)) for p in sequence_files(TUD)]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 25.0, images[0].shape[1::-1])
+    for image in images:
+        writer.write(image)
+    writer.release()
+    return path
+
+
+def _gsdt(*args: str, cwd: Path = REPO, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd)
+
+
+def _read_video(path: Path) -> tuple[int, str]:
+    capture = cv2.VideoCapture(str(path))
+    frames = 0
+    while capture.read()[0]:
+        frames += 1
+    fourcc = fourcc_text(capture.get(cv2.CAP_PROP_FOURCC))
+    capture.release()
+    return frames, fourcc
+
+
+def test_http_stream_is_tracked_like_the_file(weights: Path, clip: Path, jpegs: list[bytes], tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    local = tmp_path / "local.txt"
+    assert main(["track", str(clip), "-o", str(local), "--weights", str(weights), "--quiet"]) == 0
+    with MediaServer(clip.parent, jpegs) as server:
+        remote = tmp_path / "remote.txt"
+        code = main(["track", server.url(clip.name), "-o", str(remote), "--weights", str(weights), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert remote.read_text() == local.read_text()
+    assert set(read_mot_results(remote).frames.tolist()) <= set(range(1, len(jpegs) + 1))
+    assert len(local.read_text().splitlines()) > len(jpegs)  # the test model finds people in every frame
+    assert f"results -> {remote}" in err
+
+
+def test_live_stream_stops_on_ctrl_c_with_whole_files(weights: Path, jpegs: list[bytes], tmp_path: Path) -> None:
+    """An endless MJPEG stream (an IP camera's format): SIGINT ends the run with exit code 0, complete rows and a
+    VP8 WebM video of every frame tracked."""
+    runs = tmp_path / "runs"
+    with MediaServer(tmp_path, jpegs, fps=25.0) as server:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "track", server.live_url, "--weights", str(weights),
+             "--project", str(runs), "--save-video"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        )
+        result = runs / "exp" / "live.txt"
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and process.poll() is None:
+            if result.is_file() and len(set(read_mot_results(result).frames.tolist())) >= 12:
+                break
+            time.sleep(0.2)
+        assert process.poll() is None, process.communicate()[1]
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate(timeout=60)
+    assert process.returncode == 0, err
+    stopped = [line for line in err.splitlines() if line.startswith("gsdt track: stopped by Ctrl-C after")]
+    assert len(stopped) == 1, err
+    frames = int(stopped[0].split("after ")[1].split()[0])
+    tracks = read_mot_results(result)  # every row whole and valid
+    assert frames >= 12 and tracks.frames.max() <= frames and len(set(tracks.frames.tolist())) >= 12
+    assert f"results -> {result}" in err and f"video -> {runs / 'exp' / 'live.webm'}" in err
+    assert _read_video(runs / "exp" / "live.webm") == (frames, "VP80")
+    assert "live: Ctrl-C stops" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("source", "expected"),
+    [
+        ("rtsp://127.0.0.1:1/x", "could not open rtsp://127.0.0.1:1/x: tried cv2.VideoCapture with OpenCV's FFmpeg"),
+        ("7", "could not open camera 7: tried cv2.VideoCapture(7)"),
+    ],
+    ids=["unreachable-rtsp", "no-camera-7"],
+)
+def test_a_source_that_does_not_open_fails_fast_before_the_model(source: str, expected: str, tmp_path: Path) -> None:
+    """Exit code 2 and one line naming the source; the missing checkpoint is never reached (the model loads
+    after the source opened)."""
+    if source == "7" and Path("/dev/video7").exists():
+        pytest.skip("this machine has a /dev/video7")
+    start = time.monotonic()
+    done = _gsdt("track", source, "--weights", str(tmp_path / "no-such-checkpoint.pt"), cwd=tmp_path)
+    assert time.monotonic() - start < 20
+    assert done.returncode == 2
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"gsdt track: error: {expected}"), done.stderr
+    assert "checkpoint" not in done.stderr and done.stdout == ""
+    assert not (tmp_path / "runs").exists()  # nothing made for a run that did not start
+
+
+def test_without_o_each_run_gets_a_new_folder(weights: Path, tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    for expected in ("exp", "exp2", "exp3"):
+        assert main(["track", str(TUD), "--weights", str(weights), "--quiet", "--project", str(tmp_path)]) == 0
+        result = tmp_path / expected / "TUD-Stadtmitte.txt"
+        assert result.is_file() and f"results -> {result}" in capsys.readouterr().err
+    first, third = (tmp_path / name / "TUD-Stadtmitte.txt" for name in ("exp", "exp3"))
+    assert first.read_text() == third.read_text()  # the same run, kept three times
+
+
+def test_an_existing_result_is_never_overwritten_silently(weights: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "kept.txt"
+    out.write_text("earlier run\n")
+    assert main(["track", str(TUD), "-o", str(out), "--weights", str(weights), "--quiet"]) == 2
+    assert f"the result file {out} exists already" in capsys.readouterr().err
+    assert out.read_text() == "earlier run\n"
+    assert main(["track", str(TUD), "-o", str(out), "--weights", str(weights), "--quiet", "--exist-ok"]) == 0
+    assert out.read_text() != "earlier run\n"
+
+
+def test_save_video_writes_browser_playable_webm_next_to_the_results(weights: Path, tmp_path: Path) -> None:
+    out = tmp_path / "tud.txt"
+    assert main(["track", str(TUD), "-o", str(out), "--weights", str(weights), "--quiet", "--save-video"]) == 0
+    assert _read_video(tmp_path / "tud.webm") == (len(sequence_files(TUD)), "VP80")
+    named = tmp_path / "named.avi"
+    assert main(["track", str(TUD), "-o", str(tmp_path / "b.txt"), "--weights", str(weights), "--quiet",
+                 "--save-video", str(named)]) == 0
+    assert _read_video(named) == (len(sequence_files(TUD)), "MJPG")
+
+
+def test_a_video_codec_this_build_cannot_write_is_refused_before_the_model(tmp_path: Path) -> None:
+    if probe_codec(".mp4")[0]:
+        pytest.skip("this OpenCV build writes H.264 into .mp4")
+    done = _gsdt("track", str(TUD), "-o", str(tmp_path / "a.txt"), "--save-video", str(tmp_path / "a.mp4"),
+                 "--weights", str(tmp_path / "no-such-checkpoint.pt"))
+    assert done.returncode == 2
+    assert done.stderr.startswith(f"gsdt track: error: cannot write {tmp_path / 'a.mp4'}: this OpenCV build")
+    assert "cannot encode avc1 into .mp4" in done.stderr and ".webm plays in a browser" in done.stderr
+    assert len(done.stderr.splitlines()) == 1 and not (tmp_path / "a.txt").exists()
+
+
+def test_eval_without_gt_needs_a_mot_sequence(weights: Path, clip: Path, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["track", str(clip), "--weights", str(weights), "--project", str(tmp_path), "--eval"])
+    assert code == 2
+    assert "--eval without GT needs a MOT sequence folder" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
