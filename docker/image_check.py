@@ -37,9 +37,11 @@ def check_opencv() -> None:
 
 def check_imports() -> None:
     import torch
-    import trackeval  # noqa: F401
 
     import service.app  # noqa: F401
+    from gsdt_core.evaluation import import_trackeval
+
+    import_trackeval()  # as gsdt eval imports it: without TrackEval's BURST/pycocotools notice
 
     ok(f"imports: torch {torch.__version__}, gsdt {md.version('gsdt')}, trackeval {md.version('trackeval')}")
 

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import contextlib
 import io
+import re
+import sys
 import tempfile
 from pathlib import Path
 from types import ModuleType
@@ -52,20 +54,37 @@ _IDENTITY_COUNTS = ("IDTP", "IDFP", "IDFN")
 _COUNT_FIELDS = ("GT_Dets", "GT_IDs", "Dets", "IDs", "Frames")
 
 
+# What ``import trackeval`` prints (on stdout) when pycocotools, needed only by its BURST datasets, is missing.
+_KNOWN_IMPORT_NOTICE = re.compile(r"^Error importing BURST due to missing underlying dependency: .*$")
+
+
+def drop_known_import_notice(text: str) -> str:
+    """``text`` printed while importing TrackEval, less the one known BURST notice (any other line is kept)."""
+    kept = [line for line in text.splitlines(keepends=True) if not _KNOWN_IMPORT_NOTICE.match(line.rstrip("\n"))]
+    return "".join(kept)
+
+
 def import_trackeval() -> ModuleType:
-    """Import TrackEval, silencing the notice it prints about optional BURST dependencies.
+    """Import TrackEval without the notice it prints about BURST's optional pycocotools dependency.
+
+    Only that one line is dropped: anything else the import prints is passed on to stdout, and errors raise.
 
     Raises:
         ImportError: TrackEval is not installed (the message gives the install command).
     """
+    printed = io.StringIO()
     try:
-        with contextlib.redirect_stdout(io.StringIO()):
+        with contextlib.redirect_stdout(printed):
             import trackeval  # type: ignore[import-untyped]
     except ImportError as err:
         raise ImportError(
             f"expected the TrackEval package for evaluation, could not import it ({err}); install it with "
             f"'{TRACKEVAL_INSTALL}' (no-deps keeps the single headless OpenCV)"
         ) from err
+    finally:
+        rest = drop_known_import_notice(printed.getvalue())
+        if rest:
+            sys.stdout.write(rest)
     return trackeval
 
 
