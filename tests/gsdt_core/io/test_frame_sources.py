@@ -23,6 +23,7 @@ from gsdt_core.io.sources import (
     source_kind,
 )
 from media_server import MediaServer
+from rtsp_server import RtspServer
 
 DATA = Path(__file__).resolve().parents[2] / "data"
 MOT17_05 = DATA / "MOT17-05-FRCNN"
@@ -299,3 +300,21 @@ def test_missing_camera_names_the_index_and_the_device() -> None:
     msg = str(err.value)
     assert msg.startswith("could not open camera 7: tried cv2.VideoCapture(7)")
     assert "/dev/video7: no such device" in msg
+
+
+def test_rtsp_stream_gives_the_frames_sent(tmp_path: Path) -> None:
+    """A real RTSP session (DESCRIBE, SETUP over TCP after a 461 for UDP, PLAY) with JPEG over RTP (RFC 2435)."""
+    images = [cv2.imread(str(f)) for f in _tud_frames()]
+    jpegs = [cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes() for image in images]
+    sent = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in jpegs]
+    with RtspServer(jpegs) as server, open_source(server.url, open_timeout_s=5.0) as source:
+        assert isinstance(source, LiveSource) and source.kind is SourceKind.STREAM and source.name == "live"
+        got = []
+        for index, image in source:
+            got.append((index, image))
+            if index == len(jpegs) + 2:
+                break
+    assert [i for i, _ in got] == list(range(1, len(jpegs) + 3))
+    for k, (_, image) in enumerate(got):  # FFmpeg's JPEG decoder, not libjpeg: equal to within rounding
+        assert image.shape == (480, 640, 3)
+        assert np.abs(image.astype(np.float64) - sent[k % len(sent)]).mean() < 2.0

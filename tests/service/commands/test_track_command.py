@@ -20,6 +20,7 @@ from gsdt_core.io.video import fourcc_text, probe_codec
 from gsdt_core.models.checkpoint import save_checkpoint
 from gsdt_core.pipeline import Engine
 from media_server import MediaServer
+from rtsp_server import RtspServer
 from service.cli import main
 from service_helpers import TUD, sequence_files
 
@@ -80,13 +81,19 @@ def test_http_stream_is_tracked_like_the_file(weights: Path, clip: Path, jpegs: 
     assert f"results -> {remote}" in err
 
 
-def test_live_stream_stops_on_ctrl_c_with_whole_files(weights: Path, jpegs: list[bytes], tmp_path: Path) -> None:
-    """An endless MJPEG stream (an IP camera's format): SIGINT ends the run with exit code 0, complete rows and a
-    VP8 WebM video of every frame tracked."""
+@pytest.mark.parametrize("protocol", ["http-mjpeg", "rtsp"])
+def test_live_stream_stops_on_ctrl_c_with_whole_files(weights: Path, jpegs: list[bytes], tmp_path: Path,
+                                                      protocol: str) -> None:
+    """An endless stream in an IP camera's formats (multipart MJPEG over HTTP; RTSP with JPEG over RTP): SIGINT
+    ends the run with exit code 0, complete rows and a VP8 WebM video of every frame tracked."""
     runs = tmp_path / "runs"
-    with MediaServer(tmp_path, jpegs, fps=25.0) as server:
+    if protocol == "rtsp":  # RTP/JPEG carries baseline 4:2:0 scans with standard Huffman tables: as imencode writes
+        jpegs = [cv2.imencode(".jpg", cv2.imread(str(p)))[1].tobytes() for p in sequence_files(TUD)]
+    server = MediaServer(tmp_path, jpegs, fps=25.0) if protocol == "http-mjpeg" else RtspServer(jpegs, fps=25.0)
+    with server:
+        url = server.live_url if isinstance(server, MediaServer) else server.url
         process = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "track", server.live_url, "--weights", str(weights),
+            [sys.executable, "-m", "service.cli", "track", url, "--weights", str(weights),
              "--project", str(runs), "--save-video"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
         )
