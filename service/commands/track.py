@@ -115,10 +115,8 @@ def run(args: argparse.Namespace) -> int:
     with open_source(args.source, open_timeout_s=args.timeout, read_timeout_s=args.timeout) as source:
         if args.output is not None:
             output: Path = args.output
-            run_dir = output.parent
         else:
-            run_dir = next_run_dir(args.project, args.name)
-            output = run_dir / f"{source.name}.txt"
+            output = next_run_dir(args.project, args.name) / f"{source.name}.txt"
         video: Path | None = None
         if args.save_video == AUTO:
             video = output.with_suffix(DEFAULT_VIDEO_EXTENSION)
@@ -153,8 +151,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, previous)
     if summary.interrupted:
-        print(f"gsdt track: stopped by Ctrl-C after {summary.frames} frames; the files hold every frame tracked",
-              file=sys.stderr)
+        print(f"gsdt track: stopped (Ctrl-C or SIGTERM) after {summary.frames} frames; the files hold every frame "
+              "tracked", file=sys.stderr)
     print(f"gsdt track: {summary.frames} frames, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s", file=sys.stderr)
     print(f"gsdt track: results -> {output}", file=sys.stderr)

@@ -81,9 +81,13 @@ def test_http_stream_is_tracked_like_the_file(weights: Path, clip: Path, jpegs: 
     assert f"results -> {remote}" in err
 
 
-@pytest.mark.parametrize("protocol", ["http-mjpeg", "rtsp"])
+@pytest.mark.parametrize(
+    ("protocol", "stop"),
+    [("http-mjpeg", signal.SIGINT), ("rtsp", signal.SIGINT), ("http-mjpeg", signal.SIGTERM)],
+    ids=["http-mjpeg-ctrl-c", "rtsp-ctrl-c", "http-mjpeg-sigterm"],
+)
 def test_live_stream_stops_on_ctrl_c_with_whole_files(weights: Path, jpegs: list[bytes], tmp_path: Path,
-                                                      protocol: str) -> None:
+                                                      protocol: str, stop: signal.Signals) -> None:
     """An endless stream in an IP camera's formats (multipart MJPEG over HTTP; RTSP with JPEG over RTP): SIGINT
     ends the run with exit code 0, complete rows and a VP8 WebM video of every frame tracked."""
     runs = tmp_path / "runs"
@@ -104,12 +108,12 @@ def test_live_stream_stops_on_ctrl_c_with_whole_files(weights: Path, jpegs: list
                 break
             time.sleep(0.2)
         assert process.poll() is None, process.communicate()[1]
-        process.send_signal(signal.SIGINT)
+        process.send_signal(stop)
         out, err = process.communicate(timeout=60)
     assert process.returncode == 0, err
-    stopped = [line for line in err.splitlines() if line.startswith("gsdt track: stopped by Ctrl-C after")]
+    stopped = [line for line in err.splitlines() if line.startswith("gsdt track: stopped (Ctrl-C or SIGTERM) after")]
     assert len(stopped) == 1, err
-    frames = int(stopped[0].split("after ")[1].split()[0])
+    frames = int(stopped[0].split(" after ")[1].split()[0])
     tracks = read_mot_results(result)  # every row whole and valid
     assert frames >= 12 and tracks.frames.max() <= frames and len(set(tracks.frames.tolist())) >= 12
     assert f"results -> {result}" in err and f"video -> {runs / 'exp' / 'live.webm'}" in err
