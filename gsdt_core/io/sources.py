@@ -19,6 +19,7 @@ import os
 import re
 import sys
 import tempfile
+import threading
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from enum import Enum
@@ -337,16 +338,28 @@ class LiveSource(FrameSource):
     ``CAP_PROP_FPS`` when the stream or camera gives one. Frames count from 1; the source is read once (a second
     iteration raises ValueError); iteration ends when the stream ends or a read fails (a timeout included).
 
+    By default every frame is yielded in order: a source faster than its consumer is read ever later. With
+    ``latest_only`` a reader thread takes frames as they arrive and iteration yields the newest one, skipping
+    those that came while the consumer was busy (the indices then have gaps: they count every frame received).
+
     Attributes:
         kind: :attr:`SourceKind.STREAM` or :attr:`SourceKind.CAMERA`.
         location: the URL (credentials replaced by ``***``) or ``camera N``.
+        latest_only: whether stale frames are skipped.
+        skipped: frames received but skipped so far (``latest_only``).
     """
 
     live = True
 
-    def __init__(self, source: str | int, open_timeout_s: float = 10.0, read_timeout_s: float = 10.0) -> None:
+    def __init__(self, source: str | int, open_timeout_s: float = 10.0, read_timeout_s: float = 10.0,
+                 latest_only: bool = False) -> None:
         """Raises SourceOpenError naming the source and what was tried when it gives no frame."""
         text = str(source).strip()
+        self.latest_only = latest_only
+        self.skipped = 0
+        self._read_timeout_s = read_timeout_s
+        self._stop = threading.Event()
+        self._reader: threading.Thread | None = None
         self.kind = SourceKind.CAMERA if isinstance(source, int) or text.isdigit() else SourceKind.STREAM
         self.fps = None
         self.num_frames = None
@@ -403,6 +416,9 @@ class LiveSource(FrameSource):
         if self._iterated:
             raise ValueError(f"expected a live source to be read once, {self.location} was read already")
         self._iterated = True
+        if self.latest_only:
+            yield from self._newest()
+            return
         index = 0
         image = self._first
         self._first = None
@@ -415,7 +431,53 @@ class LiveSource(FrameSource):
             if not ok:
                 return
 
+    def _newest(self) -> Iterator[tuple[int, np.ndarray]]:
+        """``latest_only`` iteration: a reader thread keeps the newest ``(index, image)``; yield it when new."""
+        capture = self._capture
+        assert capture is not None and self._first is not None
+        ready = threading.Condition()
+        slot: list[tuple[int, np.ndarray]] = [(1, self._first)]
+        self._first = None
+        ended = threading.Event()
+
+        def read_frames() -> None:
+            index = 1
+            try:
+                while not self._stop.is_set():
+                    ok, image = capture.read()
+                    if not ok:
+                        return
+                    index += 1
+                    with ready:
+                        if slot:
+                            self.skipped += 1
+                            slot.clear()
+                        slot.append((index, image))
+                        ready.notify()
+            finally:
+                ended.set()
+                with ready:
+                    ready.notify()
+
+        self._reader = threading.Thread(target=read_frames, name="gsdt-live-reader", daemon=True)
+        self._reader.start()
+        while True:
+            with ready:
+                while not slot and not ended.is_set():
+                    ready.wait(0.5)
+                if not slot:
+                    return
+                index, image = slot.pop()
+            yield index, cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
+
     def close(self) -> None:
+        """Stop the reader thread (``latest_only``), then release the capture; harmless to call twice."""
+        self._stop.set()
+        if self._reader is not None:
+            self._reader.join(timeout=self._read_timeout_s + 2.0)
+            if self._reader.is_alive():  # still inside a read: releasing under it could crash; leave it to exit
+                return
+            self._reader = None
         if self._capture is not None:
             self._capture.release()
             self._capture = None
@@ -424,13 +486,15 @@ class LiveSource(FrameSource):
         return f"LiveSource(location={self.location!r}, name={self.name!r}, fps={self.fps!r})"
 
 
-def open_source(source: Path | str, open_timeout_s: float = 10.0, read_timeout_s: float = 10.0) -> FrameSource:
+def open_source(source: Path | str, open_timeout_s: float = 10.0, read_timeout_s: float = 10.0,
+                latest_only: bool = False) -> FrameSource:
     """Open a frame source of the kind :func:`source_kind` gives.
 
     * a folder with a ``seqinfo.ini``: :class:`MotSequenceSource`;
     * any other folder: :class:`ImageFolderSource`;
     * a file: :class:`VideoFileSource`;
-    * a stream URL or a camera index (a ``str``): :class:`LiveSource` (the timeouts apply to it).
+    * a stream URL or a camera index (a ``str``): :class:`LiveSource` (the timeouts and ``latest_only`` apply to
+      it).
 
     Raises:
         FileNotFoundError: ``source`` is a path where nothing exists (or a MOT sequence misses its image folder or
@@ -440,7 +504,8 @@ def open_source(source: Path | str, open_timeout_s: float = 10.0, read_timeout_s
     """
     kind = source_kind(source)
     if kind.live:
-        return LiveSource(str(source), open_timeout_s=open_timeout_s, read_timeout_s=read_timeout_s)
+        return LiveSource(str(source), open_timeout_s=open_timeout_s, read_timeout_s=read_timeout_s,
+                          latest_only=latest_only)
     path = Path(source)
     if kind is SourceKind.MOT_SEQUENCE:
         return MotSequenceSource(path)

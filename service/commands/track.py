@@ -58,6 +58,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="score the result against ground truth (default: SOURCE/gt/gt.txt of a MOT sequence)")
     p.add_argument("--timeout", type=float, default=10.0,
                    help="stream/camera: seconds to wait for it to open, and for each frame (default 10)")
+    p.add_argument("--realtime", action="store_true",
+                   help="stream/camera: track the newest frame, skipping those that came while the tracker was busy "
+                   "(keeps up with a source faster than the tracker; rows keep the received frame numbers, with gaps)")
     p.add_argument("--quiet", action="store_true", help="no progress")
     p.set_defaults(run=run)
 
@@ -104,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
         gt = Path(args.source) / "gt" / "gt.txt" if args.eval == AUTO else Path(args.eval)
         if not gt.is_file():
             raise FileNotFoundError(f"--eval: expected a ground-truth file at {gt}, found none")
+    if args.realtime and not kind.live:
+        raise ValueError(f"--realtime is for streams and cameras; {args.source} is a {kind.value}, whose frames are "
+                         "all tracked")
     if args.output is not None:
         _refuse_existing(args.output, "the result file", args.exist_ok)
     if args.save_video not in (None, AUTO):
@@ -112,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
     elif args.save_video == AUTO:
         check_video_output(f"video{DEFAULT_VIDEO_EXTENSION}")
 
-    with open_source(args.source, open_timeout_s=args.timeout, read_timeout_s=args.timeout) as source:
+    with open_source(args.source, open_timeout_s=args.timeout, read_timeout_s=args.timeout,
+                     latest_only=args.realtime) as source:
         if args.output is not None:
             output: Path = args.output
         else:
@@ -131,6 +138,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     """Load the model, track ``source`` into ``output`` (and ``video``), print where, score against ``gt``.
 
     Returns the exit code: 0, or 130 when Ctrl-C stopped a source that has an end (a live one ends so)."""
+    from gsdt_core.io.sources import LiveSource
     from gsdt_core.offline import track_source
     from gsdt_core.pipeline import Engine, StreamOptions
 
@@ -153,8 +161,10 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     if summary.interrupted:
         print(f"gsdt track: stopped (Ctrl-C or SIGTERM) after {summary.frames} frames; the files hold every frame "
               "tracked", file=sys.stderr)
+    skipped = source.skipped if isinstance(source, LiveSource) and source.latest_only else None
     print(f"gsdt track: {summary.frames} frames, {summary.rows} rows, {summary.unique_ids} ids, "
-          f"{summary.fps:.2f} frames/s", file=sys.stderr)
+          f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
+                                           else ""), file=sys.stderr)
     print(f"gsdt track: results -> {output}", file=sys.stderr)
     if video is not None:
         print(f"gsdt track: video -> {video}", file=sys.stderr)

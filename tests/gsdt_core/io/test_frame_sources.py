@@ -318,3 +318,28 @@ def test_rtsp_stream_gives_the_frames_sent(tmp_path: Path) -> None:
     for k, (_, image) in enumerate(got):  # FFmpeg's JPEG decoder, not libjpeg: equal to within rounding
         assert image.shape == (480, 640, 3)
         assert np.abs(image.astype(np.float64) - sent[k % len(sent)]).mean() < 2.0
+
+
+def test_latest_only_skips_the_frames_that_came_while_the_consumer_was_busy(tmp_path: Path) -> None:
+    jpegs = [f.read_bytes() for f in _tud_frames()]
+    with MediaServer(tmp_path, jpegs, fps=25.0) as server:
+        with open_source(server.live_url, latest_only=True) as source:
+            assert isinstance(source, LiveSource) and source.latest_only
+            got = []
+            for index, image in source:
+                got.append(index)
+                assert image.shape == (480, 640, 3)
+                if len(got) == 5:
+                    break
+                time.sleep(0.3)  # a slow tracker: ~7 frames arrive meanwhile at 25 frames/s
+            skipped = source.skipped
+        assert got[0] == 1 and all(b > a for a, b in zip(got, got[1:], strict=False))
+        assert got[-1] - got[0] >= 12 and skipped >= 8  # gaps: frames were skipped, not queued
+        with open_source(server.live_url) as source:  # by default every frame, in order
+            every = []
+            for index, _ in source:
+                every.append(index)
+                if len(every) == 3:
+                    break
+                time.sleep(0.3)
+        assert every == [1, 2, 3]

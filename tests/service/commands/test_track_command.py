@@ -82,12 +82,17 @@ def test_http_stream_is_tracked_like_the_file(weights: Path, clip: Path, jpegs: 
 
 
 @pytest.mark.parametrize(
-    ("protocol", "stop"),
-    [("http-mjpeg", signal.SIGINT), ("rtsp", signal.SIGINT), ("http-mjpeg", signal.SIGTERM)],
-    ids=["http-mjpeg-ctrl-c", "rtsp-ctrl-c", "http-mjpeg-sigterm"],
+    ("protocol", "stop", "extra"),
+    [
+        ("http-mjpeg", signal.SIGINT, []),
+        ("rtsp", signal.SIGINT, []),
+        ("http-mjpeg", signal.SIGTERM, []),
+        ("rtsp", signal.SIGINT, ["--realtime"]),
+    ],
+    ids=["http-mjpeg-ctrl-c", "rtsp-ctrl-c", "http-mjpeg-sigterm", "rtsp-realtime-ctrl-c"],
 )
 def test_live_stream_stops_on_ctrl_c_with_whole_files(weights: Path, jpegs: list[bytes], tmp_path: Path,
-                                                      protocol: str, stop: signal.Signals) -> None:
+                                                      protocol: str, stop: signal.Signals, extra: list[str]) -> None:
     """An endless stream in an IP camera's formats (multipart MJPEG over HTTP; RTSP with JPEG over RTP): SIGINT
     ends the run with exit code 0, complete rows and a VP8 WebM video of every frame tracked."""
     runs = tmp_path / "runs"
@@ -98,7 +103,7 @@ def test_live_stream_stops_on_ctrl_c_with_whole_files(weights: Path, jpegs: list
         url = server.live_url if isinstance(server, MediaServer) else server.url
         process = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "track", url, "--weights", str(weights),
-             "--project", str(runs), "--save-video"],
+             "--project", str(runs), "--save-video", *extra],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
         )
         result = runs / "exp" / "live.txt"
@@ -115,10 +120,16 @@ def test_live_stream_stops_on_ctrl_c_with_whole_files(weights: Path, jpegs: list
     assert len(stopped) == 1, err
     frames = int(stopped[0].split(" after ")[1].split()[0])
     tracks = read_mot_results(result)  # every row whole and valid
-    assert frames >= 12 and tracks.frames.max() <= frames and len(set(tracks.frames.tolist())) >= 12
+    seen = set(tracks.frames.tolist())
+    assert frames >= 12 and len(seen) >= 12 and len(seen) <= frames
+    if "--realtime" in extra:  # frame numbers count every frame received: the skipped ones leave gaps
+        assert tracks.frames.max() >= frames
+    else:
+        assert tracks.frames.max() <= frames
     assert f"results -> {result}" in err and f"video -> {runs / 'exp' / 'live.webm'}" in err
     assert _read_video(runs / "exp" / "live.webm") == (frames, "VP80")
     assert "live: Ctrl-C stops" in err and "Traceback" not in err
+    assert ("stale frames skipped (--realtime)" in err) == ("--realtime" in extra)
 
 
 @pytest.mark.parametrize(
