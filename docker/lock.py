@@ -48,7 +48,7 @@ DEV_HEADER = """\
 """
 
 
-def _requirement(text: str) -> Requirement:  # packaging is in the locked closure, not always in python3's
+def _requirement(text: str) -> Requirement:  # packaging: in the dev lock, not always in python3's
     from packaging.requirements import Requirement
 
     return Requirement(text)

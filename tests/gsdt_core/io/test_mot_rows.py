@@ -11,6 +11,8 @@ from gsdt_core.io.mot import (
     GroundTruthLayout,
     MotResultWriter,
     MotTracks,
+    ResultLayout,
+    detect_result_layout,
     format_mot_row,
     read_mot_ground_truth,
     read_mot_results,
@@ -170,3 +172,16 @@ def test_ground_truth_with_unknown_column_count_is_rejected(tmp_path: Path) -> N
 def test_missing_file_is_named(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="nothere.txt"):
         read_mot_results(tmp_path / "nothere.txt")
+
+
+def test_result_layout_tells_world_coordinates_from_a_class_column() -> None:
+    tud = read_mot_rows(DATA / "TUD-Stadtmitte" / "gt" / "gt.txt")  # 1,1,88,99,61.08,218.56,1,4.4852,5.5016,0
+    assert tud.shape[1] == 10 and detect_result_layout(tud) is ResultLayout.WORLD
+    mot17 = read_mot_rows(DATA / "MOT17-05-FRCNN" / "gt" / "gt.txt")  # conf,class,visibility
+    assert detect_result_layout(mot17) is ResultLayout.GROUND_TRUTH
+    tracker = np.array([[1, 1, 10, 20, 30, 40, 0.9, -1, -1, -1], [1, 2, 10, 20, 30, 40, 0.8, 3, -1, -1]])
+    assert detect_result_layout(tracker) is ResultLayout.CLASS
+    assert detect_result_layout(tracker[:, :7]) is ResultLayout.PLAIN
+    world_x_only = tracker.copy()
+    world_x_only[:, 7] = 4.25  # a world x that is not a whole number, y and z unknown
+    assert detect_result_layout(world_x_only) is ResultLayout.WORLD
