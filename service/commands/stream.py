@@ -51,8 +51,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--window",
         type=int,
         default=2,
-        help="WebSocket: frames sent ahead of their results (keep it under the server's queue size so "
-        "that nothing is dropped)",
+        help="WebSocket: frames sent ahead of their results (the stream is opened with on_full=wait, so "
+        "nothing is dropped; keep it at most the server's queue size + 1 so that keepalives get through)",
     )
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for one result")
     p.add_argument("--keep-session", action="store_true", help="do not delete the session at the end")
@@ -182,7 +182,7 @@ def _stream_ws(
     writer: MotResultWriter,
     progress: Progress,
 ) -> None:
-    from api_schemas import FrameResponse, StreamEnd, StreamError
+    from api_schemas import FrameResponse, OnFull, StreamEnd, StreamError
     from service.client import ServiceError, ServiceUnavailable, StreamClient, StreamClosed, StreamMessage
 
     in_flight = 0
@@ -201,7 +201,9 @@ def _stream_ws(
         progress.advance()
         return True
 
-    with StreamClient.connect(args.url, session_id, api_key=api_key) as stream:
+    # on_full=wait: a file is sent losslessly (the server reads no faster than it tracks); the window keeps the
+    # keepalive pongs from queueing behind frames the server is not reading.
+    with StreamClient.connect(args.url, session_id, api_key=api_key, on_full=OnFull.WAIT) as stream:
         try:
             for index, frame in frames:
                 stream.send(frame, frame_index=index)

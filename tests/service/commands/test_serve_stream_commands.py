@@ -62,6 +62,20 @@ def test_stream_writes_the_same_rows_as_track(
     assert httpx.get(f"{loaded_server.url}/v1/sessions").json()["sessions"] == []  # deleted at the end
 
 
+def test_stream_over_a_websocket_is_lossless_with_a_window_beyond_the_servers_queue(
+    weights: Path, tracked: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A file goes over the WebSocket with on_full=wait: with 4 frames in flight and a server queue of 1, the
+    drop-oldest default would drop frames; every frame is tracked and the rows are those of ``gsdt track``."""
+    out = tmp_path / "stream.txt"
+    with LiveServer(Settings(ws_queue_size=1), Engine.load(str(weights))) as live:
+        args = ["stream", str(TUD), "--url", live.url, "-o", str(out), "--no-progress", "--ws", "--window", "4"]
+        assert main(args) == 0, capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "dropped" not in err
+    assert out.read_text() == tracked
+
+
 def test_stream_says_clearly_when_there_is_no_server(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
