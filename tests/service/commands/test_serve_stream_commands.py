@@ -13,7 +13,6 @@ from pathlib import Path
 import httpx
 import pytest
 
-from gsdt_core.models.checkpoint import save_checkpoint
 from gsdt_core.pipeline import Engine
 from service.cli import main
 from service.settings import Settings
@@ -21,13 +20,6 @@ from service.settings import Settings
 from service_helpers import TUD, LiveServer
 
 REPO = Path(__file__).resolve().parents[3]
-
-
-@pytest.fixture(scope="module")
-def weights(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("weights") / "service-test.pt"
-    save_checkpoint(engine.model, path)
-    return path
 
 
 @pytest.fixture(scope="module")

@@ -19,20 +19,11 @@ from rtsp_server import RtspServer
 
 from gsdt_core.io.mot import read_mot_results
 from gsdt_core.io.video import fourcc_text, probe_codec
-from gsdt_core.models.checkpoint import save_checkpoint
-from gsdt_core.pipeline import Engine
 from service.cli import main
 
 from service_helpers import TUD, sequence_files
 
 REPO = Path(__file__).resolve().parents[3]
-
-
-@pytest.fixture(scope="module")
-def weights(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("weights") / "track-test.pt"
-    save_checkpoint(engine.model, path)
-    return path
 
 
 @pytest.fixture(scope="module")
