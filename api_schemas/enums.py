@@ -39,6 +39,7 @@ class ErrorKind(str, Enum):
     UNAUTHORIZED = "unauthorized"
     SESSION_NOT_FOUND = "session_not_found"
     TOO_MANY_SESSIONS = "too_many_sessions"
+    SESSION_QUOTA_EXCEEDED = "session_quota_exceeded"  # one API key holds its GSDT_MAX_SESSIONS_PER_KEY
     SESSION_BUSY = "session_busy"
     FRAME_ORDER = "frame_order"
     UNSUPPORTED_MEDIA_TYPE = "unsupported_media_type"

@@ -47,5 +47,8 @@ class SessionInfo(BaseModel):
 class SessionList(BaseModel):
     """``GET /v1/sessions``."""
 
-    sessions: list[SessionInfo]
-    max_sessions: int
+    sessions: list[SessionInfo] = Field(description="the caller's live sessions (with API keys: its key's)")
+    max_sessions: int = Field(description="live sessions the server holds at most, all keys together")
+    max_sessions_per_key: int | None = Field(
+        default=None, description="live sessions one API key may hold; null: only max_sessions"
+    )

@@ -70,6 +70,7 @@ def create_app(
             settings.session_ttl_s,
             state_factory(model),
             on_evict=lambda _s: service_metrics.evictions.inc(),
+            max_per_tenant=settings.session_quota,
         )
 
         def on_batch(size: int, batch_ms: float) -> None:

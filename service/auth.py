@@ -8,6 +8,7 @@ key itself is never echoed). Unlike a query parameter, the subprotocol header is
 from __future__ import annotations
 
 import base64
+import hashlib
 import hmac
 
 from starlette.requests import HTTPConnection
@@ -17,6 +18,8 @@ from service.errors import ApiError
 
 WS_SUBPROTOCOL = "gsdt.v1"  # what a WebSocket client offering a key subprotocol must also offer
 WS_KEY_PREFIX = "gsdt.key."
+ANONYMOUS_TENANT = "anonymous"  # the one tenant of a server without GSDT_API_KEYS
+_TENANT_DOMAIN = b"gsdt.tenant.v1\x00"  # keeps the tenant id apart from any other hash of the key
 
 
 def _subprotocol_key(conn: HTTPConnection) -> str | None:
@@ -55,13 +58,30 @@ def accepted_subprotocol(conn: HTTPConnection) -> str | None:
     return WS_SUBPROTOCOL if WS_SUBPROTOCOL in offered else None
 
 
+def _digest(key: str) -> bytes:
+    return hashlib.sha256(key.encode()).digest()
+
+
 def key_is_valid(key: str | None, keys: tuple[str, ...]) -> bool:
+    """Whether ``key`` is one of ``keys``: compared with every key, whatever matches (no early exit), as
+    SHA-256 digests of equal length (``compare_digest`` is constant-time only over equal lengths)."""
     if not key:
         return False
+    presented = _digest(key)
     found = False
-    for candidate in keys:  # compare with every key, in constant time, whatever matches
-        found |= hmac.compare_digest(key.encode(), candidate.encode())
+    for candidate in keys:
+        found |= hmac.compare_digest(presented, _digest(candidate))
     return found
+
+
+def tenant_of(key: str | None, keys: tuple[str, ...]) -> str:
+    """The opaque owner id of what a (valid) key creates: the first 16 hex digits of a domain-separated
+    SHA-256 of the key, never the key itself (the id is stored with the session, which may be serialised).
+    The same on every replica (no per-process secret), so a session moved to another replica keeps its owner.
+    Without configured keys everyone is the one ``anonymous`` tenant."""
+    if not keys or not key:
+        return ANONYMOUS_TENANT
+    return "k-" + hashlib.sha256(_TENANT_DOMAIN + key.encode()).hexdigest()[:16]
 
 
 def authorization_error(conn: HTTPConnection, keys: tuple[str, ...]) -> ApiError | None:

@@ -14,7 +14,7 @@ from starlette.requests import HTTPConnection
 
 from api_schemas import ResultFormat
 from api_schemas.codec import MSGPACK_MEDIA_TYPES
-from service.auth import authorization_error
+from service.auth import authorization_error, presented_key, tenant_of
 from service.metrics import ServiceMetrics
 from service.processing import FrameProcessor
 from service.sessions import Session, SessionManager
@@ -61,6 +61,16 @@ async def require_api_key(request: Request, settings: SettingsDep) -> None:
 Authorized = Depends(require_api_key)
 
 
+async def get_tenant(request: Request, settings: SettingsDep) -> str:
+    """Who owns what this request makes or sees: an opaque id of its (valid) API key; one anonymous tenant
+    without ``GSDT_API_KEYS``. Checks the key itself, so it never runs before authentication."""
+    await require_api_key(request, settings)
+    return tenant_of(presented_key(request), settings.api_keys)
+
+
+TenantDep = Annotated[str, Depends(get_tenant)]
+
+
 async def get_sessions(runtime: RuntimeDep) -> SessionManager:
     return runtime.sessions
 
@@ -68,8 +78,9 @@ async def get_sessions(runtime: RuntimeDep) -> SessionManager:
 SessionsDep = Annotated[SessionManager, Depends(get_sessions)]
 
 
-async def get_session(session_id: str, sessions: SessionsDep) -> Session:
-    return sessions.get(session_id)
+async def get_session(session_id: str, sessions: SessionsDep, tenant: TenantDep) -> Session:
+    """The tenant's own open session; another tenant's is 404, with the body of an unknown id."""
+    return sessions.get(session_id, tenant)
 
 
 SessionDep = Annotated[Session, Depends(get_session)]

@@ -13,6 +13,7 @@ from enum import Enum
 from typing import TYPE_CHECKING
 
 from api_schemas import ErrorKind, FrameResponse, SessionInfo, SessionOptions
+from service.auth import ANONYMOUS_TENANT
 from service.errors import ApiError, session_not_found
 
 if TYPE_CHECKING:
@@ -44,6 +45,7 @@ class Session:
     frame_size: tuple[int, int] | None = None  # width, height of the last frame processed
     streaming: bool = False
     status: SessionStatus = SessionStatus.OPEN
+    tenant: str = ANONYMOUS_TENANT  # the opaque owner id (service.auth.tenant_of), never the key itself
 
     @property
     def busy(self) -> bool:
@@ -69,7 +71,12 @@ class Session:
 
 
 class SessionManager:
-    """Creates, finds, lists, deletes and evicts sessions; every method is safe to call concurrently."""
+    """Creates, finds, lists, deletes and evicts sessions; every method is safe to call concurrently.
+
+    Each session belongs to the tenant that created it: another tenant finds, lists and deletes nothing of it
+    (404 with the body of an unknown id, which does not say that it exists). ``max_per_tenant`` (None: none)
+    caps one tenant's live sessions below the global ``max_sessions``.
+    """
 
     def __init__(
         self,
@@ -78,8 +85,10 @@ class SessionManager:
         new_state: Callable[[SessionOptions], StreamState],
         clock: Callable[[], float] = time.monotonic,
         on_evict: Callable[[Session], None] | None = None,
+        max_per_tenant: int | None = None,
     ) -> None:
         self.max_sessions = max_sessions
+        self.max_per_tenant = max_per_tenant
         self.ttl_s = ttl_s
         self._new_state = new_state
         self._clock = clock
@@ -102,8 +111,9 @@ class SessionManager:
             for session in evicted:
                 self._on_evict(session)
 
-    def create(self, options: SessionOptions) -> Session:
-        """A new session, or 429 when ``max_sessions`` are live (idle ones are evicted first)."""
+    def create(self, options: SessionOptions, tenant: str) -> Session:
+        """A new session of ``tenant``, or 429 when ``max_sessions`` are live or the tenant holds its
+        ``max_per_tenant`` (idle ones are evicted first)."""
         state = self._new_state(options)
         now = self._clock()
         stamp = _utcnow()
@@ -120,6 +130,20 @@ class SessionManager:
                     received=len(self._sessions),
                     headers={"Retry-After": str(max(1, int(self.ttl_s)))},
                 )
+            if self.max_per_tenant is not None:
+                owned = sum(1 for s in self._sessions.values() if s.tenant == tenant)
+                if owned >= self.max_per_tenant:
+                    self._report(evicted)
+                    raise ApiError(
+                        429,
+                        ErrorKind.SESSION_QUOTA_EXCEEDED,
+                        f"this API key holds {owned} live sessions, its quota (GSDT_MAX_SESSIONS_PER_KEY) is "
+                        f"{self.max_per_tenant}; delete one or retry after idle ones expire ({self.ttl_s:g} s "
+                        "without frames)",
+                        expected=f"fewer than {self.max_per_tenant} live sessions of this API key",
+                        received=owned,
+                        headers={"Retry-After": str(max(1, int(self.ttl_s)))},
+                    )
             session = Session(
                 session_id=uuid.uuid4().hex,
                 options=options,
@@ -127,18 +151,21 @@ class SessionManager:
                 created_at=stamp,
                 last_activity_at=stamp,
                 last_activity=now,
+                tenant=tenant,
             )
             self._sessions[session.session_id] = session
         self._report(evicted)
         return session
 
-    def get(self, session_id: str) -> Session:
-        """The open session, or 404 (also for one that has just expired)."""
+    def get(self, session_id: str, tenant: str) -> Session:
+        """The tenant's open session, or 404 (also for one that has just expired, or another tenant's)."""
         now = self._clock()
         evicted: list[Session] = []
         with self._lock:
             session = self._sessions.get(session_id)
-            if session is not None and self._expired(session, now):
+            if session is not None and session.tenant != tenant:
+                session = None
+            elif session is not None and self._expired(session, now):
                 del self._sessions[session_id]
                 session.status = SessionStatus.CLOSED
                 evicted.append(session)
@@ -148,9 +175,14 @@ class SessionManager:
             raise session_not_found(session_id)
         return session
 
-    def delete(self, session_id: str) -> Session:
+    def delete(self, session_id: str, tenant: str) -> Session:
+        """Close the tenant's session; 404 for an unknown id or another tenant's (which stays open)."""
         with self._lock:
-            session = self._sessions.pop(session_id, None)
+            session = self._sessions.get(session_id)
+            if session is not None and session.tenant == tenant:
+                del self._sessions[session_id]
+            else:
+                session = None
         if session is None:
             raise session_not_found(session_id)
         session.status = SessionStatus.CLOSED
@@ -166,9 +198,10 @@ class SessionManager:
         self._report(evicted)
         return [s.session_id for s in evicted]
 
-    def list(self) -> list[Session]:
+    def list(self, tenant: str | None = None) -> list[Session]:
+        """The tenant's live sessions; every tenant's with None (for the server's own totals)."""
         with self._lock:
-            return list(self._sessions.values())
+            return [s for s in self._sessions.values() if tenant is None or s.tenant == tenant]
 
     def live_count(self) -> int:
         return len(self._sessions)

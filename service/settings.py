@@ -27,6 +27,13 @@ class Settings(BaseSettings):
         default=None, description="network input WIDTHxHEIGHT (multiples of 32); unset: the checkpoint's"
     )
     max_sessions: int = Field(default=64, ge=1, le=10_000)
+    max_sessions_per_key: int | None = Field(
+        default=None,
+        ge=1,
+        le=10_000,
+        description="live sessions one API key may hold (with GSDT_API_KEYS only); unset: half of max_sessions "
+        "when two or more keys are configured (no key can take every slot), none with a single key",
+    )
     session_ttl_s: float = Field(default=300.0, gt=0.0, description="idle seconds before a session is evicted")
     sweep_interval_s: float = Field(default=5.0, gt=0.0, description="how often idle sessions are looked for")
     max_batch: int = Field(
@@ -109,6 +116,15 @@ class Settings(BaseSettings):
     @property
     def auth_enabled(self) -> bool:
         return bool(self.api_keys)
+
+    @property
+    def session_quota(self) -> int | None:
+        """The per-key session cap in force: None without keys (one anonymous tenant: the global cap alone)."""
+        if not self.api_keys:
+            return None
+        if self.max_sessions_per_key is not None:
+            return self.max_sessions_per_key
+        return max(1, self.max_sessions // 2) if len(set(self.api_keys)) >= 2 else None
 
     @property
     def max_message_bytes(self) -> int:

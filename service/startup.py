@@ -61,5 +61,7 @@ def log_startup(log: logging.Logger, settings: Settings, engine: Engine, torch_t
     log.info("settings: %s", json.dumps(redacted_settings(settings), sort_keys=True, separators=(",", ":")))
     keys = len(settings.api_keys)
     auth = f"on ({keys} key{'' if keys == 1 else 's'})" if keys else "off"
+    if settings.session_quota is not None:
+        auth += f", at most {settings.session_quota} sessions per key"
     log.info("gsdt service ready: max_batch=%d, max_sessions=%d, authentication %s",
              settings.max_batch, settings.max_sessions, auth)

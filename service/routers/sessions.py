@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Response
 
 from api_schemas import SessionInfo, SessionList, SessionOptions
-from service.deps import Authorized, MetricsDep, ResultFormatDep, RuntimeDep, SessionDep, SessionsDep
+from service.deps import Authorized, MetricsDep, ResultFormatDep, RuntimeDep, SessionDep, SessionsDep, TenantDep
 from service.responses import SESSION_NOT_FOUND_DOC, UNAUTHORIZED_DOC, encode, error_doc, negotiated_doc
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Authorized])
@@ -22,18 +22,22 @@ router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Autho
         201: negotiated_doc(SessionInfo, "the new session"),
         401: UNAUTHORIZED_DOC,
         422: error_doc("the options break a bound (see the SessionOptions schema), or name a layer the model lacks"),
-        429: error_doc("the server holds its maximum of live sessions (Retry-After says when to retry)"),
+        429: error_doc(
+            "the server holds its maximum of live sessions, or this API key its quota (GSDT_MAX_SESSIONS_PER_KEY; "
+            "error session_quota_exceeded, with the quota and the count); Retry-After says when to retry"
+        ),
     },
 )
 async def create_session(
     runtime: RuntimeDep,
     metrics: MetricsDep,
     fmt: ResultFormatDep,
+    tenant: TenantDep,
     # Not Optional: "SessionOptions | None" would document anyOf [SessionOptions, null]; no body (or an empty
     # one) still gives the defaults, and the documented schema is exactly the validated one.
     options: Annotated[SessionOptions, Body(default_factory=SessionOptions)],
 ) -> Response:
-    session = runtime.sessions.create(options)
+    session = runtime.sessions.create(options, tenant)
     metrics.sessions_created.inc()
     return encode(session.info(runtime.sessions.ttl_s), fmt, status_code=201)
 
@@ -41,13 +45,14 @@ async def create_session(
 @router.get(
     "",
     response_model=SessionList,
-    summary="List live sessions",
-    responses={200: negotiated_doc(SessionList, "the live sessions"), 401: UNAUTHORIZED_DOC},
+    summary="List this API key's live sessions",
+    responses={200: negotiated_doc(SessionList, "the caller's live sessions"), 401: UNAUTHORIZED_DOC},
 )
-async def list_sessions(sessions: SessionsDep, fmt: ResultFormatDep) -> Response:
+async def list_sessions(sessions: SessionsDep, fmt: ResultFormatDep, tenant: TenantDep) -> Response:
     body = SessionList(
-        sessions=[s.info(sessions.ttl_s) for s in sessions.list()],
+        sessions=[s.info(sessions.ttl_s) for s in sessions.list(tenant)],
         max_sessions=sessions.max_sessions,
+        max_sessions_per_key=sessions.max_per_tenant,
     )
     return encode(body, fmt)
 
@@ -68,6 +73,6 @@ async def get_session(session: SessionDep, sessions: SessionsDep, fmt: ResultFor
     summary="Close a session",
     responses={204: {"description": "closed"}, 401: UNAUTHORIZED_DOC, 404: SESSION_NOT_FOUND_DOC},
 )
-async def delete_session(session_id: str, sessions: SessionsDep) -> Response:
-    sessions.delete(session_id)
+async def delete_session(session_id: str, sessions: SessionsDep, tenant: TenantDep) -> Response:
+    sessions.delete(session_id, tenant)
     return Response(status_code=204)

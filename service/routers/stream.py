@@ -8,7 +8,7 @@ from typing import TypeVar
 from fastapi import APIRouter, WebSocket
 
 from api_schemas import ErrorKind, OnFull, ResultFormat
-from service.auth import accepted_subprotocol, authorization_error
+from service.auth import accepted_subprotocol, authorization_error, presented_key, tenant_of
 from service.deps import RuntimeDep
 from service.errors import (
     WS_CLOSE_CONFLICT,
@@ -73,7 +73,8 @@ async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> 
         )
         return
     try:
-        session = runtime.sessions.get(session_id)
+        # another key's session closes 4404 with the reason of an unknown one: its existence is not revealed
+        session = runtime.sessions.get(session_id, tenant_of(presented_key(websocket), runtime.settings.api_keys))
     except ApiError as exc:
         runtime.metrics.error(exc.kind)
         await websocket.close(WS_CLOSE_NOT_FOUND, close_reason(exc.kind))

@@ -60,9 +60,11 @@ def test_with_keys_every_route_but_health_needs_one(make_server: object, tud_jpe
         frame = http.post(
             f"/v1/sessions/{sid}/frames",
             content=tud_jpegs[0],
-            headers={"Content-Type": "image/jpeg", "Authorization": "Bearer k-two"},
+            headers={"Content-Type": "image/jpeg", "Authorization": "Bearer k-one"},
         )
         assert frame.status_code == 200
+        # a valid key that did not create the session finds nothing (test_service_tenancy has the rest)
+        assert http.get(f"/v1/sessions/{sid}", headers={"Authorization": "Bearer k-two"}).status_code == 404
 
     with connect(f"{live.ws_url}/v1/sessions/{sid}/stream") as ws:
         with pytest.raises(ConnectionClosed) as closed:
@@ -91,12 +93,18 @@ def test_websocket_key_subprotocol(make_server: object, tud_jpegs: list[bytes]) 
     with httpx.Client(base_url=live.url, timeout=30) as http:
         sid = http.post("/v1/sessions", headers={"X-API-Key": "k-one"}).json()["session_id"]
     url = f"{live.ws_url}/v1/sessions/{sid}/stream"
-    for key in ("k-one", "ключ"):  # any text: base64url carries UTF-8 in subprotocol token characters
-        with connect(url, subprotocols=[WS_SUBPROTOCOL, key_protocol(key)]) as ws:  # type: ignore[list-item]
-            assert ws.subprotocol == WS_SUBPROTOCOL
-            ws.send(tud_jpegs[0])
-            message = json.loads(ws.recv(timeout=60))
-            assert message["type"] == "result", message
+    with connect(url, subprotocols=[WS_SUBPROTOCOL, key_protocol("k-one")]) as ws:  # type: ignore[list-item]
+        assert ws.subprotocol == WS_SUBPROTOCOL
+        ws.send(tud_jpegs[0])
+        message = json.loads(ws.recv(timeout=60))
+        assert message["type"] == "result", message
+    # any text: base64url carries UTF-8 in subprotocol token characters. The key is valid (not 4401), but
+    # it did not create the session (HTTP headers cannot carry it), so it finds none: 4404.
+    with connect(url, subprotocols=[WS_SUBPROTOCOL, key_protocol("ключ")]) as ws:  # type: ignore[list-item]
+        assert ws.subprotocol == WS_SUBPROTOCOL
+        with pytest.raises(ConnectionClosed) as closed:
+            ws.recv(timeout=30)
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 4404
     refused = [
         [WS_SUBPROTOCOL, key_protocol("k-three")],  # an unknown key
         [WS_SUBPROTOCOL, WS_KEY_PREFIX + "k-one"],  # not base64url of the key ("k-one" does not decode)
