@@ -8,6 +8,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 
@@ -67,13 +68,72 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--peak-seconds", type=float, default=2.0, help="time spent measuring the matmul peak")
     p.add_argument("--skip-service", action="store_true", help="model-only figures")
-    p.add_argument("--streams", type=_ints, default=None, help="service concurrency levels (default 1,4,16)")
-    p.add_argument("--transports", default="rest,ws", help="service transports (default rest,ws)")
+    p.add_argument("--streams", type=_ints, default=None,
+                   help="service concurrency levels (default 1,4,16); with --soak one number (default 64)")
+    p.add_argument("--transports", default=None,
+                   help="service transports (default rest,ws); with --soak the streams take them in turn "
+                   "(default rest)")
     p.add_argument("--max-batch", type=int, default=None,
                    help="the server's GSDT_MAX_BATCH (default: the service's, 1 on a CPU and 8 on a GPU)")
     p.add_argument("--service-frames", type=int, default=None,
                    help="frames per stream (default 4; at least 16 in all per run)")
+    soak = p.add_argument_group(
+        "soak", "gsdt bench --soak --url URL: N concurrent streams of real frames against a running server (one "
+        "gsdt serve or a proxy) for a duration, a line every --interval (frames/s, p50/p99, errors by kind, the "
+        "server's RSS) and a summary with the RSS slope over the second half; only loopback unless --allow-remote")
+    soak.add_argument("--soak", action="store_true", help="run the soak instead of the benchmark")
+    soak.add_argument("--url", default="http://127.0.0.1:8000", help="the server (default http://127.0.0.1:8000)")
+    soak.add_argument("--duration", type=float, default=600.0, help="seconds of load (default 600)")
+    soak.add_argument("--interval", type=float, default=30.0, help="seconds between report lines (default 30)")
+    soak.add_argument("--api-key", default=None, help="the key to send (a key without a session quota, or one "
+                      "whose GSDT_MAX_SESSIONS_PER_KEY covers --streams)")
+    soak.add_argument("--pid", type=int, default=None,
+                      help="read the RSS from /proc/PID of a local server instead of its /metrics")
+    soak.add_argument("--fps", type=float, default=None,
+                      help="frames/s per stream (default: each frame as soon as the previous one is answered)")
+    soak.add_argument("--frames-dir", action="append", type=Path, default=None, metavar="DIR",
+                      help="a folder of .jpg frames, one sequence (repeatable; default: the bundled TUD clip and "
+                      "the test sequences, looped)")
+    soak.add_argument("--request-timeout", type=float, default=120.0, help="seconds per request (default 120)")
+    soak.add_argument("--allow-remote", action="store_true",
+                      help="allow a --url host other than 127.0.0.1/::1/localhost (off: such traffic is refused)")
     p.set_defaults(run=run)
+
+
+def run_soak(args: argparse.Namespace) -> int:
+    """``gsdt bench --soak``: the front-end of :class:`service.soak.Soak`."""
+    from service.soak import Soak, SoakError, SoakTransport, format_soak_report
+
+    if args.streams is not None and len(args.streams) != 1:
+        raise ValueError(f"--soak takes one --streams number, got {','.join(map(str, args.streams))}")
+    names = [t.strip().lower() for t in (args.transports or "rest").split(",") if t.strip()]
+    try:
+        transports = [SoakTransport(t) for t in names]
+    except ValueError:
+        raise ValueError(f"--transports: expected rest and/or ws, got {args.transports!r}") from None
+    soak = Soak(
+        args.url,
+        streams=args.streams[0] if args.streams else 64,
+        duration_s=args.duration,
+        interval_s=args.interval,
+        transports=transports,
+        frame_dirs=args.frames_dir,
+        api_key=args.api_key,
+        pid=args.pid,
+        fps_per_stream=args.fps,
+        request_timeout_s=args.request_timeout,
+        allow_remote=args.allow_remote,
+    )
+    try:
+        report = soak.run(lambda line: print(line, flush=True))
+    except SoakError as exc:
+        print(f"gsdt bench --soak: error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        print(format_soak_report(report), flush=True)
+    return 0 if report.frames > 0 else 1
 
 
 def _light_weights(arg: str | None) -> str | None:
@@ -85,6 +145,8 @@ def _light_weights(arg: str | None) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.soak:
+        return run_soak(args)
     import torch
 
     from gsdt_core.bench import (
@@ -128,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
     for c in configs:
         if c not in ("paper", "light"):
             raise ValueError(f"unknown config {c!r}; expected paper or light")
-    transports = [t.strip() for t in args.transports.split(",") if t.strip()]
+    transports = [t.strip() for t in (args.transports or "rest,ws").split(",") if t.strip()]
     for t in transports:
         if t not in ("rest", "ws"):
             raise ValueError(f"unknown transport {t!r}; expected rest or ws")
