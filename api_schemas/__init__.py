@@ -15,7 +15,7 @@ from api_schemas.codec import (
 from api_schemas.enums import ChannelOrder, ErrorKind, OnFull, ResultFormat, StreamMessageType, TrackState
 from api_schemas.errors import ErrorBody
 from api_schemas.frames import Box, FrameEnvelope, FrameResponse, FrameSizeChange, TrackOut
-from api_schemas.health import Health, Readiness
+from api_schemas.health import Health, Readiness, StoreStatus
 from api_schemas.sessions import SessionInfo, SessionList, SessionOptions
 from api_schemas.stream import EndControl, StreamEnd, StreamError
 
@@ -34,6 +34,7 @@ __all__ = [
     "MsgpackDecodeError",
     "OnFull",
     "Readiness",
+    "StoreStatus",
     "ResultFormat",
     "SessionInfo",
     "SessionList",

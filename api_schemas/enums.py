@@ -40,6 +40,8 @@ class ErrorKind(str, Enum):
     SESSION_NOT_FOUND = "session_not_found"
     TOO_MANY_SESSIONS = "too_many_sessions"
     SESSION_BUSY = "session_busy"
+    SESSION_CONFLICT = "session_conflict"  # another replica advanced the session: retry (it is loaded afresh)
+    STORE_UNAVAILABLE = "store_unavailable"  # the session is not on this replica and the store does not answer
     FRAME_ORDER = "frame_order"
     UNSUPPORTED_MEDIA_TYPE = "unsupported_media_type"
     EMPTY_BODY = "empty_body"

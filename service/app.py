@@ -13,7 +13,7 @@ from fastapi import FastAPI
 
 from service.decoding import ImageLimits
 from service.deps import Runtime
-from service.engine import frame_preparer, load_engine, state_factory
+from service.engine import frame_preparer, load_engine, state_factory, state_loader
 from service.errors import install_error_handlers
 from service.memory import keep_freed_memory
 from service.metrics import ServiceMetrics
@@ -23,6 +23,7 @@ from service.routers import docs, frames, health, metrics, sessions, stream, vie
 from service.sessions import SessionManager
 from service.settings import Settings
 from service.startup import log_startup
+from service.store import RedisStore
 from service.threads import run_in_passing_thread
 from service.worker import InferenceWorker
 
@@ -41,6 +42,20 @@ async def _sweep(sessions_: SessionManager, interval_s: float) -> None:
         evicted = sessions_.evict_idle()
         if evicted:
             log.info("evicted %d idle sessions", len(evicted))
+
+
+async def _watch_store(sessions_: SessionManager, store: RedisStore, interval_s: float) -> None:
+    """Pings the store every ``interval_s``: when it comes back, the snapshots skipped meanwhile are written; while
+    it is up, the snapshots of sessions busy here (a WebSocket attached, no frame lately) keep their TTL."""
+    while True:
+        await asyncio.sleep(interval_s)
+        was_up = store.up
+        if not await store.ping():
+            continue
+        if not was_up:
+            written = await sessions_.resync()
+            log.info("session store back: %d snapshots written again", written)
+        await store.refresh_ttl(sessions_.busy_ids())
 
 
 def create_app(
@@ -65,11 +80,22 @@ def create_app(
         else:
             model = engine  # type: ignore[assignment]  # duck-typed: whatever has step_batch serves as the engine
         service_metrics = ServiceMetrics(settings.max_batch)
+        store: RedisStore | None = None
+        if settings.redis_url is not None:
+            store = RedisStore(settings.redis_url, settings.session_ttl_s, settings.redis_timeout_s,
+                               settings.redis_prefix)
+            store.on_error = lambda op: service_metrics.store_errors.labels(op=op).inc()
+            if not await store.ping():  # not fatal: serving from memory, the watcher retries
+                log.warning("session store %s unreachable at start-up (%s): serving from memory until it answers",
+                            store.safe_url, store.last_error)
         session_manager = SessionManager(
             settings.max_sessions,
             settings.session_ttl_s,
             state_factory(model),
             on_evict=lambda _s: service_metrics.evictions.inc(),
+            store=store,
+            load_state=state_loader(model),
+            on_load=lambda _s: service_metrics.store_loads.inc(),
         )
 
         def on_batch(size: int, batch_ms: float) -> None:
@@ -100,9 +126,16 @@ def create_app(
             live_sessions=session_manager.live_count,
             live_tracks=session_manager.live_tracks,
             queue_depth=worker.queue_depth,
+            free_sessions=session_manager.free_count,
+            store_up=None if store is None else (lambda: 1.0 if store.up else 0.0),
+            snapshot_bytes=lambda: float(session_manager.last_snapshot_bytes),
         )
         worker.start()
         sweeper = asyncio.create_task(_sweep(session_manager, settings.sweep_interval_s), name="gsdt-sweeper")
+        watcher = None
+        if store is not None:
+            watcher = asyncio.create_task(_watch_store(session_manager, store, settings.redis_retry_s),
+                                          name="gsdt-store-watcher")
         app.state.metrics = service_metrics
         app.state.runtime = Runtime(
             settings=settings,
@@ -118,12 +151,16 @@ def create_app(
             yield
         finally:
             app.state.runtime = None
-            sweeper.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await sweeper
+            for task in (sweeper, watcher):
+                if task is not None:
+                    task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await task
             await asyncio.to_thread(worker.stop)
             decode_pool.shutdown(wait=False, cancel_futures=True)
             session_manager.clear()
+            if store is not None:
+                await store.close()
 
     app = FastAPI(
         title="GSDT tracking service",

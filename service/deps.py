@@ -69,7 +69,7 @@ SessionsDep = Annotated[SessionManager, Depends(get_sessions)]
 
 
 async def get_session(session_id: str, sessions: SessionsDep) -> Session:
-    return sessions.get(session_id)
+    return await sessions.fetch(session_id)  # with a store: loaded from it when another replica had it
 
 
 SessionDep = Annotated[Session, Depends(get_session)]

@@ -60,6 +60,14 @@ def state_factory(engine: Engine) -> Callable[[SessionOptions], StreamState]:
     return new_state
 
 
+def state_loader(engine: Engine) -> Callable[[bytes], StreamState]:
+    """Reads a stream state snapshot (``StreamState.to_bytes``) of the session store; its node features go to the
+    engine's device on the next step."""
+    from gsdt_core.pipeline import StreamState
+
+    return StreamState.from_bytes
+
+
 def frame_preparer(engine: Engine, settings: Settings) -> Callable[[np.ndarray], PreparedFrame] | None:
     """``engine.prepare`` where frames are to be resized on their decode thread (``GSDT_RESIZE_IN_DECODER``;
     unset: when the engine runs on a GPU), else None."""

@@ -90,11 +90,41 @@ class ServiceMetrics:
             "gsdt_ws_queue_depth", "Frames buffered in WebSocket session queues", registry=self.registry
         )
         self.live_sessions = Gauge("gsdt_live_sessions", "Live sessions", registry=self.registry)
+        self.free_sessions = Gauge(
+            "gsdt_sessions_free",
+            "Sessions that can still be created here before POST /v1/sessions answers 429 (capacity; /readyz does "
+            "not depend on it)",
+            registry=self.registry,
+        )
+        self.store_up = Gauge(
+            "gsdt_store_up",
+            "1 while the session store (GSDT_REDIS_URL) answers, 0 while it does not (frames are then served from "
+            "memory, snapshots skipped); -1 without a store",
+            registry=self.registry,
+        )
+        self.store_errors = Counter(
+            "gsdt_store_errors",
+            "Session store operations that failed (Redis unreachable or timed out), by operation",
+            ["op"],
+            registry=self.registry,
+        )
+        self.store_loads = Counter(
+            "gsdt_store_loads",
+            "Sessions loaded from the store (held by another replica before, or by this one before a restart)",
+            registry=self.registry,
+        )
+        self.store_snapshot_bytes = Gauge(
+            "gsdt_store_snapshot_bytes",
+            "Size of the last snapshot written to the store (serialised tracker state + session fields)",
+            registry=self.registry,
+        )
         self.live_tracks = Gauge(
             "gsdt_live_tracks", "Tracks held by the trackers of all live sessions", registry=self.registry
         )
         for kind in ErrorKind:
             self.errors.labels(kind=kind.value)
+        for op in ("ping", "write", "load", "version", "delete", "refresh"):
+            self.store_errors.labels(op=op)
         for transport in (Transport.REST, Transport.WS):
             self.frames.labels(transport=transport.value)
 
@@ -103,11 +133,19 @@ class ServiceMetrics:
         live_sessions: Callable[[], float],
         live_tracks: Callable[[], float],
         queue_depth: Callable[[], float],
+        free_sessions: Callable[[], float] | None = None,
+        store_up: Callable[[], float] | None = None,
+        snapshot_bytes: Callable[[], float] | None = None,
     ) -> None:
         """Gauges read at scrape time from the objects that own the numbers."""
         self.live_sessions.set_function(live_sessions)
         self.live_tracks.set_function(live_tracks)
         self.queue_depth.set_function(queue_depth)
+        if free_sessions is not None:
+            self.free_sessions.set_function(free_sessions)
+        self.store_up.set_function(store_up or (lambda: -1.0))
+        if snapshot_bytes is not None:
+            self.store_snapshot_bytes.set_function(snapshot_bytes)
 
     def error(self, kind: ErrorKind) -> None:
         self.errors.labels(kind=kind.value).inc()

@@ -212,6 +212,12 @@ class FrameProcessor:
             session.last_index = frame_index
             session.last_response = response
             self.sessions.touch(session)
+            # The snapshot (GSDT_REDIS_URL): after the worker is done with the frame (it runs other sessions' frames
+            # meanwhile), before the result goes out, so that a result the client has seen is never lost. A
+            # conflict (another replica advanced the session) raises 409 here and the result is not sent.
+            store_ms = await self.sessions.save(session)
+            if store_ms is not None:
+                response.timings_ms["store"] = store_ms
             total_ms = (time.perf_counter() - started) * 1000.0
             response.timings_ms["total"] = total_ms
             self._observe(response, transport)

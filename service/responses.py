@@ -27,6 +27,10 @@ def error_doc(description: str) -> dict[str, Any]:
 
 UNAUTHORIZED_DOC = error_doc("missing or invalid API key (only when the server has API keys)")
 SESSION_NOT_FOUND_DOC = error_doc("unknown session (never created, deleted, or evicted after being idle)")
+STORE_UNAVAILABLE_DOC = error_doc(
+    "store_unavailable: the session is not held by this replica and the session store (GSDT_REDIS_URL) does not "
+    "answer; retry (Retry-After)"
+)
 
 
 def encode(model: BaseModel, fmt: ResultFormat, status_code: int = 200) -> Response:

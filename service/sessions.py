@@ -1,22 +1,47 @@
-"""Live sessions: each stream's tracker state, its ordering bookkeeping, idle TTL and a cap."""
+"""Live sessions: each stream's tracker state, its ordering bookkeeping, idle TTL and a cap.
+
+With a store (``GSDT_REDIS_URL``, see ``service.store``) every session is also a snapshot in Redis, written after
+each frame: a replica that gets a request for a session it does not hold loads it from there and carries on. A
+``Session``'s fields are persisted generically: every dataclass field is written (as JSON, by pydantic, and read
+back by its annotation) except the tracker state (its own bytes) and the fields marked :func:`transient` (what
+belongs to this process: the lock, the monotonic clock, whether a WebSocket is attached here). A new field is
+one line in ``Session`` and nothing else.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import json
+import logging
 import threading
 import time
+import typing
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from enum import Enum
-from typing import TYPE_CHECKING
+from functools import cache
+from typing import TYPE_CHECKING, Any
+
+from pydantic import TypeAdapter, ValidationError
 
 from api_schemas import ErrorKind, FrameResponse, SessionInfo, SessionOptions
 from service.errors import ApiError, session_not_found
+from service.store import RedisStore, StoreUnavailable, WriteOutcome
 
 if TYPE_CHECKING:
     from gsdt_core.pipeline import StreamState
+
+log = logging.getLogger(__name__)
+
+TRANSIENT = "gsdt.transient"
+
+
+def transient(**kwargs: Any) -> Any:
+    """A ``Session`` field that belongs to this process and is not written to the store."""
+    return field(metadata={TRANSIENT: True}, **kwargs)
 
 
 class SessionStatus(str, Enum):
@@ -37,13 +62,17 @@ class Session:
     state: StreamState
     created_at: datetime
     last_activity_at: datetime
-    last_activity: float  # monotonic seconds
-    lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    last_activity: float = transient()  # monotonic seconds (this process's clock)
+    lock: asyncio.Lock = transient(default_factory=asyncio.Lock)
     last_index: int = 0
     last_response: FrameResponse | None = None
     frame_size: tuple[int, int] | None = None  # width, height of the last frame processed
-    streaming: bool = False
-    status: SessionStatus = SessionStatus.OPEN
+    streaming: bool = transient(default=False)  # a WebSocket is attached here
+    status: SessionStatus = transient(default=SessionStatus.OPEN)
+    # the store's version this copy was loaded from or last written as (None: never stored); dirty: frames
+    # processed since then that are not in the store (it was down)
+    store_version: int | None = transient(default=None)
+    dirty: bool = transient(default=False)
 
     @property
     def busy(self) -> bool:
@@ -68,6 +97,64 @@ class Session:
         )
 
 
+@cache
+def _persisted() -> dict[str, TypeAdapter[Any]]:
+    """Each persisted field of ``Session`` with the pydantic adapter of its annotation."""
+    from gsdt_core.pipeline import StreamState
+
+    hints = typing.get_type_hints(Session, localns={"StreamState": StreamState})
+    return {
+        f.name: TypeAdapter(hints[f.name])
+        for f in dataclasses.fields(Session)
+        if not f.metadata.get(TRANSIENT) and f.name != "state"
+    }
+
+
+def session_meta(session: Session) -> bytes:
+    """The persisted fields of ``session`` (all but the tracker state and the transient ones) as JSON."""
+    return json.dumps(
+        {name: adapter.dump_python(getattr(session, name), mode="json") for name, adapter in _persisted().items()},
+        separators=(",", ":"),
+    ).encode()
+
+
+def session_from_snapshot(
+    meta: bytes, state: StreamState, version: int, now: float
+) -> Session:
+    """The ``Session`` that :func:`session_meta` wrote; ``ValueError`` when the record does not fit."""
+    try:
+        raw = json.loads(meta)
+        if not isinstance(raw, dict):
+            raise ValueError(f"expected a JSON object, got {type(raw).__name__}")
+        values = {name: adapter.validate_python(raw[name]) for name, adapter in _persisted().items() if name in raw}
+        return Session(state=state, last_activity=now, store_version=version, **values)
+    except (ValidationError, TypeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"stored session does not fit this version's Session: {exc}") from exc
+
+
+def store_unavailable(session_id: str, reason: str) -> ApiError:
+    return ApiError(
+        503,
+        ErrorKind.STORE_UNAVAILABLE,
+        f"session {session_id!r} is not held by this replica and the session store cannot be reached ({reason}); "
+        "retry shortly",
+        expected="a reachable session store",
+        received="store down",
+        headers={"Retry-After": "1"},
+    )
+
+
+def session_conflict(session_id: str, ours: int | None, theirs: int | None) -> ApiError:
+    return ApiError(
+        409,
+        ErrorKind.SESSION_CONFLICT,
+        f"session {session_id!r} was advanced by another replica (stored version {theirs}, this replica had "
+        f"{ours}); this replica dropped its stale copy: retry the frame (the next request loads the current one)",
+        expected=ours,
+        received=theirs,
+    )
+
+
 class SessionManager:
     """Creates, finds, lists, deletes and evicts sessions; every method is safe to call concurrently."""
 
@@ -78,6 +165,9 @@ class SessionManager:
         new_state: Callable[[SessionOptions], StreamState],
         clock: Callable[[], float] = time.monotonic,
         on_evict: Callable[[Session], None] | None = None,
+        store: RedisStore | None = None,
+        load_state: Callable[[bytes], StreamState] | None = None,
+        on_load: Callable[[Session], None] | None = None,
     ) -> None:
         self.max_sessions = max_sessions
         self.ttl_s = ttl_s
@@ -86,6 +176,13 @@ class SessionManager:
         self._on_evict = on_evict
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
+        self.store = store
+        self._load_state = load_state
+        self._on_load = on_load
+        # ids deleted here while the store was down, deleted there when it is back (bounded: beyond it, the
+        # snapshots' TTL removes them)
+        self._pending_deletes: set[str] = set()
+        self.last_snapshot_bytes = 0  # state + meta of the last snapshot written (what one session costs in Redis)
 
     def _expired(self, session: Session, now: float) -> bool:
         return not session.busy and now - session.last_activity > self.ttl_s
@@ -175,6 +272,180 @@ class SessionManager:
 
     def live_tracks(self) -> int:
         return sum(int(s.state.num_live_tracks) for s in self.list())
+
+    def free_count(self) -> int:
+        return max(0, self.max_sessions - len(self._sessions))
+
+    def _local(self, session_id: str) -> Session | None:
+        try:
+            return self.get(session_id)
+        except ApiError:
+            return None
+
+    def _drop(self, session: Session) -> None:
+        """Forget this replica's copy (another replica has the session now, or deleted it)."""
+        with self._lock:
+            if self._sessions.get(session.session_id) is session:
+                del self._sessions[session.session_id]
+        session.status = SessionStatus.CLOSED
+
+    # -- with the store ---------------------------------------------------------------------------------
+
+    async def open(self, options: SessionOptions) -> Session:
+        """A new session (429 when full). With a store it is written there at once and not kept here: whichever
+        replica gets its frames (the balancer hashes on the id) loads it. With the store down it stays here."""
+        session = self.create(options)
+        if self.store is None:
+            return session
+        async with session.lock:
+            await self.save(session)
+        if session.store_version is not None:
+            self._drop(session)
+            session.status = SessionStatus.OPEN  # the returned object only describes it
+        return session
+
+    async def save(self, session: Session) -> float | None:
+        """Write ``session``'s snapshot (the caller holds its lock); the milliseconds the write took, or None when
+        there is no store or it is down (the session is then dirty: written again when the store is back).
+
+        Raises 409 ``session_conflict`` when another replica wrote a newer version, 404 when one deleted it; this
+        replica's copy is dropped either way."""
+        store = self.store
+        if store is None:
+            return None
+        if not store.up:
+            session.dirty = True
+            return None
+        state = session.state.to_bytes()
+        meta = session_meta(session)
+        result = await store.write(session.session_id, session.store_version, state, meta)
+        if result.outcome is WriteOutcome.WRITTEN:
+            session.store_version = result.version
+            session.dirty = False
+            self.last_snapshot_bytes = len(state) + len(meta)
+            return result.ms
+        if result.outcome is WriteOutcome.UNAVAILABLE:
+            session.dirty = True
+            return None
+        ours = session.store_version
+        self._drop(session)
+        if result.outcome is WriteOutcome.CONFLICT:
+            log.warning("session %s: another replica wrote version %s (this one had %s); dropped the stale copy",
+                        session.session_id, result.version, ours)
+            raise session_conflict(session.session_id, ours, result.version)
+        raise session_not_found(session.session_id)
+
+    async def fetch(self, session_id: str) -> Session:
+        """The session, from this replica's memory or, with a store, from Redis (404 when neither has it; 503 when
+        it is not here and the store is down). A copy held here that another replica has advanced since is
+        dropped and the current one loaded."""
+        session = self._local(session_id)
+        store = self.store
+        if store is None:
+            if session is None:
+                raise session_not_found(session_id)
+            return session
+        if session is not None:
+            if not store.up or session.busy:  # busy: this replica is the one writing it
+                return session
+            try:
+                version, deleted = await store.version(session_id)
+            except StoreUnavailable:
+                return session
+            if session.is_open and session.busy:  # a frame of it started here meanwhile
+                return session
+            if session.is_open and version is None:
+                if deleted:  # deleted by another replica
+                    self._drop(session)
+                    raise session_not_found(session_id)
+                return session  # not stored (Redis lost it, or it was down): ours is the copy, written next frame
+            if session.is_open and session.store_version is not None and version is not None \
+                    and version <= session.store_version:
+                return session
+            if session.is_open:
+                log.info("session %s: stored version %s is newer than this replica's %s; loading it",
+                         session_id, version, session.store_version)
+                self._drop(session)
+        if not store.up:
+            raise store_unavailable(session_id, store.last_error or "down")
+        try:
+            snapshot = await store.load(session_id)
+        except StoreUnavailable as exc:
+            raise store_unavailable(session_id, str(exc)) from exc
+        if snapshot is None:
+            raise session_not_found(session_id)
+        if self._load_state is None:
+            raise RuntimeError("SessionManager has a store but no load_state")
+        try:
+            loaded = session_from_snapshot(snapshot.meta, self._load_state(snapshot.state), snapshot.version,
+                                           self._clock())
+        except ValueError as exc:
+            log.error("session %s: the stored snapshot cannot be read: %s", session_id, exc)
+            raise ApiError(500, ErrorKind.INTERNAL, f"the stored session cannot be read: {exc}") from exc
+        with self._lock:
+            existing = self._sessions.get(session_id)
+            if existing is None:
+                self._sessions[session_id] = loaded
+        if existing is not None:
+            return existing
+        if self._on_load is not None:
+            self._on_load(loaded)
+        log.info("session %s loaded from the store (version %d, frame %d)", session_id, snapshot.version,
+                 loaded.last_index)
+        return loaded
+
+    async def remove(self, session_id: str) -> None:
+        """Delete the session here and in the store (404 when neither has it; 503 when it is not here and the
+        store is down; held here with the store down, it is deleted there when the store is back)."""
+        local: Session | None
+        with self._lock:
+            local = self._sessions.pop(session_id, None)
+        if local is not None:
+            local.status = SessionStatus.CLOSED
+        store = self.store
+        if store is None:
+            if local is None:
+                raise session_not_found(session_id)
+            return
+        try:
+            existed = await store.delete(session_id)
+        except StoreUnavailable as exc:
+            if local is None:
+                raise store_unavailable(session_id, str(exc)) from exc
+            if len(self._pending_deletes) < 4 * self.max_sessions:
+                self._pending_deletes.add(session_id)
+            return
+        if local is None and not existed:
+            raise session_not_found(session_id)
+
+    async def resync(self) -> int:
+        """After the store came back: the deletes it missed, then every dirty session's snapshot. The count
+        written."""
+        store = self.store
+        if store is None:
+            return 0
+        for session_id in list(self._pending_deletes):
+            try:
+                await store.delete(session_id)
+            except StoreUnavailable:
+                return 0
+            self._pending_deletes.discard(session_id)
+        written = 0
+        for session in self.list():
+            if not session.dirty or not session.is_open:
+                continue
+            async with session.lock:
+                if not session.dirty or not session.is_open or not store.up:
+                    continue
+                try:
+                    if await self.save(session) is not None:
+                        written += 1
+                except ApiError as exc:
+                    log.warning("session %s not written back: %s", session.session_id, exc)
+        return written
+
+    def busy_ids(self) -> tuple[str, ...]:
+        return tuple(s.session_id for s in self.list() if s.busy)
 
     def clear(self) -> None:
         with self._lock:

@@ -56,9 +56,33 @@ class Settings(BaseSettings):
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field(
         default=(), description="comma-separated keys; empty: no authentication"
     )
+    redis_url: str | None = Field(
+        default=None,
+        description="session store, e.g. redis://127.0.0.1:6379/0: every session's snapshot is written there after "
+        "each frame, so any replica can carry it on; unset: sessions live in this process only",
+    )
+    redis_timeout_s: float = Field(
+        default=0.5, gt=0.0, le=30.0, description="connect and command timeout of the session store"
+    )
+    redis_retry_s: float = Field(
+        default=1.0, gt=0.0, le=60.0, description="how often the session store is pinged (and, while down, retried)"
+    )
+    redis_prefix: str = Field(default="gsdt:", description="prefix of the session store's keys")
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)
     log_level: str = "info"
+
+    @field_validator("redis_url", mode="before")
+    @classmethod
+    def _check_redis_url(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            if not text:
+                return None
+            if not text.startswith(("redis://", "rediss://", "unix://")):
+                raise ValueError(f"expected redis://HOST:PORT/DB, rediss://... or unix://PATH, got {text!r}")
+            return text
+        return value
 
     @field_validator("input_size", mode="before")
     @classmethod

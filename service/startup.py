@@ -22,6 +22,10 @@ def redacted_settings(settings: Settings) -> dict[str, Any]:
     """The settings as JSON values, every API key replaced by ``<redacted>``."""
     values = settings.model_dump(mode="json")
     values["api_keys"] = [REDACTED] * len(settings.api_keys)
+    url = settings.redis_url
+    if url and "@" in url:  # redis://:password@host or redis://user:password@host
+        scheme, _, rest = url.partition("://")
+        values["redis_url"] = f"{scheme}://{REDACTED}@{rest.rsplit('@', 1)[1]}"
     return values
 
 

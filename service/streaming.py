@@ -20,6 +20,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 from api_schemas import EndControl, ErrorKind, OnFull, ResultFormat, StreamEnd, StreamError
 from api_schemas.errors import ErrorBody
 from service.errors import (
+    WS_CLOSE_CONFLICT,
     WS_CLOSE_INTERNAL,
     WS_CLOSE_NORMAL,
     WS_CLOSE_NOT_FOUND,
@@ -231,6 +232,10 @@ class StreamConnection:
                 if exc.kind is ErrorKind.SESSION_NOT_FOUND:
                     self.metrics.error(exc.kind)
                     await self.close(WS_CLOSE_NOT_FOUND, close_reason(exc.kind, detail="session closed"))
+                    return
+                if exc.kind is ErrorKind.SESSION_CONFLICT:  # another replica advanced it: this copy is gone
+                    self.metrics.error(exc.kind)
+                    await self.close(WS_CLOSE_CONFLICT, close_reason(exc.kind, detail="reconnect"))
                     return
                 await self.send_error(exc.body)
                 continue

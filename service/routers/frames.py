@@ -71,13 +71,17 @@ def _too_large(size: int, limit: int) -> ApiError:
         401: UNAUTHORIZED_DOC,
         404: SESSION_NOT_FOUND_DOC,
         409: error_doc(
-            "frame_index out of order (the body has expected_frame_index), or a WebSocket stream is attached"
+            "frame_index out of order (the body has expected_frame_index), a WebSocket stream is attached, or "
+            "session_conflict: another replica advanced the session (retry: the next request loads the current one)"
         ),
         413: error_doc("body or image over the byte or pixel limit"),
         415: error_doc("unsupported Content-Type, or one that does not match the image bytes"),
         422: error_doc("frame_index is not an integer >= 1, or the image is smaller than GSDT_MIN_IMAGE_SIDE"),
         500: error_doc("the tracker failed on this frame (the session's state is unchanged)"),
-        503: error_doc("the service is shutting down (the inference worker is not running)"),
+        503: error_doc(
+            "the service is shutting down (the inference worker is not running), or store_unavailable: the session "
+            "is not held by this replica and the session store does not answer (retry)"
+        ),
     },
 )
 async def post_frame(

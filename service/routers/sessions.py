@@ -8,7 +8,14 @@ from fastapi import APIRouter, Body, Response
 
 from api_schemas import SessionInfo, SessionList, SessionOptions
 from service.deps import Authorized, MetricsDep, ResultFormatDep, RuntimeDep, SessionDep, SessionsDep
-from service.responses import SESSION_NOT_FOUND_DOC, UNAUTHORIZED_DOC, encode, error_doc, negotiated_doc
+from service.responses import (
+    SESSION_NOT_FOUND_DOC,
+    STORE_UNAVAILABLE_DOC,
+    UNAUTHORIZED_DOC,
+    encode,
+    error_doc,
+    negotiated_doc,
+)
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Authorized])
 
@@ -33,7 +40,7 @@ async def create_session(
     # one) still gives the defaults, and the documented schema is exactly the validated one.
     options: Annotated[SessionOptions, Body(default_factory=SessionOptions)],
 ) -> Response:
-    session = runtime.sessions.create(options)
+    session = await runtime.sessions.open(options)
     metrics.sessions_created.inc()
     return encode(session.info(runtime.sessions.ttl_s), fmt, status_code=201)
 
@@ -56,7 +63,12 @@ async def list_sessions(sessions: SessionsDep, fmt: ResultFormatDep) -> Response
     "/{session_id}",
     response_model=SessionInfo,
     summary="Describe a session",
-    responses={200: negotiated_doc(SessionInfo, "the session"), 401: UNAUTHORIZED_DOC, 404: SESSION_NOT_FOUND_DOC},
+    responses={
+        200: negotiated_doc(SessionInfo, "the session"),
+        401: UNAUTHORIZED_DOC,
+        404: SESSION_NOT_FOUND_DOC,
+        503: STORE_UNAVAILABLE_DOC,
+    },
 )
 async def get_session(session: SessionDep, sessions: SessionsDep, fmt: ResultFormatDep) -> Response:
     return encode(session.info(sessions.ttl_s), fmt)
@@ -66,8 +78,13 @@ async def get_session(session: SessionDep, sessions: SessionsDep, fmt: ResultFor
     "/{session_id}",
     status_code=204,
     summary="Close a session",
-    responses={204: {"description": "closed"}, 401: UNAUTHORIZED_DOC, 404: SESSION_NOT_FOUND_DOC},
+    responses={
+        204: {"description": "closed (here and in the session store)"},
+        401: UNAUTHORIZED_DOC,
+        404: SESSION_NOT_FOUND_DOC,
+        503: STORE_UNAVAILABLE_DOC,
+    },
 )
 async def delete_session(session_id: str, sessions: SessionsDep) -> Response:
-    sessions.delete(session_id)
+    await sessions.remove(session_id)  # here and in the store
     return Response(status_code=204)

@@ -13,6 +13,7 @@ from service.deps import RuntimeDep
 from service.errors import (
     WS_CLOSE_CONFLICT,
     WS_CLOSE_NOT_FOUND,
+    WS_CLOSE_TRY_AGAIN,
     WS_CLOSE_UNAUTHORIZED,
     WS_CLOSE_UNSUPPORTED,
     ApiError,
@@ -54,7 +55,8 @@ async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> 
     A browser, which cannot set headers here, offers the API key as the subprotocol ``gsdt.key.<base64url>``
     beside ``gsdt.v1`` (see service.auth).
     Close codes: 1000 end, 1003 bad query, 1009 message too large, 1011 internal error, 4401 unauthorized,
-    4404 unknown (or deleted) session, 4409 another stream is attached.
+    4404 unknown (or deleted) session, 4409 another stream is attached (or another replica advanced the
+    session: reconnect), 1013 the session is not on this replica and the store is down (try again).
     """
     await websocket.accept(subprotocol=accepted_subprotocol(websocket))
     error = authorization_error(websocket, runtime.settings.api_keys)
@@ -73,10 +75,11 @@ async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> 
         )
         return
     try:
-        session = runtime.sessions.get(session_id)
+        session = await runtime.sessions.fetch(session_id)
     except ApiError as exc:
         runtime.metrics.error(exc.kind)
-        await websocket.close(WS_CLOSE_NOT_FOUND, close_reason(exc.kind))
+        code = WS_CLOSE_TRY_AGAIN if exc.status_code == 503 else WS_CLOSE_NOT_FOUND
+        await websocket.close(code, close_reason(exc.kind))
         return
     if session.streaming:
         runtime.metrics.error(ErrorKind.SESSION_BUSY)
