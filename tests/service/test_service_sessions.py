@@ -14,9 +14,15 @@ def test_full_server_answers_429_with_a_clear_body(make_server: object, tud_jpeg
     with httpx.Client(base_url=live.url) as http:
         first = http.post("/v1/sessions").json()["session_id"]
         http.post("/v1/sessions")
-        assert http.get("/readyz").status_code == 503
-        ready = http.get("/readyz").json()
-        assert ready["ready"] is False and ready["reasons"] == ["all 2 sessions are in use"]
+        # full is not unready: a balancer must keep a replica that serves its live sessions (capacity is the 429
+        # below and gsdt_sessions_free)
+        ready = http.get("/readyz")
+        assert ready.status_code == 200
+        assert ready.json() | {"reasons": []} == {
+            "ready": True, "degraded": False, "model_loaded": True, "worker_running": True, "store": "none",
+            "live_sessions": 2, "max_sessions": 2, "free_sessions": 0, "reasons": [],
+        }
+        assert metrics(live.url)["gsdt_sessions_free"] == 0
         full = http.post("/v1/sessions")
         assert full.status_code == 429
         body = full.json()
@@ -27,7 +33,7 @@ def test_full_server_answers_429_with_a_clear_body(make_server: object, tud_jpeg
         assert ok.status_code == 200
         assert http.delete(f"/v1/sessions/{first}").status_code == 204
         assert http.post("/v1/sessions").status_code == 201
-        assert http.get("/readyz").status_code == 503
+        assert http.get("/readyz").status_code == 200
     counts = metrics(live.url)
     assert counts['gsdt_errors_total{kind="too_many_sessions"}'] == 1
     assert counts["gsdt_live_sessions"] == 2 and counts["gsdt_sessions_created_total"] == 3
