@@ -1,0 +1,326 @@
+"""Sessions that survive a replica: redis-server, three `gsdt serve` processes and haproxy with the shipped
+docker/haproxy.cfg, all on 127.0.0.1 and started here.
+
+A client streams the bundled TUD-Stadtmitte clip (39 frames, the bundled light model) through the proxy; the
+replica holding its session is killed with SIGKILL while a frame is in flight; the client retries that frame_index
+and another replica answers it from the session's snapshot in Redis. The run's tracks must equal a run without the
+kill, frame for frame (ids included), and the tracker must have applied each frame once. The same over a
+WebSocket that reconnects and resumes after its last acknowledged frame; and with Redis killed and restarted
+mid-stream (frames keep coming, /readyz says degraded, snapshots resume).
+"""
+
+from __future__ import annotations
+
+import statistics
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from api_schemas import FrameResponse, OnFull, StreamEnd
+from service.client import StreamClient, StreamClosed
+
+from cluster_helpers import HAProxy, RedisServer, Replica
+from service_helpers import assert_same_tracks, metrics
+
+SEQUENCE = Path(__file__).resolve().parents[2] / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179" / "img1"
+KILL_AT = 16  # the frame in flight when the holder is killed
+JPEG = {"Content-Type": "image/jpeg"}
+RETRY_S = 60.0  # how long a client keeps retrying one frame (failover takes ~1-3 s)
+
+
+@dataclass
+class Cluster:
+    redis: RedisServer
+    replicas: list[Replica]
+    proxy: HAProxy
+    frames: list[bytes]
+    reference: list[FrameResponse] = field(default_factory=list)
+
+    def replica(self, name: str) -> Replica:
+        return next(r for r in self.replicas if r.name == name)
+
+    def holder(self, session_id: str) -> Replica:
+        """The replica whose own list has the session streaming, or the one that answered its last frame."""
+        for replica in self.replicas:
+            if not replica.alive:
+                continue
+            listed = httpx.get(f"{replica.url}/v1/sessions", timeout=10).json()["sessions"]
+            if any(s["session_id"] == session_id and s["streaming"] for s in listed):
+                return replica
+        raise AssertionError(f"no replica streams session {session_id}")
+
+    def revive(self) -> None:
+        """Start every killed replica again (same port) and wait until the proxy sees all three."""
+        for replica in self.replicas:
+            if not replica.alive:
+                replica.start()
+        for replica in self.replicas:
+            replica.wait_ready()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # haproxy: rise 2 at 1 s
+            seen = {httpx.get(f"{self.proxy.url}/healthz", timeout=5).headers.get("x-gsdt-replica")
+                    for _ in range(9)}
+            if seen == {"gsdt1", "gsdt2", "gsdt3"}:
+                return
+            time.sleep(0.2)
+        raise AssertionError(f"the proxy does not route to all three replicas again: {seen}")
+
+
+@pytest.fixture(scope="module")
+def cluster() -> Iterator[Cluster]:
+    frames = [p.read_bytes() for p in sorted(SEQUENCE.glob("*.jpg"))]
+    assert len(frames) == 39
+    with RedisServer() as redis_server:
+        replicas = [Replica(f"gsdt{i}", redis_server.url, GSDT_INPUT_SIZE="512x384") for i in (1, 2, 3)]
+        try:
+            for replica in replicas:  # start all three, then wait: they load the model side by side
+                replica.start()
+            for replica in replicas:
+                replica.wait_ready()
+            proxy = HAProxy(replicas)
+            checked = proxy.check()
+            assert checked.returncode == 0, checked.stdout + checked.stderr
+            with proxy.start():
+                yield Cluster(redis_server, replicas, proxy, frames)
+        finally:
+            for replica in replicas:
+                replica.stop()
+
+
+def post_frame(http: httpx.Client, session_id: str, index: int, jpeg: bytes) -> tuple[dict[str, Any], str, list[str]]:
+    """POST one frame with its frame_index, retrying what a failover gives (no answer, 502/503/504, a 409
+    session_conflict) until a replica answers it: (the result, the replica that answered, the failed attempts)."""
+    failures: list[str] = []
+    deadline = time.monotonic() + RETRY_S
+    while True:
+        assert time.monotonic() < deadline, f"frame {index} not answered in {RETRY_S} s: {failures}"
+        try:
+            response = http.post(f"/v1/sessions/{session_id}/frames", params={"frame_index": index}, content=jpeg,
+                                 headers=JPEG)
+        except httpx.TransportError as exc:
+            failures.append(type(exc).__name__)
+            time.sleep(0.1)
+            continue
+        if response.status_code in (502, 503, 504) or (
+            response.status_code == 409 and response.json().get("error") == "session_conflict"
+        ):
+            failures.append(str(response.status_code))
+            time.sleep(0.1)
+            continue
+        assert response.status_code == 200, response.text
+        return response.json(), response.headers["x-gsdt-replica"], failures
+
+
+def frames_processed(cluster: Cluster, session_id: str) -> int:
+    info = httpx.get(f"{cluster.proxy.url}/v1/sessions/{session_id}", timeout=30)
+    assert info.status_code == 200, info.text
+    return int(info.json()["frames_processed"])
+
+
+def assert_same_as_reference(cluster: Cluster, got: list[FrameResponse]) -> None:
+    assert [r.frame_index for r in got] == list(range(1, 40))
+    for result, expected in zip(got, cluster.reference, strict=True):
+        assert_same_tracks(result.tracks, expected.tracks, atol=1e-3)
+    assert sum(len(r.tracks) for r in cluster.reference) > 0, "the reference tracked nothing: the test would be void"
+
+
+def _report(request: pytest.FixtureRequest, line: str) -> None:
+    """A line on the terminal, past pytest's capture (the figures the README quotes come from here)."""
+    reporter = request.config.pluginmanager.get_plugin("terminalreporter")
+    capture = request.config.pluginmanager.get_plugin("capturemanager")
+    if reporter is None or capture is None:
+        return
+    with capture.global_and_fixture_disabled():
+        reporter.write_line(line)
+
+
+@pytest.fixture(scope="module")
+def reference(cluster: Cluster, request: pytest.FixtureRequest) -> list[FrameResponse]:
+    """The clip through the proxy without a kill; prints what the snapshots cost."""
+    with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
+        session_id = http.post("/v1/sessions", json={"fps": 25}).json()["session_id"]
+        answered = [post_frame(http, session_id, i, jpeg) for i, jpeg in enumerate(cluster.frames, start=1)]
+        assert {replica for _, replica, _ in answered} == {answered[0][1]}, "one session, one replica"
+        assert all(not failures for _, _, failures in answered)
+        cluster.reference = [FrameResponse.model_validate(body) for body, _, _ in answered]
+        # what Redis holds for it, and what the write costs per frame
+        key = f"gsdt:session:{session_id}"
+        memory = cluster.redis.client().memory_usage(key)
+        fields = cluster.redis.client().hgetall(key)
+        store_ms = [r.timings_ms["store"] for r in cluster.reference]
+        total_ms = [r.timings_ms["total"] for r in cluster.reference]
+        line = (
+            f"\nsession store cost (TUD-Stadtmitte, 39 frames, light model at 512x384): Redis MEMORY USAGE "
+            f"{memory} bytes for the session (state {len(fields[b'state'])} B, fields {len(fields[b'meta'])} B); "
+            f"snapshot write per frame: mean {statistics.mean(store_ms):.2f} ms, median "
+            f"{statistics.median(store_ms):.2f} ms, max {max(store_ms):.2f} ms (frame total median "
+            f"{statistics.median(total_ms):.1f} ms)"
+        )
+        _report(request, line)
+        assert memory is not None and memory > len(fields[b"state"])
+        assert frames_processed(cluster, session_id) == 39
+        http.delete(f"/v1/sessions/{session_id}")
+    return cluster.reference
+
+
+def test_rest_stream_survives_the_replica_holding_it_killed(
+    cluster: Cluster, reference: list[FrameResponse], request: pytest.FixtureRequest
+) -> None:
+    with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
+        created = http.post("/v1/sessions", json={"fps": 25})
+        assert created.status_code == 201
+        session_id = created.json()["session_id"]
+        got: list[FrameResponse] = []
+        for index in range(1, KILL_AT):
+            body, holder, failures = post_frame(http, session_id, index, cluster.frames[index - 1])
+            assert not failures
+            got.append(FrameResponse.model_validate(body))
+        victim = cluster.replica(holder)
+        # frame KILL_AT in flight, and the replica holding the session killed while it works on it
+        in_flight: dict[str, Any] = {}
+        sender = threading.Thread(
+            target=lambda: in_flight.update(
+                zip(("body", "replica", "failures"),
+                    post_frame(http, session_id, KILL_AT, cluster.frames[KILL_AT - 1]), strict=True)
+            )
+        )
+        sender.start()
+        time.sleep(0.01)  # a frame takes ~30 ms here: the kill lands while it is being decoded or tracked
+        victim.kill()
+        sender.join(RETRY_S + 10)
+        assert in_flight, "the frame in flight at the kill was never answered"
+        got.append(FrameResponse.model_validate(in_flight["body"]))
+        answered_by = [(KILL_AT, in_flight["replica"], in_flight["failures"])]
+        for index in range(KILL_AT + 1, 40):
+            body, replica, failures = post_frame(http, session_id, index, cluster.frames[index - 1])
+            answered_by.append((index, replica, failures))
+            got.append(FrameResponse.model_validate(body))
+        # the client saw the crash (no answer, 502 or 503) on the frame in flight -- or, where that frame was
+        # answered just before the kill, on the next one -- and retried it until another replica answered; the
+        # session then stays on that replica
+        first = next(i for i, (_, replica, _) in enumerate(answered_by) if replica != victim.name)
+        assert first <= 1, answered_by
+        assert answered_by[first][2], f"frame {answered_by[first][0]} moved without the client seeing a failure"
+        successor = cluster.replica(answered_by[first][1])
+        assert {replica for _, replica, _ in answered_by[first:]} == {successor.name}
+        moved = got[answered_by[first][0] - 1]
+        _report(request, f"\nREST failover: {victim.name} killed with frame {KILL_AT} in flight; frame "
+                f"{moved.frame_index} answered by {successor.name} after {answered_by[first][2]} "
+                f"(replayed from the snapshot: {moved.replayed})")
+        assert_same_as_reference(cluster, got)
+        # each frame applied once: the tracker counted 39 steps (a frame applied twice would make it 40)
+        assert frames_processed(cluster, session_id) == 39
+        assert metrics(successor.url)["gsdt_store_loads_total"] >= 1
+        assert http.delete(f"/v1/sessions/{session_id}").status_code == 204
+        assert http.get(f"/v1/sessions/{session_id}").status_code == 404
+        assert cluster.redis.client().exists(f"gsdt:session:{session_id}") == 0
+    cluster.revive()
+
+
+def test_websocket_stream_resumes_on_another_replica(
+    cluster: Cluster, reference: list[FrameResponse], request: pytest.FixtureRequest
+) -> None:
+    with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
+        session_id = http.post("/v1/sessions", json={"fps": 25}).json()["session_id"]
+    got: dict[int, FrameResponse] = {}
+    replayed: list[int] = []
+    reconnects = 0
+    victim: Replica | None = None
+    next_index = 1
+    deadline = time.monotonic() + 120
+    while next_index <= 39:
+        assert time.monotonic() < deadline, f"the stream did not finish: at frame {next_index}"
+        try:
+            stream = StreamClient.connect(cluster.proxy.url, session_id, on_full=OnFull.WAIT, open_timeout_s=5)
+        except Exception:  # noqa: BLE001  # the proxy has no replica for the session yet: try again
+            time.sleep(0.1)
+            continue
+        try:
+            with stream:
+                # one frame in flight: the client resends from the frame after its last acknowledged one, which
+                # the new replica either processes or, when the killed one had written it, replays
+                while next_index <= 39:
+                    stream.send(cluster.frames[next_index - 1], frame_index=next_index)
+                    if next_index == KILL_AT and victim is None:
+                        victim = cluster.holder(session_id)
+                        time.sleep(0.05)
+                        victim.kill()
+                    message = stream.recv(timeout_s=60)
+                    assert isinstance(message, FrameResponse), message
+                    assert message.frame_index == next_index
+                    if message.replayed:
+                        replayed.append(next_index)
+                    got[next_index] = message
+                    next_index += 1
+                stream.end()
+                end = stream.recv(timeout_s=60)
+                assert isinstance(end, StreamEnd) and end.last_frame_index == 39
+        except (StreamClosed, TimeoutError, OSError):
+            reconnects += 1
+            time.sleep(0.1)
+    assert victim is not None and reconnects >= 1
+    _report(request, f"\nWebSocket failover: {victim.name} killed with frame {KILL_AT} in flight; {reconnects} "
+            f"reconnect(s); frames replayed from the snapshot: {replayed}")
+    assert set(replayed) <= {KILL_AT}  # only the frame in flight at the kill can have been answered twice
+    assert_same_as_reference(cluster, [got[i] for i in range(1, 40)])
+    assert frames_processed(cluster, session_id) == 39
+    cluster.revive()
+
+
+def test_redis_killed_and_restarted_mid_stream(cluster: Cluster, reference: list[FrameResponse]) -> None:
+    with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
+        session_id = http.post("/v1/sessions", json={"fps": 25}).json()["session_id"]
+        got: list[FrameResponse] = []
+        for index in range(1, 11):
+            body, holder, _ = post_frame(http, session_id, index, cluster.frames[index - 1])
+            got.append(FrameResponse.model_validate(body))
+        cluster.redis.kill()
+        for index in range(11, 21):  # served from memory by the replica that holds it
+            body, replica, failures = post_frame(http, session_id, index, cluster.frames[index - 1])
+            assert not failures and replica == holder
+            assert "store" not in body["timings_ms"]  # no snapshot written
+            got.append(FrameResponse.model_validate(body))
+        for replica in cluster.replicas:  # degraded, still ready: the balancer keeps every replica
+            ready = httpx.get(f"{replica.url}/readyz", timeout=10)
+            assert ready.status_code == 200
+            body = ready.json()
+            assert body["ready"] is True and body["degraded"] is True and body["store"] == "down"
+            assert any("session store" in reason for reason in body["reasons"])
+            counts = metrics(replica.url)
+            assert counts["gsdt_store_up"] == 0
+            # the watcher's ping or a frame's write noticed first
+            assert sum(v for k, v in counts.items() if k.startswith("gsdt_store_errors_total")) >= 1
+        # a session that this replica does not hold cannot be had meanwhile: a clear 503, not a wrong 404
+        other = next(r for r in cluster.replicas if r.name != holder)
+        missing = httpx.get(f"{other.url}/v1/sessions/{session_id}", timeout=10)
+        assert missing.status_code == 503 and missing.json()["error"] == "store_unavailable"
+        cluster.redis.start()  # same port, empty (no persistence)
+        deadline = time.monotonic() + 30
+        while httpx.get(f"{cluster.replica(holder).url}/readyz", timeout=10).json()["degraded"]:
+            assert time.monotonic() < deadline, "the replica did not see Redis back"
+            time.sleep(0.1)
+        # the watcher wrote the skipped snapshot back, and frames write theirs again
+        key = f"gsdt:session:{session_id}"
+        deadline = time.monotonic() + 10
+        while not cluster.redis.client().exists(key):
+            assert time.monotonic() < deadline, "the session's snapshot was not written back"
+            time.sleep(0.05)
+        for index in range(21, 31):
+            body, replica, _ = post_frame(http, session_id, index, cluster.frames[index - 1])
+            assert "store" in body["timings_ms"]
+            got.append(FrameResponse.model_validate(body))
+        # and the resumed snapshots are real: kill the holder, another replica carries on from them
+        cluster.replica(holder).kill()
+        for index in range(31, 40):
+            body, replica, _ = post_frame(http, session_id, index, cluster.frames[index - 1])
+            assert replica != holder
+            got.append(FrameResponse.model_validate(body))
+        assert_same_as_reference(cluster, got)
+        assert frames_processed(cluster, session_id) == 39
+    cluster.revive()
