@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import re
+import shutil
 import subprocess
 import tomllib
 from pathlib import Path
@@ -168,7 +170,9 @@ def test_every_setting_reads_a_gsdt_variable():
         assert field.alias is None, f"{name} has an alias: its variable would not be GSDT_{name.upper()}"
 
 
-@pytest.mark.parametrize("script", ["build.sh", "smoke.sh", "engine.sh", "latency.sh", "../.ci/container"])
+@pytest.mark.parametrize(
+    "script", ["build.sh", "smoke.sh", "engine.sh", "latency.sh", "../.ci/container", "../.ci/cluster"]
+)
 def test_shell_scripts_parse(script: str):
     subprocess.run(["bash", "-n", str(DOCKER / script)], check=True)
 
@@ -177,3 +181,42 @@ def test_python_helpers_compile():
     for name in ("lock", "healthcheck", "image_check", "smoke_client"):
         path = DOCKER / f"{name}.py"
         compile(path.read_text(), str(path), "exec")
+
+
+def test_scale_compose_runs_three_replicas_on_redis_behind_the_shipped_proxy():
+    text = (DOCKER / "compose.scale.yaml").read_text()
+    fields = set(Settings.model_fields)
+    replica = text.split("services:")[0]  # the x-gsdt anchor every replica is
+    for var in set(re.findall(r"\bGSDT_([A-Z0-9_]+):", replica)):
+        assert var.lower() in fields, f"compose.scale.yaml sets GSDT_{var}, which is not a service setting"
+    assert "GSDT_REDIS_URL: redis://redis:6379/0" in replica and "image: gsdt:local" in replica
+    assert '"/opt/gsdt/healthcheck.py"' in replica
+    for name in ("gsdt1", "gsdt2", "gsdt3"):
+        assert re.search(rf"^  {name}: \*gsdt$", text, re.M), name
+    assert "./haproxy.cfg:/usr/local/etc/haproxy/haproxy.cfg:ro" in text
+    assert re.search(r"command: \[\"redis-server\", \"--save\", \"\", \"--appendonly\", \"no\"", text)
+    # the proxy's environment names exactly the addresses docker/haproxy.cfg reads
+    config = (DOCKER / "haproxy.cfg").read_text()
+    wanted = set(re.findall(r"\$\{(GSDT_[A-Z0-9_]+)\}", config))
+    assert wanted == {"GSDT_PROXY_BIND", "GSDT_REPLICA_1", "GSDT_REPLICA_2", "GSDT_REPLICA_3"}
+    for var in wanted:
+        assert re.search(rf"^      {var}: ", text, re.M), f"the proxy service does not set {var}"
+
+
+def test_haproxy_config_is_valid_and_hashes_the_session_id():
+    config = (DOCKER / "haproxy.cfg").read_text()
+    assert "balance hash path,field(4,/)" in config and "hash-type consistent" in config
+    assert "option httpchk GET /readyz" in config
+    haproxy = shutil.which("haproxy") or ("/usr/sbin/haproxy" if Path("/usr/sbin/haproxy").exists() else None)
+    if haproxy is None:
+        message = "haproxy is not installed (apt-get install haproxy; .ci/run installs it via .ci/cluster)"
+        if os.environ.get("CI") == "true":
+            pytest.fail(message)
+        pytest.skip(message)
+    env = {**os.environ, "GSDT_PROXY_BIND": "127.0.0.1:18000", "GSDT_REPLICA_1": "127.0.0.1:18001",
+           "GSDT_REPLICA_2": "127.0.0.1:18002", "GSDT_REPLICA_3": "127.0.0.1:18003"}
+    checked = subprocess.run([haproxy, "-c", "-f", str(DOCKER / "haproxy.cfg")], env=env, capture_output=True,
+                             text=True, timeout=30)
+    assert checked.returncode == 0, checked.stdout + checked.stderr
+    assert "Configuration file is valid" in checked.stdout + checked.stderr
+    assert "WARNING" not in checked.stdout + checked.stderr, checked.stdout + checked.stderr
