@@ -90,13 +90,13 @@ class RedisStore:
         self.url = url
         self.ttl_ms = max(1, int(ttl_s * 1000))
         self.prefix = prefix
-        # No retries inside the client: a frame must not wait out a dead server's backoff; the store goes DOWN and
-        # the monitor's ping brings it back.
+        # One immediate retry on a fresh connection (a pooled connection to a Redis that restarted fails once), no
+        # backoff: a frame must not wait out a dead server; the store goes DOWN and the watcher's ping brings it back.
         self.redis: Redis = Redis.from_url(
             url,
             socket_timeout=timeout_s,
             socket_connect_timeout=timeout_s,
-            retry=Retry(NoBackoff(), 0),
+            retry=Retry(NoBackoff(), 1),
             decode_responses=False,
         )
         self._cas = self.redis.register_script(_CAS)
@@ -150,6 +150,8 @@ class RedisStore:
             self._failed("ping", exc)
             return False
         if self.state is not StoreStatus.UP:
+            # the pool's other connections may be to the server before a restart: start afresh
+            await self.redis.connection_pool.disconnect()
             log.info("session store %s is up", self.safe_url)
         self.state = StoreStatus.UP
         return True
