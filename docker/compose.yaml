@@ -5,8 +5,8 @@
 # Apps on the same compose network reach it at http://gsdt:8000 (REST: POST /v1/sessions, then
 # POST /v1/sessions/{id}/frames with an image/jpeg body; WebSocket: ws://gsdt:8000/v1/sessions/{id}/stream).
 # The host port mapping is only for trying it from the host; behind an app, drop "ports" and keep it internal.
-# One process holds each session's tracker state: to scale out, run more replicas behind a balancer that keeps a
-# session on one replica (e.g. hash on the session id in the path), not round-robin.
+# This one replica holds its sessions in memory; for several that share them in Redis behind HAProxy (a replica
+# that dies takes no session with it) use docker/compose.scale.yaml (README: "Many replicas").
 name: gsdt
 
 services:
