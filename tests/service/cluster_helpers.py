@@ -64,6 +64,8 @@ class _Process:
     log_path: Path | None = None
 
     def _spawn(self, args: list[str], env: dict[str, str], cwd: Path | None = None) -> None:
+        if self.log_path is not None:  # a restart after a kill
+            self.log_path.unlink(missing_ok=True)
         fd, path = tempfile.mkstemp(prefix=f"gsdt-{Path(args[0]).name}-", suffix=".log")
         self.log_path = Path(path)
         with os.fdopen(fd, "wb") as log:
@@ -73,7 +75,7 @@ class _Process:
         return self.log_path.read_text(errors="replace") if self.log_path and self.log_path.exists() else ""
 
     def kill(self) -> None:
-        """SIGKILL, as a crash would."""
+        """SIGKILL, as a crash would (its log is kept until :meth:`stop` or the next start)."""
         if self.process is not None and self.process.poll() is None:
             self.process.send_signal(signal.SIGKILL)
             self.process.wait(30)
@@ -87,6 +89,9 @@ class _Process:
                 self.process.kill()
                 self.process.wait(30)
         self.process = None
+        if self.log_path is not None:
+            self.log_path.unlink(missing_ok=True)
+            self.log_path = None
 
     @property
     def alive(self) -> bool:
