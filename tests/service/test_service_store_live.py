@@ -4,6 +4,7 @@ clear errors (REST 503, WebSocket 1013) without losing what a replica holds."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 
 import httpx
@@ -102,3 +103,32 @@ def test_redis_url_is_checked() -> None:
     with pytest.raises(ValueError, match="expected redis://"):
         Settings(redis_url="http://127.0.0.1:6379")
     assert Settings(redis_url="").redis_url is None
+
+
+def test_a_replica_starts_and_serves_while_redis_is_not_there_yet(
+    engine: Engine, tud_jpegs: list[bytes]
+) -> None:
+    redis_server = RedisServer()  # its port, nothing listening yet
+    settings = Settings(redis_url=redis_server.url, redis_retry_s=0.2)
+    with LiveServer(settings, engine) as live, httpx.Client(base_url=live.url, timeout=60) as http:
+        ready = http.get("/readyz").json()
+        assert ready["ready"] is True and ready["degraded"] is True and ready["store"] == "down"
+        session_id = http.post("/v1/sessions").json()["session_id"]  # kept here meanwhile
+        for index in (1, 2):
+            response = http.post(f"/v1/sessions/{session_id}/frames", params={"frame_index": index},
+                                 content=tud_jpegs[index - 1], headers=JPEG)
+            assert response.status_code == 200 and "store" not in response.json()["timings_ms"]
+        with redis_server:  # Redis comes up: the watcher sees it and writes the session that waited
+            deadline = 100
+            while http.get("/readyz").json()["degraded"] and deadline:
+                deadline -= 1
+                time.sleep(0.1)
+            assert deadline, "the replica did not see Redis come up"
+            for _ in range(50):
+                if redis_server.client().exists(f"gsdt:session:{session_id}"):
+                    break
+                time.sleep(0.1)
+            assert redis_server.client().hget(f"gsdt:session:{session_id}", "version") == b"1"
+            third = http.post(f"/v1/sessions/{session_id}/frames", params={"frame_index": 3}, content=tud_jpegs[2],
+                              headers=JPEG)
+            assert third.status_code == 200 and "store" in third.json()["timings_ms"]
