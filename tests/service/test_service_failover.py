@@ -206,7 +206,9 @@ def test_rest_stream_survives_the_replica_holding_it_killed(
         # session then stays on that replica
         first = next(i for i, (_, replica, _) in enumerate(answered_by) if replica != victim.name)
         assert first <= 1, answered_by
-        assert answered_by[first][2], f"frame {answered_by[first][0]} moved without the client seeing a failure"
+        if first == 0:  # the frame in flight failed for the client and was retried (a later one may have moved
+            # without a failure: HAProxy redispatches a connection the dead replica refuses)
+            assert answered_by[0][2], f"frame {KILL_AT} moved without the client seeing a failure"
         successor = cluster.replica(answered_by[first][1])
         assert {replica for _, replica, _ in answered_by[first:]} == {successor.name}
         moved = got[answered_by[first][0] - 1]
@@ -231,6 +233,7 @@ def test_websocket_stream_resumes_on_another_replica(
     got: dict[int, FrameResponse] = {}
     replayed: list[int] = []
     reconnects = 0
+    in_flight_at_break: set[int] = set()
     victim: Replica | None = None
     next_index = 1
     deadline = time.monotonic() + 120
@@ -263,11 +266,13 @@ def test_websocket_stream_resumes_on_another_replica(
                 assert isinstance(end, StreamEnd) and end.last_frame_index == 39
         except (StreamClosed, TimeoutError, OSError):
             reconnects += 1
+            in_flight_at_break.add(next_index)
             time.sleep(0.1)
     assert victim is not None and reconnects >= 1
     _report(request, f"\nWebSocket failover: {victim.name} killed with frame {KILL_AT} in flight; {reconnects} "
             f"reconnect(s); frames replayed from the snapshot: {replayed}")
-    assert set(replayed) <= {KILL_AT}  # only the frame in flight at the kill can have been answered twice
+    # only a frame in flight when the connection broke can have been answered twice (from the snapshot)
+    assert set(replayed) <= in_flight_at_break
     assert_same_as_reference(cluster, [got[i] for i in range(1, 40)])
     assert frames_processed(cluster, session_id) == 39
     cluster.revive()
