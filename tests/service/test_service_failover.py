@@ -292,9 +292,14 @@ def test_redis_killed_and_restarted_mid_stream(cluster: Cluster, reference: list
             assert "store" not in body["timings_ms"]  # no snapshot written
             got.append(FrameResponse.model_validate(body))
         for replica in cluster.replicas:  # degraded, still ready: the balancer keeps every replica
-            ready = httpx.get(f"{replica.url}/readyz", timeout=10)
-            assert ready.status_code == 200
-            body = ready.json()
+            deadline = time.monotonic() + 10  # each replica's watcher pings every 0.2 s
+            while True:
+                ready = httpx.get(f"{replica.url}/readyz", timeout=10)
+                assert ready.status_code == 200
+                body = ready.json()
+                if body["degraded"] or time.monotonic() > deadline:
+                    break
+                time.sleep(0.05)
             assert body["ready"] is True and body["degraded"] is True and body["store"] == "down"
             assert any("session store" in reason for reason in body["reasons"])
             counts = metrics(replica.url)
