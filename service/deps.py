@@ -79,8 +79,9 @@ SessionsDep = Annotated[SessionManager, Depends(get_sessions)]
 
 
 async def get_session(session_id: str, sessions: SessionsDep, tenant: TenantDep) -> Session:
-    """The tenant's own open session; another tenant's is 404, with the body of an unknown id."""
-    return sessions.get(session_id, tenant)
+    """The tenant's open session (with a store: loaded from it when another replica had it); another tenant's is
+    404, with the body of an unknown id."""
+    return await sessions.fetch(session_id, tenant)
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
