@@ -86,7 +86,7 @@ def cluster() -> Iterator[Cluster]:
             proxy = HAProxy(replicas)
             checked = proxy.check()
             assert checked.returncode == 0, checked.stdout + checked.stderr
-            with proxy.start():
+            with proxy:  # __enter__ starts it (once: a second haproxy would share the port and leak)
                 yield Cluster(redis_server, replicas, proxy, frames)
         finally:
             for replica in replicas:
