@@ -73,6 +73,10 @@ def test_http_stream_is_tracked_like_the_file(weights: Path, clip: Path, jpegs: 
     assert f"results -> {remote}" in err
 
 
+def _sigint_default() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize(
     ("protocol", "stop", "extra"),
     [
@@ -97,6 +101,9 @@ def test_live_stream_stops_on_ctrl_c_with_whole_files(weights: Path, jpegs: list
             [sys.executable, "-m", "service.cli", "track", url, "--weights", str(weights),
              "--project", str(runs), "--save-video", *extra],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+            # as a foreground job on a terminal has it: a shell that started this run in the background (`&`,
+            # no job control) passes SIGINT down ignored, and Python then installs no KeyboardInterrupt for it
+            preexec_fn=_sigint_default,
         )
         result = runs / "exp" / "live.txt"
         deadline = time.monotonic() + 90
