@@ -220,3 +220,25 @@ def test_haproxy_config_is_valid_and_hashes_the_session_id():
     assert checked.returncode == 0, checked.stdout + checked.stderr
     assert "Configuration file is valid" in checked.stdout + checked.stderr
     assert "WARNING" not in checked.stdout + checked.stderr, checked.stdout + checked.stderr
+
+
+@pytest.mark.parametrize("python_full_version", ["3.11.2", "3.11.7"], ids=["image-bookworm", "host"])
+def test_the_lock_is_whole_for_the_images_python_too(python_full_version: str):
+    """The image installs the lock with --no-deps on Debian bookworm's python3 (3.11.2): every requirement that
+    applies there must be in the lock too, markers evaluated for that Python, not only for this one (redis
+    needs async-timeout below 3.11.3, and the image's `pip check` failed without it)."""
+    import importlib.metadata as md
+
+    from packaging.requirements import Requirement
+
+    lock = _pins((DOCKER / "requirements.txt").read_text().splitlines())
+    env = {"python_full_version": python_full_version, "python_version": "3.11", "extra": ""}
+    missing = []
+    for name in lock:
+        for text in md.distribution(name).requires or []:
+            req = Requirement(text)
+            if req.marker is not None and not req.marker.evaluate(env):
+                continue
+            if re.sub(r"[-_.]+", "-", req.name).lower() not in lock:
+                missing.append(f"{name} needs {req}")
+    assert not missing, missing
