@@ -220,21 +220,29 @@ class RedisStore:
 
     async def count_owned(self, tenant: str, limit: int = 100_000) -> int:
         """How many stored sessions ``tenant`` owns, over every replica (a per-key quota's count): a SCAN of the
-        session hashes and their ``meta``, so it costs O(stored sessions); it runs on session creation only.
-        Raises :class:`StoreUnavailable`."""
+        session hashes, their ``meta`` read in one pipelined round trip per SCAN batch, so it costs O(stored
+        sessions); it runs on session creation only. Raises :class:`StoreUnavailable`."""
         self._check_up()
         owned = seen = 0
+        cursor: int | None = None
         try:
-            async for key in self.redis.scan_iter(match=f"{self.prefix}session:*", count=500):
-                meta = await self.redis.hget(key, "meta")
-                seen += 1
-                if meta is not None:
+            while cursor != 0 and seen < limit:
+                cursor, keys = await self.redis.scan(cursor or 0, match=f"{self.prefix}session:*", count=500)
+                keys = keys[: limit - seen]
+                if not keys:
+                    continue
+                seen += len(keys)
+                async with self.redis.pipeline(transaction=False) as pipe:
+                    for key in keys:
+                        pipe.hget(key, "meta")
+                    metas = await pipe.execute()
+                for meta in metas:
+                    if meta is None:
+                        continue
                     try:
                         owned += json.loads(meta).get("tenant") == tenant
                     except (ValueError, AttributeError):
                         pass  # a record this version cannot read is not counted (load reports it)
-                if seen >= limit:
-                    break
         except (RedisError, OSError) as exc:
             raise self._failed("count", exc) from exc
         return owned
