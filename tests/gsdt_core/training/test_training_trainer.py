@@ -23,7 +23,7 @@ def test_training_steps_lower_the_loss_and_the_checkpoint_reloads_identically(tm
     data = MOTDataset([SEQ], name="mot17-05")
     dataset = build_dataset([data], (160, 128), seed=0, augment=AugmentSettings(output_size=(160, 128), train=False))
     settings = TrainSettings(epochs=1, lr=2e-3, optimizer="adamw", batch_size=2, workers=0, seed=0,
-                             precision="fp32", imagenet_init=False, log_every=1)
+                             precision="fp32", init="none", log_every=1)
     trainer = Trainer(cfg, dataset, settings, tmp_path)
     batch = collate_pairs([dataset[0], dataset[3]])  # real frames with people
     assert int(batch["mask"].sum()) > 0
@@ -34,7 +34,8 @@ def test_training_steps_lower_the_loss_and_the_checkpoint_reloads_identically(tm
 
     # model.pt carries its configuration: it loads with no flags and tracks exactly like the trained network.
     loaded = Engine.load(tmp_path / "model.pt", optimize=False)
-    assert loaded.config == cfg
+    assert loaded.config == trainer.model.config
+    assert loaded.config.extras["backbone_init"] == {"init": "none"}
     trained = Engine(trainer.model, optimize=False)
     image = cv2.imread(str(SEQ / "img1" / "000001.jpg"))
     assert image is not None
