@@ -60,6 +60,10 @@ def resolve_precision(name: str, device: torch.device) -> Precision:
 # moved HOTA by more than the 0.5 we allow, the mixed path did not (issue 6 note).
 PRECISION_MODES = ("auto", "fp32", "bf16", "bf16-mixed", "fp16", "fp16-mixed")
 
+# The one default of both front ends: the service (GSDT_PRECISION) and ``gsdt track --precision``, so that a file
+# tracked offline and the same frames streamed to a default server run the same network numerics (issue 13).
+DEFAULT_PRECISION_MODE = "auto"
+
 
 def parse_precision_mode(mode: str) -> tuple[str, bool]:
     """``"bf16-mixed"`` -> ``("bf16", True)``; ``"auto"`` -> ``("auto", True)``; ``"fp32"`` -> ``("fp32", False)``.

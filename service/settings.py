@@ -7,6 +7,8 @@ from typing import Annotated
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from gsdt_core.precision import DEFAULT_PRECISION_MODE
+
 ENVELOPE_OVERHEAD = 4096  # bytes a msgpack envelope may add around one image
 
 
@@ -18,9 +20,9 @@ class Settings(BaseSettings):
     weights: str | None = Field(default=None, description="checkpoint path; unset: the bundled model")
     device: str = Field(default="cpu", description="torch device, e.g. cpu or cuda:0")
     precision: str = Field(
-        default="auto",
-        description="network precision: auto (bf16 with fp32 heads where bf16 is fast, else fp32), fp32, bf16, "
-        "bf16-mixed, fp16, fp16-mixed",
+        default=DEFAULT_PRECISION_MODE,
+        description="network precision (the default is gsdt track's too): auto (bf16 with fp32 heads where bf16 "
+        "is fast, else fp32), fp32, bf16, bf16-mixed, fp16, fp16-mixed",
     )
     warmup: bool = Field(default=True, description="run the network on grey frames before accepting requests")
     input_size: Annotated[tuple[int, int] | None, NoDecode] = Field(

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from gsdt_core.io.video import DEFAULT_VIDEO_EXTENSION
-from gsdt_core.precision import PRECISION_MODES
+from gsdt_core.precision import DEFAULT_PRECISION_MODE, PRECISION_MODES
 
 if TYPE_CHECKING:
     from gsdt_core.io.sources import FrameSource
@@ -44,8 +44,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", help="checkpoint (default: the bundled model)")
     p.add_argument("--fps", type=float, default=None, help="frame rate (default: from the source, else 30)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    p.add_argument("--precision", default="fp32", choices=list(PRECISION_MODES),
-                   help="network precision (default fp32; auto: bf16 with fp32 heads where bf16 is fast)")
+    p.add_argument("--precision", default=DEFAULT_PRECISION_MODE, choices=list(PRECISION_MODES),
+                   help=f"network precision (default {DEFAULT_PRECISION_MODE}, the service's GSDT_PRECISION default, "
+                   "so that `gsdt stream` to a default server writes the same rows; auto: bf16 with fp32 heads where "
+                   "the CPU/GPU runs bf16 fast, else fp32)")
     p.add_argument("--layer", type=int, default=None, help="heads of this GNN layer (default: the last; 0: pre-GNN)")
     p.add_argument("--det-thresh", type=float, default=None,
                    help="detection score threshold (default: the model's, chosen on validation frames; else 0.4)")

@@ -14,7 +14,9 @@ import httpx
 import pytest
 
 from gsdt_core.pipeline import Engine
+from gsdt_core.precision import DEFAULT_PRECISION_MODE
 from service.cli import main
+from service.engine import load_engine
 from service.settings import Settings
 
 from service_helpers import TUD, LiveServer
@@ -34,8 +36,22 @@ def tracked(weights: Path, tmp_path_factory: pytest.TempPathFactory) -> str:
 
 @pytest.fixture(scope="module")
 def loaded_server(weights: Path) -> LiveServer:
-    with LiveServer(Settings(), Engine.load(str(weights))) as live:
+    """A server at its default settings, loaded as ``gsdt serve`` loads it (default precision, warm-up)."""
+    settings = Settings(weights=str(weights))
+    assert settings.precision == DEFAULT_PRECISION_MODE
+    with LiveServer(settings, load_engine(settings)) as live:
         yield live
+
+
+def test_track_and_serve_share_the_default_precision() -> None:
+    import argparse
+
+    from service.commands.track import add_parser
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers())
+    args = parser.parse_args(["track", "x"])
+    assert args.precision == Settings().precision == DEFAULT_PRECISION_MODE
 
 
 @pytest.mark.parametrize(
