@@ -22,6 +22,7 @@ from service.settings import Settings
 from service_helpers import TUD, LiveServer
 
 REPO = Path(__file__).resolve().parents[3]
+SAMPLE = REPO / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"  # the bundled clip: 39 frames, 640x480
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +44,16 @@ def loaded_server(weights: Path) -> LiveServer:
         yield live
 
 
+@pytest.fixture(scope="module")
+def sample_tracked(weights: Path, tmp_path_factory: pytest.TempPathFactory) -> str:
+    """The rows of ``gsdt track`` (default precision) on the bundled sample clip."""
+    out = tmp_path_factory.mktemp("track") / "sample.txt"
+    assert main(["track", str(SAMPLE), "-o", str(out), "--weights", str(weights), "--quiet"]) == 0
+    text = out.read_text()
+    assert len(text.splitlines()) > 39  # tracks in most frames: the comparison below is not void
+    return text
+
+
 def test_track_and_serve_share_the_default_precision() -> None:
     import argparse
 
@@ -52,6 +63,50 @@ def test_track_and_serve_share_the_default_precision() -> None:
     add_parser(parser.add_subparsers())
     args = parser.parse_args(["track", "x"])
     assert args.precision == Settings().precision == DEFAULT_PRECISION_MODE
+
+
+@pytest.mark.parametrize("extra", [[], ["--ws"]], ids=["rest-raw", "ws-raw"])
+def test_stream_of_the_sample_clip_is_byte_identical_to_track(
+    loaded_server: LiveServer, sample_tracked: str, tmp_path: Path, extra: list[str],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Raw frames of the bundled clip through a default server, over REST and over a WebSocket: the very bytes
+    ``gsdt track`` writes at its (the same) default precision."""
+    out = tmp_path / "stream.txt"
+    code = main(["stream", str(SAMPLE), "--url", loaded_server.url, "-o", str(out), "--no-progress", *extra])
+    assert code == 0, capsys.readouterr().err
+    assert out.read_bytes() == sample_tracked.encode()
+
+
+def test_concurrent_streams_batched_together_write_the_rows_of_track(
+    weights: Path, sample_tracked: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Three streams of the clip at once, on a server that batches up to 3 frames of distinct sessions into one
+    forward pass (GSDT_MAX_BATCH, a GPU's default): each stream's rows are still exactly those of ``gsdt track``,
+    so a frame's result does not depend on which other frames shared its batch."""
+    import threading
+
+    from service_helpers import metrics
+
+    settings = Settings(weights=str(weights), max_batch=3, max_batch_wait_ms=50.0)
+    outs = [tmp_path / f"stream{i}.txt" for i in range(3)]
+    codes: list[int] = []
+    with LiveServer(settings, load_engine(settings)) as live:
+        def one(out: Path, ws: bool) -> None:
+            codes.append(main(["stream", str(SAMPLE), "--url", live.url, "-o", str(out), "--no-progress",
+                               *(["--ws"] if ws else [])]))
+
+        threads = [threading.Thread(target=one, args=(out, i % 2 == 1)) for i, out in enumerate(outs)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(600)
+        batches = metrics(live.url)
+    assert codes == [0, 0, 0], capsys.readouterr().err
+    for out in outs:
+        assert out.read_bytes() == sample_tracked.encode()
+    # frames of different streams did share forward passes (else the comparison says nothing about batching)
+    assert batches["gsdt_batch_size_sum"] > batches["gsdt_batch_size_count"], batches
 
 
 @pytest.mark.parametrize(
