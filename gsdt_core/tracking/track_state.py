@@ -8,7 +8,7 @@ from enum import Enum
 class TrackState(str, Enum):
     """Where a track stands in its lifecycle.
 
-    TENTATIVE: started from an unmatched detection after the stream's first frame; confirmed on its
+    TENTATIVE: started from an unmatched high detection after the stream's first frame; confirmed on its
         second hit, removed if the next frame does not match it.
     TRACKED: confirmed and matched in the latest frame.
     LOST: confirmed, unmatched in the latest frame(s); kept (Kalman-predicted) for ``max_lost_frames``.

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -17,19 +16,62 @@ from gsdt_core.tracking.track_output import TrackOutput
 from gsdt_core.tracking.track_state import TrackState
 
 
+def part_boxes(boxes: np.ndarray, scores: np.ndarray, embeddings: np.ndarray, containment: float,
+               height_ratio: float, similarity: float = -1.0) -> np.ndarray:
+    """Which detections are parts of a higher-scoring detection of the same person (a head or legs box inside
+    a body box).
+
+    Detection ``i`` is a part when some ``j`` with a higher score (ties: the earlier index wins) holds at least
+    ``containment`` of ``i``'s own area (``area(i & j) / area(i)``), ``i`` is at most ``height_ratio`` as tall
+    as ``j``, and the cosine similarity of their embeddings is at least ``similarity``.
+
+    Args:
+        boxes: ``[N, 4]`` x1, y1, x2, y2 (any units, non-empty boxes).
+        scores: ``[N]`` detection scores.
+        embeddings: ``[N, D]`` unit-norm identity embeddings.
+        containment: in (0, 1]. height_ratio: in [0, 1]. similarity: in [-1, 1].
+
+    Returns:
+        ``[N] bool``, True for the parts.
+    """
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    n = b.shape[0]
+    if n < 2:
+        return np.zeros(n, dtype=bool)
+    s = np.asarray(scores, dtype=np.float64)
+    ix = np.maximum(np.minimum(b[:, None, 2], b[None, :, 2]) - np.maximum(b[:, None, 0], b[None, :, 0]), 0.0)
+    iy = np.maximum(np.minimum(b[:, None, 3], b[None, :, 3]) - np.maximum(b[:, None, 1], b[None, :, 1]), 0.0)
+    height = b[:, 3] - b[:, 1]
+    area = (b[:, 2] - b[:, 0]) * height
+    inside = ix * iy >= containment * area[:, None]  # [i, j]: i lies inside j
+    smaller = height[:, None] <= height_ratio * height[None, :]
+    order = np.arange(n)
+    stronger = (s[None, :] > s[:, None]) | ((s[None, :] == s[:, None]) & (order[None, :] < order[:, None]))
+    related = inside & smaller & stronger
+    if similarity > -1.0 and related.any():
+        e = np.asarray(embeddings, dtype=np.float32)
+        related &= (e @ e.T) >= similarity
+    return related.any(axis=1)
+
+
 class Tracker:
     """Turns per-frame detections of one stream into tracks with ids that stay stable.
 
     Per frame (:meth:`update`):
-      0. drop detections with ``score <= det_thresh`` (or an empty box); Kalman-predict every track
-         (a lost track's height velocity is zeroed first);
-      1. tracked + lost tracks vs detections: embedding cosine distance fused with Kalman gating,
+      0. drop detections with ``score <= det_thresh`` (or an empty box), then part boxes (:func:`part_boxes`: a
+         head or legs box inside a higher-scoring body box; when ``part_height_ratio > 0``); split the rest into
+         high (``score >= high_thresh``) and low ones; Kalman-predict every track (a lost track's height velocity
+         is zeroed first);
+      1. tracked + lost tracks vs high detections: embedding cosine distance fused with Kalman gating,
          Hungarian assignment, threshold ``embedding_thresh``; matched lost tracks are re-found;
-      2. remaining tracked tracks vs remaining detections: ``1 - IoU``, threshold ``iou_thresh``;
-         tracked tracks still unmatched become lost;
-      3. tentative tracks vs remaining detections: ``1 - IoU``, threshold ``tentative_iou_thresh``;
+      2. remaining tracked (not lost) tracks vs remaining high detections: ``1 - IoU``, threshold ``iou_thresh``;
+      2b. tracked tracks still unmatched vs low detections: ``1 - IoU``, threshold ``iou_thresh`` (ByteTrack's
+         second association: an occluded person's weak detection carries its track on; the track keeps its
+         embedding, since a weak detection's appearance is mostly the occluder's); tracked tracks still unmatched
+         become lost; low detections left over are dropped;
+      3. tentative tracks vs remaining high detections: ``1 - IoU``, threshold ``tentative_iou_thresh``;
          matched ones are confirmed, unmatched ones removed;
-      4. remaining detections with ``score >= new_track_thresh`` start tracks (confirmed at once on the
+      4. remaining high detections with ``score >= new_track_thresh`` start tracks (confirmed at once on the
          stream's first frame, tentative otherwise);
       5. lost tracks unmatched for more than :attr:`max_lost_frames` are removed; duplicates between
          tracked/tentative and lost tracks (``1 - IoU < duplicate_iou_dist``) lose the shorter history;
@@ -117,36 +159,49 @@ class Tracker:
         h = boxes[:, 3] - boxes[:, 1]
         keep = (scores > cfg.det_thresh) & (w > 0) & (h > 0)
         boxes, scores, embeddings = boxes[keep], scores[keep], normalise(embeddings[keep])
+        if cfg.part_height_ratio > 0.0 and boxes.shape[0] > 1:
+            whole = ~part_boxes(boxes, scores, embeddings, cfg.part_containment, cfg.part_height_ratio,
+                                cfg.part_similarity)
+            boxes, scores, embeddings = boxes[whole], scores[whole], embeddings[whole]
         det_xyah = xyxy_to_xyah(boxes)
+        indices = np.arange(boxes.shape[0], dtype=np.int64)
+        high = scores >= cfg.high_thresh
+        remaining, low = indices[high], indices[~high]
 
         self._predict_all()
 
-        # Stage 1: appearance + motion gate, confirmed tracks (tracked and lost).
+        # Stage 1: appearance + motion gate, confirmed tracks (tracked and lost), high detections.
         pool = [t for t in self._tracks if t.state in (TrackState.TRACKED, TrackState.LOST)]
-        remaining = np.arange(boxes.shape[0], dtype=np.int64)
         if pool and remaining.size:
-            cost = embedding_distance(np.array([t.embedding for t in pool]), embeddings)
+            cost = embedding_distance(np.array([t.embedding for t in pool]), embeddings[remaining])
             cost = fuse_motion(cost, np.array([t.mean for t in pool]), np.array([t.covariance for t in pool]),
-                               det_xyah, cfg.gating_threshold, cfg.embedding_weight)
+                               det_xyah[remaining], cfg.gating_threshold, cfg.embedding_weight)
             first = linear_assignment(cost, cfg.embedding_thresh)
-            self._apply_matches([pool[i] for i in first.matches[:, 0]], first.matches[:, 1],
+            self._apply_matches([pool[i] for i in first.matches[:, 0]], remaining[first.matches[:, 1]],
                                 det_xyah, embeddings, scores)
             unmatched_pool = [pool[i] for i in first.unmatched_rows]
             remaining = remaining[first.unmatched_cols]
         else:
             unmatched_pool = pool
 
-        # Stage 2: IoU, tracked (not lost) tracks left over from stage 1; still unmatched -> lost.
+        # Stage 2: IoU, tracked (not lost) tracks left over from stage 1, high detections.
         r_tracked = [t for t in unmatched_pool if t.state is TrackState.TRACKED]
-        remaining = self._iou_stage(r_tracked, remaining, cfg.iou_thresh, boxes, det_xyah, embeddings, scores,
-                                    on_unmatched=Track.mark_lost)
+        remaining, r_tracked = self._iou_stage(r_tracked, remaining, cfg.iou_thresh, boxes, det_xyah, embeddings,
+                                               scores)
+        # Stage 2b: IoU, tracked tracks still unmatched, low detections (they continue tracks, nothing else).
+        _, r_tracked = self._iou_stage(r_tracked, low, cfg.iou_thresh, boxes, det_xyah, embeddings, scores,
+                                       keep_embedding=True)
+        for t in r_tracked:
+            t.mark_lost()
 
-        # Stage 3: IoU, tentative tracks (one hit so far); unmatched ones are removed.
+        # Stage 3: IoU, tentative tracks (one hit so far), high detections; unmatched ones are removed.
         tentative = [t for t in self._tracks if t.state is TrackState.TENTATIVE]
-        remaining = self._iou_stage(tentative, remaining, cfg.tentative_iou_thresh, boxes, det_xyah, embeddings,
-                                    scores, on_unmatched=Track.mark_removed)
+        remaining, unconfirmed = self._iou_stage(tentative, remaining, cfg.tentative_iou_thresh, boxes, det_xyah,
+                                                 embeddings, scores)
+        for t in unconfirmed:
+            t.mark_removed()
 
-        # Stage 4: new tracks.
+        # Stage 4: new tracks, from high detections only.
         self._start_tracks(remaining[scores[remaining] >= cfg.new_track_thresh], det_xyah, embeddings, scores)
 
         # Stage 5: expire lost tracks, remove duplicates, forget removed tracks.
@@ -264,28 +319,29 @@ class Tracker:
 
     def _iou_stage(self, tracks: list[Track], remaining: np.ndarray, thresh: float, boxes: np.ndarray,
                    det_xyah: np.ndarray, embeddings: np.ndarray, scores: np.ndarray,
-                   on_unmatched: Callable[[Track], None]) -> np.ndarray:
-        """Match ``tracks`` to detections ``remaining`` (indices) by ``1 - IoU <= thresh``.
+                   keep_embedding: bool = False) -> tuple[np.ndarray, list[Track]]:
+        """Match ``tracks`` to detections ``remaining`` (indices) by ``1 - IoU <= thresh`` and apply the matches
+        (``keep_embedding``: the tracks' embeddings are not moved towards the detections').
 
-        Applies the matches, calls ``on_unmatched`` on each unmatched track, returns the detections left.
+        Returns:
+            the detections left (indices) and the tracks left unmatched (in their order).
         """
-        if not tracks:
-            return remaining
+        if not tracks or not remaining.size:
+            return remaining, tracks
         result = linear_assignment(iou_distance(self._boxes(tracks), boxes[remaining]), thresh)
         self._apply_matches([tracks[i] for i in result.matches[:, 0]], remaining[result.matches[:, 1]],
-                            det_xyah, embeddings, scores)
-        for i in result.unmatched_rows:
-            on_unmatched(tracks[i])
-        return remaining[result.unmatched_cols]
+                            det_xyah, embeddings, scores, keep_embedding)
+        return remaining[result.unmatched_cols], [tracks[i] for i in result.unmatched_rows]
 
     def _apply_matches(self, tracks: list[Track], det_idx: np.ndarray, det_xyah: np.ndarray,
-                       embeddings: np.ndarray, scores: np.ndarray) -> None:
+                       embeddings: np.ndarray, scores: np.ndarray, keep_embedding: bool = False) -> None:
         if not tracks:
             return
         mean, cov = kalman.update(np.array([t.mean for t in tracks]), np.array([t.covariance for t in tracks]),
                                   det_xyah[det_idx])
-        smoothed = smooth_embeddings(np.array([t.embedding for t in tracks]), embeddings[det_idx],
-                                     self._config.embedding_momentum)
+        previous = np.array([t.embedding for t in tracks])
+        smoothed = previous if keep_embedding else smooth_embeddings(previous, embeddings[det_idx],
+                                                                     self._config.embedding_momentum)
         for i, (t, d) in enumerate(zip(tracks, det_idx, strict=True)):
             t.mark_matched(mean[i], cov[i], smoothed[i], float(scores[d]), self._frame_id)
 
