@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class SessionOptions(BaseModel):
@@ -19,7 +19,48 @@ class SessionOptions(BaseModel):
         description="GNN layer whose heads are used (0: before the GNN); null: the last layer",
     )
     det_thresh: float | None = Field(
-        default=None, gt=0.0, lt=1.0, description="detection score threshold; null: the model's own (0.4 in the paper)"
+        default=None,
+        gt=0.0,
+        lt=1.0,
+        description="the low detection threshold: detections at or below it are dropped; those between it and "
+        "high_thresh only continue tracks already tracked (by IoU), never start one; null: the model's own "
+        "(0.4 in the paper)",
+    )
+    high_thresh: float | None = Field(
+        default=None,
+        gt=0.0,
+        lt=1.0,
+        description="detections scoring at least this take part in the embedding + motion matching and may start "
+        "tracks; at least det_thresh; null: the model's own (det_thresh when it has none)",
+    )
+    new_track_thresh: float | None = Field(
+        default=None,
+        gt=0.0,
+        lt=1.0,
+        description="a new track needs a detection scoring at least this; at least high_thresh; null: the "
+        "model's own (high_thresh when it has none)",
+    )
+    part_height_ratio: float | None = Field(
+        default=None,
+        ge=0.0,
+        le=1.0,
+        description="part-box suppression: a detection lying mostly (part_containment) inside a higher-scoring "
+        "one and at most this fraction of its height (a head or legs box inside a body box) is dropped before "
+        "tracking; 0: off; null: the model's own (off when it has none)",
+    )
+    part_containment: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=1.0,
+        description="part-box suppression: the fraction of the part's own area inside the larger box; null: the "
+        "model's own (0.9)",
+    )
+    part_similarity: float | None = Field(
+        default=None,
+        ge=-1.0,
+        le=1.0,
+        description="part-box suppression: the least cosine similarity of the two boxes' identity embeddings "
+        "(-1: any); null: the model's own (-1)",
     )
     embedding_thresh: float = Field(
         default=0.7, gt=0.0, le=1.0, description="embedding association threshold"
@@ -28,6 +69,19 @@ class SessionOptions(BaseModel):
     max_lost_seconds: float | None = Field(
         default=None, gt=0.0, le=600.0, description="how long a lost track is kept; null: the default"
     )
+
+    @model_validator(mode="after")
+    def _thresholds_in_order(self) -> SessionOptions:
+        """Thresholds given together must keep det_thresh <= high_thresh <= new_track_thresh (one left null is
+        moved by the server to fit the others)."""
+        names = ("det_thresh", "high_thresh", "new_track_thresh")
+        given = [(n, v) for n in names if (v := getattr(self, n)) is not None]
+        for (a, va), (b, vb) in zip(given, given[1:], strict=False):
+            if va > vb:
+                raise ValueError(
+                    f"{a} ({va}) is above {b} ({vb}): expected det_thresh <= high_thresh <= new_track_thresh"
+                )
+        return self
 
 
 class SessionInfo(BaseModel):

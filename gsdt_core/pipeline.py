@@ -14,6 +14,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -35,20 +36,70 @@ STATE_FORMAT = "gsdt-stream-v1"
 PAPER_DET_THRESH = 0.4  # the paper: a new track from a detection scoring above 0.4
 
 
+# The tracker thresholds a checkpoint may choose (ModelConfig.extras["tracker"]) and a stream may override.
+TRACKER_KEYS: tuple[str, ...] = ("det_thresh", "high_thresh", "new_track_thresh", "part_height_ratio",
+                                 "part_containment", "part_similarity")
+_THRESHOLD_ORDER = ("det_thresh", "high_thresh", "new_track_thresh")
+
+
+def model_tracker_defaults(extras: dict) -> dict[str, float]:
+    """The tracker thresholds a checkpoint's ``ModelConfig.extras`` chose, every one of :data:`TRACKER_KEYS`.
+
+    ``extras["tracker"]`` (written by ``gsdt tune``) holds any of them; what it lacks comes from
+    ``extras["det_thresh"]`` (older checkpoints: the one threshold chosen at training), else the paper's 0.4;
+    ``high_thresh`` and ``new_track_thresh`` default to the threshold below them (one band: every kept detection
+    may start a track, as before the two bands), part suppression to off (``part_height_ratio`` 0).
+
+    Raises:
+        ValueError: ``extras["tracker"]`` is not a map of known names to numbers.
+    """
+    stored = extras.get("tracker", {})
+    if not isinstance(stored, dict):
+        raise ValueError(f"checkpoint extras: expected 'tracker' as a map, got {type(stored).__name__}")
+    unknown = sorted(set(stored) - set(TRACKER_KEYS))
+    if unknown:
+        raise ValueError(f"checkpoint extras['tracker']: unknown settings {unknown}; expected a subset of "
+                         f"{list(TRACKER_KEYS)}")
+    for key, value in stored.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"checkpoint extras['tracker'][{key!r}]: expected a number, got {value!r}")
+    det = float(stored.get("det_thresh", extras.get("det_thresh", PAPER_DET_THRESH)))
+    high = float(stored.get("high_thresh", det))
+    values = {
+        "det_thresh": det,
+        "high_thresh": high,
+        "new_track_thresh": float(stored.get("new_track_thresh", high)),
+        "part_height_ratio": float(stored.get("part_height_ratio", 0.0)),
+        "part_containment": float(stored.get("part_containment", TrackerConfig.part_containment)),
+        "part_similarity": float(stored.get("part_similarity", TrackerConfig.part_similarity)),
+    }
+    checked: dict[str, Any] = dict(values)
+    TrackerConfig(**checked)  # the same checks as a stream's: ordered, in range
+    return values
+
+
 @dataclass(frozen=True)
 class StreamOptions:
-    """Per-stream settings.
+    """Per-stream settings. A threshold left None takes the model's (:func:`model_tracker_defaults`).
 
     Attributes:
         fps: the stream's frame rate (scales how long a lost track is kept).
         layer: heads of which layer to read (None: the last GNN layer; 0: the pre-GNN heads).
-        det_thresh: detections at or below this score are dropped; new tracks need more than this.
-            None: the model's own threshold (``ModelConfig.extras["det_thresh"]``, chosen on validation frames
-            when the model was trained), else the paper's 0.4.
+        det_thresh: the low threshold: detections at or below this score are dropped before the tracker.
+        high_thresh: detections scoring at least this are high (embedding + Kalman matching, may start tracks);
+            those between ``det_thresh`` and it only continue tracks tracked in the previous frame (by IoU).
+        new_track_thresh: a high detection starts a track only when it scores at least this.
+        part_height_ratio, part_containment, part_similarity: part-box suppression (a head or legs box inside a
+            higher-scoring body box is dropped before association; ``part_height_ratio`` 0: off); see
+            :class:`~gsdt_core.tracking.TrackerConfig`.
         embedding_thresh: stage-1 (embedding + motion) match threshold.
-        iou_thresh: stage-2 IoU-distance match threshold.
+        iou_thresh: stage-2 IoU-distance match threshold (high and low detections).
         max_lost_seconds: how long a lost track is kept (default: 30 frames at 30 fps = 1 s).
         top_k: peaks decoded per frame.
+
+    Unset thresholds are resolved against set ones (:meth:`resolve`): a stream that sets only ``det_thresh``
+    above the model's ``high_thresh`` gets ``high_thresh = new_track_thresh = det_thresh``, and so on; set
+    thresholds out of order (``det_thresh > high_thresh``) are an error.
     """
 
     fps: float = 30.0
@@ -58,6 +109,11 @@ class StreamOptions:
     iou_thresh: float = 0.5
     max_lost_seconds: float | None = None
     top_k: int = 128
+    high_thresh: float | None = None
+    new_track_thresh: float | None = None
+    part_height_ratio: float | None = None
+    part_containment: float | None = None
+    part_similarity: float | None = None
 
     def __post_init__(self) -> None:
         if not (0.0 < self.fps <= 1000.0):
@@ -66,17 +122,38 @@ class StreamOptions:
             raise ValueError(f"max_lost_seconds must be in [0, 3600], got {self.max_lost_seconds}")
         if not 1 <= self.top_k <= 1024:
             raise ValueError(f"top_k must be in 1..1024, got {self.top_k}")
+        given = [(name, getattr(self, name)) for name in _THRESHOLD_ORDER if getattr(self, name) is not None]
+        for (a, va), (b, vb) in zip(given, given[1:], strict=False):
+            if va > vb:
+                raise ValueError(f"{a} ({va}) must not be above {b} ({vb}): expected "
+                                 "det_thresh <= high_thresh <= new_track_thresh")
+
+    def resolve(self, defaults: dict[str, float]) -> StreamOptions:
+        """Every unset threshold from ``defaults`` (:func:`model_tracker_defaults`), moved to fit the set ones:
+        ``det_thresh`` no higher than a set ``high_thresh``/``new_track_thresh``, ``high_thresh`` between
+        ``det_thresh`` and a set ``new_track_thresh``, ``new_track_thresh`` no lower than ``high_thresh``."""
+        det, high, new = self.det_thresh, self.high_thresh, self.new_track_thresh
+        if det is None:
+            det = min([defaults["det_thresh"]] + [v for v in (high, new) if v is not None])
+        if high is None:
+            high = min(max(defaults["high_thresh"], det), new if new is not None else 1.0)
+        if new is None:
+            new = max(defaults["new_track_thresh"], high)
+        parts: dict[str, Any] = {k: defaults[k] if getattr(self, k) is None else getattr(self, k)
+                                 for k in ("part_height_ratio", "part_containment", "part_similarity")}
+        return replace(self, det_thresh=det, high_thresh=high, new_track_thresh=new, **parts)
 
     def tracker_config(self) -> TrackerConfig:
-        if self.det_thresh is None:
-            raise ValueError("det_thresh must be resolved (Engine.new_stream does it) before building a tracker")
+        unset = [k for k in TRACKER_KEYS if getattr(self, k) is None]
+        if unset:
+            raise ValueError(f"{', '.join(unset)} must be resolved (Engine.new_stream does it) before building a "
+                             "tracker")
         buffer = 30 if self.max_lost_seconds is None else int(round(self.max_lost_seconds * 30))
         return TrackerConfig(
-            det_thresh=self.det_thresh,
-            new_track_thresh=self.det_thresh,
             embedding_thresh=self.embedding_thresh,
             iou_thresh=self.iou_thresh,
             track_buffer=buffer,
+            **{k: getattr(self, k) for k in TRACKER_KEYS},
         )
 
 
@@ -158,7 +235,12 @@ class StreamState:
             return np.frombuffer(d["data"], dtype=np.dtype(d["dtype"])).reshape(d["shape"]).copy()
 
         features = arr(blob["node_features"])
-        state = cls(StreamOptions(**blob["options"]), Tracker.from_bytes(blob["tracker"]), features.shape[1])
+        tracker = Tracker.from_bytes(blob["tracker"])
+        options = StreamOptions(**blob["options"])
+        # a snapshot from before the two bands lacks the newer thresholds: they are the ones its tracker runs with
+        options = replace(options, **{k: getattr(tracker.config, k) for k in TRACKER_KEYS
+                                      if getattr(options, k) is None})
+        state = cls(options, tracker, features.shape[1])
         state.node_ids = arr(blob["node_ids"])
         state.node_boxes = arr(blob["node_boxes"])
         state.node_features = torch.from_numpy(features.astype(np.float32, copy=False))
@@ -254,13 +336,17 @@ class Engine:
 
     @property
     def default_det_thresh(self) -> float:
-        """The model's detection threshold: chosen on validation frames for trained models, else the paper's 0.4."""
-        return float(self.config.extras.get("det_thresh", PAPER_DET_THRESH))
+        """The model's (low) detection threshold: chosen on validation frames for trained models, else the
+        paper's 0.4."""
+        return self.tracker_defaults["det_thresh"]
+
+    @property
+    def tracker_defaults(self) -> dict[str, float]:
+        """The model's tracker thresholds (:func:`model_tracker_defaults` of its extras)."""
+        return model_tracker_defaults(self.config.extras)
 
     def new_stream(self, options: StreamOptions | None = None) -> StreamState:
-        options = options or StreamOptions()
-        if options.det_thresh is None:
-            options = replace(options, det_thresh=self.default_det_thresh)
+        options = (options or StreamOptions()).resolve(self.tracker_defaults)
         if options.layer is not None and not 0 <= options.layer <= self.model.num_layers:
             raise ValueError(f"layer must be in 0..{self.model.num_layers}, got {options.layer}")
         tracker = Tracker(options.tracker_config(), frame_rate=options.fps)

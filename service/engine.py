@@ -46,16 +46,30 @@ def state_factory(engine: Engine) -> Callable[[SessionOptions], StreamState]:
                 expected=f"0..{layers} or null (the last layer)",
                 received=options.layer,
             )
-        return engine.new_stream(
-            StreamOptions(
-                fps=options.fps,
-                layer=options.layer,
-                det_thresh=options.det_thresh,
-                embedding_thresh=options.embedding_thresh,
-                iou_thresh=options.iou_thresh,
-                max_lost_seconds=options.max_lost_seconds,
+        try:
+            return engine.new_stream(
+                StreamOptions(
+                    fps=options.fps,
+                    layer=options.layer,
+                    det_thresh=options.det_thresh,
+                    high_thresh=options.high_thresh,
+                    new_track_thresh=options.new_track_thresh,
+                    part_height_ratio=options.part_height_ratio,
+                    part_containment=options.part_containment,
+                    part_similarity=options.part_similarity,
+                    embedding_thresh=options.embedding_thresh,
+                    iou_thresh=options.iou_thresh,
+                    max_lost_seconds=options.max_lost_seconds,
+                )
             )
-        )
+        except ValueError as exc:  # thresholds that do not fit together (SessionOptions checks the usual cases)
+            raise ApiError(
+                422,
+                ErrorKind.INVALID_REQUEST,
+                f"the stream's options do not fit together: {exc}",
+                expected="det_thresh <= high_thresh <= new_track_thresh",
+                received=", ".join(f"{k}={v}" for k, v in options.model_dump(exclude_defaults=True).items()),
+            ) from exc
 
     return new_state
 

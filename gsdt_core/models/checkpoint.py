@@ -179,3 +179,41 @@ def save_checkpoint(model: GSDT, path: str | Path, extra: dict[str, Any] | None 
         blob.update(extra)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     torch.save(blob, path)
+
+
+def write_tracker_extras(src: str | Path, dst: str | Path, thresholds: dict[str, float]) -> None:
+    """Copy checkpoint ``src`` to ``dst`` with the tracker thresholds stored in its configuration's extras.
+
+    ``extras["tracker"]`` gets ``thresholds`` (names of ``gsdt_core.pipeline.TRACKER_KEYS``) and
+    ``extras["det_thresh"]`` their ``det_thresh`` (what older readers take). Our checkpoint is copied as it is,
+    every other key kept; a released GSDT checkpoint is written in our format (weights and configuration).
+
+    Raises:
+        FileNotFoundError: no ``src``. CheckpointError: ``src`` is not a checkpoint. ValueError: ``dst`` is
+        ``src``, or ``thresholds`` has no ``det_thresh``.
+    """
+    src, dst = Path(src), Path(dst)
+    if not src.is_file():
+        raise FileNotFoundError(f"checkpoint {src} does not exist")
+    if dst.exists() and dst.resolve() == src.resolve():
+        raise ValueError(f"the tuned checkpoint must be a new file, not the input {src}")
+    if "det_thresh" not in thresholds:
+        raise ValueError(f"tracker thresholds need det_thresh, got {sorted(thresholds)}")
+    values = {k: float(v) for k, v in thresholds.items()}
+    blob: Any = torch.load(src, map_location="cpu", weights_only=True)
+    if isinstance(blob, dict) and blob.get("format") == FORMAT_TAG:
+        config = dict(blob["config"])
+        extras = dict(config.get("extras") or {})
+        extras["tracker"] = values
+        extras["det_thresh"] = values["det_thresh"]
+        config["extras"] = extras
+        ModelConfig.from_dict(config)  # still a configuration this version reads
+        out = dict(blob)
+        out["config"] = config
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(out, dst)
+        return
+    model, _ = load_checkpoint(src)
+    model.config = model.config.replace(extras={**model.config.extras, "tracker": values,
+                                                "det_thresh": values["det_thresh"]})
+    save_checkpoint(model, dst)

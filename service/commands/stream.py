@@ -6,9 +6,11 @@ import argparse
 import os
 import sys
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from service.commands.thresholds import add_threshold_flags, threshold_options
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -38,7 +40,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--api-key", default=None, help="API key (default: the GSDT_API_KEY environment variable)")
     p.add_argument("--fps", type=float, default=None, help="frame rate (default: the source's, else 30)")
     p.add_argument("--layer", type=int, default=None, help="GNN layer whose heads are used (default: last)")
-    p.add_argument("--det-thresh", type=float, default=None, help="detection threshold (default: server's)")
+    add_threshold_flags(p)
     p.add_argument(
         "--encoding",
         choices=FRAME_ENCODINGS,
@@ -113,9 +115,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     source = open_source(args.source)
     fps = args.fps or source.fps or 30.0
-    options = {"fps": fps, "layer": args.layer}
-    if args.det_thresh is not None:
-        options["det_thresh"] = args.det_thresh
+    options: dict[str, Any] = {"fps": fps, "layer": args.layer, **threshold_options(args)}
     with source, TrackingClient(args.url, api_key=api_key, timeout_s=args.timeout) as client:
         try:
             session = client.create_session(SessionOptions(**options))

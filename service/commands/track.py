@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 from gsdt_core.io.video import DEFAULT_VIDEO_EXTENSION
 from gsdt_core.precision import PRECISION_MODES
+from service.commands.thresholds import add_threshold_flags, threshold_options
 
 if TYPE_CHECKING:
     from gsdt_core.io.sources import FrameSource
@@ -47,8 +48,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--precision", default="fp32", choices=list(PRECISION_MODES),
                    help="network precision (default fp32; auto: bf16 with fp32 heads where bf16 is fast)")
     p.add_argument("--layer", type=int, default=None, help="heads of this GNN layer (default: the last; 0: pre-GNN)")
-    p.add_argument("--det-thresh", type=float, default=None,
-                   help="detection score threshold (default: the model's, chosen on validation frames; else 0.4)")
+    add_threshold_flags(p)
     p.add_argument("--input-size", default=None, metavar="WxH", help="network input size (default: the model's)")
     p.add_argument("--save-video", nargs="?", const=AUTO, default=None, metavar="OUT.webm",
                    help="also write a video with boxes and ids; the extension picks the codec: .webm VP8 (plays in "
@@ -147,7 +147,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
           f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device}; source "
           f"{source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
     fps = args.fps or source.fps or 30.0
-    options = StreamOptions(fps=fps, layer=args.layer, det_thresh=args.det_thresh)
+    options = StreamOptions(fps=fps, layer=args.layer, **threshold_options(args))
     previous = signal.getsignal(signal.SIGTERM)
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _stop)  # SIGTERM (docker stop, systemd, kill) stops as Ctrl-C does

@@ -107,6 +107,15 @@ def test_openapi_session_options_are_the_validated_bounds(server: LiveServer, en
     assert props["iou_thresh"]["exclusiveMinimum"] == 0 and props["iou_thresh"]["maximum"] == 1
     det = next(c for c in props["det_thresh"]["anyOf"] if c.get("type") == "number")
     assert det["exclusiveMinimum"] == 0 and det["exclusiveMaximum"] == 1
+    for name, low, high in (("high_thresh", "exclusiveMinimum", "exclusiveMaximum"),
+                            ("new_track_thresh", "exclusiveMinimum", "exclusiveMaximum"),
+                            ("part_height_ratio", "minimum", "maximum"), ("part_containment", "exclusiveMinimum",
+                                                                          "maximum")):
+        bounds = next(c for c in props[name]["anyOf"] if c.get("type") == "number")
+        assert bounds[low] == 0 and bounds[high] == 1, name
+        assert props[name]["description"], name
+    similarity = next(c for c in props["part_similarity"]["anyOf"] if c.get("type") == "number")
+    assert similarity["minimum"] == -1 and similarity["maximum"] == 1
     lost = next(c for c in props["max_lost_seconds"]["anyOf"] if c.get("type") == "number")
     assert lost["exclusiveMinimum"] == 0 and lost["maximum"] == 600
     layer = next(c for c in props["layer"]["anyOf"] if c.get("type") == "integer")
@@ -114,9 +123,11 @@ def test_openapi_session_options_are_the_validated_bounds(server: LiveServer, en
     assert layer["minimum"] == 0 and layer["maximum"] == layers  # the loaded model's bound
     # Each documented bound is the validated one: on it accepted, past it refused with an ErrorBody.
     on_bounds = {"fps": 240, "layer": layers, "det_thresh": 0.999, "embedding_thresh": 1, "iou_thresh": 1,
-                 "max_lost_seconds": 600}
+                 "max_lost_seconds": 600, "high_thresh": 0.999, "new_track_thresh": 0.999, "part_height_ratio": 1,
+                 "part_containment": 1, "part_similarity": -1}
     past_bounds = {"fps": 240.5, "layer": layers + 1, "det_thresh": 1, "embedding_thresh": 0, "iou_thresh": 1.01,
-                   "max_lost_seconds": 0, "extra": 1}
+                   "max_lost_seconds": 0, "extra": 1, "high_thresh": 1, "new_track_thresh": 0,
+                   "part_height_ratio": 1.01, "part_containment": 0, "part_similarity": 1.5}
     with httpx.Client(base_url=server.url, timeout=30) as http:
         created = http.post("/v1/sessions", json=on_bounds)
         assert created.status_code == 201, created.text
