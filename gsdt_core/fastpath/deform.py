@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -19,6 +21,10 @@ class FastDeformConv(nn.Module):
     dtype), then one matrix product with the weight; the output is channels-last. That is about 2.5x faster than
     ``grid_sample`` on NCHW (whose per-channel gathers miss the cache) followed by the mask multiply. Elsewhere
     (CUDA) ``grid_sample`` with the mask multiply and one batched product, as the plain implementation.
+
+    The offset conv's output channels are reordered (once, here) from DCNv2's (dy, dx) pairs per tap to planes
+    ``[dy x K, dx x K, mask logit x K]``, so that the indices and weights are computed by a dozen operations over
+    whole ``[N, H'*W', K]`` planes, none broadcasting over a short innermost dimension.
     """
 
     BAND_BYTES = 8 << 20  # the gathered columns of one band of output pixels (see _deform_bags)
@@ -37,8 +43,20 @@ class FastDeformConv(nn.Module):
         self.weight_k = nn.Parameter(w.permute(2, 3, 1, 0).reshape(kh * kw * c_in, c_out).contiguous().to(dtype),
                                      requires_grad=False)
         self.bias = nn.Parameter((b if b is not None else torch.zeros(c_out)).to(dtype), requires_grad=False)
-        self.offset_conv = FusedConv2d(dcn.conv_offset_mask, None, None, dtype, channels_last)
+        # The offset conv's outputs reordered from DCNv2's (dy, dx) pairs per tap to planes: dy of the K taps, dx of
+        # the K taps, then the K mask logits (so that the sampling reads contiguous runs of K, not strided pairs).
+        k = kh * kw
+        order = torch.cat([torch.arange(0, 2 * k, 2), torch.arange(1, 2 * k, 2), torch.arange(2 * k, 3 * k)])
+        src = dcn.conv_offset_mask
+        planar = copy.deepcopy(src)
+        with torch.no_grad():
+            planar.weight.copy_(src.weight[order])
+            if src.bias is not None and planar.bias is not None:  # always: DCNv2's offset conv has a bias
+                planar.bias.copy_(src.bias[order])
+        self.offset_conv = FusedConv2d(planar, None, None, dtype, channels_last)
         self.sample_dtype = sample_dtype
+        self._bases: dict[tuple[int, int, torch.device], tuple[Tensor, Tensor]] = {}
+        self._offsets: dict[torch.device, Tensor] = {}
         self.relu = act is not None
         if act is not None and not isinstance(act, nn.ReLU):
             raise ValueError(f"cannot fuse activation {type(act).__name__} into a deformable convolution")
@@ -51,67 +69,100 @@ class FastDeformConv(nn.Module):
                 return self._deform_bags(x, om)
             return self._deform_grid(x, om)
 
-    def _taps(self, x: Tensor, h_out: int, w_out: int) -> tuple[Tensor, Tensor]:
+    def _taps(self, device: torch.device, h_out: int, w_out: int) -> tuple[Tensor, Tensor]:
         """Base sampling rows ``[H', 1, K]`` and columns ``[1, W', K]`` (input pixels) of every tap."""
-        ky, kx = torch.meshgrid(torch.arange(self.kh, device=x.device) * self.dilation,
-                                torch.arange(self.kw, device=x.device) * self.dilation, indexing="ij")
+        ky, kx = torch.meshgrid(torch.arange(self.kh, device=device) * self.dilation,
+                                torch.arange(self.kw, device=device) * self.dilation, indexing="ij")
         k = self.kh * self.kw
-        oy = torch.arange(h_out, device=x.device, dtype=torch.float32) - self.padding
-        ox = torch.arange(w_out, device=x.device, dtype=torch.float32) - self.padding
+        oy = torch.arange(h_out, device=device, dtype=torch.float32) - self.padding
+        ox = torch.arange(w_out, device=device, dtype=torch.float32) - self.padding
         return (oy.view(h_out, 1, 1) + ky.reshape(1, 1, k).float(),
                 ox.view(1, w_out, 1) + kx.reshape(1, 1, k).float())
+
+    def _positions(self, h_out: int, w_out: int, device: torch.device) -> tuple[Tensor, Tensor]:
+        """Sampling rows and columns ``[1, H'*W', K]`` (float32, contiguous) of every tap before its offset, in the
+        coordinates of the zero-bordered table (input pixel + 1). Cached per output size (at most 16)."""
+        key = (h_out, w_out, device)
+        base = self._bases.get(key)
+        if base is None:
+            base_y, base_x = self._taps(device, h_out, w_out)
+            k = self.kh * self.kw
+            by, bx = torch.broadcast_tensors(base_y + 1.0, base_x + 1.0)  # [H', W', K]
+            base = (by.reshape(1, h_out * w_out, k).contiguous(), bx.reshape(1, h_out * w_out, k).contiguous())
+            if len(self._bases) >= 16:
+                self._bases.clear()
+            self._bases[key] = base
+        return base
 
     def _deform_bags(self, x: Tensor, om: Tensor) -> Tensor:
         dtype = self.weight_k.dtype
         n, c, h, w = x.shape
         k = self.kh * self.kw
         h_out, w_out = om.shape[-2:]
+        hw = h_out * w_out
         hp, wp = h + 3, w + 3  # rows/cols -1 .. h+1 of the map, zero outside it
-        table = x.new_zeros((n, hp, wp, c), dtype=dtype)
-        table[:, 1:h + 1, 1:w + 1] = x.permute(0, 2, 3, 1)
-        base_y, base_x = self._taps(x, h_out, w_out)
-        off = om[:, : 2 * k].float().view(n, k, 2, h_out, w_out).permute(0, 3, 4, 1, 2)  # [N, H', W', K, 2]
-        # A corner more than a pixel outside the map contributes nothing: clamping to -1 / h puts the whole
-        # sample on the zero border (bilinear weight 0 on the inner corner).
-        py = (off[..., 0] + base_y).clamp_(-1.0, float(h))  # [N, H', W', K]
-        px = (off[..., 1] + base_x).clamp_(-1.0, float(w))
-        y0, x0 = py.floor(), px.floor()
-        ly, lx = py - y0, px - x0
-        mask = torch.sigmoid(om[:, 2 * k:].float()).permute(0, 2, 3, 1)  # [N, H', W', K]
-        top, bottom = mask * (1.0 - ly), mask * ly
-        hx = 1.0 - lx
-        weights = torch.stack((top * hx, top * lx, bottom * hx, bottom * lx), dim=-1).to(dtype)  # [N,H',W',K,4]
-        first = ((y0 + 1.0) * wp + (x0 + 1.0)).to(torch.int32)
+        # Every operation below runs over whole planes [N, H'W', K] laid out alike (no broadcasting over a short
+        # innermost dimension, which runs element by element: 25-250x slower), and there are few of them.
+        table = F.pad(x.permute(0, 2, 3, 1).to(dtype), (0, 0, 1, 2, 1, 2))  # [N, hp, wp, C], NHWC zero-bordered
+        om_rows = om.permute(0, 2, 3, 1).reshape(n, hw, -1)  # [N, H'W', 3K]: dy (K), dx (K), mask logits (K)
+        base_y, base_x = self._positions(h_out, w_out, x.device)
+        # Positions in the bordered table, clamped to its rows/cols 0 .. h+1: a corner more than a pixel outside
+        # the map contributes nothing, so clamping puts the whole sample on the zero border (bilinear weight 0
+        # on the inner corner). Non-negative, so truncation is the floor.
+        py = torch.add(base_y, om_rows[..., :k]).clamp_(0.0, float(h + 1))  # [N, H'W', K] float32
+        px = torch.add(base_x, om_rows[..., k:2 * k]).clamp_(0.0, float(w + 1))
+        y0, x0 = py.to(torch.int32), px.to(torch.int32)
+        fy, fx = py.sub_(y0), px.sub_(x0)  # in [0, 1)
+        first = torch.add(x0, y0, alpha=wp)  # [N, H'W', K] table row of the top-left corner
         if n > 1:
-            first += (torch.arange(n, device=x.device, dtype=torch.int32) * (hp * wp)).view(n, 1, 1, 1)
-        corners = torch.tensor([0, 1, wp, wp + 1], device=x.device, dtype=torch.int32)
-        index = (first.unsqueeze(-1) + corners).reshape(-1, 4)  # [N*H'*W'*K, 4], int32 (< 2**31 table rows)
-        weights = weights.view(-1, 4)
+            first += (torch.arange(n, device=x.device, dtype=torch.int32) * (hp * wp)).view(n, 1, 1)
+        # The 4 corners of every (pixel, tap), corner minor: one bag of embedding_bag each.
+        index = torch.empty((n, hw, k, 4), dtype=torch.int32, device=x.device)
+        for corner, shift in enumerate((0, 1, wp, wp + 1)):
+            torch.add(first, shift, out=index[..., corner])
+        # Bilinear weight x modulation mask: (1 - fy, fy) * mask of the rows times (1 - fx, fx) of the columns.
+        mask = torch.sigmoid(om_rows[..., 2 * k:3 * k].float())  # [N, H'W', K]
+        bottom = fy.mul_(mask)
+        top = mask.sub_(bottom)
+        weights = torch.empty((n, hw, k, 4), dtype=dtype, device=x.device)
+        torch.addcmul(top, top, fx, value=-1.0, out=weights[..., 0])
+        torch.mul(top, fx, out=weights[..., 1])
+        torch.addcmul(bottom, bottom, fx, value=-1.0, out=weights[..., 2])
+        torch.mul(bottom, fx, out=weights[..., 3])
+        index, weights = index.view(-1), weights.view(-1)
         rows = table.view(-1, c)
-        out = torch.empty((n * h_out * w_out, self.weight_k.shape[1]), dtype=dtype, device=x.device)
-        # In bands of output pixels: a band's columns (a few MiB) stay in cache between the gather that writes
-        # them and the product that reads them, and are allocated from memory already mapped; the whole
-        # [N*H'*W', K*C] at once (47 MiB per stride-4 DCN of the paper config) is a fresh mmap on every call,
-        # page-faulted and written through to memory: about 2.5x slower.
+        out = torch.empty((n * hw, self.weight_k.shape[1]), dtype=dtype, device=x.device)
+        # In bands of output pixels: a band's columns (up to BAND_BYTES) are allocated from memory already mapped
+        # and stay in cache between the gather that writes them and the product that reads them; the whole
+        # [N*H'*W', K*C] at once (47 MiB per stride-4 DCN of the paper config) is a fresh mmap on every call.
         band = max(1, self.BAND_BYTES // (k * c * dtype.itemsize))  # output pixels per band
+        bags = self._bag_offsets(min(band, n * hw) * k, x.device)  # every bag is 4 corners: offsets 0, 4, 8, ...
         for start in range(0, out.shape[0], band):
             stop = min(start + band, out.shape[0])
-            cols = F.embedding_bag(index[start * k:stop * k], rows, per_sample_weights=weights[start * k:stop * k],
-                                   mode="sum")  # [band*K, C]
+            cols = F.embedding_bag(index[start * k * 4:stop * k * 4], rows, bags[:(stop - start) * k],
+                                   per_sample_weights=weights[start * k * 4:stop * k * 4], mode="sum")  # [band*K, C]
             torch.addmm(self.bias, cols.view(stop - start, k * c), self.weight_k, out=out[start:stop])
         if self.relu:
             out = F.relu_(out)
         return out.view(n, h_out, w_out, -1).permute(0, 3, 1, 2)
+
+    def _bag_offsets(self, bags: int, device: torch.device) -> Tensor:
+        """``[0, 4, 8, ...]`` int32 of at least ``bags`` bags (cached per device, grown as needed)."""
+        have = self._offsets.get(device)
+        if have is None or have.numel() < bags:
+            have = torch.arange(0, 4 * bags, 4, device=device, dtype=torch.int32)
+            self._offsets[device] = have
+        return have
 
     def _deform_grid(self, x: Tensor, om: Tensor) -> Tensor:
         dtype = self.weight_t.dtype
         n, c, h, w = x.shape
         k = self.kh * self.kw
         h_out, w_out = om.shape[-2:]
-        base_y, base_x = self._taps(x, h_out, w_out)
-        off = om[:, : 2 * k].float().view(n, k, 2, h_out, w_out)
-        gy = (base_y.permute(2, 0, 1).unsqueeze(0) + off[:, :, 0]) * (2.0 / max(h - 1, 1)) - 1.0  # [N, K, H', W']
-        gx = (base_x.permute(2, 0, 1).unsqueeze(0) + off[:, :, 1]) * (2.0 / max(w - 1, 1)) - 1.0
+        base_y, base_x = self._taps(x.device, h_out, w_out)
+        off = om[:, : 2 * k].float().view(n, 2, k, h_out, w_out)  # dy planes, dx planes (see __init__)
+        gy = (base_y.permute(2, 0, 1).unsqueeze(0) + off[:, 0]) * (2.0 / max(h - 1, 1)) - 1.0  # [N, K, H', W']
+        gx = (base_x.permute(2, 0, 1).unsqueeze(0) + off[:, 1]) * (2.0 / max(w - 1, 1)) - 1.0
         grid = torch.stack((gx, gy), dim=-1).view(n, k * h_out, w_out, 2)  # [N, K*H', W', 2]
         src = x.to(self.sample_dtype).contiguous()
         sampled = F.grid_sample(src, grid.to(self.sample_dtype), mode="bilinear", padding_mode="zeros",
