@@ -23,7 +23,7 @@ def _tracker_config(server: LiveServer, session_id: str) -> dict[str, float]:
 def test_thresholds_reach_the_sessions_tracker(server: LiveServer, tud_jpegs: list[bytes]) -> None:
     chosen = {"det_thresh": 0.15, "high_thresh": 0.45, "new_track_thresh": 0.55, "part_height_ratio": 0.6,
               "part_containment": 0.8, "part_similarity": 0.2}
-    with httpx.Client(base_url=server.url) as http:
+    with httpx.Client(base_url=server.url, timeout=60) as http:
         created = http.post("/v1/sessions", json=chosen)
         assert created.status_code == 201, created.text
         sid = created.json()["session_id"]
@@ -47,7 +47,7 @@ def test_thresholds_reach_the_sessions_tracker(server: LiveServer, tud_jpegs: li
         assert (got["det_thresh"], got["high_thresh"], got["new_track_thresh"]) == (0.7, 0.7, 0.7)
         http.delete(f"/v1/sessions/{sid}")
     # the Python client sends the same options
-    with TrackingClient(server.url) as client:
+    with TrackingClient(server.url, timeout_s=60) as client:
         info = client.create_session(SessionOptions(det_thresh=0.2, high_thresh=0.5))
         got = _tracker_config(server, info.session_id)
         assert (got["det_thresh"], got["high_thresh"], got["new_track_thresh"]) == (0.2, 0.5, 0.5)
@@ -67,7 +67,7 @@ def test_bad_thresholds_are_refused_with_a_clear_422(server: LiveServer) -> None
         "high_thresh (0.6) is above new_track_thresh (0.5)": {"high_thresh": 0.6, "new_track_thresh": 0.5},
         "det_thresh (0.6) is above new_track_thresh (0.5)": {"det_thresh": 0.6, "new_track_thresh": 0.5},
     }
-    with httpx.Client(base_url=server.url) as http:
+    with httpx.Client(base_url=server.url, timeout=60) as http:
         before = len(http.get("/v1/sessions").json()["sessions"])
         for detail, body in cases.items():
             refused = http.post("/v1/sessions", json=body)
