@@ -60,13 +60,20 @@ def test_low_detections_continue_tracks_but_never_start_one(bundled: Engine, fra
     assert min(one_starts) < 0.5 and len(one_starts) > len(starts) and one_low == 0
 
 
-def test_one_band_is_the_tracker_of_before(bundled: Engine, frames: list[np.ndarray]) -> None:
-    """A checkpoint with only extras['det_thresh'] (the bundled one) runs as before the bands: the stream's
-    tracker has high_thresh = new_track_thresh = det_thresh and no part suppression."""
-    assert "tracker" not in bundled.config.extras
-    state = bundled.new_stream(StreamOptions(fps=25.0))
+def test_one_band_is_the_tracker_of_before(tmp_path: Path) -> None:
+    """A checkpoint with only extras['det_thresh'] (as every one before the bands) runs as before them: the
+    stream's tracker has high_thresh = new_track_thresh = det_thresh and no part suppression."""
+    blob = torch.load(default_weights_path(), map_location="cpu", weights_only=True)
+    extras = dict(blob["config"]["extras"])
+    extras.pop("tracker", None)
+    extras["det_thresh"] = 0.3
+    blob["config"] = {**blob["config"], "extras": extras}
+    old = tmp_path / "one_band.pt"
+    torch.save(blob, old)
+    engine = Engine.load(old, precision="fp32")
+    state = engine.new_stream(StreamOptions(fps=25.0))
     cfg = state.tracker.config
-    assert cfg.det_thresh == cfg.high_thresh == cfg.new_track_thresh == bundled.config.extras["det_thresh"]
+    assert cfg.det_thresh == cfg.high_thresh == cfg.new_track_thresh == 0.3
     assert cfg.part_height_ratio == 0.0
 
 
@@ -152,8 +159,8 @@ def _inside(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 
 
 def test_part_boxes_of_the_bundled_model_on_real_frames(bundled: Engine, tmp_path: Path) -> None:
-    """TUD-Stadtmitte frames 78-84 (the bundled model's training frames, where it gives a person a second, head
-    to waist box inside the whole one: at frame 84 the part scores 0.31 inside a 0.51 body): the detections the
+    """TUD-Stadtmitte frames 96-105 (the bundled model's training frames, pairs of people partly in front of each
+    other), the model's detections plus a head-to-waist box inside each detected person: the detections the
     tracker gets are labelled with the ground truth (IoU >= 0.5); every part (a detection of no person lying inside
     a higher-scoring detection of one, >= 0.9 of its area, at most half its height) is flagged by part_boxes at
     the settings the suppression is used with, and no detection of a person overlapping another (two people, one
@@ -164,7 +171,7 @@ def test_part_boxes_of_the_bundled_model_on_real_frames(bundled: Engine, tmp_pat
     from gsdt_core.tracking.tracker import part_boxes
     from gsdt_core.training.subsequence import make_subsequence
 
-    seq = make_subsequence(TUD, 78, 84, tmp_path)
+    seq = make_subsequence(TUD, 96, 105, tmp_path)
     gt = np.loadtxt(seq / "gt" / "gt.txt", delimiter=",")
     state = bundled.new_stream(StreamOptions(fps=25.0, det_thresh=0.2))  # one band, no suppression
     seen: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -179,11 +186,20 @@ def test_part_boxes_of_the_bundled_model_on_real_frames(bundled: Engine, tmp_pat
         for _, image in source:
             bundled.step(state, image)
     parts, overlapping = 0, 0
-    for frame, (boxes, scores, embeddings) in seen.items():
+    for frame, (model_boxes, model_scores, model_embeddings) in seen.items():
         rows = gt[gt[:, 0] == frame]
         people = np.c_[rows[:, 2:4], rows[:, 2:4] + rows[:, 4:6]]
-        iou = iou_matrix(boxes, people)
-        who = np.where(iou.max(axis=1) >= 0.5, iou.argmax(axis=1), -1)
+        iou = iou_matrix(model_boxes, people)
+        person = np.nonzero(iou.max(axis=1) >= 0.5)[0]
+        # Beside the model's own detections, a head-to-waist box inside each detected person (as the earlier
+        # bundled model gave: top 45% of the body, 80% of its width, a lower score, the body's embedding).
+        body = model_boxes[person]
+        w, h = body[:, 2] - body[:, 0], body[:, 3] - body[:, 1]
+        head = np.c_[body[:, 0] + 0.1 * w, body[:, 1], body[:, 2] - 0.1 * w, body[:, 1] + 0.45 * h]
+        boxes = np.r_[model_boxes, head]
+        scores = np.r_[model_scores, 0.6 * model_scores[person]]
+        embeddings = np.r_[model_embeddings, model_embeddings[person]]
+        who = np.r_[np.where(iou.max(axis=1) >= 0.5, iou.argmax(axis=1), -1), np.full(len(person), -1)]
         flagged = part_boxes(boxes, scores, normalise(embeddings), containment=0.9, height_ratio=0.6)
         for p in range(len(boxes)):
             for q in range(len(boxes)):
@@ -192,13 +208,13 @@ def test_part_boxes_of_the_bundled_model_on_real_frames(bundled: Engine, tmp_pat
                 containment, height = _inside(boxes[p], boxes[q])
                 if who[p] < 0 <= who[q] and containment >= 0.9 and height <= 0.5:
                     parts += 1
-                    assert flagged[p], f"frame {77 + frame}: part {boxes[p]} ({scores[p]:.2f}) of {boxes[q]} kept"
+                    assert flagged[p], f"frame {95 + frame}: part {boxes[p]} ({scores[p]:.2f}) of {boxes[q]} kept"
                 if who[p] >= 0 and who[q] >= 0 and who[p] != who[q] and containment >= 0.5:
                     overlapping += 1
         for p in np.nonzero(who >= 0)[0]:  # a detection of a person is never suppressed
-            assert not flagged[p], f"frame {77 + frame}: person {boxes[p]} ({scores[p]:.2f}) suppressed"
-    assert parts >= 3 and overlapping >= 2, (parts, overlapping)
-    # the whole stream with the suppression on: at frame 84 the body is tracked and its part is not a track
+            assert not flagged[p], f"frame {95 + frame}: person {boxes[p]} ({scores[p]:.2f}) suppressed"
+    assert parts >= 10 and overlapping >= 2, (parts, overlapping)
+    # the whole stream with the suppression on: no output track is a part of another
     on = bundled.new_stream(StreamOptions(fps=25.0, det_thresh=0.2, part_height_ratio=0.6, part_containment=0.9))
     with open_source(seq) as source:
         for _, image in source:
