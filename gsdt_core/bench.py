@@ -28,6 +28,7 @@ from gsdt_core.models.gsdt import GSDT
 from gsdt_core.models.heads import HeadSet, conv_bias
 from gsdt_core.pipeline import Engine, StreamOptions
 from gsdt_core.precision import PRECISION_MODES, parse_precision_mode
+from gsdt_core.quantization import default_calibration_path
 
 SAMPLE_FRAMES = Path(__file__).resolve().parent / "samples" / "TUD-Stadtmitte-141-179" / "img1"
 
@@ -299,11 +300,17 @@ def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflop
 
 
 def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Path | None = None,
-                 device: str = "cpu", seed: int = 0) -> dict[str, Engine]:
+                 device: str = "cpu", seed: int = 0, calibration: str | Path | None = None) -> dict[str, Engine]:
     """Engines sharing one network: ``"fp32-eager"`` (the unoptimised reference), or a precision mode of
     ``gsdt_core.precision.PRECISION_MODES`` (fused copies: ``fp32``, ``bf16``, ``bf16-mixed`` = bf16 encoder with
-    graph, GNN and heads in fp32, ``auto`` = bf16-mixed where bf16 is fast, as the service runs), optionally with
-    ``"+compile"`` (the backbone through ``torch.compile``); see ``parse_variant``."""
+    graph, GNN and heads in fp32, ``auto`` = bf16-mixed where bf16 is fast, as the service runs, ``int8`` = the
+    light backbone quantized with the weights' calibration ``calibration``, default ``W.int8.pt`` beside
+    ``weights``), optionally with ``"+compile"`` (the backbone through ``torch.compile``); see ``parse_variant``.
+
+    Raises:
+        ValueError: ``int8`` without weights (a random network has no calibration).
+        CalibrationError: ``int8`` and the calibration artefact is missing or made for other weights.
+    """
     if weights is not None:
         base = Engine.load(weights, device=device, input_size=config.input_size)
         model = base.model
@@ -317,7 +324,14 @@ def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Pa
             engines[v] = Engine(model, device, "fp32", description, optimize=False)
         else:
             precision, mixed, compile = parse_variant(v)
-            engines[v] = Engine(model, device, precision, description, optimize=True, compile=compile, mixed=mixed)
+            calib: str | Path | None = None
+            if precision == "int8":
+                if weights is None:
+                    raise ValueError("the int8 variant needs trained weights and their calibration artefact; "
+                                     "a randomly initialised network has none")
+                calib = calibration if calibration is not None else default_calibration_path(Path(weights))
+            engines[v] = Engine(model, device, precision, description, optimize=True, compile=compile, mixed=mixed,
+                                calibration=calib)
     return engines
 
 

@@ -27,6 +27,7 @@ from gsdt_core.models.checkpoint import load_checkpoint
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
 from gsdt_core.precision import Precision, autocast_context, resolve_precision
+from gsdt_core.quantization import Calibration, default_calibration_path, int8_backbone, load_calibration
 from gsdt_core.tracking import Tracker, TrackerConfig, TrackState
 from gsdt_core.transfer import to_device
 from gsdt_core.weights import default_weights_path
@@ -171,17 +172,39 @@ class Engine:
     Args:
         model: the network (moved to ``device`` and put in eval mode here).
         device: ``"cpu"`` or ``"cuda"``.
-        precision: ``"fp32"``, ``"bf16"``, ``"fp16"`` or ``"auto"`` (bf16 where the hardware runs it fast).
+        precision: ``"fp32"``, ``"bf16"``, ``"fp16"``, ``"int8"`` or ``"auto"`` (bf16 where the hardware runs it
+            fast).
         weights_description: what was loaded, for logs and ``/readyz``.
+        calibration: int8 only (and needed there): the backbone's calibration (``gsdt_core.quantization``), or
+            the path of its artefact; checked against the weights here.
+
+    Raises:
+        CalibrationError: int8 without a calibration, or with one that is unreadable or made for other weights.
     """
 
     def __init__(self, model: GSDT, device: str = "cpu", precision: str = "fp32",
                  weights_description: str = "random initialisation", optimize: bool = True,
-                 compile: bool = False, mixed: bool = False) -> None:
+                 compile: bool = False, mixed: bool = False,
+                 calibration: Calibration | str | Path | None = None) -> None:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.precision: Precision = resolve_precision(precision, self.device)
         self.weights_description = weights_description
+        self.calibration: Calibration | None = None
+        if self.precision.name == "int8":
+            from gsdt_core.models.backbones.mobilenet import MobileNetV2Backbone
+            from gsdt_core.quantization import CalibrationError
+
+            if not optimize or compile:
+                raise ValueError("int8 runs the fused fast path only (optimize=True, compile=False)")
+            if not isinstance(self.model.backbone, MobileNetV2Backbone):
+                raise ValueError(f"int8 supports the MobileNetV2 backbone of the light configurations; this "
+                                 f"model's is {type(self.model.backbone).__name__} (config '{self.config.name}')")
+            if calibration is None:
+                raise CalibrationError("int8 needs the weights' calibration artefact (made by `gsdt quantize`); "
+                                       "none was given")
+            self.calibration = calibration if isinstance(calibration, Calibration) \
+                else load_calibration(Path(calibration), self.model.backbone)
         # optimize: run a fused inference copy of the backbone and heads (gsdt_core.fastpath), built on the first
         # step or in warmup(); False runs ``model`` itself (the eager reference the benchmark compares with).
         self.optimize = optimize
@@ -205,7 +228,7 @@ class Engine:
     def precision_mode(self) -> str:
         """What the network runs in: ``"fp32"``, ``"bf16"``, ``"bf16-mixed"``, ... (see ``PRECISION_MODES``)."""
         name = self.precision.name
-        return f"{name}-mixed" if self.mixed and name != "fp32" else name
+        return f"{name}-mixed" if self.mixed and name not in ("fp32", "int8") else name
 
     @classmethod
     def from_config(cls, config: ModelConfig, device: str = "cpu", precision: str = "fp32",
@@ -219,21 +242,35 @@ class Engine:
     @classmethod
     def load(cls, weights: str | Path | None = None, device: str = "cpu",
              input_size: tuple[int, int] | None = None, precision: str = "fp32",
-             optimize: bool = True, compile: bool = False, mixed: bool = False) -> "Engine":
-        """Load a checkpoint (ours or a released GSDT one); ``None`` loads the bundled default model."""
+             optimize: bool = True, compile: bool = False, mixed: bool = False,
+             calibration: str | Path | None = None) -> "Engine":
+        """Load a checkpoint (ours or a released GSDT one); ``None`` loads the bundled default model.
+
+        ``calibration``: int8's artefact; None: ``W.int8.pt`` beside the weights ``W.pt`` (where
+        ``gsdt quantize`` writes by default; the bundled model has its own).
+        """
         path = Path(weights) if weights is not None else default_weights_path()
         model, report = load_checkpoint(path, map_location="cpu")
         if input_size is not None:
             model.config = model.config.replace(input_width=input_size[0], input_height=input_size[1])
         desc = f"{path} ({report.source_format}, config '{report.config.name}')"
-        return cls(model, device, precision, desc, optimize=optimize, compile=compile, mixed=mixed)
+        if calibration is None and precision.strip().lower() == "int8":
+            calibration = default_calibration_path(path)
+        return cls(model, device, precision, desc, optimize=optimize, compile=compile, mixed=mixed,
+                   calibration=calibration)
 
     def network(self) -> GSDT:
         """The module the step runs: the fused inference copy (built once) or, unoptimised, ``model``."""
         if not self.optimize:
             return self.model
         if self._net is None:
-            self._net = build_inference_net(self.model, self.precision, compile=self.compile, mixed=self.mixed)
+            if self.calibration is not None:  # int8: the fp32 fast path with the int8 backbone
+                net = build_inference_net(self.model, resolve_precision("fp32", self.device))
+                net.backbone = int8_backbone(self.model.backbone, self.calibration.state)
+                self._net = net
+            else:
+                self._net = build_inference_net(self.model, self.precision, compile=self.compile,
+                                                mixed=self.mixed)
         return self._net
 
     def refresh(self) -> None:

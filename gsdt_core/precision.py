@@ -45,20 +45,26 @@ def resolve_precision(name: str, device: torch.device) -> Precision:
             name = "bf16" if cpu_has_fast_bf16() else "fp32"
     if name == "fp32":
         return Precision("fp32", None, channels_last=False)
+    if name == "int8":  # the backbone in int8 (gsdt_core.quantization), everything after it in fp32
+        if device.type != "cpu":
+            raise ValueError(f"int8 inference runs on the CPU (oneDNN), not on {device.type}; use bf16 or fp16 there")
+        return Precision("int8", None, channels_last=True)
     if name == "bf16":
         return Precision("bf16", torch.bfloat16, channels_last=True)
     if name == "fp16":
         if device.type != "cuda":
             raise ValueError("fp16 inference is only supported on CUDA; use bf16 or fp32 on a CPU")
         return Precision("fp16", torch.float16, channels_last=True)
-    raise ValueError(f"unknown precision {name!r}; expected fp32, bf16, fp16 or auto")
+    raise ValueError(f"unknown precision {name!r}; expected fp32, bf16, fp16, int8 or auto")
 
 
 # What a user names (CLI --precision, GSDT_PRECISION): a precision, and "-mixed" to keep the graph, the GNN
 # layers, the heads (and MobileNetV2's FPN neck) in fp32 while the encoder runs in bf16/fp16. "auto" is
 # bf16-mixed where bf16 is fast (fp16-mixed on a GPU without bf16), else fp32: on TUD-Stadtmitte all-bf16 heads
 # moved HOTA by more than the 0.5 we allow, the mixed path did not (issue 6 note).
-PRECISION_MODES = ("auto", "fp32", "bf16", "bf16-mixed", "fp16", "fp16-mixed")
+# "int8": the light backbone quantized (static, calibrated: gsdt_core.quantization), the graph, GNN and heads in
+# fp32; it needs the weights' calibration artefact (``gsdt quantize``). Not part of "auto" (see README).
+PRECISION_MODES = ("auto", "fp32", "bf16", "bf16-mixed", "fp16", "fp16-mixed", "int8")
 
 
 def parse_precision_mode(mode: str) -> tuple[str, bool]:

@@ -24,7 +24,7 @@ def load_engine(settings: Settings) -> Engine:
 
     precision, mixed = parse_precision_mode(settings.precision)
     engine = Engine.load(weights=settings.weights, device=settings.device, input_size=settings.input_size,
-                         precision=precision, mixed=mixed)
+                         precision=precision, mixed=mixed, calibration=settings.int8_calibration)
     if settings.warmup:
         # oneDNN builds its kernels for each batch size on first use (hundreds of ms): do it before /readyz
         engine.warmup(sorted({1, settings.max_batch}))

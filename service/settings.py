@@ -20,7 +20,11 @@ class Settings(BaseSettings):
     precision: str = Field(
         default="auto",
         description="network precision: auto (bf16 with fp32 heads where bf16 is fast, else fp32), fp32, bf16, "
-        "bf16-mixed, fp16, fp16-mixed",
+        "bf16-mixed, fp16, fp16-mixed, int8 (the light backbone quantized; needs its calibration artefact)",
+    )
+    int8_calibration: str | None = Field(
+        default=None,
+        description="int8's calibration artefact (`gsdt quantize`); unset: W.int8.pt beside the weights W.pt",
     )
     warmup: bool = Field(default=True, description="run the network on grey frames before accepting requests")
     input_size: Annotated[tuple[int, int] | None, NoDecode] = Field(

@@ -49,12 +49,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=None, help="timed frames of the light config (default 10)")
     p.add_argument("--paper-frames", type=int, default=None, help="timed frames of the paper config (default 2)")
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
-    p.add_argument("--variants", default="fp32-eager,bf16,auto",
+    p.add_argument("--variants", default="fp32-eager,bf16,int8,auto",
                    help="engines to compare; fp32-eager is the unoptimised reference, the precision modes (fp32, "
                    "bf16, bf16-mixed: bf16 encoder, graph, GNN and heads in fp32, auto: bf16-mixed where bf16 is "
                    "fast, as the service runs) the fast path, +compile adds torch.compile of the backbone, "
-                   "e.g. bf16+compile; the last one "
-                   "is the headline figure and the one the service part runs (default fp32-eager,bf16,auto)")
+                   "e.g. bf16+compile, int8: the light backbone quantized (light config with weights only; "
+                   "its calibration artefact W.int8.pt beside the weights, or --calibration); the last one "
+                   "is the headline figure and the one the service part runs (default fp32-eager,bf16,int8,auto)")
+    p.add_argument("--calibration", default=None, metavar="W.int8.pt",
+                   help="int8's calibration artefact (default: W.int8.pt beside the light weights)")
     p.add_argument("--light-input", type=_size, default=None, metavar="WxH", help="light input (default: its own)")
     p.add_argument("--paper-input", type=_size, default=None, metavar="WxH", help="paper input (default 1088x608)")
     p.add_argument("--weights", default=None,
@@ -228,13 +231,19 @@ def run(args: argparse.Namespace) -> int:
             if args.light_input:
                 cfg = cfg.replace(input_width=args.light_input[0], input_height=args.light_input[1])
             frames, weights = light_frames, light_weights
-        log(f"{name} {cfg.input_width}x{cfg.input_height}: {frames} frames x {len(variants)} variants")
-        engines = make_engines(cfg, variants, weights=weights, device=str(device))
+        # int8 quantizes the light MobileNetV2 backbone with a calibration made for trained weights: not for the
+        # paper configuration's DLA-34 nor for a random network (reported as skipped).
+        usable = [v for v in variants if parse_variant(v)[0] != "int8"] if v_skip_int8(name, weights, device) \
+            else variants
+        skipped = [v for v in variants if v not in usable]
+        log(f"{name} {cfg.input_width}x{cfg.input_height}: {frames} frames x {len(usable)} variants"
+            + (f" ({', '.join(skipped)} skipped: light weights on a CPU only)" if skipped else ""))
+        engines = make_engines(cfg, usable, weights=weights, device=str(device), calibration=args.calibration)
         # Counted once per kind of engine: the eager reference runs every head densely, the fast path three of
         # the four heads at the peaks only (gsdt_core.flops.count_flops).
         gflops: dict[bool, float] = {}
         entry: dict[str, Any] = {"input": list(cfg.input_size), "weights": weights or "random init",
-                                 "variants": {}}
+                                 "variants": {}, "skipped_variants": skipped}
         for v, engine in engines.items():
             label = v if not v.startswith("auto") else v.replace("auto", f"auto({engine.precision_mode})", 1)
             # Random init: every variant gets the same load, the 15 best peaks of each frame as detections.
@@ -244,7 +253,7 @@ def run(args: argparse.Namespace) -> int:
             gflops[engine.optimize] = res.gflop_per_frame
             entry["variants"][v] = res.to_dict()
             log(f"  {label}: {res.model_fps:.2f} frames/s, {res.ms_per_frame:.1f} ms/frame")
-        fast = variants[-1]
+        fast = usable[-1]
         best = entry["variants"][fast]
         entry.update(
             model_fps=best["model_fps"],
@@ -276,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
             for res in entry["variants"].values():
                 res["fraction_of_peak"] = res["achieved_gflops"] / peak_end
                 res["extra"]["network_fraction_of_peak"] = res["extra"]["network_gflops"] / peak_end
-            entry["fraction_of_peak"] = entry["variants"][variants[-1]]["fraction_of_peak"]
+            entry["fraction_of_peak"] = entry["variants"][list(entry["variants"])[-1]]["fraction_of_peak"]
 
     if not args.skip_service:
         from service.bench import bench_service
@@ -412,3 +421,8 @@ def format_report(report: dict[str, Any]) -> str:
                          f"run: {ratio2 or 'n/a'}")
     lines.append(f"\nwall time {report['wall_s']:.0f} s")
     return "\n".join(lines)
+
+
+def v_skip_int8(config_name: str, weights: str | None, device: Any) -> bool:
+    """int8 is measured on the light configuration with trained weights on a CPU only."""
+    return config_name != "light" or weights is None or getattr(device, "type", str(device)) != "cpu"

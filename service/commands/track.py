@@ -45,7 +45,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fps", type=float, default=None, help="frame rate (default: from the source, else 30)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--precision", default="fp32", choices=list(PRECISION_MODES),
-                   help="network precision (default fp32; auto: bf16 with fp32 heads where bf16 is fast)")
+                   help="network precision (default fp32; auto: bf16 with fp32 heads where bf16 is fast; int8: "
+                   "the light backbone quantized, with the weights' `gsdt quantize` artefact)")
+    p.add_argument("--calibration", default=None, metavar="W.int8.pt",
+                   help="int8: the calibration artefact (default: W.int8.pt beside the weights W.pt)")
     p.add_argument("--layer", type=int, default=None, help="heads of this GNN layer (default: the last; 0: pre-GNN)")
     p.add_argument("--det-thresh", type=float, default=None,
                    help="detection score threshold (default: the model's, chosen on validation frames; else 0.4)")
@@ -141,7 +144,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     from gsdt_core.offline import track_source
     from gsdt_core.pipeline import Engine, StreamOptions
 
-    engine = Engine.load(args.weights, device=args.device, input_size=size, precision=precision, mixed=mixed)
+    engine = Engine.load(args.weights, device=args.device, input_size=size, precision=precision, mixed=mixed,
+                         calibration=args.calibration)
     live = source.live
     print(f"gsdt track: model {engine.weights_description}; input {engine.config.input_width}x"
           f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device}; source "
