@@ -233,11 +233,12 @@ def run(args: argparse.Namespace) -> int:
             frames, weights = light_frames, light_weights
         # int8 quantizes the light MobileNetV2 backbone with a calibration made for trained weights: not for the
         # paper configuration's DLA-34 nor for a random network (reported as skipped).
-        usable = [v for v in variants if parse_variant(v)[0] != "int8"] if v_skip_int8(name, weights, device) \
-            else variants
+        usable = [v for v in variants if parse_variant(v)[0] != "int8"] \
+            if v_skip_int8(name, weights, device, args.calibration) else variants
         skipped = [v for v in variants if v not in usable]
         log(f"{name} {cfg.input_width}x{cfg.input_height}: {frames} frames x {len(usable)} variants"
-            + (f" ({', '.join(skipped)} skipped: light weights on a CPU only)" if skipped else ""))
+            + (f" ({', '.join(skipped)} skipped: light weights with a calibration artefact on a CPU only)"
+               if skipped else ""))
         engines = make_engines(cfg, usable, weights=weights, device=str(device), calibration=args.calibration)
         # Counted once per kind of engine: the eager reference runs every head densely, the fast path three of
         # the four heads at the peaks only (gsdt_core.flops.count_flops).
@@ -423,6 +424,12 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def v_skip_int8(config_name: str, weights: str | None, device: Any) -> bool:
-    """int8 is measured on the light configuration with trained weights on a CPU only."""
-    return config_name != "light" or weights is None or getattr(device, "type", str(device)) != "cpu"
+def v_skip_int8(config_name: str, weights: str | None, device: Any, calibration: str | None) -> bool:
+    """int8 is measured on the light configuration with trained weights and their calibration artefact
+    (``calibration``, or ``W.int8.pt`` beside the weights) on a CPU only."""
+    from gsdt_core.quantization import default_calibration_path
+
+    if config_name != "light" or weights is None or getattr(device, "type", str(device)) != "cpu":
+        return True
+    path = Path(calibration) if calibration else default_calibration_path(Path(weights))
+    return not path.is_file()
