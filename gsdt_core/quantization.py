@@ -225,6 +225,8 @@ def _stored_observer() -> Any:
 
         def __init__(self, **kwargs: Any) -> None:
             super().__init__(dtype=torch.quint8)
+            self.qscheme = torch.per_tensor_affine
+            self.quant_min, self.quant_max = 0, 255
             self.register_buffer("scale", torch.ones(1))
             self.register_buffer("zero_point", torch.zeros(1, dtype=torch.int64))
 
@@ -444,7 +446,7 @@ def save_calibration(path: Path, backbone: nn.Module, state: dict[str, Tensor], 
         "frames": int(frames),
         "sources": list(sources),
         "input_size": list(input_size),
-        "torch": torch.__version__,
+        "torch": str(torch.__version__),
         "state": state,
     }
     buffer = io.BytesIO()

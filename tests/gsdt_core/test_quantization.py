@@ -1,0 +1,174 @@
+"""int8 (gsdt_core.quantization): the quantized light backbone on real frames agrees with fp32, the calibration
+artefact is checked (missing, damaged, other weights, wrong layout: clear errors), calibration frames never come
+from the blind benchmark, and ``gsdt track --precision int8`` / the service settings accept it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from gsdt_core.pipeline import Engine
+from gsdt_core.quantization import (
+    CalibrationError,
+    calibration_frames,
+    default_calibration_path,
+    load_calibration,
+    quantize_weights,
+)
+from gsdt_core.weights import DEFAULT_WEIGHTS
+
+ROOT = Path(__file__).resolve().parents[2]
+SAMPLE = ROOT / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"
+BUNDLED_CALIBRATION = default_calibration_path(DEFAULT_WEIGHTS)
+TUD = ROOT.parent / "shared" / "data" / "TUD-Stadtmitte"
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[np.ndarray]:
+    files = sorted((SAMPLE / "img1").glob("*.jpg"))
+    return [cv2.imread(str(p)) for p in files[:3]]
+
+
+@pytest.fixture(scope="module")
+def engines() -> tuple[Engine, Engine]:
+    fp32 = Engine.load(precision="fp32")
+    int8 = Engine(fp32.model, "cpu", "int8", fp32.weights_description, calibration=BUNDLED_CALIBRATION)
+    return fp32, int8
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes ``a [N, 4]`` and ``b [M, 4]`` (x1, y1, x2, y2) -> ``[N, M]``."""
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=-1)
+    area = lambda x: np.prod(x[:, 2:] - x[:, :2], axis=-1)  # noqa: E731
+    return inter / (area(a)[:, None] + area(b)[None, :] - inter + 1e-9)
+
+
+def test_int8_backbone_and_heatmap_agree_with_fp32_on_real_frames(engines: tuple[Engine, Engine],
+                                                                  frames: list[np.ndarray]) -> None:
+    """Tolerances: the stride-4 map within 25% relative L2 error of fp32 (bf16-mixed is ~8%), the heatmap's
+    probabilities within 0.12 of fp32's everywhere and 0.05 on average."""
+    fp32, int8 = engines
+    net32, net8 = fp32.network(), int8.network()
+    assert type(net8.backbone).__name__ == "Int8MobileNetV2"
+    assert int8.precision_mode == "int8"
+    for image in frames:
+        batch, _ = fp32._letterbox_batch([image])
+        with torch.inference_mode():
+            f32 = net32.backbone(batch)
+            f8 = net8.backbone(batch)
+            assert f8.dtype == torch.float32 and f8.shape == f32.shape
+            rel = float((f8 - f32).norm() / f32.norm())
+            assert rel < 0.25, rel
+            h32 = torch.sigmoid(net32.heads[0].heatmap(f32))
+            h8 = torch.sigmoid(net8.heads[0].heatmap(f8))
+        diff = (h8 - h32).abs()
+        assert float(diff.max()) < 0.12 and float(diff.mean()) < 0.05, (float(diff.max()), float(diff.mean()))
+
+
+def test_int8_tracks_find_the_fp32_detections(engines: tuple[Engine, Engine], frames: list[np.ndarray]) -> None:
+    """Over three real frames: at least 85% of fp32's confident detections (score > 0.4) have an int8 one at
+    IoU >= 0.5 whose score is within 0.15, and int8 finds about as many (within a third)."""
+    fp32, int8 = engines
+    s32, s8 = fp32.new_stream(), int8.new_stream()
+    matched = total = 0
+    n32 = n8 = 0
+    for image in frames:
+        d32, lb32, _, _ = fp32._detect([s32], [image])
+        d8, _, _, _ = int8._detect([s8], [image])
+        layer = fp32.model.num_layers
+        sc32, bx32, _ = (a[0] for a in d32[layer])
+        sc8, bx8, _ = (a[0] for a in d8[layer])
+        keep32, keep8 = sc32 > 0.4, sc8 > 0.3
+        n32, n8 = n32 + int(keep32.sum()), n8 + int((sc8 > 0.4).sum())
+        if not keep32.any():
+            continue
+        iou = _iou(bx32[keep32], bx8[keep8]) if keep8.any() else np.zeros((int(keep32.sum()), 0))
+        for i, score in enumerate(sc32[keep32]):
+            total += 1
+            ok = (iou[i] >= 0.5) & (np.abs(sc8[keep8] - score) <= 0.15) if iou.shape[1] else np.zeros(0, bool)
+            matched += int(ok.any())
+    assert total >= 5, total
+    assert matched >= 0.85 * total, (matched, total)
+    assert abs(n8 - n32) <= max(2, n32 // 3), (n8, n32)
+
+
+def test_int8_engine_runs_the_step(engines: tuple[Engine, Engine], frames: list[np.ndarray]) -> None:
+    _, int8 = engines
+    state = int8.new_stream()
+    results = [int8.step(state, image) for image in frames]
+    assert [r.frame_index for r in results] == [1, 2, 3]
+    assert results[-1].tracks, "no tracks on three frames of a busy street"
+
+
+def test_missing_calibration_is_a_clear_error(tmp_path: Path) -> None:
+    missing = tmp_path / "nothing.int8.pt"
+    with pytest.raises(CalibrationError, match=r"expected one at .*nothing\.int8\.pt.*gsdt quantize"):
+        Engine.load(precision="int8", calibration=missing)
+    fp32 = Engine.load(precision="fp32")
+    with pytest.raises(CalibrationError, match="none was given"):
+        Engine(fp32.model, "cpu", "int8")
+
+
+def test_damaged_or_foreign_calibration_is_a_clear_error(tmp_path: Path) -> None:
+    damaged = tmp_path / "damaged.int8.pt"
+    damaged.write_bytes(b"\x00not a torch file" * 10)
+    with pytest.raises(CalibrationError, match="not a readable int8 calibration artefact"):
+        Engine.load(precision="int8", calibration=damaged)
+    other = tmp_path / "other.int8.pt"
+    torch.save({"format": "something-else"}, other)
+    with pytest.raises(CalibrationError, match="expected format 'gsdt-int8-calibration-v1'"):
+        load_calibration(other)
+    # The bundled artefact against changed weights: refused by the fingerprint.
+    model = Engine.load(precision="fp32").model
+    with torch.no_grad():
+        next(model.backbone.parameters()).add_(0.01)
+    with pytest.raises(CalibrationError, match="calibrated for other weights"):
+        Engine(model, "cpu", "int8", calibration=BUNDLED_CALIBRATION)
+
+
+def test_int8_refuses_a_backbone_it_cannot_quantize() -> None:
+    from gsdt_core.config import paper_config
+
+    engine = Engine.from_config(paper_config().replace(input_width=128, input_height=96, name="t-paper"))
+    with pytest.raises(ValueError, match="MobileNetV2 backbone"):
+        Engine(engine.model, "cpu", "int8", calibration=BUNDLED_CALIBRATION)
+
+
+def test_calibration_frames_spread_and_refuse_the_blind_benchmark(tmp_path: Path) -> None:
+    chosen = calibration_frames([f"{TUD}:1-140"], 4)
+    assert [p.name for p in chosen] == ["000018.jpg", "000053.jpg", "000088.jpg", "000123.jpg"]
+    pets = tmp_path / "PETS09-S2L1" / "img1"
+    pets.mkdir(parents=True)
+    cv2.imwrite(str(pets / "000001.jpg"), np.zeros((32, 32, 3), np.uint8))
+    with pytest.raises(ValueError, match="blind benchmark"):
+        calibration_frames([str(pets.parent)], 1)
+    with pytest.raises(ValueError, match="has 179 frames"):
+        calibration_frames([f"{TUD}:100-200"], 1)
+
+
+def test_quantize_writes_an_artefact_the_engine_loads(tmp_path: Path) -> None:
+    """``gsdt quantize``'s step end to end on one real training frame at a small input."""
+    out = tmp_path / "w.int8.pt"
+    calibration = quantize_weights(None, [f"{TUD}:1-140"], out, frames=1, input_size=(320, 256))
+    assert calibration.frames == 1 and calibration.input_size == (320, 256)
+    assert out.is_file()
+    engine = Engine.load(precision="int8", calibration=out, input_size=(320, 256))
+    result = engine.step(engine.new_stream(), cv2.imread(str(TUD / "img1" / "000010.jpg")))
+    assert result.frame_index == 1
+
+
+def test_cli_and_settings_take_int8(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main
+    from service.settings import Settings
+
+    assert Settings(precision="INT8").precision == "int8"
+    code = main(["track", str(SAMPLE), "-o", str(tmp_path / "o.txt"), "--precision", "int8",
+                 "--calibration", str(tmp_path / "none.int8.pt"), "--quiet"])
+    assert code == 2
+    assert "gsdt quantize" in capsys.readouterr().err
