@@ -43,7 +43,9 @@ def test_precision_is_read_and_checked(monkeypatch: pytest.MonkeyPatch) -> None:
     settings = Settings()
     assert settings.precision == "bf16-mixed" and not settings.warmup
     monkeypatch.setenv("GSDT_PRECISION", "int8")
-    with pytest.raises(ValidationError, match="expected one of auto, fp32, bf16, bf16-mixed"):
+    assert Settings().precision == "int8"
+    monkeypatch.setenv("GSDT_PRECISION", "int4")
+    with pytest.raises(ValidationError, match="expected one of auto, fp32, bf16, bf16-mixed, fp16, fp16-mixed, int8"):
         Settings()
 
 
