@@ -233,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
             frames, weights = light_frames, light_weights
         # int8 quantizes the light MobileNetV2 backbone with a calibration made for trained weights: not for the
         # paper configuration's DLA-34 nor for a random network (reported as skipped).
-        usable = [v for v in variants if parse_variant(v)[0] != "int8"] \
+        usable = [v for v in variants if v == "fp32-eager" or parse_variant(v)[0] != "int8"] \
             if v_skip_int8(name, weights, device, args.calibration) else variants
         skipped = [v for v in variants if v not in usable]
         log(f"{name} {cfg.input_width}x{cfg.input_height}: {frames} frames x {len(usable)} variants"

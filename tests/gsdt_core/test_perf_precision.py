@@ -351,7 +351,10 @@ def test_bench_json_quick_prints_the_required_keys(capsys: pytest.CaptureFixture
             assert isinstance(entry[key], float) and entry[key] > 0, (name, key)
         assert {"image_decode", "letterbox", "backbone", "graph_gnn", "heads_decode", "association"} \
             <= set(entry["stage_ms"])
-        assert set(entry["variants"]) == {"fp32-eager", "bf16", "auto"}
+        # int8 beside the baseline on the light model (bundled weights and their calibration), skipped on paper
+        expected = {"fp32-eager", "bf16", "auto"} | ({"int8"} if name == "light" else set())
+        assert set(entry["variants"]) == expected, name
+        assert entry["skipped_variants"] == ([] if name == "light" else ["int8"])
         assert entry["baseline"]["variant"] == "fp32-eager"
         # the fast path's FLOPs are its own (three heads at the peaks only), not the eager reference's
         assert entry["variants"]["bf16"]["gflop_per_frame"] < entry["baseline"]["gflop_per_frame"]
