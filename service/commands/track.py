@@ -48,7 +48,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--precision", default=DEFAULT_PRECISION_MODE, choices=list(PRECISION_MODES),
                    help=f"network precision (default {DEFAULT_PRECISION_MODE}, the service's GSDT_PRECISION default, "
                    "so that `gsdt stream` to a default server writes the same rows; auto: bf16 with fp32 heads where "
-                   "the CPU/GPU runs bf16 fast, else fp32)")
+                   "the CPU/GPU runs bf16 fast, else fp32; int8: the light backbone quantized, with the weights' "
+                   "`gsdt quantize` artefact)")
+    p.add_argument("--calibration", default=None, metavar="W.int8.pt",
+                   help="int8: the calibration artefact (default: W.int8.pt beside the weights W.pt)")
     p.add_argument("--layer", type=int, default=None, help="heads of this GNN layer (default: the last; 0: pre-GNN)")
     add_threshold_flags(p)
     p.add_argument("--input-size", default=None, metavar="WxH", help="network input size (default: the model's)")
@@ -143,7 +146,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     from gsdt_core.offline import track_source
     from gsdt_core.pipeline import Engine, StreamOptions
 
-    engine = Engine.load(args.weights, device=args.device, input_size=size, precision=precision, mixed=mixed)
+    engine = Engine.load(args.weights, device=args.device, input_size=size, precision=precision, mixed=mixed,
+                         calibration=args.calibration)
     live = source.live
     print(f"gsdt track: model {engine.weights_description}; input {engine.config.input_width}x"
           f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device}; source "
