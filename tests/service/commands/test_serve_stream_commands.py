@@ -13,7 +13,6 @@ from pathlib import Path
 import httpx
 import pytest
 
-from gsdt_core.pipeline import Engine
 from gsdt_core.precision import DEFAULT_PRECISION_MODE
 from service.cli import main
 from service.engine import load_engine
@@ -131,7 +130,8 @@ def test_stream_over_a_websocket_is_lossless_with_a_window_beyond_the_servers_qu
     """A file goes over the WebSocket with on_full=wait: with 4 frames in flight and a server queue of 1, the
     drop-oldest default would drop frames; every frame is tracked and the rows are those of ``gsdt track``."""
     out = tmp_path / "stream.txt"
-    with LiveServer(Settings(ws_queue_size=1), Engine.load(str(weights))) as live:
+    settings = Settings(weights=str(weights), ws_queue_size=1)  # loaded as gsdt serve loads it (its precision)
+    with LiveServer(settings, load_engine(settings)) as live:
         args = ["stream", str(TUD), "--url", live.url, "-o", str(out), "--no-progress", "--ws", "--window", "4"]
         assert main(args) == 0, capsys.readouterr().err
     err = capsys.readouterr().err
