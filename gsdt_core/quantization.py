@@ -33,11 +33,16 @@ from pathlib import Path
 from typing import Any, cast
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gsdt_core.fastpath.fused import folded
-from gsdt_core.models.backbones.mobilenet import _TAPS, InvertedResidual, MobileNetV2Backbone, _SeparableBlock
+from gsdt_core.models.backbones.mobilenet import (
+    _TAPS,
+    InvertedResidual,
+    MobileNetV2Backbone,
+    _SeparableBlock,
+    encoder_fpn,
+)
 
 CALIBRATION_FORMAT = "gsdt-int8-calibration-v1"
 QUANTIZED_ENGINE = "onednn"
@@ -177,17 +182,7 @@ class QuantizableMobileNetV2(nn.Module):
         self.taps = tuple(_TAPS)
 
     def forward(self, x: Tensor) -> Tensor:
-        taps: list[Tensor] = []
-        for i, block in enumerate(self.features):
-            x = block(x)
-            if i in self.taps:
-                taps.append(x)
-        out = self.lateral[-1](taps[-1])
-        for level in range(len(taps) - 2, -1, -1):
-            lat = self.lateral[level](taps[level])
-            up = F.interpolate(out, size=lat.shape[-2:], mode="bilinear", align_corners=False)
-            out = self.smooth[level](lat + up)
-        return out
+        return encoder_fpn(x, self.features, self.taps, self.lateral, self.smooth)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -8,13 +8,12 @@ import copy
 from typing import cast
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gsdt_core.fastpath.deform import FastDeformConv
 from gsdt_core.fastpath.fused import ACTIVATIONS, Fp32ConvTranspose2d, FusedConv2d
 from gsdt_core.models.backbones.dla import BasicBlock, NeckConv, Root
-from gsdt_core.models.backbones.mobilenet import _TAPS, InvertedResidual, MobileNetV2Backbone
+from gsdt_core.models.backbones.mobilenet import _TAPS, InvertedResidual, MobileNetV2Backbone, encoder_fpn
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 
 
@@ -114,17 +113,7 @@ class FastMobileNetV2(nn.Module):
         if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
             raise ValueError(f"expected [N, 3, H, W] with H, W multiples of 32, got {tuple(x.shape)}")
         x = self._normalize(x)
-        taps: list[Tensor] = []
-        for i, block in enumerate(self.features):
-            x = block(x)
-            if i in self.taps:
-                taps.append(x)
-        out = self.lateral[-1](taps[-1])
-        for level in range(len(taps) - 2, -1, -1):
-            lat = self.lateral[level](taps[level])
-            up = F.interpolate(out, size=lat.shape[-2:], mode="bilinear", align_corners=False)
-            out = self.smooth[level](lat + up)
-        return out
+        return encoder_fpn(x, self.features, self.taps, self.lateral, self.smooth)
 
 
 def _fuse_sequential(seq: nn.Sequential, dtype: torch.dtype, channels_last: bool) -> nn.Sequential:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -103,6 +104,27 @@ class _SeparableBlock(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.block(x)
+
+
+def encoder_fpn(x: Tensor, features: nn.Sequential, taps: Sequence[int], lateral: nn.ModuleList,
+                smooth: nn.ModuleList) -> Tensor:
+    """The encoder blocks, then the top-down FPN: ``[N, 3, H, W]`` normalised input -> ``[N, C, H/4, W/4]``.
+
+    ``taps`` are the indices of the blocks whose outputs feed ``lateral`` (strides 4, 8, 16, 32); each level is
+    the lateral projection plus the bilinearly upsampled coarser level, through its ``smooth`` block. Shared by
+    the fast path's rewritten backbone and the int8 one, which run the same arithmetic on other modules.
+    """
+    outs: list[Tensor] = []
+    for i, block in enumerate(features):
+        x = block(x)
+        if i in taps:
+            outs.append(x)
+    out = lateral[-1](outs[-1])
+    for level in range(len(outs) - 2, -1, -1):
+        lat = lateral[level](outs[level])
+        up = F.interpolate(out, size=lat.shape[-2:], mode="bilinear", align_corners=False)
+        out = smooth[level](lat + up)
+    return out
 
 
 def default_imagenet_weights_path() -> Path:
