@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
 from service.memory import keep_freed_memory
+
+REPO = Path(__file__).resolve().parents[2]
 
 # In a fresh interpreter (a clean allocator): a worker thread allocates, writes and frees tensors of 1-28 MiB
 # the way a step does with its activations, and reports the minor page faults per round over the last 20 rounds
@@ -38,8 +42,11 @@ _PROBE = textwrap.dedent("""
 
 
 def _probe(mode: str, env: dict[str, str] | None = None) -> tuple[bool, int]:
+    # A fresh interpreter in a clean environment: nothing the test session's imports or fixtures put in
+    # os.environ (thread-pool or allocator settings) reaches the allocator being measured.
+    base = {k: v for k, v in os.environ.items() if k in ("PATH", "HOME", "LANG", "TMPDIR")}
     done = subprocess.run([sys.executable, "-c", _PROBE, mode], capture_output=True, text=True, timeout=60,
-                          env=env, check=True)
+                          env={**base, **(env or {})}, cwd=REPO, check=True)
     applied, faults = done.stdout.split()
     return applied == "True", int(faults)
 
