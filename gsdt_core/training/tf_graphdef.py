@@ -217,7 +217,15 @@ class FrozenGraph:
             FileNotFoundError: no such file.
             GraphDefError: not a GraphDef (no node decoded, or malformed bytes).
         """
-        data = Path(path).read_bytes()
+        return cls.parse(Path(path).read_bytes(), str(path))
+
+    @classmethod
+    def parse(cls, data: bytes, what: str = "graph") -> FrozenGraph:
+        """Parse the bytes of a binary ``GraphDef`` (``what`` names them in errors).
+
+        Raises:
+            GraphDefError: not a GraphDef (no node decoded, or malformed bytes).
+        """
         nodes: dict[str, Node] = {}
         try:
             for number, _, value in _fields(data):
@@ -225,9 +233,9 @@ class FrozenGraph:
                     node = _node(_as_bytes(value, "GraphDef.node"))
                     nodes[node.name] = node
         except (GraphDefError, UnicodeDecodeError) as e:
-            raise GraphDefError(f"{path}: not a TensorFlow GraphDef ({e})") from None
+            raise GraphDefError(f"{what}: not a TensorFlow GraphDef ({e})") from None
         if not nodes:
-            raise GraphDefError(f"{path}: expected a TensorFlow GraphDef with nodes, decoded none")
+            raise GraphDefError(f"{what}: expected a TensorFlow GraphDef with nodes, decoded none")
         return cls(nodes)
 
     def constant(self, name: str) -> np.ndarray:
