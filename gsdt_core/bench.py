@@ -1,4 +1,4 @@
-"""Model-only benchmark: frames/s, per-stage milliseconds and the fraction of the machine's bf16 matmul peak.
+"""Model-only benchmark: frames/s, per-stage milliseconds and the fraction of the machine's matmul peak.
 
 Everything here runs in this process on real JPEG frames of the bundled TUD-Stadtmitte clip. A network is either
 randomly initialised (its heads turned so that it reports person-sized boxes, as the service tests do: random
@@ -189,7 +189,8 @@ class ModelBench:
             batch), plus ``network`` (backbone + graph/GNN + heads) and ``total`` (the step).
         gflop_per_frame: operator-counted FLOPs of one network forward at this input, with ``mean_tracks`` nodes.
         achieved_gflops: gflop_per_frame * model_fps (``extra``: the same for the network part alone).
-        fraction_of_peak: achieved_gflops / the bf16 matmul peak of the same run.
+        fraction_of_peak: achieved_gflops / the matmul peak of the same run (bf16; fp32 on a CPU without bf16,
+            fp16 on a GPU).
         mean_tracks: tracks output per frame, on average (graph size and association work).
     """
 
@@ -303,7 +304,8 @@ def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Pa
                  device: str = "cpu", seed: int = 0, calibration: str | Path | None = None) -> dict[str, Engine]:
     """Engines sharing one network: ``"fp32-eager"`` (the unoptimised reference), or a precision mode of
     ``gsdt_core.precision.PRECISION_MODES`` (fused copies: ``fp32``, ``bf16``, ``bf16-mixed`` = bf16 encoder with
-    graph, GNN and heads in fp32, ``auto`` = bf16-mixed where bf16 is fast, as the service runs, ``int8`` = the
+    graph, GNN and heads in fp32, ``auto`` = as the service runs (int8 with the weights' artefact, else bf16-mixed
+    where bf16 is fast, else fp32), ``int8`` = the
     light backbone quantized with the weights' calibration ``calibration``, default ``W.int8.pt`` beside
     ``weights``), optionally with ``"+compile"`` (the backbone through ``torch.compile``); see ``parse_variant``.
 
@@ -325,11 +327,13 @@ def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Pa
         else:
             precision, mixed, compile = parse_variant(v)
             calib: str | Path | None = None
-            if precision == "int8":
-                if weights is None:
-                    raise ValueError("the int8 variant needs trained weights and their calibration artefact; "
-                                     "a randomly initialised network has none")
+            if precision == "int8" and weights is None:
+                raise ValueError("the int8 variant needs trained weights and their calibration artefact; "
+                                 "a randomly initialised network has none")
+            if precision in ("int8", "auto") and weights is not None:  # auto: int8 where the artefact is there
                 calib = calibration if calibration is not None else default_calibration_path(Path(weights))
+                if precision == "auto" and not Path(calib).is_file():
+                    calib = None
             engines[v] = Engine(model, device, precision, description, optimize=True, compile=compile, mixed=mixed,
                                 calibration=calib)
     return engines

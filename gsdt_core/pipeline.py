@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -248,16 +249,44 @@ class StreamState:
         return state
 
 
+def _auto_int8(model: GSDT, device: torch.device, calibration: Calibration | str | Path,
+               fused: bool) -> tuple[str, Calibration | str | Path | None]:
+    """What ``auto`` runs when the weights have an int8 calibration: ``("int8", calibration)`` on a CPU with
+    oneDNN's quantized engine, for the light (MobileNetV2) backbone on the fused path; else ``("auto", None)``,
+    the float path. An artefact that does not fit the weights (unreadable, made for other weights) is passed
+    over with a warning rather than refused, as ``int8`` refuses it: ``auto`` promises the fastest mode that
+    works, and the float path still does.
+
+    Why int8 comes first: on the bundled model it keeps HOTA within 1 point of fp32 on every validation view and
+    its step is the fastest on both CPUs measured (AMX: 29.0 frames/s against 24.8 for bf16-mixed; AVX2 without
+    bf16: 19.1 against 10.9 for fp32; README, "Performance").
+    """
+    from gsdt_core.models.backbones.mobilenet import MobileNetV2Backbone
+    from gsdt_core.quantization import CalibrationError, int8_supported
+
+    if device.type != "cpu" or not fused or not int8_supported() \
+            or not isinstance(model.backbone, MobileNetV2Backbone):
+        return "auto", None
+    if isinstance(calibration, Calibration):
+        return "int8", calibration
+    try:
+        return "int8", load_calibration(Path(calibration), model.backbone)
+    except CalibrationError as exc:
+        warnings.warn(f"precision auto: int8 passed over ({exc}); running the float path", stacklevel=3)
+        return "auto", None
+
+
 class Engine:
     """A loaded network shared by every stream, and the batched per-frame step.
 
     Args:
         model: the network (moved to ``device`` and put in eval mode here).
         device: ``"cpu"`` or ``"cuda"``.
-        precision: ``"fp32"``, ``"bf16"``, ``"fp16"``, ``"int8"`` or ``"auto"`` (bf16 where the hardware runs it
-            fast).
+        precision: ``"fp32"``, ``"bf16"``, ``"fp16"``, ``"int8"`` or ``"auto"``: int8 on a CPU where a
+            ``calibration`` fitting the light weights is given (:func:`_auto_int8`), else bf16 where the hardware
+            runs it fast, else fp32.
         weights_description: what was loaded, for logs and ``/readyz``.
-        calibration: int8 only (and needed there): the backbone's calibration (``gsdt_core.quantization``), or
+        calibration: int8 (needed there) and auto: the backbone's calibration (``gsdt_core.quantization``), or
             the path of its artefact; checked against the weights here.
 
     Raises:
@@ -270,6 +299,8 @@ class Engine:
                  calibration: Calibration | str | Path | None = None) -> None:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
+        if precision.strip().lower() == "auto" and calibration is not None:
+            precision, calibration = _auto_int8(self.model, self.device, calibration, optimize and not compile)
         self.precision: Precision = resolve_precision(precision, self.device)
         self.weights_description = weights_description
         self.calibration: Calibration | None = None
@@ -329,15 +360,18 @@ class Engine:
         """Load a checkpoint (ours or a released GSDT one); ``None`` loads the bundled default model.
 
         ``calibration``: int8's artefact; None: ``W.int8.pt`` beside the weights ``W.pt`` (where
-        ``gsdt quantize`` writes by default; the bundled model has its own).
+        ``gsdt quantize`` writes by default; the bundled model has its own). ``auto`` runs int8 where that
+        artefact exists and fits (see ``Engine``), else the float path.
         """
         path = Path(weights) if weights is not None else default_weights_path()
         model, report = load_checkpoint(path, map_location="cpu")
         if input_size is not None:
             model.config = model.config.replace(input_width=input_size[0], input_height=input_size[1])
         desc = f"{path} ({report.source_format}, config '{report.config.name}')"
-        if calibration is None and precision.strip().lower() == "int8":
+        if calibration is None and precision.strip().lower() in ("int8", "auto"):
             calibration = default_calibration_path(path)
+            if precision.strip().lower() == "auto" and not calibration.is_file():
+                calibration = None  # auto without an artefact: the float path (bf16-mixed or fp32)
         return cls(model, device, precision, desc, optimize=optimize, compile=compile, mixed=mixed,
                    calibration=calibration)
 

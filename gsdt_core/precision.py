@@ -24,7 +24,9 @@ class Precision:
 
 
 def cpu_has_fast_bf16() -> bool:
-    """True when this CPU has native bf16 matrix units (AMX or AVX-512 BF16), as oneDNN reports them."""
+    """True when oneDNN runs bf16 convolutions on this CPU: AVX-512 (BW, VL, DQ; natively with AVX512-BF16 or
+    AMX) or AVX-NE-CONVERT. An AVX2-only CPU (e.g. AMD Zen 3) has no bf16 path at all: ``bf16`` is refused there
+    and ``auto`` does not choose it."""
     import torch
 
     try:
@@ -50,6 +52,11 @@ def resolve_precision(name: str, device: torch.device) -> Precision:
             raise ValueError(f"int8 inference runs on the CPU (oneDNN), not on {device.type}; use bf16 or fp16 there")
         return Precision("int8", None, channels_last=True)
     if name == "bf16":
+        if device.type == "cpu" and not cpu_has_fast_bf16():
+            raise ValueError(
+                "bf16 is not available on this CPU: oneDNN's bf16 convolutions need AVX-512 (BW, VL, DQ), AMX or "
+                f"AVX-NE-CONVERT, and PyTorch reports {torch.backends.cpu.get_cpu_capability()}; use auto, fp32 "
+                "or int8")
         return Precision("bf16", torch.bfloat16, channels_last=True)
     if name == "fp16":
         if device.type != "cuda":

@@ -87,6 +87,8 @@ def _quiet() -> Iterator[None]:
         warnings.filterwarnings("ignore", category=DeprecationWarning)
         warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.ao\.quantization.*")
         warnings.filterwarnings("ignore", message=r".*torch\.ao\.quantization.*")
+        # and quantized tensor creation warns the same way, from C++, whenever a converted conv packs its weights
+        warnings.filterwarnings("ignore", message=r"torch\.quantize_per_tensor", category=UserWarning)
         yield
 
 

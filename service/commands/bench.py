@@ -1,6 +1,6 @@
-"""``gsdt bench``: model-only speed per stage against the machine's bf16 matmul peak, and end-to-end service
-throughput / latency / memory with 1, 4 and 16 streams over REST and WebSocket; every figure beside the fp32
-eager baseline measured in the same run."""
+"""``gsdt bench``: model-only speed per stage against the machine's matmul peak (bf16; fp32 on a CPU without
+bf16), and end-to-end service throughput / latency / memory with 1, 4 and 16 streams over REST and WebSocket;
+every figure beside the fp32 eager baseline measured in the same run."""
 
 from __future__ import annotations
 
@@ -35,13 +35,14 @@ def _ints(text: str) -> list[int]:
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "bench",
-        help="benchmark the model (per stage, vs the bf16 or, on a GPU, fp16 matmul peak) and the service (1/4/16 "
-        "streams)",
+        help="benchmark the model (per stage, vs the bf16 matmul peak; fp32 on a CPU without bf16, fp16 on a "
+        "GPU) and the service (1/4/16 streams)",
         description="Model-only frames/s and per-stage ms for the paper configuration (DLA-34 + DCN, 3 GraphConv, "
-        "1088x608) and the light default, the achieved GFLOP/s as a fraction of a bf16 matmul peak measured in "
-        "the same run, then end-to-end service throughput and p50/p95/p99 latency (a uvicorn server on "
-        "127.0.0.1 in a subprocess, light model) with 1, 4 and 16 streams over REST and WebSocket, and the "
-        "server's resident memory. Every figure has the fp32 eager baseline beside it.",
+        "1088x608) and the light default, the achieved GFLOP/s as a fraction of a bf16 matmul peak (fp32 on a CPU "
+        "without bf16, fp16 on a GPU) measured in the same run, then end-to-end service throughput and "
+        "p50/p95/p99 latency (a uvicorn server on 127.0.0.1 in a subprocess, light model) with 1, 4 and 16 "
+        "streams over REST and WebSocket, and the server's resident memory. Every figure has the fp32 eager "
+        "baseline beside it.",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
     p.add_argument("--quick", action="store_true",
@@ -51,10 +52,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
     p.add_argument("--variants", default="fp32-eager,bf16,int8,auto",
                    help="engines to compare; fp32-eager is the unoptimised reference, the precision modes (fp32, "
-                   "bf16, bf16-mixed: bf16 encoder, graph, GNN and heads in fp32, auto: bf16-mixed where bf16 is "
-                   "fast, as the service runs) the fast path, +compile adds torch.compile of the backbone, "
+                   "bf16, bf16-mixed: bf16 encoder, graph, GNN and heads in fp32, auto: as the service runs, int8 "
+                   "where the weights have their calibration artefact, else bf16-mixed where bf16 is fast, else "
+                   "fp32) the fast path, +compile adds torch.compile of the backbone, "
                    "e.g. bf16+compile, int8: the light backbone quantized (light config with weights only; "
-                   "its calibration artefact W.int8.pt beside the weights, or --calibration); the last one "
+                   "its calibration artefact W.int8.pt beside the weights, or --calibration); a variant "
+                   "this machine cannot run (bf16 on an AVX2-only CPU) is skipped with its reason; the last one "
                    "is the headline figure and the one the service part runs (default fp32-eager,bf16,int8,auto)")
     p.add_argument("--calibration", default=None, metavar="W.int8.pt",
                    help="int8's calibration artefact (default: W.int8.pt beside the light weights)")
@@ -175,8 +178,14 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--device {args.device}: torch {torch.__version__} sees no CUDA device")
     if args.batch < 1:
         raise ValueError(f"--batch must be at least 1, got {args.batch}")
-    peak_dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
-    peak_name = "fp16" if device.type == "cuda" else "bf16"
+    # The peak the fractions are of: the GPU's fp16, the CPU's bf16 where oneDNN runs bf16, else (an AVX2-only
+    # CPU) fp32, the fastest float matmul that machine has.
+    if device.type == "cuda":
+        peak_dtype, peak_name = torch.float16, "fp16"
+    elif cpu_has_fast_bf16():
+        peak_dtype, peak_name = torch.bfloat16, "bf16"
+    else:
+        peak_dtype, peak_name = torch.float32, "fp32"
     quick = args.quick
     light_frames = args.frames or (4 if quick else 10)
     paper_frames = args.paper_frames or (1 if quick else 2)
@@ -231,20 +240,19 @@ def run(args: argparse.Namespace) -> int:
             if args.light_input:
                 cfg = cfg.replace(input_width=args.light_input[0], input_height=args.light_input[1])
             frames, weights = light_frames, light_weights
-        # int8 quantizes the light MobileNetV2 backbone with a calibration made for trained weights: not for the
-        # paper configuration's DLA-34 nor for a random network (reported as skipped).
-        usable = [v for v in variants if v == "fp32-eager" or parse_variant(v)[0] != "int8"] \
-            if v_skip_int8(name, weights, device, args.calibration) else variants
-        skipped = [v for v in variants if v not in usable]
+        # What this machine and configuration cannot run is reported as skipped, with the reason.
+        reasons = {v: r for v in variants
+                   if (r := unavailable_variant(v, name, weights, device, args.calibration)) is not None}
+        usable = [v for v in variants if v not in reasons]
+        skipped = list(reasons)
         log(f"{name} {cfg.input_width}x{cfg.input_height}: {frames} frames x {len(usable)} variants"
-            + (f" ({', '.join(skipped)} skipped: light weights with a calibration artefact on a CPU only)"
-               if skipped else ""))
+            + "".join(f"; {v} skipped: {r}" for v, r in reasons.items()))
         engines = make_engines(cfg, usable, weights=weights, device=str(device), calibration=args.calibration)
         # Counted once per kind of engine: the eager reference runs every head densely, the fast path three of
         # the four heads at the peaks only (gsdt_core.flops.count_flops).
         gflops: dict[bool, float] = {}
         entry: dict[str, Any] = {"input": list(cfg.input_size), "weights": weights or "random init",
-                                 "variants": {}, "skipped_variants": skipped}
+                                 "variants": {}, "skipped_variants": skipped, "skipped_reasons": reasons}
         for v, engine in engines.items():
             label = v if not v.startswith("auto") else v.replace("auto", f"auto({engine.precision_mode})", 1)
             # Random init: every variant gets the same load, the 15 best peaks of each frame as detections.
@@ -424,12 +432,24 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def v_skip_int8(config_name: str, weights: str | None, device: Any, calibration: str | None) -> bool:
-    """int8 is measured on the light configuration with trained weights and their calibration artefact
-    (``calibration``, or ``W.int8.pt`` beside the weights) on a CPU only."""
+def unavailable_variant(variant: str, config_name: str, weights: str | None, device: Any,
+                        calibration: str | None) -> str | None:
+    """Why ``variant`` cannot be measured here, or None: int8 needs the light configuration with trained weights
+    and their calibration artefact (``calibration``, or ``W.int8.pt`` beside the weights) on a CPU; bf16 on a CPU
+    needs oneDNN's bf16 convolutions (not on an AVX2-only CPU)."""
+    from gsdt_core.bench import parse_variant
+    from gsdt_core.precision import cpu_has_fast_bf16
     from gsdt_core.quantization import default_calibration_path
 
-    if config_name != "light" or weights is None or getattr(device, "type", str(device)) != "cpu":
-        return True
-    path = Path(calibration) if calibration else default_calibration_path(Path(weights))
-    return not path.is_file()
+    if variant == "fp32-eager":
+        return None
+    precision = parse_variant(variant)[0]
+    on_cpu = getattr(device, "type", str(device)) == "cpu"
+    if precision == "int8":
+        if config_name != "light" or weights is None or not on_cpu:
+            return "light weights with a calibration artefact on a CPU only"
+        path = Path(calibration) if calibration else default_calibration_path(Path(weights))
+        return None if path.is_file() else f"no calibration artefact at {path} (gsdt quantize makes it)"
+    if precision == "bf16" and on_cpu and not cpu_has_fast_bf16():
+        return "this CPU has no oneDNN bf16 convolutions (AVX-512 BW/VL/DQ, AMX or AVX-NE-CONVERT)"
+    return None

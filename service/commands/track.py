@@ -149,9 +149,12 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     engine = Engine.load(args.weights, device=args.device, input_size=size, precision=precision, mixed=mixed,
                          calibration=args.calibration)
     live = source.live
+    # Build the fused (or int8) network and create oneDNN's primitives on throwaway streams before the first
+    # frame, as the service does at start-up, so that frames/s is the tracking rate and not the start-up.
+    warmup_s = engine.warmup(frames=1)
     print(f"gsdt track: model {engine.weights_description}; input {engine.config.input_width}x"
-          f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device}; source "
-          f"{source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
+          f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device} (ready in "
+          f"{warmup_s:.1f} s); source {source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
     fps = args.fps or source.fps or 30.0
     options = StreamOptions(fps=fps, layer=args.layer, **threshold_options(args))
     previous = signal.getsignal(signal.SIGTERM)

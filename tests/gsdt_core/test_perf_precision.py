@@ -15,7 +15,13 @@ from gsdt_core.bench import detecting_model
 from gsdt_core.config import light_config
 from gsdt_core.models.factory import build_model
 from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
+from gsdt_core.precision import cpu_has_fast_bf16, resolve_precision
+from gsdt_core.quantization import default_calibration_path, int8_supported
 from gsdt_core.weights import DEFAULT_WEIGHTS
+
+# bf16 on a CPU needs oneDNN's bf16 convolutions: an AVX2-only CPU (AMD Zen 3, say) has none, and refuses it
+needs_bf16 = pytest.mark.skipif(not cpu_has_fast_bf16(), reason="this CPU has no oneDNN bf16 convolutions "
+                                "(AVX-512 BW/VL/DQ, AMX or AVX-NE-CONVERT): bf16 is refused here")
 
 SAMPLE = Path(__file__).resolve().parents[2] / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179" / "img1"
 
@@ -34,6 +40,42 @@ def test_auto_precision_falls_back_to_fp32_without_fast_bf16(monkeypatch: pytest
     assert precision.resolve_precision("auto", torch.device("cpu")).name == "fp32"
     monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: True)
     assert precision.resolve_precision("auto", torch.device("cpu")).name == "bf16"
+
+
+@pytest.mark.skipif(cpu_has_fast_bf16(), reason="checks the refusal on a CPU without oneDNN bf16")
+def test_bf16_on_a_cpu_without_it_is_refused_with_the_reason() -> None:
+    """Asked for explicitly, bf16 fails when the engine is made, saying why and what to use, not in the first
+    convolution with oneDNN's message; ``auto`` does not choose it."""
+    with pytest.raises(ValueError, match=r"bf16 is not available on this CPU: .*AVX-512.*; use auto, fp32 or int8"):
+        resolve_precision("bf16", torch.device("cpu"))
+    cfg = light_config().replace(input_width=160, input_height=128, name="t-light")
+    with pytest.raises(ValueError, match="bf16 is not available on this CPU"):
+        Engine(build_model(cfg), precision="bf16", mixed=True)
+    assert Engine(build_model(cfg), precision="auto", mixed=True).precision_mode == "fp32"
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file() or not int8_supported(),
+                    reason="needs the bundled weights and oneDNN's quantized engine")
+def test_auto_runs_int8_where_the_weights_have_their_calibration(tmp_path: Path) -> None:
+    """``auto`` on a CPU: int8 with the bundled weights (their artefact lies beside them); the same weights
+    copied without it, or with an artefact made for other weights, run the float path (with a warning for the
+    latter), where ``int8`` itself refuses."""
+    import shutil
+
+    from gsdt_core.quantization import CalibrationError
+
+    assert Engine.load(None, precision="auto").precision_mode == "int8"
+    alone = tmp_path / "alone.pt"
+    shutil.copyfile(DEFAULT_WEIGHTS, alone)
+    float_mode = "bf16-mixed" if cpu_has_fast_bf16() else "fp32"
+    assert Engine.load(alone, precision="auto", mixed=True).precision_mode == float_mode
+    other = Engine.from_config(light_config(), precision="fp32")  # a random network: other backbone weights
+    with pytest.warns(UserWarning, match="precision auto: int8 passed over .*other weights"):
+        engine = Engine(other.model, precision="auto", mixed=True,
+                        calibration=default_calibration_path(DEFAULT_WEIGHTS))
+    assert engine.precision_mode == float_mode
+    with pytest.raises(CalibrationError):
+        Engine(other.model, precision="int8", calibration=default_calibration_path(DEFAULT_WEIGHTS))
 
 
 def _tracks(results: list[FrameResult]) -> list[list[tuple[int, str, tuple[float, ...], float]]]:
@@ -119,6 +161,7 @@ def _write_mot(results: list[list[tuple]], path: Path) -> Path:
     return path
 
 
+@needs_bf16
 def test_bf16_and_fp32_paths_give_the_same_tracks_on_real_frames(tmp_path: Path) -> None:
     frames = [cv2.imread(str(p)) for p in sorted(SAMPLE.glob("*.jpg"))]  # the whole 39-frame clip
     fp32, bf16, options = _engine_pair()
@@ -161,6 +204,7 @@ def test_optimised_fp32_engine_tracks_as_the_eager_reference(frames: list[np.nda
     assert "graph_gnn" in fast.step(sf, frames[6]).timings_ms
 
 
+@needs_bf16
 def test_mixed_keeps_heads_and_neck_in_fp32(frames: list[np.ndarray]) -> None:
     cfg = light_config().replace(input_width=160, input_height=128, name="t-light")
     engine = Engine(build_model(cfg), precision="bf16", mixed=True)
@@ -196,23 +240,30 @@ def test_bench_json_quick_prints_the_required_keys(capsys: pytest.CaptureFixture
             assert isinstance(entry[key], float) and entry[key] > 0, (name, key)
         assert {"image_decode", "letterbox", "backbone", "graph_gnn", "heads_decode", "association"} \
             <= set(entry["stage_ms"])
-        # int8 beside the baseline on the light model (bundled weights and their calibration), skipped on paper
-        expected = {"fp32-eager", "bf16", "auto"} | ({"int8"} if name == "light" else set())
+        # int8 beside the baseline on the light model (bundled weights and their calibration), skipped on paper;
+        # bf16 where this CPU runs it, else skipped with the reason
+        bf16 = {"bf16"} if cpu_has_fast_bf16() else set()
+        expected = {"fp32-eager", "auto"} | bf16 | ({"int8"} if name == "light" else set())
         assert set(entry["variants"]) == expected, name
-        assert entry["skipped_variants"] == ([] if name == "light" else ["int8"])
+        assert set(entry["skipped_variants"]) == {"bf16", "int8"} - expected
+        assert set(entry["skipped_reasons"]) == set(entry["skipped_variants"])
+        assert all(isinstance(r, str) and r for r in entry["skipped_reasons"].values())
         assert entry["baseline"]["variant"] == "fp32-eager"
         # the fast path's FLOPs are its own (three heads at the peaks only), not the eager reference's
-        assert entry["variants"]["bf16"]["gflop_per_frame"] < entry["baseline"]["gflop_per_frame"]
+        assert entry["variants"]["auto"]["gflop_per_frame"] < entry["baseline"]["gflop_per_frame"]
+    # auto as the service runs it: int8 on the light model (its artefact is bundled), the float path on paper
+    assert report["configs"]["light"]["variants"]["auto"]["variant"] == "auto(int8)"
+    assert report["peak_dtype"] == ("bf16" if cpu_has_fast_bf16() else "fp32")
 
 
 def test_bench_batches_streams_and_gives_frames_per_stream(capsys: pytest.CaptureFixture[str]) -> None:
     from service.cli import main
 
     code = main(["bench", "--json", "--skip-service", "--configs", "light", "--light-input", "128x96",
-                 "--variants", "bf16", "--frames", "1", "--batch", "3", "--peak-seconds", "0.2"])
+                 "--variants", "auto", "--frames", "1", "--batch", "3", "--peak-seconds", "0.2"])
     assert code == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["batch"] == 3 and report["device"] == "cpu" and report["peak_dtype"] == "bf16"
+    assert report["batch"] == 3 and report["device"] == "cpu"
     for res in report["configs"]["light"]["variants"].values():
         assert res["batch"] == 3
         assert res["extra"]["fps_per_stream"] == pytest.approx(res["model_fps"] / 3)

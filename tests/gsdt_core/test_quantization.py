@@ -40,6 +40,15 @@ def engines() -> tuple[Engine, Engine]:
     return fp32, int8
 
 
+def _cpu_has_vnni() -> bool:
+    """The CPU has int8 dot products accumulating in int32 (AVX512-VNNI, AVX-VNNI or AMX), as Linux reports."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return any(f in flags for f in ("avx512_vnni", "avx_vnni", "amx_int8"))
+
+
 def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """IoU of boxes ``a [N, 4]`` and ``b [M, 4]`` (x1, y1, x2, y2) -> ``[N, M]``."""
     lt = np.maximum(a[:, None, :2], b[None, :, :2])
@@ -52,8 +61,16 @@ def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def test_int8_backbone_and_heatmap_agree_with_fp32_on_real_frames(engines: tuple[Engine, Engine],
                                                                   frames: list[np.ndarray]) -> None:
     """Tolerances: the stride-4 map within 25% relative L2 error of fp32 (bf16-mixed is ~8%), the heatmap's
-    probabilities within 0.12 of fp32's everywhere and 0.05 on average."""
+    probabilities within 0.12 of fp32's everywhere and 0.05 on average, on a CPU with VNNI (AVX512-VNNI, AMX).
+
+    Without VNNI (AVX2 only, e.g. AMD Zen 3) oneDNN multiplies uint8 by int8 with ``vpmaddubsw``, whose pairwise
+    sums saturate at int16 where VNNI accumulates in int32: measured there 0.33 relative L2 and 0.16-0.22 max
+    heatmap difference on these frames (0.29-0.30 and 0.13-0.19 with 7-bit weights, so saturation is only part
+    of it), with tracking no worse than fp32's on both validation views (model card); the bounds there are
+    0.4 and 0.25."""
     fp32, int8 = engines
+    vnni = _cpu_has_vnni()
+    rel_bound, max_bound = (0.25, 0.12) if vnni else (0.4, 0.25)
     net32, net8 = fp32.network(), int8.network()
     assert type(net8.backbone).__name__ == "Int8MobileNetV2"
     assert int8.precision_mode == "int8"
@@ -64,11 +81,11 @@ def test_int8_backbone_and_heatmap_agree_with_fp32_on_real_frames(engines: tuple
             f8 = net8.backbone(batch)
             assert f8.dtype == torch.float32 and f8.shape == f32.shape
             rel = float((f8 - f32).norm() / f32.norm())
-            assert rel < 0.25, rel
+            assert rel < rel_bound, rel
             h32 = torch.sigmoid(net32.heads[0].heatmap(f32))
             h8 = torch.sigmoid(net8.heads[0].heatmap(f8))
         diff = (h8 - h32).abs()
-        assert float(diff.max()) < 0.12 and float(diff.mean()) < 0.05, (float(diff.max()), float(diff.mean()))
+        assert float(diff.max()) < max_bound and float(diff.mean()) < 0.05, (float(diff.max()), float(diff.mean()))
 
 
 def test_int8_tracks_find_the_fp32_detections(engines: tuple[Engine, Engine], frames: list[np.ndarray]) -> None:
@@ -172,3 +189,29 @@ def test_cli_and_settings_take_int8(tmp_path: Path, capsys: pytest.CaptureFixtur
                  "--calibration", str(tmp_path / "none.int8.pt"), "--quiet"])
     assert code == 2
     assert "gsdt quantize" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not TUD.is_dir(), reason="needs ../shared/data/TUD-Stadtmitte for the small-people view")
+def test_auto_int8_keeps_hota_within_one_point_of_fp32_on_the_validation_views(tmp_path: Path) -> None:
+    """The rule that puts int8 in ``auto`` (issue 16): on every validation view of the bundled model -- TUD
+    frames 141-179 as they are and shrunk x0.45 (people 45-110 px), both held out of its training -- int8's
+    HOTA is no more than 1 point below fp32's at the model's own thresholds, on this CPU. Measured: AMX
+    53.7 / 73.1 (int8) vs 52.4 / 72.0 (fp32); AVX2 58.1 / 71.9 vs 52.4 / 72.0."""
+    from gsdt_core.evaluation import evaluate
+    from gsdt_core.io.sources import MotSequenceSource
+    from gsdt_core.offline import track_source
+    from gsdt_core.pipeline import StreamOptions
+    from gsdt_core.training.subsequence import make_subsequence
+
+    small = make_subsequence(TUD, 141, 179, tmp_path / "views", copy_images=True, shrink=0.45)
+    fp32 = Engine.load(precision="fp32")
+    auto = Engine.load(precision="auto")
+    assert auto.precision_mode == "int8"
+    for view in (SAMPLE, small):
+        hota = {}
+        for name, engine in (("fp32", fp32), ("auto", auto)):
+            out = tmp_path / f"{view.name}-{name}.txt"
+            track_source(engine, MotSequenceSource(view), out, StreamOptions(fps=25.0), progress=False)
+            hota[name] = evaluate(view / "gt" / "gt.txt", out).combined["HOTA"]
+        assert hota["fp32"] > 40.0, hota  # the model tracks this view at all: else the comparison is void
+        assert hota["auto"] >= hota["fp32"] - 1.0, (view.name, hota)

@@ -9,6 +9,7 @@ import pytest
 
 from gsdt_core.models.checkpoint import save_checkpoint
 from gsdt_core.pipeline import Engine
+from gsdt_core.precision import cpu_has_fast_bf16
 from service.engine import load_engine
 from service.settings import Settings
 
@@ -27,8 +28,15 @@ def _tracks(engine: Engine, images: list[np.ndarray]) -> list[list[tuple[int, tu
     return [[(t.track_id, tuple(round(v, 3) for v in t.box)) for t in engine.step(state, im).tracks] for im in images]
 
 
-@pytest.mark.parametrize("mode,expected", [("fp32", "fp32"), ("bf16-mixed", "bf16-mixed"), ("bf16", "bf16")])
+# auto on weights without an int8 calibration beside them: the float path
+@pytest.mark.parametrize("mode,expected", [("fp32", "fp32"), ("bf16-mixed", "bf16-mixed"), ("bf16", "bf16"),
+                                           ("auto", "bf16-mixed" if cpu_has_fast_bf16() else "fp32")])
 def test_precision_mode_reaches_the_engine(weights: Path, mode: str, expected: str) -> None:
+    if mode.startswith("bf16") and not cpu_has_fast_bf16():
+        # an AVX2-only CPU has no oneDNN bf16: the service refuses the setting at start-up, saying so
+        with pytest.raises(ValueError, match="bf16 is not available on this CPU"):
+            load_engine(Settings(weights=str(weights), precision=mode, warmup=False))
+        return
     engine = load_engine(Settings(weights=str(weights), precision=mode, warmup=False))
     assert engine.precision_mode == expected
 

@@ -13,7 +13,7 @@ from gsdt_core.letterbox import letterbox_image, prepare_frame
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import TrackletBatch
-from gsdt_core.precision import resolve_precision
+from gsdt_core.precision import Precision, cpu_has_fast_bf16, resolve_precision
 
 
 def _perturb_batchnorms(model: torch.nn.Module) -> None:
@@ -62,6 +62,8 @@ def test_fused_fp32_network_equals_the_reference(config, frames: list[np.ndarray
     paper_config().replace(input_width=128, input_height=96, num_gnn_layers=1, head_conv=32, emb_dim=16,
                            name="t-paper"),
 ], ids=["mobilenet", "dla34-dcn"])
+@pytest.mark.skipif(not cpu_has_fast_bf16(), reason="this CPU has no oneDNN bf16 convolutions (AVX-512 "
+                    "BW/VL/DQ, AMX or AVX-NE-CONVERT): bf16 is refused here")
 def test_bf16_network_stays_close_to_fp32(config, frames: list[np.ndarray]) -> None:
     torch.manual_seed(0)
     model = build_model(config).eval()
@@ -112,7 +114,10 @@ def test_the_device_part_of_a_step_needs_no_value_from_the_device(config, precis
     sampling grid are laid out on the host from the tracklet boxes, which the tracker keeps there."""
     torch.manual_seed(0)
     model = build_model(config).eval()
-    net = build_inference_net(model, resolve_precision(precision, torch.device("cpu"))).to("meta")
+    # the precision as resolve_precision makes it, without its check of this CPU (nothing runs on it here)
+    chosen = Precision("bf16", torch.bfloat16, channels_last=True) if precision == "bf16" \
+        else resolve_precision(precision, torch.device("cpu"))
+    net = build_inference_net(model, chosen).to("meta")
     assert isinstance(net, CollapsedGNN) == (precision == "fp32")
     meta = torch.device("meta")
     c, layer = model.channels, config.num_gnn_layers
