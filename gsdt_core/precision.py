@@ -66,11 +66,13 @@ def resolve_precision(name: str, device: torch.device) -> Precision:
 
 
 # What a user names (CLI --precision, GSDT_PRECISION): a precision, and "-mixed" to keep the graph, the GNN
-# layers, the heads (and MobileNetV2's FPN neck) in fp32 while the encoder runs in bf16/fp16. "auto" is
+# layers, the heads (and MobileNetV2's FPN neck) in fp32 while the encoder runs in bf16/fp16. "auto" is int8 on a
+# CPU where the light weights have a fitting calibration artefact (the Engine decides: pipeline._auto_int8), else
 # bf16-mixed where bf16 is fast (fp16-mixed on a GPU without bf16), else fp32: on TUD-Stadtmitte all-bf16 heads
 # moved HOTA by more than the 0.5 we allow, the mixed path did not (issue 6 note).
 # "int8": the light backbone quantized (static, calibrated: gsdt_core.quantization), the graph, GNN and heads in
-# fp32; it needs the weights' calibration artefact (``gsdt quantize``). Not part of "auto" (see README).
+# fp32; it needs the weights' calibration artefact (``gsdt quantize``). Part of "auto" where that artefact exists:
+# it keeps HOTA within 1 point of fp32 on the validation views and is the fastest step (README, "int8").
 PRECISION_MODES = ("auto", "fp32", "bf16", "bf16-mixed", "fp16", "fp16-mixed", "int8")
 
 # The one default of both front ends: the service (GSDT_PRECISION) and ``gsdt track --precision``, so that a file

@@ -21,9 +21,10 @@ class Settings(BaseSettings):
     device: str = Field(default="cpu", description="torch device, e.g. cpu or cuda:0")
     precision: str = Field(
         default=DEFAULT_PRECISION_MODE,
-        description="network precision (the default is gsdt track's too): auto (bf16 with fp32 heads where bf16 "
-        "is fast, else fp32), fp32, bf16, bf16-mixed, fp16, fp16-mixed, int8 (the light backbone quantized; needs "
-        "its calibration artefact)",
+        description="network precision (the default is gsdt track's too): auto (int8 on a CPU where the light "
+        "weights have their calibration artefact, else bf16 with fp32 heads where bf16 is fast, else fp32), "
+        "fp32, bf16, bf16-mixed, fp16, fp16-mixed, int8 (the light backbone quantized; needs its calibration "
+        "artefact)",
     )
     int8_calibration: str | None = Field(
         default=None,

@@ -47,11 +47,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--precision", default=DEFAULT_PRECISION_MODE, choices=list(PRECISION_MODES),
                    help=f"network precision (default {DEFAULT_PRECISION_MODE}, the service's GSDT_PRECISION default, "
-                   "so that `gsdt stream` to a default server writes the same rows; auto: bf16 with fp32 heads where "
-                   "the CPU/GPU runs bf16 fast, else fp32; int8: the light backbone quantized, with the weights' "
+                   "so that `gsdt stream` to a default server writes the same rows; auto: int8 on a CPU where the "
+                   "weights have their calibration artefact, else bf16 with fp32 heads where the CPU/GPU runs bf16 "
+                   "fast, else fp32; int8: the light backbone quantized, with the weights' "
                    "`gsdt quantize` artefact)")
     p.add_argument("--calibration", default=None, metavar="W.int8.pt",
-                   help="int8: the calibration artefact (default: W.int8.pt beside the weights W.pt)")
+                   help="int8 and auto: the calibration artefact (default: W.int8.pt beside the weights W.pt)")
     p.add_argument("--layer", type=int, default=None, help="heads of this GNN layer (default: the last; 0: pre-GNN)")
     add_threshold_flags(p)
     p.add_argument("--input-size", default=None, metavar="WxH", help="network input size (default: the model's)")
