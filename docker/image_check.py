@@ -13,6 +13,7 @@ import importlib.metadata as md
 import os
 import shutil
 import sys
+from pathlib import Path
 
 BUILD_TOOLS = ("gcc", "cc", "c++", "g++", "clang", "ld", "as", "make")
 
@@ -57,11 +58,27 @@ def check_model(required: bool) -> bool:
 
     if DEFAULT_WEIGHTS.is_file():
         ok(f"bundled model: {DEFAULT_WEIGHTS} ({DEFAULT_WEIGHTS.stat().st_size / 1e6:.1f} MB)")
+        check_calibration(DEFAULT_WEIGHTS)
         return True
     if required:
         fail(f"the bundled model {DEFAULT_WEIGHTS} is missing")
     print(f"image-check: WARN no bundled model at {DEFAULT_WEIGHTS}: the container needs GSDT_WEIGHTS", flush=True)
     return False
+
+
+def check_calibration(weights: Path) -> None:
+    """The bundled model's int8 artefact is in the image and fits its weights: without it the default precision
+    (auto) would quietly run the float path, at about half the speed on a CPU."""
+    from gsdt_core.models.checkpoint import load_checkpoint
+    from gsdt_core.quantization import CalibrationError, default_calibration_path, load_calibration
+
+    path = default_calibration_path(weights)
+    try:
+        model, _ = load_checkpoint(weights, map_location="cpu")
+        load_calibration(path, model.backbone)
+    except CalibrationError as exc:
+        fail(f"the bundled model's int8 calibration: {exc}")
+    ok(f"int8 calibration of the bundled model: {path} fits its weights (auto runs int8 on the CPU)")
 
 
 def check_no_build_tools() -> None:
