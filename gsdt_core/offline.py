@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import queue
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,6 +17,7 @@ from tqdm import tqdm
 from gsdt_core.io.mot import MotResultWriter
 from gsdt_core.io.sources import FrameSource
 from gsdt_core.io.video import AnnotatedVideoWriter
+from gsdt_core.letterbox import PreparedFrame
 from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
 
 
@@ -88,6 +91,49 @@ class Progress:
             self._bar = None
 
 
+PREFETCH_FRAMES = 2  # frames read and resized ahead of the step: bounded, so a long video holds no more
+
+
+def prefetched(engine: Engine, source: FrameSource) -> Generator[tuple[int, np.ndarray, PreparedFrame], None, None]:
+    """``(frame_index, BGR image [H, W, 3], the image resized for the network)`` of ``source`` in order, read,
+    decoded and resized (``Engine.prepare``) on a reader thread up to ``PREFETCH_FRAMES`` ahead, while the
+    step runs the frame before: OpenCV's decode and resize release the GIL, so on 2 cores they fill the gaps the
+    network leaves. A reader error is raised here, at the frame it stopped at; closing the generator (the
+    loop ends, Ctrl-C) stops the reader."""
+    frames: queue.Queue[tuple[int, np.ndarray, PreparedFrame] | BaseException | None] = \
+        queue.Queue(maxsize=PREFETCH_FRAMES)
+    stop = threading.Event()
+
+    def put(item: tuple[int, np.ndarray, PreparedFrame] | BaseException | None) -> bool:
+        while not stop.is_set():
+            try:
+                frames.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def read() -> None:
+        try:
+            for index, image in source:
+                if not put((index, image, engine.prepare(image))):
+                    return
+            put(None)
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer, which raises it
+            put(exc)
+
+    reader = threading.Thread(target=read, name="gsdt-track-reader", daemon=True)
+    reader.start()
+    try:
+        while (item := frames.get()) is not None:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        reader.join(timeout=5.0)
+
+
 def track_source(engine: Engine, source: FrameSource, output: Path, options: StreamOptions,
                  save_video: Path | None = None, progress: bool = True,
                  on_result: Callable[[FrameResult], None] | None = None,
@@ -105,11 +151,14 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
     interrupted = False
     start = time.perf_counter()
     bar = Progress(source.name, source.num_frames, progress)
+    # a live source has its own reader (and may drop stale frames): no frames are held ahead of it
+    frames: Generator[tuple[int, np.ndarray, np.ndarray | PreparedFrame], None, None] = \
+        ((i, im, im) for i, im in source) if source.live else prefetched(engine, source)
     try:
         with MotResultWriter(output) as writer:
             try:
-                for frame_index, image in source:
-                    result = engine.step(state, image)
+                for frame_index, image, prepared in frames:
+                    result = engine.step(state, prepared)
                     boxes = np.array([t.box for t in result.tracks], dtype=np.float64).reshape(-1, 4)
                     ltwh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
                     writer.write_frame(frame_index, np.array([t.track_id for t in result.tracks], dtype=np.int64),
@@ -128,6 +177,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                 interrupted = True
             rows = writer.rows_written
     finally:
+        frames.close()  # stops the reader thread
         bar.close()
         if video is not None:
             video.close()
