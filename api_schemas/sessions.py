@@ -6,6 +6,10 @@ from datetime import datetime
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+# A stream's network input, pixels a side: the backbone's stride (32) divides it; a service caps it below the
+# engine's own limit so that one stream cannot ask for a frame many times the default's cost.
+MIN_INPUT_SIDE, MAX_INPUT_SIDE = 64, 1920
+
 
 class SessionOptions(BaseModel):
     """Optional body of ``POST /v1/sessions``: the stream's frame rate, model layer and thresholds."""
@@ -69,6 +73,25 @@ class SessionOptions(BaseModel):
     max_lost_seconds: float | None = Field(
         default=None, gt=0.0, le=600.0, description="how long a lost track is kept; null: the default"
     )
+    input_size: tuple[int, int] | None = Field(
+        default=None,
+        description="the network input [width, height] this stream's frames are letterboxed to, each a multiple "
+        f"of 32 in {MIN_INPUT_SIDE}..{MAX_INPUT_SIDE}; null: the server's (GSDT_INPUT_SIZE, else the model's, "
+        "768x576 for the bundled one). 512x384 suits near-field cameras (people taller than ~150 px) and runs "
+        "~1.5x faster; small, far people want the default (the model card's \"Input size\")",
+        examples=[[512, 384]],
+    )
+
+    @model_validator(mode="after")
+    def _input_size_fits_the_network(self) -> SessionOptions:
+        if self.input_size is not None and not all(
+            MIN_INPUT_SIDE <= v <= MAX_INPUT_SIDE and v % 32 == 0 for v in self.input_size
+        ):
+            raise ValueError(
+                f"input_size {list(self.input_size)}: expected [width, height], each a multiple of 32 in "
+                f"{MIN_INPUT_SIDE}..{MAX_INPUT_SIDE}"
+            )
+        return self
 
     @model_validator(mode="after")
     def _thresholds_in_order(self) -> SessionOptions:

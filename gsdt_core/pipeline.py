@@ -42,6 +42,7 @@ PAPER_DET_THRESH = 0.4  # the paper: a new track from a detection scoring above 
 TRACKER_KEYS: tuple[str, ...] = ("det_thresh", "high_thresh", "new_track_thresh", "part_height_ratio",
                                  "part_containment", "part_similarity")
 _THRESHOLD_ORDER = ("det_thresh", "high_thresh", "new_track_thresh")
+MIN_INPUT_SIDE, MAX_INPUT_SIDE = 64, 2048  # a stream's network input, pixels a side (multiples of 32)
 
 
 def model_tracker_defaults(extras: dict) -> dict[str, float]:
@@ -98,6 +99,10 @@ class StreamOptions:
         iou_thresh: stage-2 IoU-distance match threshold (high and low detections).
         max_lost_seconds: how long a lost track is kept (default: 30 frames at 30 fps = 1 s).
         top_k: peaks decoded per frame.
+        input_size: the network input ``(width, height)`` this stream's frames are letterboxed to, multiples of
+            32 (None: the engine's, i.e. the checkpoint's or ``GSDT_INPUT_SIZE``). Streams of different sizes in
+            one batch run as one forward per size. See the model card's "Input size": 512x384 suits near-field
+            cameras (people above ~150 px) and runs ~1.5x faster than the default 768x576.
 
     Unset thresholds are resolved against set ones (:meth:`resolve`): a stream that sets only ``det_thresh``
     above the model's ``high_thresh`` gets ``high_thresh = new_track_thresh = det_thresh``, and so on; set
@@ -116,8 +121,16 @@ class StreamOptions:
     part_height_ratio: float | None = None
     part_containment: float | None = None
     part_similarity: float | None = None
+    input_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
+        if self.input_size is not None:
+            size = tuple(self.input_size)
+            if len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in size) \
+                    or not all(MIN_INPUT_SIDE <= v <= MAX_INPUT_SIDE and v % 32 == 0 for v in size):
+                raise ValueError(f"input_size must be (width, height), each a multiple of 32 in "
+                                 f"{MIN_INPUT_SIDE}..{MAX_INPUT_SIDE}, got {self.input_size!r}")
+            object.__setattr__(self, "input_size", size)  # a list (JSON, a snapshot) becomes the tuple
         if not (0.0 < self.fps <= 1000.0):
             raise ValueError(f"fps must be in (0, 1000], got {self.fps}")
         if self.max_lost_seconds is not None and not 0 <= self.max_lost_seconds <= 3600:
@@ -426,14 +439,20 @@ class Engine:
     def step(self, state: StreamState, image: np.ndarray | PreparedFrame) -> FrameResult:
         return self.step_batch([state], [image])[0]
 
-    def prepare(self, image: np.ndarray) -> PreparedFrame:
+    def prepare(self, image: np.ndarray, input_size: tuple[int, int] | None = None) -> PreparedFrame:
         """The part of a frame's letterbox that can run before its batch (resize, RGB): on the thread that
-        decoded it, say, so that the step itself only pads and scales it into the batch buffer.
+        decoded it, say, so that the step itself only pads and scales it into the batch buffer. ``input_size``:
+        the stream's (``StreamOptions.input_size``); None: the engine's.
 
         Raises:
             ValueError: not a BGR uint8 ``[H, W, 3]`` image.
         """
-        return prepare_frame(image, self.config.input_width, self.config.input_height)
+        width, height = input_size or (self.config.input_width, self.config.input_height)
+        return prepare_frame(image, width, height)
+
+    def input_size_of(self, state: StreamState) -> tuple[int, int]:
+        """The network input ``(width, height)`` of a stream: its own, else the engine's."""
+        return state.options.input_size or (self.config.input_width, self.config.input_height)
 
     def _layer_of(self, state: StreamState) -> int:
         return self.model.num_layers if state.options.layer is None else state.options.layer
@@ -454,7 +473,15 @@ class Engine:
             raise ValueError("a batch must not hold two frames of the same stream")
         if not states:
             return []
-        per_layer, boxes_lb, features, timings = self._detect(states, images)
+        sizes = [self.input_size_of(s) for s in states]
+        if len(set(sizes)) > 1:  # one forward per input size, the results back in the streams' order
+            merged: dict[int, FrameResult] = {}
+            for size in dict.fromkeys(sizes):
+                group = [i for i, s in enumerate(sizes) if s == size]
+                merged.update(zip(group, self.step_batch([states[i] for i in group], [images[i] for i in group]),
+                                  strict=True))
+            return [merged[i] for i in range(len(states))]
+        per_layer, boxes_lb, features, timings = self._detect(states, images, sizes[0])
 
         t4 = time.perf_counter()
         results: list[FrameResult] = []
@@ -480,30 +507,31 @@ class Engine:
             r.timings_ms = dict(timings)
         return results
 
-    def _detect(self, states: Sequence[StreamState], images: Sequence[np.ndarray | PreparedFrame]
+    def _detect(self, states: Sequence[StreamState], images: Sequence[np.ndarray | PreparedFrame],
+                size: tuple[int, int]
                 ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], list[Letterbox], torch.Tensor,
                            dict[str, float]]:
         """The network part of a step: letterbox, backbone, graph + GNN with the states' cached tracklets,
-        heads and peaks of every layer the states read.
+        heads and peaks of every layer the states read; every frame is letterboxed to ``size`` (width, height).
 
         Returns:
             layer -> (scores ``[B, K]``, boxes ``[B, K, 4]`` network-input pixels, embeddings ``[B, K, D]``) on
             the host; the letterboxes; frame t's backbone map ``[B, C, h, w]``; stage timings (ms).
         """
         t0 = time.perf_counter()
-        cfg = self.config
+        width, height = size
         net = self.network()
         if self.optimize:
-            batch, boxes_lb = self._letterbox_batch(images)
+            batch, boxes_lb = self._letterbox_batch(images, size)
         else:
             inputs, boxes_lb = [], []
             for img in images:
                 if isinstance(img, PreparedFrame):
-                    hwc = np.empty((cfg.input_height, cfg.input_width, 3), dtype=np.float32)
+                    hwc = np.empty((height, width, 3), dtype=np.float32)
                     lb = letterbox_into(img, hwc)
                     chw = np.ascontiguousarray(hwc.transpose(2, 0, 1))
                 else:
-                    chw, lb = letterbox_image(img, cfg.input_width, cfg.input_height)
+                    chw, lb = letterbox_image(img, width, height)
                 inputs.append(chw)
                 boxes_lb.append(lb)
             batch = torch.from_numpy(np.stack(inputs)).to(self.device, non_blocking=True)
@@ -524,7 +552,7 @@ class Engine:
                                   dtype=torch.float32 if mixed else None)  # layer -> [B, C, h, w]
             t3 = self._sync_time()
             k = max(s.options.top_k for s in states)
-            decoded = {layer: detect(net.heads[layer], maps[layer], k, cfg.down_ratio) for layer in layers}
+            decoded = {layer: detect(net.heads[layer], maps[layer], k, self.config.down_ratio) for layer in layers}
             t4 = self._sync_time()
         per_layer = {layer: _to_host(d) for layer, d in decoded.items()}
         t5 = time.perf_counter()
@@ -539,12 +567,12 @@ class Engine:
         }
         return per_layer, boxes_lb, features, timings
 
-    def _letterbox_batch(self, images: Sequence[np.ndarray | PreparedFrame]
+    def _letterbox_batch(self, images: Sequence[np.ndarray | PreparedFrame], size: tuple[int, int]
                          ) -> tuple[torch.Tensor, list[Letterbox]]:
         """Letterbox every frame straight into one ``[B, H, W, 3]`` float32 host buffer (pinned on CUDA, reused
-        across steps of the same batch size) and hand it over as the channels-last ``[B, 3, H, W]`` input."""
-        cfg = self.config
-        key = (len(images), cfg.input_height, cfg.input_width)
+        across steps of the same batch size and input ``size`` (width, height)) and hand it over as the
+        channels-last ``[B, 3, H, W]`` input."""
+        key = (len(images), size[1], size[0])
         if self.device.type == "cuda":
             host = self._host_buffers.get(key)
             if host is None:

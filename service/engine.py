@@ -60,6 +60,7 @@ def state_factory(engine: Engine) -> Callable[[SessionOptions], StreamState]:
                     embedding_thresh=options.embedding_thresh,
                     iou_thresh=options.iou_thresh,
                     max_lost_seconds=options.max_lost_seconds,
+                    input_size=options.input_size,
                 )
             )
         except ValueError as exc:  # thresholds that do not fit together (SessionOptions checks the usual cases)
@@ -82,7 +83,8 @@ def state_loader(engine: Engine) -> Callable[[bytes], StreamState]:
     return StreamState.from_bytes
 
 
-def frame_preparer(engine: Engine, settings: Settings) -> Callable[[np.ndarray], PreparedFrame] | None:
+def frame_preparer(engine: Engine, settings: Settings
+                   ) -> Callable[[np.ndarray, tuple[int, int] | None], PreparedFrame] | None:
     """``engine.prepare`` where frames are to be resized on their decode thread (``GSDT_RESIZE_IN_DECODER``;
     unset: when the engine runs on a GPU), else None."""
     wanted = settings.resize_in_decoder

@@ -79,7 +79,7 @@ class FrameProcessor:
         metrics: ServiceMetrics,
         decode_pool: Executor,
         limits: ImageLimits,
-        prepare: Callable[[np.ndarray], PreparedFrame] | None = None,
+        prepare: Callable[[np.ndarray, tuple[int, int] | None], PreparedFrame] | None = None,
     ) -> None:
         self.sessions = sessions
         self.worker = worker
@@ -91,16 +91,20 @@ class FrameProcessor:
         self.prepare = prepare
         self._finishing: set[asyncio.Task[FrameResponse]] = set()
 
-    async def decode(self, data: bytes, kind: BodyKind | None, declared: ImageFormat | None) -> DecodedFrame:
+    async def decode(self, data: bytes, kind: BodyKind | None, declared: ImageFormat | None,
+                     input_size: tuple[int, int] | None = None) -> DecodedFrame:
+        """Decode (and, with ``prepare``, resize for the stream's network ``input_size``; None: the engine's)
+        on the decode pool."""
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self.decode_pool, self._decode, data, kind, declared)
+        return await loop.run_in_executor(self.decode_pool, self._decode, data, kind, declared, input_size)
 
-    def _decode(self, data: bytes, kind: BodyKind | None, declared: ImageFormat | None) -> DecodedFrame:
+    def _decode(self, data: bytes, kind: BodyKind | None, declared: ImageFormat | None,
+                input_size: tuple[int, int] | None) -> DecodedFrame:
         frame = decode_frame(data, kind, declared, self.limits)
         if self.prepare is None:
             return frame
         start = time.perf_counter()
-        prepared = self.prepare(frame.image)
+        prepared = self.prepare(frame.image, input_size)
         return dataclasses.replace(frame, prepared=prepared, prepare_ms=(time.perf_counter() - start) * 1e3)
 
     @staticmethod

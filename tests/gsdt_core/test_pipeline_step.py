@@ -121,3 +121,30 @@ def test_pre_gnn_layer_and_bad_inputs(engine: Engine, images: list[np.ndarray]) 
     with pytest.raises(ValueError, match="BGR uint8"):
         engine.step(st, images[0][:, :, 0])
     assert st.frame_index == 0  # a rejected frame leaves the stream as it was
+
+
+def test_a_streams_own_input_size_tracks_as_an_engine_built_at_it(images: list[np.ndarray]) -> None:
+    """``StreamOptions.input_size``: a stream at 512x384 on the bundled 768x576 engine gives the tracks of an
+    engine loaded at 512x384, also when a stream at the engine's size shares its batches (one forward per size);
+    the size survives a snapshot."""
+    default = Engine.load(precision="fp32")
+    at_512 = Engine.load(precision="fp32", input_size=(512, 384))
+    small, same = default.new_stream(StreamOptions(input_size=(512, 384))), default.new_stream()
+    ref_small, ref_same = at_512.new_stream(), default.new_stream()
+    counted = 0
+    for image in images[:6]:
+        got_small, got_same = default.step_batch([small, same], [image, image])
+        want_small, want_same = at_512.step(ref_small, image), default.step(ref_same, image)
+        assert [(t.track_id, t.box) for t in got_small.tracks] == [(t.track_id, t.box) for t in want_small.tracks]
+        assert [(t.track_id, t.box) for t in got_same.tracks] == [(t.track_id, t.box) for t in want_same.tracks]
+        counted += len(got_small.tracks)
+    assert counted > 0
+    assert StreamState.from_bytes(small.to_bytes()).options.input_size == (512, 384)
+    prepared = default.prepare(images[0], (512, 384))
+    assert default.step(default.new_stream(StreamOptions(input_size=(512, 384))), prepared).frame_index == 1
+
+
+@pytest.mark.parametrize("size", [(500, 384), (32, 32), (640,), (640.0, 480), (4096, 2048)])
+def test_an_input_size_the_network_cannot_take_is_refused(size: tuple) -> None:
+    with pytest.raises(ValueError, match="input_size must be .width, height., each a multiple of 32 in 64..2048"):
+        StreamOptions(input_size=size)

@@ -77,6 +77,21 @@ def test_stream_of_the_sample_clip_is_byte_identical_to_track(
     assert out.read_bytes() == sample_tracked.encode()
 
 
+def test_stream_at_its_own_input_size_is_byte_identical_to_track_at_it(
+    loaded_server: LiveServer, weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``gsdt stream --input-size 512x384`` to a server at its default size: the session's own network input
+    (SessionOptions.input_size) gives the very bytes of ``gsdt track --input-size 512x384``."""
+    track_out, stream_out = tmp_path / "track.txt", tmp_path / "stream.txt"
+    assert main(["track", str(SAMPLE), "-o", str(track_out), "--weights", str(weights), "--quiet",
+                 "--input-size", "512x384"]) == 0
+    code = main(["stream", str(SAMPLE), "--url", loaded_server.url, "-o", str(stream_out), "--no-progress",
+                 "--input-size", "512x384"])
+    assert code == 0, capsys.readouterr().err
+    assert len(track_out.read_text().splitlines()) > 39
+    assert stream_out.read_bytes() == track_out.read_bytes()
+
+
 def test_concurrent_streams_batched_together_write_the_rows_of_track(
     weights: Path, sample_tracked: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
