@@ -508,17 +508,19 @@ class Engine:
         return results
 
     def _detect(self, states: Sequence[StreamState], images: Sequence[np.ndarray | PreparedFrame],
-                size: tuple[int, int]
+                size: tuple[int, int] | None = None
                 ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], list[Letterbox], torch.Tensor,
                            dict[str, float]]:
         """The network part of a step: letterbox, backbone, graph + GNN with the states' cached tracklets,
-        heads and peaks of every layer the states read; every frame is letterboxed to ``size`` (width, height).
+        heads and peaks of every layer the states read; every frame is letterboxed to ``size`` (width, height;
+        None: the engine's).
 
         Returns:
             layer -> (scores ``[B, K]``, boxes ``[B, K, 4]`` network-input pixels, embeddings ``[B, K, D]``) on
             the host; the letterboxes; frame t's backbone map ``[B, C, h, w]``; stage timings (ms).
         """
         t0 = time.perf_counter()
+        size = size or (self.config.input_width, self.config.input_height)
         width, height = size
         net = self.network()
         if self.optimize:
@@ -567,11 +569,12 @@ class Engine:
         }
         return per_layer, boxes_lb, features, timings
 
-    def _letterbox_batch(self, images: Sequence[np.ndarray | PreparedFrame], size: tuple[int, int]
+    def _letterbox_batch(self, images: Sequence[np.ndarray | PreparedFrame], size: tuple[int, int] | None = None
                          ) -> tuple[torch.Tensor, list[Letterbox]]:
         """Letterbox every frame straight into one ``[B, H, W, 3]`` float32 host buffer (pinned on CUDA, reused
         across steps of the same batch size and input ``size`` (width, height)) and hand it over as the
-        channels-last ``[B, 3, H, W]`` input."""
+        channels-last ``[B, 3, H, W]`` input. ``size``: None is the engine's."""
+        size = size or (self.config.input_width, self.config.input_height)
         key = (len(images), size[1], size[0])
         if self.device.type == "cuda":
             host = self._host_buffers.get(key)
