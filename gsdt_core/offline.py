@@ -94,12 +94,13 @@ class Progress:
 PREFETCH_FRAMES = 2  # frames read and resized ahead of the step: bounded, so a long video holds no more
 
 
-def prefetched(engine: Engine, source: FrameSource) -> Generator[tuple[int, np.ndarray, PreparedFrame], None, None]:
-    """``(frame_index, BGR image [H, W, 3], the image resized for the network)`` of ``source`` in order, read,
-    decoded and resized (``Engine.prepare``) on a reader thread up to ``PREFETCH_FRAMES`` ahead, while the
-    step runs the frame before: OpenCV's decode and resize release the GIL, so on 2 cores they fill the gaps the
-    network leaves. A reader error is raised here, at the frame it stopped at; closing the generator (the
-    loop ends, Ctrl-C) stops the reader."""
+def prefetched(engine: Engine, source: FrameSource, input_size: tuple[int, int] | None = None
+               ) -> Generator[tuple[int, np.ndarray, PreparedFrame], None, None]:
+    """``(frame_index, BGR image [H, W, 3], the image resized for the network)`` of ``source`` in order (resized
+    for ``input_size``, the stream's; None: the engine's), read, decoded and resized (``Engine.prepare``) on a
+    reader thread up to ``PREFETCH_FRAMES`` ahead, while the step runs the frame before: OpenCV's decode and
+    resize release the GIL, so on 2 cores they fill the gaps the network leaves. A reader error is raised here,
+    at the frame it stopped at; closing the generator (the loop ends, Ctrl-C) stops the reader."""
     frames: queue.Queue[tuple[int, np.ndarray, PreparedFrame] | BaseException | None] = \
         queue.Queue(maxsize=PREFETCH_FRAMES)
     stop = threading.Event()
@@ -116,7 +117,7 @@ def prefetched(engine: Engine, source: FrameSource) -> Generator[tuple[int, np.n
     def read() -> None:
         try:
             for index, image in source:
-                if not put((index, image, engine.prepare(image))):
+                if not put((index, image, engine.prepare(image, input_size))):
                     return
             put(None)
         except BaseException as exc:  # noqa: BLE001 - handed to the consumer, which raises it
@@ -153,7 +154,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
     bar = Progress(source.name, source.num_frames, progress)
     # a live source has its own reader (and may drop stale frames): no frames are held ahead of it
     frames: Generator[tuple[int, np.ndarray, np.ndarray | PreparedFrame], None, None] = \
-        ((i, im, im) for i, im in source) if source.live else prefetched(engine, source)
+        ((i, im, im) for i, im in source) if source.live else prefetched(engine, source, options.input_size)
     try:
         with MotResultWriter(output) as writer:
             try:

@@ -79,6 +79,15 @@ def test_track_source_rows_equal_stepping_the_raw_frames(engine: Engine, tmp_pat
     np.testing.assert_allclose(np.array(written), np.array(rows, dtype=np.float64), atol=0.01)
 
 
+def test_a_stream_of_its_own_input_size_is_prefetched_at_that_size(engine: Engine, tmp_path: Path) -> None:
+    out, ref = tmp_path / "own.txt", tmp_path / "ref.txt"
+    track_source(engine, MotSequenceSource(SAMPLE), out, StreamOptions(fps=25.0, input_size=(512, 384)),
+                 progress=False)
+    at_512 = Engine.load(precision="fp32", input_size=(512, 384))
+    track_source(at_512, MotSequenceSource(SAMPLE), ref, StreamOptions(fps=25.0), progress=False)
+    assert len(ref.read_text().splitlines()) > 39 and out.read_bytes() == ref.read_bytes()
+
+
 def test_a_reader_error_surfaces_after_the_good_frames(engine: Engine) -> None:
     seen = []
     with pytest.raises(OSError, match="frame 4 is damaged"):
