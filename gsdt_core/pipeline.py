@@ -272,7 +272,7 @@ def _auto_int8(model: GSDT, device: torch.device, calibration: Calibration | str
 
     Why int8 comes first: on the bundled model it keeps HOTA within 1 point of fp32 on every validation view and
     its step is the fastest on both CPUs measured (AMX: 29.0 frames/s against 24.8 for bf16-mixed; AVX2 without
-    bf16: 19.1 against 10.9 for fp32; README, "Performance").
+    bf16: 19.5 against 15.3 for the fused fp32 step, in one run; README, "Performance").
     """
     from gsdt_core.models.backbones.mobilenet import MobileNetV2Backbone
     from gsdt_core.quantization import CalibrationError, int8_supported

@@ -50,7 +50,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=None, help="timed frames of the light config (default 10)")
     p.add_argument("--paper-frames", type=int, default=None, help="timed frames of the paper config (default 2)")
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
-    p.add_argument("--variants", default="fp32-eager,bf16,int8,auto",
+    p.add_argument("--variants", default="fp32-eager,fp32,bf16,int8,auto",
                    help="engines to compare; fp32-eager is the unoptimised reference, the precision modes (fp32, "
                    "bf16, bf16-mixed: bf16 encoder, graph, GNN and heads in fp32, auto: as the service runs, int8 "
                    "where the weights have their calibration artefact, else bf16-mixed where bf16 is fast, else "
@@ -58,7 +58,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    "e.g. bf16+compile, int8: the light backbone quantized (light config with weights only; "
                    "its calibration artefact W.int8.pt beside the weights, or --calibration); a variant "
                    "this machine cannot run (bf16 on an AVX2-only CPU) is skipped with its reason; the last one "
-                   "is the headline figure and the one the service part runs (default fp32-eager,bf16,int8,auto)")
+                   "is the headline figure and the one the service part runs (default fp32-eager,fp32,bf16,int8,auto)")
     p.add_argument("--calibration", default=None, metavar="W.int8.pt",
                    help="int8's calibration artefact (default: W.int8.pt beside the light weights)")
     p.add_argument("--light-input", type=_size, default=None, metavar="WxH", help="light input (default: its own)")

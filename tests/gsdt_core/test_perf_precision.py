@@ -243,7 +243,7 @@ def test_bench_json_quick_prints_the_required_keys(capsys: pytest.CaptureFixture
         # int8 beside the baseline on the light model (bundled weights and their calibration), skipped on paper;
         # bf16 where this CPU runs it, else skipped with the reason
         bf16 = {"bf16"} if cpu_has_fast_bf16() else set()
-        expected = {"fp32-eager", "auto"} | bf16 | ({"int8"} if name == "light" else set())
+        expected = {"fp32-eager", "fp32", "auto"} | bf16 | ({"int8"} if name == "light" else set())
         assert set(entry["variants"]) == expected, name
         assert set(entry["skipped_variants"]) == {"bf16", "int8"} - expected
         assert set(entry["skipped_reasons"]) == set(entry["skipped_variants"])
