@@ -28,7 +28,7 @@ from gsdt_core.models.gsdt import GSDT
 from gsdt_core.models.heads import HeadSet, conv_bias
 from gsdt_core.pipeline import Engine, StreamOptions
 from gsdt_core.precision import PRECISION_MODES, parse_precision_mode
-from gsdt_core.quantization import default_calibration_path
+from gsdt_core.quantization import calibration_for
 
 SAMPLE_FRAMES = Path(__file__).resolve().parent / "samples" / "TUD-Stadtmitte-141-179" / "img1"
 
@@ -326,14 +326,11 @@ def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Pa
             engines[v] = Engine(model, device, "fp32", description, optimize=False)
         else:
             precision, mixed, compile = parse_variant(v)
-            calib: str | Path | None = None
             if precision == "int8" and weights is None:
                 raise ValueError("the int8 variant needs trained weights and their calibration artefact; "
                                  "a randomly initialised network has none")
-            if precision in ("int8", "auto") and weights is not None:  # auto: int8 where the artefact is there
-                calib = calibration if calibration is not None else default_calibration_path(Path(weights))
-                if precision == "auto" and not Path(calib).is_file():
-                    calib = None
+            # auto: int8 where the weights' artefact is there, as the service runs it
+            calib = calibration_for(precision, Path(weights), calibration) if weights is not None else None
             engines[v] = Engine(model, device, precision, description, optimize=True, compile=compile, mixed=mixed,
                                 calibration=calib)
     return engines

@@ -29,7 +29,7 @@ from gsdt_core.models.checkpoint import load_checkpoint
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
 from gsdt_core.precision import Precision, autocast_context, resolve_precision
-from gsdt_core.quantization import Calibration, default_calibration_path, int8_backbone, load_calibration
+from gsdt_core.quantization import Calibration, calibration_for, int8_backbone, load_calibration
 from gsdt_core.tracking import Tracker, TrackerConfig, TrackState
 from gsdt_core.transfer import to_device
 from gsdt_core.weights import default_weights_path
@@ -381,12 +381,8 @@ class Engine:
         if input_size is not None:
             model.config = model.config.replace(input_width=input_size[0], input_height=input_size[1])
         desc = f"{path} ({report.source_format}, config '{report.config.name}')"
-        if calibration is None and precision.strip().lower() in ("int8", "auto"):
-            calibration = default_calibration_path(path)
-            if precision.strip().lower() == "auto" and not calibration.is_file():
-                calibration = None  # auto without an artefact: the float path (bf16-mixed or fp32)
         return cls(model, device, precision, desc, optimize=optimize, compile=compile, mixed=mixed,
-                   calibration=calibration)
+                   calibration=calibration_for(precision, path, calibration))
 
     def network(self) -> GSDT:
         """The module the step runs: the fused inference copy (built once) or, unoptimised, ``model``."""
@@ -447,12 +443,12 @@ class Engine:
         Raises:
             ValueError: not a BGR uint8 ``[H, W, 3]`` image.
         """
-        width, height = input_size or (self.config.input_width, self.config.input_height)
+        width, height = input_size or self.config.input_size
         return prepare_frame(image, width, height)
 
     def input_size_of(self, state: StreamState) -> tuple[int, int]:
         """The network input ``(width, height)`` of a stream: its own, else the engine's."""
-        return state.options.input_size or (self.config.input_width, self.config.input_height)
+        return state.options.input_size or self.config.input_size
 
     def _layer_of(self, state: StreamState) -> int:
         return self.model.num_layers if state.options.layer is None else state.options.layer
@@ -520,7 +516,7 @@ class Engine:
             the host; the letterboxes; frame t's backbone map ``[B, C, h, w]``; stage timings (ms).
         """
         t0 = time.perf_counter()
-        size = size or (self.config.input_width, self.config.input_height)
+        size = size or self.config.input_size
         width, height = size
         net = self.network()
         if self.optimize:
@@ -574,7 +570,7 @@ class Engine:
         """Letterbox every frame straight into one ``[B, H, W, 3]`` float32 host buffer (pinned on CUDA, reused
         across steps of the same batch size and input ``size`` (width, height)) and hand it over as the
         channels-last ``[B, 3, H, W]`` input. ``size``: None is the engine's."""
-        size = size or (self.config.input_width, self.config.input_height)
+        size = size or self.config.input_size
         key = (len(images), size[1], size[0])
         if self.device.type == "cuda":
             host = self._host_buffers.get(key)

@@ -59,6 +59,19 @@ def default_calibration_path(weights: Path) -> Path:
     return weights.with_name(weights.stem + CALIBRATION_SUFFIX)
 
 
+def calibration_for(precision: str, weights: Path, calibration: str | Path | None = None) -> str | Path | None:
+    """The calibration an engine of ``precision`` on ``weights`` takes: for ``int8`` ``calibration``, else
+    ``W.int8.pt`` beside the weights; for ``auto`` the same, the default only where it exists (without it auto
+    runs the float path); None for the float precisions."""
+    mode = precision.strip().lower()
+    if mode not in ("int8", "auto"):
+        return None
+    if calibration is not None:
+        return calibration
+    path = default_calibration_path(weights)
+    return path if mode == "int8" or path.is_file() else None
+
+
 def int8_supported() -> bool:
     """True when this PyTorch has the oneDNN quantized engine (x86 CPU builds)."""
     return QUANTIZED_ENGINE in torch.backends.quantized.supported_engines

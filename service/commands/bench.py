@@ -9,7 +9,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -436,20 +436,23 @@ def unavailable_variant(variant: str, config_name: str, weights: str | None, dev
                         calibration: str | None) -> str | None:
     """Why ``variant`` cannot be measured here, or None: int8 needs the light configuration with trained weights
     and their calibration artefact (``calibration``, or ``W.int8.pt`` beside the weights) on a CPU; bf16 on a CPU
-    needs oneDNN's bf16 convolutions (not on an AVX2-only CPU)."""
+    needs oneDNN's bf16 convolutions (not on an AVX2-only CPU): the refusal of ``resolve_precision``."""
+    import torch
+
     from gsdt_core.bench import parse_variant
-    from gsdt_core.precision import cpu_has_fast_bf16
-    from gsdt_core.quantization import default_calibration_path
+    from gsdt_core.precision import resolve_precision
+    from gsdt_core.quantization import calibration_for
 
     if variant == "fp32-eager":
         return None
     precision = parse_variant(variant)[0]
-    on_cpu = getattr(device, "type", str(device)) == "cpu"
     if precision == "int8":
-        if config_name != "light" or weights is None or not on_cpu:
+        if config_name != "light" or weights is None or getattr(device, "type", str(device)) != "cpu":
             return "light weights with a calibration artefact on a CPU only"
-        path = Path(calibration) if calibration else default_calibration_path(Path(weights))
+        path = Path(cast(str | Path, calibration_for("int8", Path(weights), calibration)))
         return None if path.is_file() else f"no calibration artefact at {path} (gsdt quantize makes it)"
-    if precision == "bf16" and on_cpu and not cpu_has_fast_bf16():
-        return "this CPU has no oneDNN bf16 convolutions (AVX-512 BW/VL/DQ, AMX or AVX-NE-CONVERT)"
+    try:
+        resolve_precision(precision, torch.device(device))
+    except ValueError as exc:  # e.g. bf16 on an AVX2-only CPU
+        return str(exc)
     return None
