@@ -38,7 +38,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    keep_freed_memory()  # the same allocator settings as the service, so that figures compare (service.memory)
+    # the same allocator settings as the service, so that figures compare; training's blocks too (service.memory)
+    keep_freed_memory(large_blocks=getattr(args, "large_allocations", False))
     try:
         return int(args.run(args) or 0)
     except KeyboardInterrupt:

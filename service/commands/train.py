@@ -63,7 +63,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--validate-every", type=int, default=5, help="epochs between validations")
     p.add_argument("--resume", type=Path, default=None, help="a last.pt of an earlier run")
     p.add_argument("-o", "--out", type=Path, required=True, help="output folder (last.pt, model.pt, log.jsonl)")
-    p.set_defaults(run=run)
+    p.set_defaults(run=run, large_allocations=True)  # batch activations above 32 MiB: service.memory
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -21,14 +21,15 @@ _PROBE = textwrap.dedent("""
     import resource, sys, threading
     import torch
     from service.memory import keep_freed_memory
-    applied = keep_freed_memory() if sys.argv[1] == "tuned" else False
+    mode, sizes = sys.argv[1], [int(m) for m in sys.argv[2].split(",")]
+    applied = keep_freed_memory(large_blocks=mode == "large") if mode != "default" else False
     out = {}
     def rounds():
         for i in range(25):
             if i == 5:
                 out["f0"] = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             live = []
-            for mib in (7, 7, 14, 3, 7, 28, 1, 7):
+            for mib in sizes:
                 live.append(torch.empty(mib * 2 ** 20, dtype=torch.uint8).fill_(1))
                 if len(live) > 3:
                     live.pop(0)
@@ -41,11 +42,15 @@ _PROBE = textwrap.dedent("""
 """)
 
 
-def _probe(mode: str, env: dict[str, str] | None = None) -> tuple[bool, int]:
+STEP_MIB = "7,7,14,3,7,28,1,7"  # an inference step's activations
+TRAINING_MIB = "75,37,150,75,19,75,37,9"  # a training step's: [16, 32, 192, 192] fp32 is 75 MiB
+
+
+def _probe(mode: str, sizes: str = STEP_MIB, env: dict[str, str] | None = None) -> tuple[bool, int]:
     # A fresh interpreter in a clean environment: nothing the test session's imports or fixtures put in
     # os.environ (thread-pool or allocator settings) reaches the allocator being measured.
     base = {k: v for k, v in os.environ.items() if k in ("PATH", "HOME", "LANG", "TMPDIR")}
-    done = subprocess.run([sys.executable, "-c", _PROBE, mode], capture_output=True, text=True, timeout=60,
+    done = subprocess.run([sys.executable, "-c", _PROBE, mode, sizes], capture_output=True, text=True, timeout=60,
                           env={**base, **(env or {})}, cwd=REPO, check=True)
     applied, faults = done.stdout.split()
     return applied == "True", int(faults)
@@ -62,3 +67,22 @@ def test_tuned_allocator_reuses_freed_blocks_instead_of_faulting_them_in_again()
 def test_glibc_variables_set_by_the_user_win(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "131072")
     assert keep_freed_memory() is False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_training_blocks_above_the_mmap_threshold_are_reused_with_large_blocks() -> None:
+    # 75-150 MiB blocks are above glibc's largest mmap threshold (32 MiB): the inference settings alone map and
+    # unmap them every time (~107,000 faults, 420 MiB, per round here); large_blocks serves them from the heap
+    # (0 faults per round in about half the runs, 7,680 in the others: 30 MiB that the heap re-faults)
+    _, faults_inference = _probe("tuned", TRAINING_MIB)
+    applied, faults = _probe("large", TRAINING_MIB)
+    assert applied
+    assert faults_inference > 50_000, f"{faults_inference} faults per round: the probe no longer shows the problem"
+    assert faults < faults_inference / 5, f"{faults} faults per round against {faults_inference}: blocks not reused"
+
+
+def test_the_train_command_asks_for_large_blocks() -> None:
+    from service.cli import build_parser
+
+    assert build_parser().parse_args(["train", "-o", "x"]).large_allocations is True
+    assert getattr(build_parser().parse_args(["track", "v", "-o", "x"]), "large_allocations", False) is False
