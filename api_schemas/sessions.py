@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -73,18 +74,20 @@ class SessionOptions(BaseModel):
     max_lost_seconds: float | None = Field(
         default=None, gt=0.0, le=600.0, description="how long a lost track is kept; null: the default"
     )
-    input_size: tuple[int, int] | None = Field(
+    input_size: tuple[int, int] | Literal["auto"] | None = Field(
         default=None,
         description="the network input [width, height] this stream's frames are letterboxed to, each a multiple "
-        f"of 32 in {MIN_INPUT_SIDE}..{MAX_INPUT_SIDE}; null: the server's (GSDT_INPUT_SIZE, else the model's, "
-        "768x576 for the bundled one). 512x384 suits near-field cameras (people taller than ~150 px) and runs "
-        "~1.5x faster; small, far people want the default (the model card's \"Input size\")",
-        examples=[[512, 384]],
+        f"of 32 in {MIN_INPUT_SIDE}..{MAX_INPUT_SIDE}, or \"auto\": the model's (768x576 for the bundled one), "
+        "moved once, after the first 30 tracked boxes, to the largest of x5/6, x2/3, x1/2 at which their median "
+        "height is no taller than the model was trained on (150 px); null: the server's (GSDT_INPUT_SIZE, else "
+        "auto). 512x384 suits near-field cameras (people taller than ~150 px) and runs ~1.5x faster; small, far "
+        "people want the default (the model card's \"Input size\")",
+        examples=[[512, 384], "auto"],
     )
 
     @model_validator(mode="after")
     def _input_size_fits_the_network(self) -> SessionOptions:
-        if self.input_size is not None and not all(
+        if isinstance(self.input_size, tuple) and not all(
             MIN_INPUT_SIDE <= v <= MAX_INPUT_SIDE and v % 32 == 0 for v in self.input_size
         ):
             raise ValueError(

@@ -6,7 +6,7 @@ values / 255 with no mean/std normalisation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -63,6 +63,9 @@ class PreparedFrame:
     Attributes:
         rgb: ``[new_h, new_w, 3]`` uint8 RGB, the resized frame, placed at (``left``, ``top``) of the input.
         letterbox: the transform back to the original frame.
+        original: the BGR frame it was made from (a reference, not a copy), so that a step whose stream has
+            moved to another input size (``StreamOptions.input_size="auto"``) prepares it again from the frame
+            itself and not from this resized copy; None: not kept.
     """
 
     rgb: np.ndarray
@@ -71,6 +74,7 @@ class PreparedFrame:
     top: int
     width: int
     height: int
+    original: np.ndarray | None = field(default=None, repr=False, compare=False)
 
 
 def prepare_frame(image_bgr: np.ndarray, target_w: int, target_h: int) -> PreparedFrame:
@@ -80,7 +84,7 @@ def prepare_frame(image_bgr: np.ndarray, target_w: int, target_h: int) -> Prepar
     lb, new_w, new_h, left, top = letterbox_params(w, h, target_w, target_h)
     resized = cv2.resize(image_bgr, (new_w, new_h), interpolation=cv2.INTER_AREA) \
         if (new_w, new_h) != (w, h) else image_bgr
-    return PreparedFrame(cv2.cvtColor(resized, cv2.COLOR_BGR2RGB), lb, left, top, target_w, target_h)
+    return PreparedFrame(cv2.cvtColor(resized, cv2.COLOR_BGR2RGB), lb, left, top, target_w, target_h, image_bgr)
 
 
 def letterbox_image(image_bgr: np.ndarray, target_w: int, target_h: int) -> tuple[np.ndarray, Letterbox]:

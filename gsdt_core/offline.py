@@ -44,13 +44,16 @@ def draw_tracks(image: np.ndarray, result: FrameResult) -> np.ndarray:
 @dataclass(frozen=True)
 class TrackingSummary:
     """What :func:`track_source` did: frames tracked, MOT rows written, wall time, distinct track ids, and
-    whether Ctrl-C stopped it (the files are complete up to the last frame tracked either way)."""
+    whether Ctrl-C stopped it (the files are complete up to the last frame tracked either way); the network
+    input the stream ended at, and the frame at which an ``"auto"`` stream chose it (None: it did not)."""
 
     frames: int
     rows: int
     seconds: float
     unique_ids: int
     interrupted: bool = False
+    input_size: tuple[int, int] | None = None
+    input_size_chosen_at: int | None = None
 
     @property
     def fps(self) -> float:
@@ -94,10 +97,13 @@ class Progress:
 PREFETCH_FRAMES = 2  # frames read and resized ahead of the step: bounded, so a long video holds no more
 
 
-def prefetched(engine: Engine, source: FrameSource, input_size: tuple[int, int] | None = None
+def prefetched(engine: Engine, source: FrameSource,
+               input_size: tuple[int, int] | Callable[[], tuple[int, int] | None] | None = None
                ) -> Generator[tuple[int, np.ndarray, PreparedFrame], None, None]:
     """``(frame_index, BGR image [H, W, 3], the image resized for the network)`` of ``source`` in order (resized
-    for ``input_size``, the stream's; None: the engine's), read, decoded and resized (``Engine.prepare``) on a
+    for ``input_size``, the stream's, or what a callable returns when the frame is read: the size of a stream
+    that may change it; None: the engine's; a frame read ahead at a size the stream has since left is
+    prepared again from its original by the step), read, decoded and resized (``Engine.prepare``) on a
     reader thread up to ``PREFETCH_FRAMES`` ahead, while the step runs the frame before: OpenCV's decode and
     resize release the GIL, so on 2 cores they fill the gaps the network leaves. A reader error is raised here,
     at the frame it stopped at; closing the generator (the loop ends, Ctrl-C) stops the reader."""
@@ -117,7 +123,8 @@ def prefetched(engine: Engine, source: FrameSource, input_size: tuple[int, int] 
     def read() -> None:
         try:
             for index, image in source:
-                if not put((index, image, engine.prepare(image, input_size))):
+                size = input_size() if callable(input_size) else input_size
+                if not put((index, image, engine.prepare(image, size))):
                     return
             put(None)
         except BaseException as exc:  # noqa: BLE001 - handed to the consumer, which raises it
@@ -150,16 +157,20 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
     video = AnnotatedVideoWriter(save_video, options.fps) if save_video is not None else None
     ids: set[int] = set()
     interrupted = False
+    chosen_at: int | None = None
     start = time.perf_counter()
     bar = Progress(source.name, source.num_frames, progress)
     # a live source has its own reader (and may drop stale frames): no frames are held ahead of it
     frames: Generator[tuple[int, np.ndarray, np.ndarray | PreparedFrame], None, None] = \
-        ((i, im, im) for i, im in source) if source.live else prefetched(engine, source, options.input_size)
+        ((i, im, im) for i, im in source) if source.live else prefetched(engine, source, lambda: state.input_size)
     try:
         with MotResultWriter(output) as writer:
             try:
                 for frame_index, image, prepared in frames:
+                    decided = state.sizer is not None and state.sizer.decided
                     result = engine.step(state, prepared)
+                    if state.sizer is not None and state.sizer.decided and not decided:
+                        chosen_at = frame_index
                     boxes = np.array([t.box for t in result.tracks], dtype=np.float64).reshape(-1, 4)
                     ltwh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
                     writer.write_frame(frame_index, np.array([t.track_id for t in result.tracks], dtype=np.int64),
@@ -183,4 +194,5 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
         if video is not None:
             video.close()
     return TrackingSummary(frames=bar.frames, rows=rows, seconds=time.perf_counter() - start, unique_ids=len(ids),
-                           interrupted=interrupted)
+                           interrupted=interrupted, input_size=engine.input_size_of(state),
+                           input_size_chosen_at=chosen_at)

@@ -24,6 +24,7 @@ import torch
 from gsdt_core.config import ModelConfig
 from gsdt_core.decode import DecodedDetections
 from gsdt_core.fastpath import build_inference_net, detect, letterbox_into
+from gsdt_core.input_sizer import DEFAULT_MAX_PERSON_HEIGHT, InputSizer
 from gsdt_core.letterbox import Letterbox, PreparedFrame, letterbox_image, prepare_frame
 from gsdt_core.models.checkpoint import load_checkpoint
 from gsdt_core.models.factory import build_model
@@ -42,6 +43,7 @@ PAPER_DET_THRESH = 0.4  # the paper: a new track from a detection scoring above 
 TRACKER_KEYS: tuple[str, ...] = ("det_thresh", "high_thresh", "new_track_thresh", "part_height_ratio",
                                  "part_containment", "part_similarity")
 _THRESHOLD_ORDER = ("det_thresh", "high_thresh", "new_track_thresh")
+AUTO_SIZE = "auto"  # StreamOptions.input_size: chosen per stream (gsdt_core.input_sizer)
 MIN_INPUT_SIDE, MAX_INPUT_SIDE = 64, 2048  # a stream's network input, pixels a side (multiples of 32)
 
 
@@ -100,8 +102,10 @@ class StreamOptions:
         max_lost_seconds: how long a lost track is kept (default: 30 frames at 30 fps = 1 s).
         top_k: peaks decoded per frame.
         input_size: the network input ``(width, height)`` this stream's frames are letterboxed to, multiples of
-            32 (None: the engine's, i.e. the checkpoint's or ``GSDT_INPUT_SIZE``). Streams of different sizes in
-            one batch run as one forward per size. See the model card's "Input size": 512x384 suits near-field
+            32; ``"auto"``: start at the engine's and move once to a smaller one if the stream's people are
+            taller than the model was trained on (:mod:`gsdt_core.input_sizer`); None: the engine's policy
+            (``Engine.auto_input_size``: ``"auto"``, else the engine's size). Streams of different sizes in one
+            batch run as one forward per size. See the model card's "Input size": 512x384 suits near-field
             cameras (people above ~150 px) and runs ~1.5x faster than the default 768x576.
 
     Unset thresholds are resolved against set ones (:meth:`resolve`): a stream that sets only ``det_thresh``
@@ -121,10 +125,14 @@ class StreamOptions:
     part_height_ratio: float | None = None
     part_containment: float | None = None
     part_similarity: float | None = None
-    input_size: tuple[int, int] | None = None
+    input_size: tuple[int, int] | str | None = None
 
     def __post_init__(self) -> None:
-        if self.input_size is not None:
+        if isinstance(self.input_size, str):
+            if self.input_size.strip().lower() != AUTO_SIZE:
+                raise ValueError(f"input_size must be (width, height) or 'auto', got {self.input_size!r}")
+            object.__setattr__(self, "input_size", AUTO_SIZE)
+        elif self.input_size is not None:
             size = tuple(self.input_size)
             if len(size) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) for v in size) \
                     or not all(MIN_INPUT_SIDE <= v <= MAX_INPUT_SIDE and v % 32 == 0 for v in size):
@@ -201,11 +209,14 @@ class StreamState:
         node_boxes: ``[T, 4]`` float32 x1, y1, x2, y2 original pixels of those tracks in the last frame.
         node_features: ``[T, C]`` float32 RoIAlign crops of the last frame's backbone map at those boxes, a tensor
             on the engine's device (kept there between frames: no copy back to the host per frame).
+        sizer: the input-size choice of an ``"auto"`` stream, else None.
     """
 
-    def __init__(self, options: StreamOptions, tracker: Tracker, channels: int) -> None:
+    def __init__(self, options: StreamOptions, tracker: Tracker, channels: int,
+                 sizer: InputSizer | None = None) -> None:
         self.options = options
         self.tracker = tracker
+        self.sizer = sizer
         self.node_ids = np.zeros((0,), dtype=np.int64)
         self.node_boxes = np.zeros((0, 4), dtype=np.float32)
         self.node_features = torch.zeros((0, channels), dtype=torch.float32)
@@ -219,6 +230,14 @@ class StreamState:
     def num_live_tracks(self) -> int:
         return self.tracker.num_tracks
 
+    @property
+    def input_size(self) -> tuple[int, int] | None:
+        """The network input ``(width, height)`` this stream's next frame is letterboxed to; None: the
+        engine's. (Read by the service's decode threads, to resize a frame before its step.)"""
+        if self.sizer is not None:
+            return self.sizer.size
+        return self.options.input_size if isinstance(self.options.input_size, tuple) else None
+
     def forget_tracks(self) -> None:
         """Drop every track and the graph's tracklet nodes (e.g. when the frames change size: their boxes and
         motion are in the old frames' pixels); the frame count and the id counter go on."""
@@ -226,6 +245,8 @@ class StreamState:
         self.node_ids = np.zeros((0,), dtype=np.int64)
         self.node_boxes = np.zeros((0, 4), dtype=np.float32)
         self.node_features = self.node_features[:0]
+        if self.sizer is not None:
+            self.sizer.reset()  # another camera, perhaps: its people decide again
 
     def to_bytes(self) -> bytes:
         def arr(a: np.ndarray) -> dict:
@@ -238,6 +259,7 @@ class StreamState:
             "node_ids": arr(self.node_ids),
             "node_boxes": arr(self.node_boxes),
             "node_features": arr(self.node_features.detach().float().cpu().numpy()),
+            "sizer": self.sizer.to_dict() if self.sizer is not None else None,
         }, use_bin_type=True)
 
     @classmethod
@@ -255,7 +277,8 @@ class StreamState:
         # a snapshot from before the two bands lacks the newer thresholds: they are the ones its tracker runs with
         options = replace(options, **{k: getattr(tracker.config, k) for k in TRACKER_KEYS
                                       if getattr(options, k) is None})
-        state = cls(options, tracker, features.shape[1])
+        sizer = InputSizer.from_dict(blob["sizer"]) if blob.get("sizer") else None
+        state = cls(options, tracker, features.shape[1], sizer)
         state.node_ids = arr(blob["node_ids"])
         state.node_boxes = arr(blob["node_boxes"])
         state.node_features = torch.from_numpy(features.astype(np.float32, copy=False))
@@ -301,6 +324,8 @@ class Engine:
         weights_description: what was loaded, for logs and ``/readyz``.
         calibration: int8 (needed there) and auto: the backbone's calibration (``gsdt_core.quantization``), or
             the path of its artefact; checked against the weights here.
+        auto_input_size: what a stream that sets no ``input_size`` gets: ``"auto"`` (True; the service and
+            ``gsdt track`` when no input size is configured) or the engine's size (False).
 
     Raises:
         CalibrationError: int8 without a calibration, or with one that is unreadable or made for other weights.
@@ -309,8 +334,9 @@ class Engine:
     def __init__(self, model: GSDT, device: str = "cpu", precision: str = "fp32",
                  weights_description: str = "random initialisation", optimize: bool = True,
                  compile: bool = False, mixed: bool = False,
-                 calibration: Calibration | str | Path | None = None) -> None:
+                 calibration: Calibration | str | Path | None = None, auto_input_size: bool = False) -> None:
         self.device = torch.device(device)
+        self.auto_input_size = auto_input_size
         self.model = model.to(self.device).eval()
         if precision.strip().lower() == "auto" and calibration is not None:
             precision, calibration = _auto_int8(self.model, self.device, calibration, optimize and not compile)
@@ -369,7 +395,7 @@ class Engine:
     def load(cls, weights: str | Path | None = None, device: str = "cpu",
              input_size: tuple[int, int] | None = None, precision: str = "fp32",
              optimize: bool = True, compile: bool = False, mixed: bool = False,
-             calibration: str | Path | None = None) -> "Engine":
+             calibration: str | Path | None = None, auto_input_size: bool = False) -> "Engine":
         """Load a checkpoint (ours or a released GSDT one); ``None`` loads the bundled default model.
 
         ``calibration``: int8's artefact; None: ``W.int8.pt`` beside the weights ``W.pt`` (where
@@ -382,7 +408,7 @@ class Engine:
             model.config = model.config.replace(input_width=input_size[0], input_height=input_size[1])
         desc = f"{path} ({report.source_format}, config '{report.config.name}')"
         return cls(model, device, precision, desc, optimize=optimize, compile=compile, mixed=mixed,
-                   calibration=calibration_for(precision, path, calibration))
+                   calibration=calibration_for(precision, path, calibration), auto_input_size=auto_input_size)
 
     def network(self) -> GSDT:
         """The module the step runs: the fused inference copy (built once) or, unoptimised, ``model``."""
@@ -425,12 +451,23 @@ class Engine:
         """The model's tracker thresholds (:func:`model_tracker_defaults` of its extras)."""
         return model_tracker_defaults(self.config.extras)
 
+    @property
+    def max_person_height(self) -> float:
+        """The tallest median person height (network-input pixels) the model was trained on: its checkpoint's
+        ``extras.person_height`` upper bound, else the training recipe's default."""
+        recorded = self.config.extras.get("person_height")
+        return float(recorded[1]) if recorded else DEFAULT_MAX_PERSON_HEIGHT
+
     def new_stream(self, options: StreamOptions | None = None) -> StreamState:
         options = (options or StreamOptions()).resolve(self.tracker_defaults)
+        if options.input_size is None and self.auto_input_size:
+            options = replace(options, input_size=AUTO_SIZE)
         if options.layer is not None and not 0 <= options.layer <= self.model.num_layers:
             raise ValueError(f"layer must be in 0..{self.model.num_layers}, got {options.layer}")
         tracker = Tracker(options.tracker_config(), frame_rate=options.fps)
-        return StreamState(options, tracker, self.model.channels)
+        sizer = InputSizer(self.config.input_size, self.max_person_height) if options.input_size == AUTO_SIZE \
+            else None
+        return StreamState(options, tracker, self.model.channels, sizer)
 
     def step(self, state: StreamState, image: np.ndarray | PreparedFrame) -> FrameResult:
         return self.step_batch([state], [image])[0]
@@ -447,8 +484,8 @@ class Engine:
         return prepare_frame(image, width, height)
 
     def input_size_of(self, state: StreamState) -> tuple[int, int]:
-        """The network input ``(width, height)`` of a stream: its own, else the engine's."""
-        return state.options.input_size or self.config.input_size
+        """The network input ``(width, height)`` of a stream's next frame: its own, else the engine's."""
+        return state.input_size or self.config.input_size
 
     def _layer_of(self, state: StreamState) -> int:
         return self.model.num_layers if state.options.layer is None else state.options.layer
@@ -487,6 +524,10 @@ class Engine:
             sc, bx, em = scores[b, :k], boxes[b, :k], embs[b, :k]
             keep = sc > state.options.det_thresh
             outputs = state.tracker.update(lb.to_original(bx[keep]), sc[keep], em[keep])
+            if state.sizer is not None and not state.sizer.decided:
+                tracked = [o.box for o in outputs if o.state is TrackState.TRACKED]
+                heights = np.array([b[3] - b[1] for b in tracked], dtype=np.float64)
+                state.sizer.observe(heights, lb.orig_width, lb.orig_height)
             results.append(FrameResult(
                 frame_index=state.tracker.frame_id,
                 tracks=[TrackResult(o.track_id, _clip_box(o.box, lb.orig_width, lb.orig_height), float(o.score),

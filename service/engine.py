@@ -23,8 +23,10 @@ def load_engine(settings: Settings) -> Engine:
     from gsdt_core.precision import parse_precision_mode
 
     precision, mixed = parse_precision_mode(settings.precision)
+    # no GSDT_INPUT_SIZE: each stream's own ("auto", gsdt_core.input_sizer) unless its session sets one
     engine = Engine.load(weights=settings.weights, device=settings.device, input_size=settings.input_size,
-                         precision=precision, mixed=mixed, calibration=settings.int8_calibration)
+                         precision=precision, mixed=mixed, calibration=settings.int8_calibration,
+                         auto_input_size=settings.input_size is None)
     if settings.warmup:
         # oneDNN builds its kernels for each batch size on first use (hundreds of ms): do it before /readyz
         engine.warmup(sorted({1, settings.max_batch}))

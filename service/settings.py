@@ -32,7 +32,9 @@ class Settings(BaseSettings):
     )
     warmup: bool = Field(default=True, description="run the network on grey frames before accepting requests")
     input_size: Annotated[tuple[int, int] | None, NoDecode] = Field(
-        default=None, description="network input WIDTHxHEIGHT (multiples of 32); unset: the checkpoint's"
+        default=None, description="network input WIDTHxHEIGHT (multiples of 32) for every stream that sets none; "
+        "unset or auto: per stream, the checkpoint's or smaller where the stream's people are taller than the model "
+        "was trained on"
     )
     max_sessions: int = Field(default=64, ge=1, le=10_000)
     max_sessions_per_key: int | None = Field(
@@ -104,7 +106,7 @@ class Settings(BaseSettings):
     def _parse_size(cls, value: object) -> object:
         if isinstance(value, str):
             text = value.strip().lower()
-            if not text:
+            if not text or text == "auto":
                 return None
             parts = text.replace(",", "x").split("x")
             if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):

@@ -223,7 +223,7 @@ class StreamConnection:
             try:
                 if not self.session.is_open:
                     raise ApiError(404, ErrorKind.SESSION_NOT_FOUND, "the session was deleted or evicted")
-                decoded = await self.processor.decode(data, None, None, self.session.options.input_size)
+                decoded = await self.processor.decode(data, None, None, self.session.state.input_size)
                 response = await self.processor.track(
                     self.session, decoded, Transport.WS, skipped=skipped, received_at=received_at
                 )

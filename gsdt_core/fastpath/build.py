@@ -81,13 +81,16 @@ def letterbox_into(frame: np.ndarray | PreparedFrame, out: np.ndarray) -> Letter
     the padding bands and the image area are written, once each.
 
     Raises:
-        ValueError: not a BGR uint8 image, or a frame prepared for another input size.
+        ValueError: not a BGR uint8 image, or a frame prepared for another input size without its original.
     """
     th, tw = out.shape[:2]
+    if isinstance(frame, PreparedFrame) and (frame.width, frame.height) != (tw, th):
+        if frame.original is None:
+            raise ValueError(f"frame prepared for a {frame.width}x{frame.height} input, the network takes "
+                             f"{tw}x{th}")
+        frame = frame.original  # the stream moved to another input size: from the frame itself, not the copy
     if not isinstance(frame, PreparedFrame):
         frame = prepare_frame(frame, tw, th)
-    elif (frame.width, frame.height) != (tw, th):
-        raise ValueError(f"frame prepared for a {frame.width}x{frame.height} input, the network takes {tw}x{th}")
     new_h, new_w = frame.rgb.shape[:2]
     left, top = frame.left, frame.top
     pad = np.float32(PAD_VALUE) * np.float32(1 / 255.0)

@@ -153,6 +153,10 @@ class Trainer:
         self.device = torch.device(settings.device)
         self.precision = resolve_precision(settings.precision, self.device)
         self.model = build_model(config)
+        # the person heights it learns, for streams that choose their input size (gsdt_core.input_sizer)
+        heights = dataset.augmenter.settings.median_height_range
+        self.model.config = self.model.config.replace(
+            extras={**self.model.config.extras, "person_height": [float(heights[0]), float(heights[1])]})
         self.encoder: torch.nn.Module | None = None
         if config.backbone is BackboneType.MOBILENET_V2:
             backbone = cast(MobileNetV2Backbone, self.model.backbone)

@@ -40,9 +40,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--api-key", default=None, help="API key (default: the GSDT_API_KEY environment variable)")
     p.add_argument("--fps", type=float, default=None, help="frame rate (default: the source's, else 30)")
     p.add_argument("--layer", type=int, default=None, help="GNN layer whose heads are used (default: last)")
-    p.add_argument("--input-size", default=None, metavar="WxH",
-                   help="the session's own network input, e.g. 512x384 for a near-field camera (default: the "
-                   "server's); the rows equal `gsdt track --input-size WxH`'s")
+    p.add_argument("--input-size", default=None, metavar="WxH|auto",
+                   help="the session's own network input, e.g. 512x384 for a near-field camera, or auto (default: "
+                   "the server's); the rows equal `gsdt track --input-size WxH`'s")
     add_threshold_flags(p)
     p.add_argument(
         "--encoding",
@@ -122,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
     if args.input_size:
         from service.commands.info import parse_size
 
-        options["input_size"] = parse_size(args.input_size)
+        text = args.input_size.strip().lower()
+        options["input_size"] = "auto" if text == "auto" else parse_size(text)
     with source, TrackingClient(args.url, api_key=api_key, timeout_s=args.timeout) as client:
         try:
             session = client.create_session(SessionOptions(**options))

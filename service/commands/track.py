@@ -55,7 +55,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="int8 and auto: the calibration artefact (default: W.int8.pt beside the weights W.pt)")
     p.add_argument("--layer", type=int, default=None, help="heads of this GNN layer (default: the last; 0: pre-GNN)")
     add_threshold_flags(p)
-    p.add_argument("--input-size", default=None, metavar="WxH", help="network input size (default: the model's)")
+    p.add_argument("--input-size", default=None, metavar="WxH|auto",
+                   help="network input size (default auto: the model's, or smaller where the people are taller "
+                   "than the model was trained on; see the model card's \"Input size\")")
     p.add_argument("--save-video", nargs="?", const=AUTO, default=None, metavar="OUT.webm",
                    help="also write a video with boxes and ids; the extension picks the codec: .webm VP8 (plays in "
                    "every browser; the default, next to the results), .mp4 H.264 (where this OpenCV can encode "
@@ -101,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     from gsdt_core.precision import parse_precision_mode
     from service.commands.info import parse_size
 
-    size = parse_size(args.input_size) if args.input_size else None
+    size = parse_size(args.input_size) if args.input_size and args.input_size.strip().lower() != "auto" else None
     precision, mixed = parse_precision_mode(args.precision)
     kind = source_kind(args.source)
     gt: Path | None = None
@@ -148,7 +150,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     from gsdt_core.pipeline import Engine, StreamOptions
 
     engine = Engine.load(args.weights, device=args.device, input_size=size, precision=precision, mixed=mixed,
-                         calibration=args.calibration)
+                         calibration=args.calibration, auto_input_size=size is None)
     live = source.live
     # Build the fused (or int8) network and create oneDNN's primitives on throwaway streams before the first
     # frame, as the service does at start-up, so that frames/s is the tracking rate and not the start-up.
@@ -171,6 +173,10 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
         print(f"gsdt track: stopped (Ctrl-C or SIGTERM) after {summary.frames} frames; the files hold every frame "
               "tracked", file=sys.stderr)
     skipped = source.skipped if isinstance(source, LiveSource) and source.latest_only else None
+    if summary.input_size_chosen_at is not None and summary.input_size is not None:
+        w, h = summary.input_size
+        print(f"gsdt track: input size auto: {w}x{h} from frame {summary.input_size_chosen_at} on (the median "
+              "height of the first tracked people)", file=sys.stderr)
     print(f"gsdt track: {summary.frames} frames, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
                                            else ""), file=sys.stderr)

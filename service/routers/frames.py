@@ -100,7 +100,7 @@ async def post_frame(
     if cached is not None:
         return encode(cached, fmt)
     body = await read_body(request, settings.max_message_bytes)
-    decoded = await processor.decode(body, kind, declared, session.options.input_size)
+    decoded = await processor.decode(body, kind, declared, session.state.input_size)
     if frame_index is not None and decoded.frame_index is not None and frame_index != decoded.frame_index:
         raise ApiError(
             400,

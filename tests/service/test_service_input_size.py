@@ -13,12 +13,12 @@ from websockets.sync.client import connect
 
 from gsdt_core.pipeline import Engine, StreamOptions
 
-from service_helpers import LiveServer
+from service_helpers import LiveServer, detecting_engine
 
 SMALL = (160, 128)  # the test engine's own input is larger (its config); both multiples of 32
 
 
-def _expected(engine: Engine, images: list[np.ndarray], size: tuple[int, int] | None) -> list[list]:
+def _expected(engine: Engine, images: list[np.ndarray], size: tuple[int, int] | str | None) -> list[list]:
     state = engine.new_stream(StreamOptions(fps=30.0, input_size=size))
     return [[(t.track_id, [round(v, 2) for v in t.box]) for t in engine.step(state, im).tracks] for im in images]
 
@@ -72,7 +72,8 @@ def test_sizes_the_network_cannot_take_are_refused_with_a_clear_422(server: Live
         "expected [width, height], each a multiple of 32 in 64..1920": [500, 384],
         "each a multiple of 32 in 64..1920": [2048, 1536],
         "body.input_size": [640],
-        "body.input_size.0": ["wide", 480],
+        "body.input_size.tuple[int, int].0": ["wide", 480],
+        "body.input_size.literal['auto']: Input should be 'auto'": "big",
     }
     with httpx.Client(base_url=server.url, timeout=60) as http:
         before = len(http.get("/v1/sessions").json()["sessions"])
@@ -82,3 +83,25 @@ def test_sizes_the_network_cannot_take_are_refused_with_a_clear_422(server: Live
             assert refused.json()["error"] == "invalid_request", refused.text
             assert detail in refused.json()["detail"], refused.json()
         assert len(http.get("/v1/sessions").json()["sessions"]) == before
+
+
+@pytest.mark.parametrize("resize_in_decoder", [False, True], ids=["resize-in-step", "resize-in-decoder"])
+def test_an_auto_session_tracks_as_an_auto_stream_of_the_engine(make_server, tud_jpegs: list[bytes],
+                                                                tud_images: list[np.ndarray],
+                                                                resize_in_decoder: bool) -> None:
+    # the decode thread resizes for the size the stream has when the frame arrives; a frame resized for a size
+    # the stream has just left is prepared again from the frame itself, so the rows are the engine's. A model
+    # "trained on" people of 10-30 px makes the test model's ~56 px boxes too tall: its streams move to 128x96.
+    engine = detecting_engine()
+    engine.model.config = engine.model.config.replace(extras={**engine.config.extras, "person_height": [10, 30]})
+    straight = engine.new_stream(StreamOptions(fps=30.0, input_size="auto"))
+    for im in tud_images:
+        engine.step(straight, im)
+    assert straight.input_size == (128, 96)
+    live: LiveServer = make_server(engine_override=engine, resize_in_decoder=resize_in_decoder)
+    with httpx.Client(base_url=live.url, timeout=60) as http:
+        created = http.post("/v1/sessions", json={"input_size": "auto"})
+        assert created.status_code == 201, created.text
+        assert created.json()["options"]["input_size"] == "auto"
+        got = _rest(http, created.json()["session_id"], tud_jpegs)
+    assert _got(got) == _expected(engine, tud_images, "auto")

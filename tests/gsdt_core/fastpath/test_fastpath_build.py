@@ -3,6 +3,8 @@ close to it in bf16, needs no device value in a step, and letterbox_into gives t
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -96,8 +98,13 @@ def test_letterbox_into_gives_the_reference_values(frames: list[np.ndarray]) -> 
         out2 = np.full_like(out, np.nan)
         assert letterbox_into(prepare_frame(image, tw, th), out2) == lb
         np.testing.assert_array_equal(out2, out)
+    # prepared for a size its stream has since left (input_size "auto"): prepared again from the frame itself
+    stale, fresh = np.empty((480, 640, 3), dtype=np.float32), np.empty((480, 640, 3), dtype=np.float32)
+    assert letterbox_into(prepare_frame(frames[0], 320, 256), stale) == letterbox_into(frames[0], fresh)
+    np.testing.assert_array_equal(stale, fresh)
     with pytest.raises(ValueError, match="prepared for a 320x256 input, the network takes 640x480"):
-        letterbox_into(prepare_frame(frames[0], 320, 256), np.empty((480, 640, 3), dtype=np.float32))
+        letterbox_into(dataclasses.replace(prepare_frame(frames[0], 320, 256), original=None),
+                       np.empty((480, 640, 3), dtype=np.float32))
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"], ids=["collapsed-gnn", "layer-by-layer"])

@@ -1,0 +1,117 @@
+"""gsdt_core.input_sizer and ``StreamOptions.input_size="auto"``: a stream of near-field people moves to a smaller
+input once, and tracks them better there; a stream of small people stays at the full size; the choice survives a
+snapshot, and a frame read ahead at the old size is prepared again from its original."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gsdt_core.evaluation import evaluate
+from gsdt_core.input_sizer import InputSizer, choose_size, size_rungs
+from gsdt_core.io.sources import open_source
+from gsdt_core.offline import TrackingSummary, track_source
+from gsdt_core.pipeline import Engine, StreamOptions, StreamState
+from gsdt_core.training.subsequence import make_subsequence
+
+REPO = Path(__file__).resolve().parents[2]
+NEAR = REPO / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"  # people ~185 px tall at 768x576
+BASE = (768, 576)
+
+
+def test_rungs_are_multiples_of_32_largest_first() -> None:
+    assert size_rungs(BASE) == [(768, 576), (640, 480), (512, 384), (384, 288)]
+    rungs = size_rungs((1088, 608))
+    assert rungs[0] == (1088, 608) and all(w % 32 == 0 and h % 32 == 0 for w, h in rungs)
+    assert [w for w, _ in rungs] == sorted((w for w, _ in rungs), reverse=True)
+    assert size_rungs((64, 64)) == [(64, 64)]  # nothing below the smallest side
+
+
+@pytest.mark.parametrize(("median", "size"), [(90, (768, 576)), (150, (768, 576)), (165, (640, 480)),
+                                              (200, (512, 384)), (290, (384, 288)), (900, (384, 288))])
+def test_the_largest_size_at_which_the_median_person_fits_the_training_range(median: float,
+                                                                              size: tuple[int, int]) -> None:
+    assert choose_size(BASE, median, 150.0) == size
+
+
+def test_the_sizer_decides_once_from_enough_boxes_in_base_input_pixels() -> None:
+    sizer = InputSizer(BASE, max_height=150.0, boxes_needed=6)
+    # a 1920x1080 frame letterboxes into 768x576 at x0.4: 500 px people are 200 px in the base input
+    assert not sizer.observe(np.full(4, 500.0), 1920, 1080)
+    assert sizer.size == BASE and not sizer.decided and sizer.median_height == pytest.approx(200.0)
+    assert sizer.observe(np.full(5, 500.0), 1920, 1080)  # only 2 of these are needed
+    assert sizer.decided and sizer.size == (512, 384)
+    assert not sizer.observe(np.full(50, 100.0), 1920, 1080)  # decided: later people change nothing
+    assert sizer.size == (512, 384)
+    again = InputSizer.from_dict(sizer.to_dict())
+    assert (again.size, again.decided, again.base) == ((512, 384), True, BASE)
+    sizer.reset()
+    assert sizer.size == BASE and not sizer.decided and sizer.median_height is None
+    with pytest.raises(ValueError, match="max_height"):
+        InputSizer(BASE, max_height=0.0)
+
+
+def test_auto_is_an_input_size_option_and_nothing_else_is() -> None:
+    assert StreamOptions(input_size="AUTO").input_size == "auto"
+    with pytest.raises(ValueError, match="'auto'"):
+        StreamOptions(input_size="big")
+
+
+@pytest.fixture(scope="module")
+def bundled() -> Engine:
+    return Engine.load(None, precision="auto")
+
+
+@pytest.fixture(scope="module")
+def far(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    # the same frames shrunk x0.45 on a 640x480 canvas: people ~85 px at 768x576, as a distant camera sees them
+    return make_subsequence(REPO.parent / "shared" / "data" / "TUD-Stadtmitte", 141, 179,
+                            tmp_path_factory.mktemp("far"), copy_images=True, shrink=0.45)
+
+
+def _track(engine: Engine, view: Path, size: tuple[int, int] | str | None, out: Path) -> tuple[float, TrackingSummary]:
+    with open_source(str(view)) as source:
+        summary = track_source(engine, source, out, StreamOptions(fps=25.0, input_size=size), progress=False)
+    return float(evaluate(view / "gt" / "gt.txt", out).combined["HOTA"]), summary
+
+
+def test_near_people_move_the_stream_to_a_smaller_input_and_are_tracked_better(bundled: Engine,
+                                                                                tmp_path: Path) -> None:
+    fixed, _ = _track(bundled, NEAR, None, tmp_path / "fixed.txt")
+    auto, summary = _track(bundled, NEAR, "auto", tmp_path / "auto.txt")
+    assert summary.input_size in ((640, 480), (512, 384)), summary
+    assert summary.input_size_chosen_at is not None and summary.input_size_chosen_at <= 15
+    # measured on this clip (AMD, int8): HOTA 58.1 at 768x576 throughout, 64.4 with auto (640x480 from frame 7)
+    assert auto > fixed + 2.0, f"auto {auto:.1f} vs fixed {fixed:.1f}"
+
+
+def test_small_people_keep_the_full_input(bundled: Engine, far: Path, tmp_path: Path) -> None:
+    _, summary = _track(bundled, far, "auto", tmp_path / "auto.txt")
+    _, fixed = _track(bundled, far, None, tmp_path / "fixed.txt")
+    assert summary.input_size == BASE and summary.input_size_chosen_at is not None
+    assert (tmp_path / "auto.txt").read_bytes() == (tmp_path / "fixed.txt").read_bytes()
+    assert fixed.input_size == BASE
+
+
+def _frames(view: Path, n: int) -> list[np.ndarray]:
+    with open_source(str(view)) as source:
+        return [image for _, (_, image) in zip(range(n), source, strict=False)]
+
+
+def test_the_choice_survives_a_snapshot_and_stale_prepared_frames_are_prepared_again(bundled: Engine) -> None:
+    images = _frames(NEAR, 16)
+    straight = bundled.new_stream(StreamOptions(fps=25.0, input_size="auto"))
+    rows = [[(t.track_id, t.box) for t in bundled.step(straight, im).tracks] for im in images]
+    assert straight.sizer is not None and straight.sizer.decided and straight.input_size != BASE
+
+    state = bundled.new_stream(StreamOptions(fps=25.0, input_size="auto"))
+    again: list[list] = []
+    for i, im in enumerate(images):
+        if i in (3, 12):  # mid-collection and after the choice: a replica restores the stream from its snapshot
+            state = StreamState.from_bytes(state.to_bytes())
+        # every frame prepared at the base size, as a reader thread ahead of the choice would have it
+        again.append([(t.track_id, t.box) for t in bundled.step(state, bundled.prepare(im, BASE)).tracks])
+    assert again == rows
+    assert state.input_size == straight.input_size
