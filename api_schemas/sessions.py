@@ -122,6 +122,12 @@ class SessionInfo(BaseModel):
     live_tracks: int = Field(description="tracks the session's tracker holds now")
     streaming: bool = Field(description="whether a WebSocket stream is attached")
     idle_ttl_s: float = Field(description="idle seconds after which the session is evicted")
+    input_size: tuple[int, int] | None = Field(
+        default=None,
+        description="the network input [width, height] the session's next frame is letterboxed to: its own, or "
+        "with input_size \"auto\" the one chosen so far (the model's until the choice); null: the server's fixed "
+        "GSDT_INPUT_SIZE",
+    )
 
 
 class SessionList(BaseModel):

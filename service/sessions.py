@@ -96,6 +96,7 @@ class Session:
             live_tracks=int(self.state.num_live_tracks),
             streaming=self.streaming,
             idle_ttl_s=ttl_s,
+            input_size=self.state.input_size,
         )
 
 

@@ -103,5 +103,7 @@ def test_an_auto_session_tracks_as_an_auto_stream_of_the_engine(make_server, tud
         created = http.post("/v1/sessions", json={"input_size": "auto"})
         assert created.status_code == 201, created.text
         assert created.json()["options"]["input_size"] == "auto"
+        assert created.json()["input_size"] == list(engine.config.input_size)  # where it starts
         got = _rest(http, created.json()["session_id"], tud_jpegs)
+        assert http.get(f"/v1/sessions/{created.json()['session_id']}").json()["input_size"] == [128, 96]
     assert _got(got) == _expected(engine, tud_images, "auto")
