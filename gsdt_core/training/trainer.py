@@ -246,6 +246,11 @@ class Trainer:
             drop_last=len(self.dataset) > self.settings.batch_size,
             num_workers=self.settings.workers, collate_fn=PairCollator(), generator=g,
             worker_init_fn=_worker_init, persistent_workers=False,
+            # workers start from a small server process, not forked from this one: a fork at each epoch's
+            # start would share this process's heap (GBs of freed activations that the allocator keeps, see
+            # service.memory) copy-on-write, and the worker's own allocations would copy it page by page
+            # (the kernel's OOM killer ended two 2-core runs at their second epoch, both processes at 12.8 GB)
+            multiprocessing_context="forkserver" if self.settings.workers > 0 else None,
         )
 
     def _log(self, record: dict[str, Any]) -> None:
