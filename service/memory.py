@@ -48,7 +48,9 @@ def keep_freed_memory(*, large_blocks: bool = False) -> bool:
 
     ``large_blocks``: serve blocks of any size from the heap (no ``mmap`` at all) and keep up to 2 GiB of freed
     memory, for training's batch activations above 32 MiB.
-    Returns whether the settings were applied (False off glibc, or when ``MALLOC_*_THRESHOLD_`` is set).
+
+    Returns whether the settings were applied (False off glibc, or when one of glibc's own variables, ``_ENV``,
+    is set).
     """
     if not sys.platform.startswith("linux") or any(name in os.environ for name in _ENV):
         return False

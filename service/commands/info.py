@@ -30,6 +30,14 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def parse_input_size(text: str) -> tuple[int, int] | str:
+    """``--input-size``: ``WxH`` (as :func:`parse_size`) or ``auto`` (any case), a stream's own choice
+    (``StreamOptions.input_size``)."""
+    from gsdt_core.pipeline import AUTO_SIZE
+
+    return AUTO_SIZE if text.strip().lower() == AUTO_SIZE else parse_size(text)
+
+
 def run(args: argparse.Namespace) -> int:
     from gsdt_core.flops import count_flops, count_parameters
     from gsdt_core.models.checkpoint import load_checkpoint

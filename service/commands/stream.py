@@ -120,10 +120,9 @@ def run(args: argparse.Namespace) -> int:
     fps = args.fps or source.fps or 30.0
     options: dict[str, Any] = {"fps": fps, "layer": args.layer, **threshold_options(args)}
     if args.input_size:
-        from service.commands.info import parse_size
+        from service.commands.info import parse_input_size
 
-        text = args.input_size.strip().lower()
-        options["input_size"] = "auto" if text == "auto" else parse_size(text)
+        options["input_size"] = parse_input_size(args.input_size)
     with source, TrackingClient(args.url, api_key=api_key, timeout_s=args.timeout) as client:
         try:
             session = client.create_session(SessionOptions(**options))

@@ -101,9 +101,10 @@ def run(args: argparse.Namespace) -> int:
     from gsdt_core.io.sources import SourceKind, open_source, source_kind
     from gsdt_core.io.video import check_video_output
     from gsdt_core.precision import parse_precision_mode
-    from service.commands.info import parse_size
+    from service.commands.info import parse_input_size
 
-    size = parse_size(args.input_size) if args.input_size and args.input_size.strip().lower() != "auto" else None
+    chosen = parse_input_size(args.input_size) if args.input_size else None
+    size = chosen if isinstance(chosen, tuple) else None  # None: auto, each stream's own (the default)
     precision, mixed = parse_precision_mode(args.precision)
     kind = source_kind(args.source)
     gt: Path | None = None
