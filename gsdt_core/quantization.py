@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gsdt_core.fastpath.fused import folded
@@ -297,11 +298,34 @@ def prepare_observed(backbone: nn.Module, example: Tensor, stored: bool = False)
                                           backend_config=_backend_config()))
 
 
+def upsample_through_fp32(x: Tensor, size: Sequence[int] | None = None, scale_factor: Any = None,
+                          mode: str = "nearest", align_corners: bool | None = None,
+                          recompute_scale_factor: bool | None = None, antialias: bool = False) -> Tensor:
+    """``F.interpolate`` of a quantized ``x`` computed in float32 and quantized back with ``x``'s scale and zero
+    point (as the quantized operator's output has): the same values but for rounding (0.6-1% of them one
+    step apart), 3-4x faster. PyTorch's quantized bilinear kernel is scalar: the FPN's three upsamplings took 5.4
+    of the int8 backbone's ~50 ms per 768x576 frame on 2 AVX2 cores, 1.6 this way. A float ``x`` is interpolated
+    as it is."""
+    out = F.interpolate(x.dequantize() if x.is_quantized else x, size=size, scale_factor=scale_factor, mode=mode,
+                        align_corners=align_corners, recompute_scale_factor=recompute_scale_factor,
+                        antialias=antialias)
+    if not x.is_quantized:
+        return out
+    return torch.quantize_per_tensor(out, x.q_scale(), x.q_zero_point(), x.dtype)
+
+
 def _convert(observed: nn.Module) -> nn.Module:
+    """The int8 graph of a calibrated ``observed`` module, its interpolations through fp32
+    (``upsample_through_fp32``)."""
     from torch.ao.quantization.quantize_fx import convert_fx
 
     with _onednn_engine(), _quiet(), torch.no_grad():
-        return cast(nn.Module, convert_fx(cast(Any, observed), backend_config=_backend_config()))
+        converted = convert_fx(cast(Any, observed), backend_config=_backend_config())
+    for node in converted.graph.nodes:
+        if node.op == "call_function" and node.target is F.interpolate:
+            node.target = upsample_through_fp32
+    converted.recompile()
+    return converted
 
 
 def _activation_observers(observed: nn.Module) -> dict[str, nn.Module]:

@@ -18,6 +18,7 @@ from gsdt_core.quantization import (
     default_calibration_path,
     load_calibration,
     quantize_weights,
+    upsample_through_fp32,
 )
 from gsdt_core.weights import DEFAULT_WEIGHTS
 
@@ -86,6 +87,30 @@ def test_int8_backbone_and_heatmap_agree_with_fp32_on_real_frames(engines: tuple
             h8 = torch.sigmoid(net8.heads[0].heatmap(f8))
         diff = (h8 - h32).abs()
         assert float(diff.max()) < max_bound and float(diff.mean()) < 0.05, (float(diff.max()), float(diff.mean()))
+
+
+def test_int8_upsamplings_run_through_fp32_with_the_quantized_kernels_values(engines: tuple[Engine, Engine],
+                                                                            frames: list[np.ndarray]) -> None:
+    """The converted graph's three FPN upsamplings call ``upsample_through_fp32`` (PyTorch's quantized bilinear
+    kernel is scalar: 3-4x slower), which gives the quantized kernel's values on a real frame's stride-8 map
+    but for rounding: no value more than one quantization step apart, under 2% of them one step apart."""
+    fp32, int8 = engines
+    graph = int8.network().backbone.quantized.graph
+    targets = [n.target for n in graph.nodes if n.op == "call_function"]
+    assert torch.nn.functional.interpolate not in targets
+    assert targets.count(upsample_through_fp32) == 3
+    batch, _ = fp32._letterbox_batch([frames[0]])
+    with torch.inference_mode():
+        coarse = torch.nn.functional.avg_pool2d(fp32.network().backbone(batch), 2)  # [1, 64, h/2, w/2] real values
+        q = torch.quantize_per_tensor(coarse, float(coarse.max()) / 255, 0, torch.quint8)
+        q = q.contiguous(memory_format=torch.channels_last)
+        size = [2 * q.shape[2], 2 * q.shape[3]]
+        ours = upsample_through_fp32(q, size=size, mode="bilinear", align_corners=False)
+        theirs = torch.nn.functional.interpolate(q, size=size, mode="bilinear", align_corners=False)
+    assert ours.is_quantized and ours.q_scale() == q.q_scale() and ours.q_zero_point() == q.q_zero_point()
+    steps = (ours.int_repr().int() - theirs.int_repr().int()).abs()
+    assert int(steps.max()) <= 1 and float((steps > 0).float().mean()) < 0.02, (int(steps.max()),
+                                                                              float((steps > 0).float().mean()))
 
 
 def test_int8_tracks_find_the_fp32_detections(engines: tuple[Engine, Engine], frames: list[np.ndarray]) -> None:
