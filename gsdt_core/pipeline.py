@@ -23,7 +23,7 @@ import torch
 
 from gsdt_core.config import ModelConfig
 from gsdt_core.decode import DecodedDetections
-from gsdt_core.fastpath import build_inference_net, detect, letterbox_into
+from gsdt_core.fastpath import build_inference_net, detect, layer_features, letterbox_into
 from gsdt_core.input_sizer import DEFAULT_MAX_PERSON_HEIGHT, InputSizer
 from gsdt_core.letterbox import Letterbox, PreparedFrame, letterbox_image, prepare_frame
 from gsdt_core.models.checkpoint import load_checkpoint
@@ -587,8 +587,8 @@ class Engine:
         # FLOPs; under bf16 they moved near-threshold scores enough to change tracks)
         mixed = self.mixed and self.precision.dtype is not None
         with autocast_context(self.precision, self.device) if not mixed else contextlib.nullcontext():
-            maps = net.layer_maps(features, tracklets, layers,
-                                  dtype=torch.float32 if mixed else None)  # layer -> [B, C, h, w]
+            maps = layer_features(net, features, tracklets, layers,
+                                  dtype=torch.float32 if mixed else None)  # layer -> [B, C, h, w] (or factored)
             t3 = self._sync_time()
             k = max(s.options.top_k for s in states)
             decoded = {layer: detect(net.heads[layer], maps[layer], k, self.config.down_ratio) for layer in layers}

@@ -15,11 +15,12 @@
   arithmetic never done);
 - a GraphConv GNN running in fp32 has its residual folded into the root weight (``ResidualGraphConv``) and,
   when only the last layer is read, runs on the tracklet windows' subgraph alone, the rest of the frame through
-  the layers' composed affine map (``CollapsedGNN``);
+  the layers' composed affine map (``CollapsedGNN``), which the heatmap head's 1 x 1 first conv folds into its
+  own product (``layer_features`` gives the factored map, ``detect`` reads it);
 - MobileNetV2's stride-4 output stays channels-last (no copy back to NCHW; the GNN reads it as NHWC rows).
 
 Decoding's arithmetic, association and the Kalman filter are untouched (fp32). The copy is a snapshot: changes
-made to the original backbone, heads or GraphConv root weights afterwards are not seen (``Engine.refresh()``
+made to the original backbone, heads or GraphConv weights afterwards are not seen (``Engine.refresh()``
 rebuilds it).
 
 The package, a module per concern: ``fused`` (BatchNorm folding, fused convolutions), ``deform`` (the deformable
@@ -38,10 +39,11 @@ from gsdt_core.fastpath.backbone import (
 from gsdt_core.fastpath.build import build_inference_net, letterbox_into
 from gsdt_core.fastpath.deform import FastDeformConv
 from gsdt_core.fastpath.fused import Fp32ConvTranspose2d, FusedConv2d
-from gsdt_core.fastpath.gnn import CollapsedGNN, ResidualGraphConv
+from gsdt_core.fastpath.gnn import AffineMap, CollapsedGNN, ResidualGraphConv, layer_features
 from gsdt_core.fastpath.heads import FusedHeadSet, detect
 
 __all__ = [
+    "AffineMap",
     "CollapsedGNN",
     "FastBasicBlock",
     "FastDeformConv",
@@ -56,5 +58,6 @@ __all__ = [
     "build_inference_net",
     "compiled_backbone",
     "detect",
+    "layer_features",
     "letterbox_into",
 ]

@@ -1,10 +1,11 @@
 """The collapsed GNN: a GraphConv residual folded into the root weight (``ResidualGraphConv``), and the last layer's
 map computed on the tracklet windows' subgraph, the rest of the frame through the layers' composed affine map
-(``CollapsedGNN``)."""
+(``CollapsedGNN``), kept factored for the heads that read it (``AffineMap``)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -45,16 +46,59 @@ def _no_edge_affine(layer: nn.Module) -> tuple[Tensor, Tensor]:
     raise TypeError(f"{type(layer).__name__} is not a GraphConv")
 
 
-def _window_subgraph(graph: BipartiteGraph) -> tuple[Tensor, Tensor, Tensor]:
-    """``(window [M], src [2E], dst [2E])``: the pixel nodes with edges (sorted) and the graph's directed edges
-    renumbered over the subgraph of those pixels (0..M-1) then the tracklets (M..M+T-1)."""
-    window = torch.unique(graph.pixel)  # [M]
-    m, p, t = window.numel(), graph.num_pixels, graph.num_tracklets
-    slot = torch.full((p + t,), -1, dtype=torch.long, device=window.device)
-    slot[window] = torch.arange(m, device=window.device)
-    slot[p:] = torch.arange(m, m + t, device=window.device)
-    src, dst = graph.directed_edges()
-    return window, slot[src], slot[dst]
+def _graph_conv_parts(layer: nn.Module) -> tuple[Tensor, Tensor, Tensor, bool]:
+    """``(root [C, C], rel [C, C], bias [C], mean)`` of a (residual) GraphConv: ``h' = h root^T + b + a rel^T``
+    with ``a`` the sum (``mean``: the mean) of the node's neighbours."""
+    conv = layer.conv if isinstance(layer, ResidualGraphConv) else layer
+    if not isinstance(conv, GraphConv):
+        raise TypeError(f"{type(layer).__name__} is not a GraphConv")
+    root, bias = _no_edge_affine(layer)
+    return root, conv.lin_rel.weight.detach(), bias, conv.aggr == "mean"
+
+
+def _window_incidence(graph: BipartiteGraph) -> tuple[Tensor, Tensor]:
+    """``(window [M], incidence [T, M])`` of a graph built on the host: the pixel nodes with edges (sorted) and
+    float32 ones where tracklet t's window holds pixel ``window[m]`` (the graph's pairs are distinct)."""
+    window, slot = torch.unique(graph.pixel, return_inverse=True)  # [M], [E]
+    incidence = torch.zeros((graph.num_tracklets, window.numel()))
+    incidence[graph.tracklet, slot] = 1.0
+    return window, incidence
+
+
+@dataclass(frozen=True)
+class AffineMap:
+    """The last GNN layer's pixel features ``[B, C, h, w]``, factored: every pixel's row is the backbone's row
+    through one affine map, ``pixels @ weight + bias``, except the ``window`` rows, which the subgraph gave.
+
+    Attributes:
+        pixels: ``[P, C]`` the backbone map's NHWC rows (P = B * h * w).
+        weight, bias: ``[C, C]`` (``x @ weight``) and ``[C]``, the layers' composed map of a pixel without edges.
+        window: ``[M]`` int64 rows (sorted) of the pixels with edges; ``window_rows``: ``[M, C]`` theirs.
+        shape: ``(B, C, h, w)``.
+    """
+
+    pixels: Tensor
+    weight: Tensor
+    bias: Tensor
+    window: Tensor
+    window_rows: Tensor
+    shape: tuple[int, int, int, int]
+
+    def rows(self, cells: Tensor) -> Tensor:
+        """The rows ``[K, C]`` of the pixels ``cells [K]`` (int64, 0..P-1)."""
+        out = torch.addmm(self.bias, self.pixels[cells], self.weight)  # [K, C]
+        if not self.window.numel():
+            return out
+        at = torch.searchsorted(self.window, cells).clamp_(max=self.window.numel() - 1)  # [K]
+        inside = (self.window[at] == cells).unsqueeze(1)
+        return torch.where(inside, self.window_rows[at], out)
+
+    def dense(self) -> Tensor:
+        """The map ``[B, C, h, w]`` (channels-last strides)."""
+        b, c, h, w = self.shape
+        out = torch.addmm(self.bias, self.pixels, self.weight)  # [P, C]
+        out[self.window] = self.window_rows
+        return out.view(b, h, w, c).permute(0, 3, 1, 2)
 
 
 class CollapsedGNN(GSDT):
@@ -65,12 +109,18 @@ class CollapsedGNN(GSDT):
     ``x -> x W_l^T + b_l`` whatever the frame; and such a pixel sends nothing, so no other node depends on it.
     The last layer's map is then one affine map of those pixels (the layers' product, composed once here) and,
     for the window pixels and the tracklets, the layers run on their subgraph alone: one ``[P, C] x [C, C]``
-    product over the frame instead of L, and the L layers over a few thousand rows. The same function (up to
-    fp32 rounding of the composed weight); other requests (intermediate layers) take GSDT's layer-by-layer path.
+    product over the frame instead of L (or none: ``last_map`` keeps it factored for heads that fold it into
+    their own first product), and the L layers over a few thousand rows. On the subgraph the messages are
+    products with the tracklet-window incidence matrix (``[T, M]``: tracklets -> pixels and back), and each
+    layer's two weights one ``[M + T, 2C] x [2C, C]`` product; a gather and a scatter-add per layer cost 5x more
+    there. The same function (up to fp32 rounding of the composed weight and of the sums' order); other
+    requests (intermediate layers) take GSDT's layer-by-layer path.
     """
 
     far_weight: Tensor  # buffers
     far_bias: Tensor
+    window_weight: Tensor
+    window_bias: Tensor
 
     def __init__(self, backbone: nn.Module, gnn: nn.ModuleList, heads: nn.ModuleList, config: ModelConfig) -> None:
         super().__init__(backbone, gnn, heads, config)
@@ -85,24 +135,55 @@ class CollapsedGNN(GSDT):
             bias = bias @ w.t() + b
         self.register_buffer("far_weight", weight.float().contiguous(), persistent=False)  # [C, C], x @ it
         self.register_buffer("far_bias", bias.float(), persistent=False)
+        parts = [_graph_conv_parts(layer) for layer in gnn]
+        # per layer [2C, C]: [h, a] @ it = h root^T + a rel^T
+        stacked = [torch.cat([root, rel], dim=1).t().float() for root, rel, _, _ in parts]
+        self.register_buffer("window_weight", torch.stack(stacked).contiguous(), persistent=False)  # [L, 2C, C]
+        self.register_buffer("window_bias", torch.stack([b.float() for _, _, b, _ in parts]), persistent=False)
+        self.window_mean = tuple(mean for _, _, _, mean in parts)
+
+    def last_map(self, features: Tensor, tracklets: TrackletBatch | None, dtype: torch.dtype | None = None
+                 ) -> AffineMap:
+        """The last layer's pixel features of ``features [B, C, h, w]`` with frame t-1's ``tracklets``, factored
+        (``AffineMap``): the subgraph's layers are run, the frame's product is left to the reader."""
+        b, c, h, w = features.shape
+        dtype = dtype or features.dtype
+        pixels = features.permute(0, 2, 3, 1).reshape(b * h * w, c).to(dtype)  # NHWC rows, a view when channels-last
+        weight, bias = self.far_weight.to(dtype), self.far_bias.to(dtype)
+        if tracklets is None or not tracklets.num:
+            empty = torch.zeros((0,), dtype=torch.long, device=features.device)
+            return AffineMap(pixels, weight, bias, empty, pixels.new_zeros((0, c)), (b, c, h, w))
+        # The window and the incidence on the host (data-dependent sizes: no device sync), then one copy each.
+        window, incidence = (to_device(t, features.device)
+                             for t in _window_incidence(self.host_graph(features.shape, tracklets)))
+        incidence = incidence.to(dtype)  # [T, M]
+        x_pix, x_trk = pixels[window], tracklets.features.to(dtype)  # [M, C], [T, C]
+        if any(self.window_mean):
+            per_pix = incidence.sum(0).clamp_(min=1.0).unsqueeze(1)  # [M, 1] neighbours of each pixel
+            per_trk = incidence.sum(1).clamp_(min=1.0).unsqueeze(1)  # [T, 1]
+        for layer_weight, layer_bias, mean in zip(self.window_weight, self.window_bias, self.window_mean,
+                                                  strict=True):
+            agg_pix = incidence.t() @ x_trk  # [M, C] sum of each pixel's tracklets
+            agg_trk = incidence @ x_pix  # [T, C] sum of each tracklet's window
+            if mean:
+                agg_pix, agg_trk = agg_pix / per_pix, agg_trk / per_trk
+            wl, bl = layer_weight.to(dtype), layer_bias.to(dtype)
+            x_pix = torch.addmm(bl, torch.cat([x_pix, agg_pix], dim=1), wl)
+            x_trk = torch.addmm(bl, torch.cat([x_trk, agg_trk], dim=1), wl)
+        return AffineMap(pixels, weight, bias, window, x_pix, (b, c, h, w))
 
     def layer_maps(self, features: Tensor, tracklets: TrackletBatch | None,
                    layers: Sequence[int], dtype: torch.dtype | None = None) -> dict[int, Tensor]:
         last = self.num_layers
         if set(layers) != {last}:
             return super().layer_maps(features, tracklets, layers, dtype)
-        b, c, h, w = features.shape
-        p = b * h * w
-        dtype = dtype or features.dtype
-        pixels = features.permute(0, 2, 3, 1).reshape(p, c)  # NHWC rows, a view when channels-last
-        out = torch.addmm(self.far_bias.to(dtype), pixels.to(dtype), self.far_weight.to(dtype))  # [P, C]
-        if tracklets is not None and tracklets.num:
-            # The subgraph's indices on the host (data-dependent sizes: no device sync), then one copy each.
-            window, sub_src, sub_dst = (to_device(i, features.device)
-                                        for i in _window_subgraph(self.host_graph(features.shape, tracklets)))
-            m = window.numel()
-            x = torch.cat([pixels[window].to(dtype), tracklets.features.to(dtype)], dim=0)  # [M + T, C]
-            for layer in self.gnn:
-                x = layer(x, sub_src, sub_dst)
-            out[window] = x[:m]
-        return {last: out.view(b, h, w, c).permute(0, 3, 1, 2)}  # [B, C, h, w], channels-last strides
+        return {last: self.last_map(features, tracklets, dtype).dense()}  # [B, C, h, w], channels-last strides
+
+
+def layer_features(net: GSDT, features: Tensor, tracklets: TrackletBatch | None, layers: Sequence[int],
+                   dtype: torch.dtype | None = None) -> dict[int, Tensor | AffineMap]:
+    """What the heads of ``layers`` read (``fastpath.detect`` takes either): the last layer of a
+    ``CollapsedGNN`` factored (``AffineMap``), else ``net.layer_maps``'s ``[B, C, h, w]`` maps."""
+    if isinstance(net, CollapsedGNN) and set(layers) == {net.num_layers}:
+        return {net.num_layers: net.last_map(features, tracklets, dtype)}
+    return dict(net.layer_maps(features, tracklets, layers, dtype))

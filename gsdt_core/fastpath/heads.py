@@ -1,5 +1,6 @@
 """Sparse heads: the heatmap head on the whole map, the box-size, offset and identity heads only at the top-K peaks
-(``FusedHeadSet``, ``detect``)."""
+(``FusedHeadSet``, ``detect``); on the collapsed GNN's factored map, the heatmap head's first product folded into
+the GNN's (``FusedHeadSet.detect_affine``)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from torch import Tensor, nn
 
 from gsdt_core.decode import DecodedDetections, assemble, decode, gather_cells, top_peaks
 from gsdt_core.fastpath.fused import FusedConv2d, no_autocast
+from gsdt_core.fastpath.gnn import AffineMap
 from gsdt_core.models.heads import HEAD_NAMES, HeadSet, conv_bias
 
 
@@ -42,6 +44,8 @@ class FusedHeadSet(nn.Module):
     b_small: Tensor
     w_id: Tensor
     b_id: Tensor
+    w_first: Tensor  # the heatmap head's 1 x 1 first conv as [C, hidden] (kernel 1 only; else empty)
+    b_first: Tensor
 
     def __init__(self, heads: HeadSet, dtype: torch.dtype, channels_last: bool) -> None:
         super().__init__()
@@ -74,6 +78,10 @@ class FusedHeadSet(nn.Module):
             "w_small": w_small, "b_small": torch.cat([conv_bias(wh_last).detach(), conv_bias(reg_last).detach()]),
             "w_id": _linear_weight(id_last), "b_id": conv_bias(id_last).detach(),
         }
+        if k == 1:
+            params["w_first"], params["b_first"] = _linear_weight(hm_first), conv_bias(hm_first).detach()
+        else:
+            params["w_first"], params["b_first"] = torch.zeros(0, hidden), torch.zeros(0)
         for name, value in params.items():
             self.register_buffer(name, value.float().contiguous().to(dtype), persistent=False)
 
@@ -113,6 +121,34 @@ class FusedHeadSet(nn.Module):
         return assemble(scores, inds, w, reg.view(n, kk, -1), wh.view(n, kk, -1), ident.view(n, kk, -1),
                         down_ratio)
 
+    def detect_affine(self, fmap: AffineMap, k: int, down_ratio: int) -> DecodedDetections:
+        """Top-``k`` detections of the collapsed GNN's factored map: ``detect(fmap.dense(), ...)`` up to fp32
+        rounding, with one ``[P, C] x [C, hidden]`` product over the frame instead of two.
+
+        With a 1 x 1 first conv the heatmap head's hidden layer is an affine map of a pixel's row, so for the
+        pixels outside the windows it composes with the GNN's (``fmap.weight``, ``fmap.bias``); the window
+        pixels take their own rows, and the other heads read the rows of the K peaks alone (``fmap.rows``).
+        A k x k first conv (k > 1) mixes neighbours, whose padding is not an affine map's: the dense map then.
+        """
+        if self.kernel != 1:
+            return self.detect(fmap.dense(), k, down_ratio)
+        n, _, h, w = fmap.shape
+        with no_autocast(fmap.pixels.device):
+            weight = fmap.weight.to(self.w_first.dtype) @ self.w_first  # [C, hidden]
+            bias = fmap.bias.to(self.w_first.dtype) @ self.w_first + self.b_first  # [hidden]
+            hid = torch.addmm(bias, fmap.pixels.to(self.w_first.dtype), weight)  # [P, hidden]
+            hid[fmap.window] = torch.addmm(self.b_first, fmap.window_rows.to(self.w_first.dtype), self.w_first)
+            logits = torch.addmm(self.b_hm, hid.relu_(), self.w_hm)  # [P, 1]
+        scores, inds = top_peaks(logits.float().view(n, 1, h, w), k)  # [N, K]
+        kk = inds.shape[1]
+        cells = inds + torch.arange(n, device=inds.device).unsqueeze(1) * (h * w)  # [N, K] rows of fmap.pixels
+        rows = fmap.rows(cells.reshape(-1)).to(self.w_rest.dtype)  # [N*K, C]
+        with no_autocast(rows.device):
+            hid_rest = F.relu_(torch.addmm(self.b_rest, rows, self.w_rest))  # [N*K, 3h]
+        wh, reg, ident = self._outputs(hid_rest)
+        return assemble(scores, inds, w, reg.view(n, kk, -1), wh.view(n, kk, -1), ident.view(n, kk, -1),
+                        down_ratio)
+
     def forward(self, feat: Tensor) -> dict[str, Tensor]:
         n, _, h, w = feat.shape
         hid = self.rest_first(feat)  # [N, 3*hidden, h, w], channels-last
@@ -124,9 +160,14 @@ class FusedHeadSet(nn.Module):
         return {"hm": self.heatmap(feat), "wh": as_map(wh), "reg": as_map(reg), "id": as_map(ident)}
 
 
-def detect(heads: nn.Module, feat: Tensor, k: int, down_ratio: int) -> DecodedDetections:
-    """Top-``k`` detections of one layer's heads on its map ``feat [N, C, h, w]``: sparse where the heads are
-    a ``FusedHeadSet``, else the dense heads and ``decode``."""
+def detect(heads: nn.Module, feat: Tensor | AffineMap, k: int, down_ratio: int) -> DecodedDetections:
+    """Top-``k`` detections of one layer's heads on its map ``feat [N, C, h, w]`` (or the collapsed GNN's
+    factored one, ``fastpath.layer_features``): sparse where the heads are a ``FusedHeadSet``, else the dense
+    heads and ``decode``."""
     if isinstance(heads, FusedHeadSet):
+        if isinstance(feat, AffineMap):
+            return heads.detect_affine(feat, k, down_ratio)
         return heads.detect(feat, k, down_ratio)
+    if isinstance(feat, AffineMap):
+        feat = feat.dense()
     return decode(heads(feat), k=k, down_ratio=down_ratio)
