@@ -26,7 +26,7 @@ from gsdt_core.flops import count_flops
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT
 from gsdt_core.models.heads import HeadSet, conv_bias
-from gsdt_core.pipeline import Engine, StreamOptions
+from gsdt_core.pipeline import Engine, StreamOptions, StreamState
 from gsdt_core.precision import PRECISION_MODES, parse_precision_mode
 from gsdt_core.quantization import calibration_for
 
@@ -185,13 +185,15 @@ class ModelBench:
         frames: frames timed (after the warm-up), ``batch`` streams per step.
         model_fps: frames per second of the whole per-frame step (letterbox to node cache, JPEG decode excluded).
         ms_per_frame: 1000 / model_fps.
-        stage_ms: mean milliseconds per frame of each stage in ``STAGES`` (a batched step's time divided by the
-            batch), plus ``network`` (backbone + graph/GNN + heads) and ``total`` (the step).
+        stage_ms: milliseconds per frame of each stage in ``STAGES`` (a batched step's time divided by the
+            batch), plus ``network`` (backbone + graph/GNN + heads) and ``total`` (the step): the median over the
+            rounds (``bench_engines``) of each round's mean.
         gflop_per_frame: operator-counted FLOPs of one network forward at this input, with ``mean_tracks`` nodes.
         achieved_gflops: gflop_per_frame * model_fps (``extra``: the same for the network part alone).
         fraction_of_peak: achieved_gflops / the matmul peak of the same run (bf16; fp32 on a CPU without bf16,
             fp16 on a GPU).
         mean_tracks: tracks output per frame, on average (graph size and association work).
+        round_fps: model_fps of each round, in order (their spread is the host's noise).
     """
 
     variant: str
@@ -207,6 +209,7 @@ class ModelBench:
     mean_tracks: float
     warmup_s: float
     extra: dict[str, float] = field(default_factory=dict)
+    round_fps: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -224,80 +227,121 @@ def fixed_load_options(detections: int = 15, fps: float = 25.0) -> StreamOptions
     return StreamOptions(fps=fps, det_thresh=1e-6, top_k=detections)
 
 
-def bench_engine(engine: Engine, jpegs: Sequence[bytes], frames: int, peak_gflops: float, variant: str,
-                 batch: int = 1, warmup_frames: int = 2, options: StreamOptions | None = None,
-                 gflop_per_frame: float | None = None) -> ModelBench:
-    """Time ``frames`` frames (per stream) of ``batch`` streams through ``engine.step_batch``.
+@dataclass
+class _Timed:
+    """One engine's streams and its per-round sums while ``bench_engines`` runs."""
 
-    Each stream reads the clip from its own offset; the first ``warmup_frames`` steps are not timed (they build
-    the fused inference copy and oneDNN's primitives). Turns on ``engine.stage_sync``.
+    engine: Engine
+    states: list[StreamState]
+    step: int = 0
+    warmup_s: float = 0.0
+    tracks: int = 0
+    rounds: list[dict[str, float]] = field(default_factory=list)  # per round: stage -> ms summed, "frames"
+
+
+def _split(frames: int, rounds: int) -> list[int]:
+    """``frames`` split into ``rounds`` near-equal positive chunks (fewer rounds when frames < rounds)."""
+    rounds = max(1, min(rounds, frames))
+    return [frames // rounds + (1 if r < frames % rounds else 0) for r in range(rounds)]
+
+
+def bench_engines(engines: dict[str, Engine], jpegs: Sequence[bytes], frames: int, peak_gflops: float,
+                  labels: dict[str, str] | None = None, batch: int = 1, warmup_frames: int = 2,
+                  options: StreamOptions | None = None, rounds: int = 5,
+                  gflop_per_frame: dict[bool, float] | None = None) -> dict[str, ModelBench]:
+    """Time ``frames`` frames (per stream) of ``batch`` streams of every engine through ``engine.step_batch``,
+    the engines interleaved: ``rounds`` rounds, in each of which every engine steps through its next share of
+    the frames in turn (the order rotated from round to round).
+
+    Why interleaved: on a shared host a burst of someone else's load lasts seconds; timed one after another,
+    one variant took it all (two variants running the same int8 network differed by 1.5x in one run). Each
+    figure is the median over the rounds of the round's mean per frame, so such a burst moves one round of
+    every variant, not a whole variant. Each stream reads the clip from its own offset; the first
+    ``warmup_frames`` steps of each engine are not timed (they build the fused inference copy and oneDNN's
+    primitives). Turns on ``engine.stage_sync``. ``labels``: the reported variant name of each key (default the
+    key); ``gflop_per_frame``: FLOPs per frame already counted, by ``engine.optimize`` (filled in here).
     """
     options = options or StreamOptions(fps=25.0)
-    engine.stage_sync = True  # true per-stage times on a GPU (each stage waits for the device)
-    states = [engine.new_stream(options) for _ in range(batch)]
+    labels = labels or {}
+    flops = gflop_per_frame if gflop_per_frame is not None else {}
     n = len(jpegs)
-    start = time.perf_counter()
 
     def frame(i: int) -> tuple[np.ndarray, float]:
         t = time.perf_counter()
-        data = jpegs[i % n]
-        img = decode_jpeg(data)
+        img = decode_jpeg(jpegs[i % n])
         return img, (time.perf_counter() - t) * 1e3
 
-    step = 0
-    for _ in range(warmup_frames):
-        imgs = [frame(step + b * 7)[0] for b in range(batch)]
-        engine.step_batch(states, imgs)
-        step += 1
-    warmup_s = time.perf_counter() - start
-    sums: dict[str, float] = {k: 0.0 for k in (*STAGES, "network", "total")}
-    tracks = 0
-    for _ in range(frames):
-        decoded = [frame(step + b * 7) for b in range(batch)]
-        results = engine.step_batch(states, [d[0] for d in decoded])
-        step += 1
-        t = results[0].timings_ms
-        sums["image_decode"] += sum(d[1] for d in decoded)
-        sums["letterbox"] += t["letterbox"]
-        sums["backbone"] += t["backbone"]
-        sums["graph_gnn"] += t["graph_gnn"]
-        sums["heads_decode"] += t["heads"] + t["decode"]
-        sums["association"] += t["association"]
-        sums["node_cache"] += t["node_cache"]
-        sums["network"] += t["backbone"] + t["gnn_heads"]
-        sums["total"] += t["total"]
-        tracks += sum(len(r.tracks) for r in results)
-    count = frames * batch
-    stage_ms = {k: v / count for k, v in sums.items()}
-    mean_tracks = tracks / count
-    if gflop_per_frame is None:
-        # What this engine computes: the fast path runs three of the four heads at the top-K peaks only.
-        gflop_per_frame = count_flops(engine.model, *engine.config.input_size,
-                                      num_tracklets=int(round(mean_tracks)),
-                                      sparse_heads_k=options.top_k if engine.optimize else None) / 1e9
-    model_fps = 1000.0 / stage_ms["total"] if stage_ms["total"] > 0 else 0.0
-    net_fps = 1000.0 / stage_ms["network"] if stage_ms["network"] > 0 else 0.0
-    achieved = gflop_per_frame * model_fps
-    return ModelBench(
-        variant=variant,
-        input=list(engine.config.input_size),
-        frames=frames,
-        batch=batch,
-        model_fps=model_fps,
-        ms_per_frame=stage_ms["total"],
-        stage_ms=stage_ms,
-        gflop_per_frame=gflop_per_frame,
-        achieved_gflops=achieved,
-        fraction_of_peak=achieved / peak_gflops if peak_gflops > 0 else 0.0,
-        mean_tracks=mean_tracks,
-        warmup_s=warmup_s,
-        extra={
-            "fps_per_stream": model_fps / batch,
-            "network_fps": net_fps,
-            "network_gflops": gflop_per_frame * net_fps,
-            "network_fraction_of_peak": gflop_per_frame * net_fps / peak_gflops if peak_gflops > 0 else 0.0,
-        },
-    )
+    runs: dict[str, _Timed] = {}
+    for name, engine in engines.items():
+        engine.stage_sync = True  # true per-stage times on a GPU (each stage waits for the device)
+        run = _Timed(engine, [engine.new_stream(options) for _ in range(batch)])
+        start = time.perf_counter()
+        for _ in range(warmup_frames):
+            engine.step_batch(run.states, [frame(run.step + b * 7)[0] for b in range(batch)])
+            run.step += 1
+        run.warmup_s = time.perf_counter() - start
+        runs[name] = run
+
+    names = list(runs)
+    for r, chunk in enumerate(_split(frames, rounds)):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            run = runs[name]
+            sums = {k: 0.0 for k in (*STAGES, "network", "total")}
+            for _ in range(chunk):
+                decoded = [frame(run.step + b * 7) for b in range(batch)]
+                results = run.engine.step_batch(run.states, [d[0] for d in decoded])
+                run.step += 1
+                t = results[0].timings_ms
+                sums["image_decode"] += sum(d[1] for d in decoded)
+                sums["letterbox"] += t["letterbox"]
+                sums["backbone"] += t["backbone"]
+                sums["graph_gnn"] += t["graph_gnn"]
+                sums["heads_decode"] += t["heads"] + t["decode"]
+                sums["association"] += t["association"]
+                sums["node_cache"] += t["node_cache"]
+                sums["network"] += t["backbone"] + t["gnn_heads"]
+                sums["total"] += t["total"]
+                run.tracks += sum(len(res.tracks) for res in results)
+            sums["frames"] = float(chunk * batch)
+            run.rounds.append(sums)
+
+    out: dict[str, ModelBench] = {}
+    for name, run in runs.items():
+        engine = run.engine
+        per_round = [{k: v / rs["frames"] for k, v in rs.items() if k != "frames"} for rs in run.rounds]
+        stage_ms = {k: median([pr[k] for pr in per_round]) for k in per_round[0]}
+        mean_tracks = run.tracks / (frames * batch)
+        if engine.optimize not in flops:
+            # What this engine computes: the fast path runs three of the four heads at the top-K peaks only.
+            flops[engine.optimize] = count_flops(engine.model, *engine.config.input_size,
+                                                 num_tracklets=int(round(mean_tracks)),
+                                                 sparse_heads_k=options.top_k if engine.optimize else None) / 1e9
+        gflop = flops[engine.optimize]
+        model_fps = 1000.0 / stage_ms["total"] if stage_ms["total"] > 0 else 0.0
+        net_fps = 1000.0 / stage_ms["network"] if stage_ms["network"] > 0 else 0.0
+        achieved = gflop * model_fps
+        out[name] = ModelBench(
+            variant=labels.get(name, name),
+            input=list(engine.config.input_size),
+            frames=frames,
+            batch=batch,
+            model_fps=model_fps,
+            ms_per_frame=stage_ms["total"],
+            stage_ms=stage_ms,
+            gflop_per_frame=gflop,
+            achieved_gflops=achieved,
+            fraction_of_peak=achieved / peak_gflops if peak_gflops > 0 else 0.0,
+            mean_tracks=mean_tracks,
+            warmup_s=run.warmup_s,
+            extra={
+                "fps_per_stream": model_fps / batch,
+                "network_fps": net_fps,
+                "network_gflops": gflop * net_fps,
+                "network_fraction_of_peak": gflop * net_fps / peak_gflops if peak_gflops > 0 else 0.0,
+            },
+            round_fps=[1000.0 / pr["total"] if pr["total"] > 0 else 0.0 for pr in per_round],
+        )
+    return out
 
 
 def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Path | None = None,

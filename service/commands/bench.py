@@ -47,7 +47,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
     p.add_argument("--quick", action="store_true",
                    help="fewer frames (light 4, paper 1, service 4 per stream, streams 1,4) for a fast check")
-    p.add_argument("--frames", type=int, default=None, help="timed frames of the light config (default 10)")
+    p.add_argument("--frames", type=int, default=None, help="timed frames of the light config (default 30)")
+    p.add_argument("--rounds", type=int, default=None,
+                   help="rounds the variants take turns in (default 5; each variant's frames split among them, "
+                        "figures the median round)")
     p.add_argument("--paper-frames", type=int, default=None, help="timed frames of the paper config (default 2)")
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
     p.add_argument("--variants", default="fp32-eager,fp32,bf16,int8,auto",
@@ -156,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from gsdt_core.bench import (
-        bench_engine,
+        bench_engines,
         compare_decoders,
         decode_jpeg,
         fixed_load_options,
@@ -187,7 +190,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         peak_dtype, peak_name = torch.float32, "fp32"
     quick = args.quick
-    light_frames = args.frames or (4 if quick else 10)
+    light_frames = args.frames or (4 if quick else 30)
+    rounds = args.rounds or (2 if quick else 5)
     paper_frames = args.paper_frames or (1 if quick else 2)
     streams = args.streams or ([1, 4] if quick else [1, 4, 16])
     service_frames = args.service_frames or 4
@@ -248,20 +252,18 @@ def run(args: argparse.Namespace) -> int:
         log(f"{name} {cfg.input_width}x{cfg.input_height}: {frames} frames x {len(usable)} variants"
             + "".join(f"; {v} skipped: {r}" for v, r in reasons.items()))
         engines = make_engines(cfg, usable, weights=weights, device=str(device), calibration=args.calibration)
-        # Counted once per kind of engine: the eager reference runs every head densely, the fast path three of
-        # the four heads at the peaks only (gsdt_core.flops.count_flops).
-        gflops: dict[bool, float] = {}
         entry: dict[str, Any] = {"input": list(cfg.input_size), "weights": weights or "random init",
                                  "variants": {}, "skipped_variants": skipped, "skipped_reasons": reasons}
-        for v, engine in engines.items():
-            label = v if not v.startswith("auto") else v.replace("auto", f"auto({engine.precision_mode})", 1)
-            # Random init: every variant gets the same load, the 15 best peaks of each frame as detections.
-            options = None if weights else fixed_load_options()
-            res = bench_engine(engine, jpegs, frames, peak, label, batch=args.batch,
-                               gflop_per_frame=gflops.get(engine.optimize), options=options)
-            gflops[engine.optimize] = res.gflop_per_frame
+        labels = {v: v if not v.startswith("auto") else v.replace("auto", f"auto({e.precision_mode})", 1)
+                  for v, e in engines.items()}
+        # Random init: every variant gets the same load, the 15 best peaks of each frame as detections.
+        results = bench_engines(engines, jpegs, frames, peak, labels, batch=args.batch,
+                                options=None if weights else fixed_load_options(), rounds=rounds)
+        for v, res in results.items():
             entry["variants"][v] = res.to_dict()
-            log(f"  {label}: {res.model_fps:.2f} frames/s, {res.ms_per_frame:.1f} ms/frame")
+            spread = f"{min(res.round_fps):.2f}-{max(res.round_fps):.2f}"
+            log(f"  {labels[v]}: {res.model_fps:.2f} frames/s, {res.ms_per_frame:.1f} ms/frame "
+                f"(rounds {spread} frames/s)")
         fast = usable[-1]
         best = entry["variants"][fast]
         entry.update(

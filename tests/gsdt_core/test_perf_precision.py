@@ -269,6 +269,24 @@ def test_bench_batches_streams_and_gives_frames_per_stream(capsys: pytest.Captur
         assert res["extra"]["fps_per_stream"] == pytest.approx(res["model_fps"] / 3)
 
 
+def test_bench_interleaves_the_variants_in_rounds_and_reports_the_median(capsys: pytest.CaptureFixture[str]) -> None:
+    """Each variant's frames split over the rounds the variants take turns in; its figure the median round."""
+    from service.cli import main
+
+    code = main(["bench", "--json", "--skip-service", "--configs", "light", "--light-input", "128x96",
+                 "--variants", "fp32,auto", "--frames", "5", "--rounds", "3", "--peak-seconds", "0.2"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    variants = report["configs"]["light"]["variants"]
+    assert set(variants) == {"fp32-eager", "fp32", "auto"}
+    for res in variants.values():
+        rounds = res["round_fps"]
+        assert len(rounds) == 3 and all(f > 0 for f in rounds)
+        assert res["frames"] == 5
+        assert res["model_fps"] == pytest.approx(sorted(rounds)[1])  # the median round (its total, per frame)
+        assert res["ms_per_frame"] == pytest.approx(1000.0 / res["model_fps"])
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
 def test_bench_on_a_missing_gpu_says_so(capsys: pytest.CaptureFixture[str]) -> None:
     from service.cli import main
