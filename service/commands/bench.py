@@ -49,7 +49,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="fewer frames (light 4, paper 1, service 4 per stream, streams 1,4) for a fast check")
     p.add_argument("--frames", type=int, default=None, help="timed frames of the light config (default 30)")
     p.add_argument("--rounds", type=int, default=None,
-                   help="rounds the variants take turns in (default 5; each variant's frames split among them, "
+                   help="rounds the variants take turns in (default 10; each variant's frames split among them, "
                         "figures the median round)")
     p.add_argument("--paper-frames", type=int, default=None, help="timed frames of the paper config (default 2)")
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
@@ -191,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
         peak_dtype, peak_name = torch.float32, "fp32"
     quick = args.quick
     light_frames = args.frames or (4 if quick else 30)
-    rounds = args.rounds or (2 if quick else 5)
+    rounds = args.rounds or (2 if quick else 10)
     paper_frames = args.paper_frames or (1 if quick else 2)
     streams = args.streams or ([1, 4] if quick else [1, 4, 16])
     service_frames = args.service_frames or 4
