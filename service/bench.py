@@ -309,7 +309,7 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
 
 def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int], frames_per_stream: int,
                   transports: Sequence[str] = ("rest", "ws"), min_frames: int = 0) -> ServiceBench:
-    """Start one server for ``spec`` and run every (transport, concurrency); ``frames_per_stream`` frames each
+    """Start one server for ``spec`` and run every (concurrency, transport); ``frames_per_stream`` frames each
     (at least ``min_frames`` in all per run, spread over the streams)."""
     from gsdt_core.config import ModelConfig
 
@@ -319,8 +319,11 @@ def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int]
         idle = server.rss_mb()
         result = ServiceBench(variant=spec["variant"], input=list(cfg.input_size), rss_idle_mb=idle,
                               rss_hwm_mb=0.0, startup_s=server.startup_s)
-        for transport in transports:
-            for n in concurrency:
+        # Each concurrency over every transport back to back, so that the transports of one row meet the same
+        # spell of the host's load (one stream's REST and WS figures ran ~20 s apart before and differed by up
+        # to 1.5x on this shared host; back to back, alternating by hand: 19.1 / 20.2 frames/s).
+        for n in concurrency:
+            for transport in transports:
                 per_stream = max(frames_per_stream, -(-min_frames // n))
                 result.runs.append(run_load(server, transport, n, per_stream, jpegs, idle))
         result.rss_hwm_mb = server.hwm_mb()
