@@ -4,6 +4,7 @@ map computed on the tracklet windows' subgraph, the rest of the frame through th
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -56,13 +57,52 @@ def _graph_conv_parts(layer: nn.Module) -> tuple[Tensor, Tensor, Tensor, bool]:
     return root, conv.lin_rel.weight.detach(), bias, conv.aggr == "mean"
 
 
-def _window_incidence(graph: BipartiteGraph) -> tuple[Tensor, Tensor]:
-    """``(window [M], incidence [T, M])`` of a graph built on the host: the pixel nodes with edges (sorted) and
-    float32 ones where tracklet t's window holds pixel ``window[m]`` (the graph's pairs are distinct)."""
+DENSE_WINDOW_ENTRIES = 2**17  # T x M up to which the window matrices stay dense on the CPU (~20 tracklets)
+
+
+@dataclass(frozen=True)
+class _WindowGraph:
+    """The windows' subgraph as two matrices: ``to_pixels`` ``[M, T]`` and ``to_tracklets`` ``[T, M]``, ones where
+    tracklet t's window holds pixel ``window[m]`` (so ``to_pixels @ x_trk`` sums each pixel's tracklets and
+    ``to_tracklets @ x_pix`` each tracklet's window), sparse CSR or dense (``_window_graph``); ``window`` ``[M]``
+    the pixel nodes with edges (sorted); ``per_pixel`` ``[M, 1]`` / ``per_tracklet`` ``[T, 1]`` float32 neighbour
+    counts (at least 1, for the mean aggregation)."""
+
+    window: Tensor
+    to_pixels: Tensor
+    to_tracklets: Tensor
+    per_pixel: Tensor
+    per_tracklet: Tensor
+
+
+def _csr_ones(rows: Tensor, cols: Tensor, shape: tuple[int, int]) -> Tensor:
+    """A CSR matrix of ``shape`` with ones at the distinct ``(rows[i], cols[i])`` (int64, on the host)."""
+    order = torch.argsort(rows * shape[1] + cols)  # row-major, columns sorted within a row
+    crow = torch.zeros(shape[0] + 1, dtype=torch.long)
+    crow[1:] = torch.cumsum(torch.bincount(rows, minlength=shape[0]), 0)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": the operations used here are stable
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, cols[order], torch.ones(rows.numel()), shape)
+
+
+def _window_graph(graph: BipartiteGraph, device: torch.device) -> _WindowGraph:
+    """The ``_WindowGraph`` of a graph built on the host, its tensors on ``device`` (built there: no device
+    sync). Why two forms: a gather and a scatter-add per layer cost ~1 ms for ~1,250 window pixels; dense
+    ``[T, M]`` products are 3x faster for a few tracklets but grow as T x M (10 ms a layer for 200 tracklets),
+    CSR products with the pairs (1.2 ms for 200) at a fixed cost of building them: dense up to
+    ``DENSE_WINDOW_ENTRIES`` entries (and off the CPU), CSR above. ``last_map`` for 5 / 50 / 200 tracklets on a
+    768x576 input, 2 cores: dense 1.6-2.0 / 10.7-12.7 / 49-51 ms, CSR 2.1-2.3 / 9.5-9.8 / 24-26 ms."""
     window, slot = torch.unique(graph.pixel, return_inverse=True)  # [M], [E]
-    incidence = torch.zeros((graph.num_tracklets, window.numel()))
-    incidence[graph.tracklet, slot] = 1.0
-    return window, incidence
+    m, t, trk = window.numel(), graph.num_tracklets, graph.tracklet
+    per_pixel = torch.bincount(slot, minlength=m).clamp_(min=1).float().unsqueeze(1)
+    per_tracklet = torch.bincount(trk, minlength=t).clamp_(min=1).float().unsqueeze(1)
+    if device.type == "cpu" and t * m > DENSE_WINDOW_ENTRIES:
+        return _WindowGraph(window, _csr_ones(slot, trk, (m, t)), _csr_ones(trk, slot, (t, m)), per_pixel,
+                            per_tracklet)
+    incidence = torch.zeros((t, m))
+    incidence[trk, slot] = 1.0
+    parts = (window, incidence.t().contiguous(), incidence, per_pixel, per_tracklet)
+    return _WindowGraph(*(to_device(x, device) for x in parts))
 
 
 @dataclass(frozen=True)
@@ -111,10 +151,10 @@ class CollapsedGNN(GSDT):
     for the window pixels and the tracklets, the layers run on their subgraph alone: one ``[P, C] x [C, C]``
     product over the frame instead of L (or none: ``last_map`` keeps it factored for heads that fold it into
     their own first product), and the L layers over a few thousand rows. On the subgraph the messages are
-    products with the tracklet-window incidence matrix (``[T, M]``: tracklets -> pixels and back), and each
-    layer's two weights one ``[M + T, 2C] x [2C, C]`` product; a gather and a scatter-add per layer cost 5x more
-    there. The same function (up to fp32 rounding of the composed weight and of the sums' order); other
-    requests (intermediate layers) take GSDT's layer-by-layer path.
+    products with the tracklet-window incidence matrices (``_WindowGraph``: tracklets -> pixels and back), and
+    each layer's two weights one ``[M + T, 2C] x [2C, C]`` product. The same function (up to fp32 rounding of
+    the composed weight and of the sums' order); other requests (intermediate layers) take GSDT's layer-by-layer
+    path.
     """
 
     far_weight: Tensor  # buffers
@@ -153,24 +193,19 @@ class CollapsedGNN(GSDT):
         if tracklets is None or not tracklets.num:
             empty = torch.zeros((0,), dtype=torch.long, device=features.device)
             return AffineMap(pixels, weight, bias, empty, pixels.new_zeros((0, c)), (b, c, h, w))
-        # The window and the incidence on the host (data-dependent sizes: no device sync), then one copy each.
-        window, incidence = (to_device(t, features.device)
-                             for t in _window_incidence(self.host_graph(features.shape, tracklets)))
-        incidence = incidence.to(dtype)  # [T, M]
-        x_pix, x_trk = pixels[window], tracklets.features.to(dtype)  # [M, C], [T, C]
-        if any(self.window_mean):
-            per_pix = incidence.sum(0).clamp_(min=1.0).unsqueeze(1)  # [M, 1] neighbours of each pixel
-            per_trk = incidence.sum(1).clamp_(min=1.0).unsqueeze(1)  # [T, 1]
+        sub = _window_graph(self.host_graph(features.shape, tracklets), features.device)
+        to_pixels, to_tracklets = sub.to_pixels.to(dtype), sub.to_tracklets.to(dtype)
+        x_pix, x_trk = pixels[sub.window], tracklets.features.to(dtype)  # [M, C], [T, C]
         for layer_weight, layer_bias, mean in zip(self.window_weight, self.window_bias, self.window_mean,
                                                   strict=True):
-            agg_pix = incidence.t() @ x_trk  # [M, C] sum of each pixel's tracklets
-            agg_trk = incidence @ x_pix  # [T, C] sum of each tracklet's window
+            agg_pix = to_pixels @ x_trk  # [M, C] sum of each pixel's tracklets
+            agg_trk = to_tracklets @ x_pix  # [T, C] sum of each tracklet's window
             if mean:
-                agg_pix, agg_trk = agg_pix / per_pix, agg_trk / per_trk
+                agg_pix, agg_trk = agg_pix / sub.per_pixel.to(dtype), agg_trk / sub.per_tracklet.to(dtype)
             wl, bl = layer_weight.to(dtype), layer_bias.to(dtype)
             x_pix = torch.addmm(bl, torch.cat([x_pix, agg_pix], dim=1), wl)
             x_trk = torch.addmm(bl, torch.cat([x_trk, agg_trk], dim=1), wl)
-        return AffineMap(pixels, weight, bias, window, x_pix, (b, c, h, w))
+        return AffineMap(pixels, weight, bias, sub.window, x_pix, (b, c, h, w))
 
     def layer_maps(self, features: Tensor, tracklets: TrackletBatch | None,
                    layers: Sequence[int], dtype: torch.dtype | None = None) -> dict[int, Tensor]:

@@ -11,6 +11,7 @@ import torch
 
 from gsdt_core.config import light_config
 from gsdt_core.fastpath import AffineMap, CollapsedGNN, build_inference_net, detect, layer_features
+from gsdt_core.fastpath import gnn as fastpath_gnn
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import TrackletBatch
 from gsdt_core.pipeline import Engine, StreamOptions
@@ -86,3 +87,25 @@ def test_heads_on_the_factored_map_give_the_dense_maps_detections() -> None:
         b = detect(net3.heads[3], net3.layer_maps(features3, tr, [3])[3], 20, cfg.down_ratio)
     torch.testing.assert_close(a.scores, b.scores)
     torch.testing.assert_close(a.boxes, b.boxes)
+
+
+@pytest.mark.parametrize("dense_entries", [0, 2**30], ids=["csr", "dense"])
+@pytest.mark.parametrize("aggr", ["add", "mean"])
+def test_collapsed_gnn_in_a_crowd_of_overlapping_windows(aggr: str, dense_entries: int,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """60 tracklets over a 32 x 40 map, most windows overlapping many others (a pixel in up to dozens of them)
+    and some partly outside: the subgraph's products, CSR or dense, give GSDT's full-graph last map."""
+    monkeypatch.setattr(fastpath_gnn, "DENSE_WINDOW_ENTRIES", dense_entries)
+    cfg = light_config().replace(input_width=160, input_height=128, num_gnn_layers=3, gnn_aggr=aggr, name="t-light")
+    torch.manual_seed(3)
+    model = build_model(cfg).eval()
+    net = build_inference_net(model, resolve_precision("fp32", torch.device("cpu")))
+    assert isinstance(net, CollapsedGNN)
+    features = torch.randn(1, model.channels, 32, 40).contiguous(memory_format=torch.channels_last)
+    centres = torch.rand(60, 2) * torch.tensor([190.0, 150.0]) - 15.0  # some beyond the borders
+    boxes = torch.cat([centres - 8.0, centres + 8.0], dim=1)
+    tracklets = TrackletBatch(torch.randn(60, model.channels), boxes, torch.zeros(60, dtype=torch.long))
+    with torch.inference_mode():
+        ref = model.layer_maps(features, tracklets, [3])[3]
+        got = net.layer_maps(features, tracklets, [3])[3]
+    torch.testing.assert_close(got, ref, atol=2e-4, rtol=2e-4)
