@@ -247,8 +247,7 @@ def _split(frames: int, rounds: int) -> list[int]:
 
 def bench_engines(engines: dict[str, Engine], jpegs: Sequence[bytes], frames: int, peak_gflops: float,
                   labels: dict[str, str] | None = None, batch: int = 1, warmup_frames: int = 2,
-                  options: StreamOptions | None = None, rounds: int = 5,
-                  gflop_per_frame: dict[bool, float] | None = None) -> dict[str, ModelBench]:
+                  options: StreamOptions | None = None, rounds: int = 5) -> dict[str, ModelBench]:
     """Time ``frames`` frames (per stream) of ``batch`` streams of every engine through ``engine.step_batch``,
     the engines interleaved: ``rounds`` rounds, in each of which every engine steps through its next share of
     the frames in turn (the order rotated from round to round).
@@ -259,11 +258,12 @@ def bench_engines(engines: dict[str, Engine], jpegs: Sequence[bytes], frames: in
     every variant, not a whole variant. Each stream reads the clip from its own offset; the first
     ``warmup_frames`` steps of each engine are not timed (they build the fused inference copy and oneDNN's
     primitives). Turns on ``engine.stage_sync``. ``labels``: the reported variant name of each key (default the
-    key); ``gflop_per_frame``: FLOPs per frame already counted, by ``engine.optimize`` (filled in here).
+    key). FLOPs are counted once per kind of engine (``engine.optimize``): the eager reference runs every head
+    densely, the fast path three of the four at the peaks only.
     """
     options = options or StreamOptions(fps=25.0)
     labels = labels or {}
-    flops = gflop_per_frame if gflop_per_frame is not None else {}
+    flops: dict[bool, float] = {}
     n = len(jpegs)
 
     def frame(i: int) -> tuple[np.ndarray, float]:

@@ -101,8 +101,9 @@ def _window_graph(graph: BipartiteGraph, device: torch.device) -> _WindowGraph:
                             per_tracklet)
     incidence = torch.zeros((t, m))
     incidence[trk, slot] = 1.0
-    parts = (window, incidence.t().contiguous(), incidence, per_pixel, per_tracklet)
-    return _WindowGraph(*(to_device(x, device) for x in parts))
+    window, incidence, per_pixel, per_tracklet = (to_device(x, device)
+                                                  for x in (window, incidence, per_pixel, per_tracklet))
+    return _WindowGraph(window, incidence.t(), incidence, per_pixel, per_tracklet)  # to_pixels: a view
 
 
 @dataclass(frozen=True)

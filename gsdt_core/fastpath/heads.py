@@ -101,6 +101,17 @@ class FusedHeadSet(nn.Module):
             ident = torch.addmm(self.b_id, hid[:, 2 * self.hidden:], self.w_id)
         return small[:, :self.wh_size], small[:, self.wh_size:], ident
 
+    def _at_peaks(self, patch: Tensor, scores: Tensor, inds: Tensor, width: int, down_ratio: int
+                  ) -> DecodedDetections:
+        """Detections of the peaks ``inds [N, K]`` (scores ``[N, K]``) of a ``width``-wide map from their k x k
+        neighbourhoods' rows ``patch [N*K, k*k*C]`` (in ``w_rest``'s dtype): the wh, reg and id heads there."""
+        n, kk = inds.shape
+        with no_autocast(patch.device):
+            hid = F.relu_(torch.addmm(self.b_rest, patch, self.w_rest))  # [N*K, 3h]
+        wh, reg, ident = self._outputs(hid)
+        return assemble(scores, inds, width, reg.view(n, kk, -1), wh.view(n, kk, -1), ident.view(n, kk, -1),
+                        down_ratio)
+
     def detect(self, feat: Tensor, k: int, down_ratio: int) -> DecodedDetections:
         """Top-``k`` detections of ``feat [N, C, h, w]``: the same as ``decode(self(feat), k, down_ratio)``."""
         n, c, h, w = feat.shape
@@ -115,11 +126,7 @@ class FusedHeadSet(nn.Module):
         cells = (ys.clamp(0, h - 1) * w + xs.clamp(0, w - 1)).view(n, -1)  # [N, K*k*k]
         patch = gather_cells(feat, cells).to(self.w_rest.dtype)  # [N, K*k*k, C]
         patch = patch.view(n, kk, -1, c) * inside.unsqueeze(-1).to(patch.dtype)
-        with no_autocast(feat.device):
-            hid = F.relu_(torch.addmm(self.b_rest, patch.reshape(n * kk, -1), self.w_rest))  # [N*K, 3h]
-        wh, reg, ident = self._outputs(hid)
-        return assemble(scores, inds, w, reg.view(n, kk, -1), wh.view(n, kk, -1), ident.view(n, kk, -1),
-                        down_ratio)
+        return self._at_peaks(patch.reshape(n * kk, -1), scores, inds, w, down_ratio)
 
     def detect_affine(self, fmap: AffineMap, k: int, down_ratio: int) -> DecodedDetections:
         """Top-``k`` detections of the collapsed GNN's factored map: ``detect(fmap.dense(), ...)`` up to fp32
@@ -140,14 +147,9 @@ class FusedHeadSet(nn.Module):
             hid[fmap.window] = torch.addmm(self.b_first, fmap.window_rows.to(self.w_first.dtype), self.w_first)
             logits = torch.addmm(self.b_hm, hid.relu_(), self.w_hm)  # [P, 1]
         scores, inds = top_peaks(logits.float().view(n, 1, h, w), k)  # [N, K]
-        kk = inds.shape[1]
         cells = inds + torch.arange(n, device=inds.device).unsqueeze(1) * (h * w)  # [N, K] rows of fmap.pixels
         rows = fmap.rows(cells.reshape(-1)).to(self.w_rest.dtype)  # [N*K, C]
-        with no_autocast(rows.device):
-            hid_rest = F.relu_(torch.addmm(self.b_rest, rows, self.w_rest))  # [N*K, 3h]
-        wh, reg, ident = self._outputs(hid_rest)
-        return assemble(scores, inds, w, reg.view(n, kk, -1), wh.view(n, kk, -1), ident.view(n, kk, -1),
-                        down_ratio)
+        return self._at_peaks(rows, scores, inds, w, down_ratio)
 
     def forward(self, feat: Tensor) -> dict[str, Tensor]:
         n, _, h, w = feat.shape
