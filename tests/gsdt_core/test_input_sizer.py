@@ -67,8 +67,8 @@ def bundled() -> Engine:
 @pytest.fixture(scope="module")
 def far(tmp_path_factory: pytest.TempPathFactory) -> Path:
     # the same frames shrunk x0.45 on a 640x480 canvas: people ~85 px at 768x576, as a distant camera sees them
-    return make_subsequence(REPO.parent / "shared" / "data" / "TUD-Stadtmitte", 141, 179,
-                            tmp_path_factory.mktemp("far"), copy_images=True, shrink=0.45)
+    # (from the bundled clip, TUD-Stadtmitte frames 141-179 as they are: no development data needed)
+    return make_subsequence(NEAR, 1, 39, tmp_path_factory.mktemp("far"), copy_images=True, shrink=0.45)
 
 
 def _track(engine: Engine, view: Path, size: tuple[int, int] | str | None, out: Path) -> tuple[float, TrackingSummary]:

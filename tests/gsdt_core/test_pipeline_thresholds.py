@@ -158,6 +158,7 @@ def _inside(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return ix * iy / ((a[2] - a[0]) * (a[3] - a[1])), (a[3] - a[1]) / (b[3] - b[1])
 
 
+@pytest.mark.skipif(not TUD.is_dir(), reason="needs ../shared/data/TUD-Stadtmitte (frames 96-105)")
 def test_part_boxes_of_the_bundled_model_on_real_frames(bundled: Engine, tmp_path: Path) -> None:
     """TUD-Stadtmitte frames 96-105 (the bundled model's training frames, pairs of people partly in front of each
     other), the model's detections plus a head-to-waist box inside each detected person: the detections the

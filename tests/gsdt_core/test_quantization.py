@@ -182,6 +182,7 @@ def test_int8_refuses_a_backbone_it_cannot_quantize() -> None:
         Engine(engine.model, "cpu", "int8", calibration=BUNDLED_CALIBRATION)
 
 
+@pytest.mark.skipif(not TUD.is_dir(), reason="needs ../shared/data/TUD-Stadtmitte (its training frames)")
 def test_calibration_frames_spread_and_refuse_the_blind_benchmark(tmp_path: Path) -> None:
     chosen = calibration_frames([f"{TUD}:1-140"], 4)
     assert [p.name for p in chosen] == ["000018.jpg", "000053.jpg", "000088.jpg", "000123.jpg"]
@@ -194,6 +195,7 @@ def test_calibration_frames_spread_and_refuse_the_blind_benchmark(tmp_path: Path
         calibration_frames([f"{TUD}:100-200"], 1)
 
 
+@pytest.mark.skipif(not TUD.is_dir(), reason="needs ../shared/data/TUD-Stadtmitte (its training frames)")
 def test_quantize_writes_an_artefact_the_engine_loads(tmp_path: Path) -> None:
     """``gsdt quantize``'s step end to end on one real training frame at a small input."""
     out = tmp_path / "w.int8.pt"
