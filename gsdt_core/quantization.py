@@ -26,6 +26,7 @@ import copy
 import hashlib
 import io
 import pickle
+import threading
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -78,19 +79,34 @@ def int8_supported() -> bool:
     return QUANTIZED_ENGINE in torch.backends.quantized.supported_engines
 
 
+_ENGINE_LOCK = threading.Lock()
+_engine_users = 0  # threads inside _onednn_engine now
+_engine_before = ""  # the engine the first of them found, set back when the last leaves
+
+
 @contextlib.contextmanager
 def _onednn_engine() -> Iterator[None]:
-    """The quantized engine set to oneDNN for the duration (prepare, convert and packing read it)."""
+    """The quantized engine set to oneDNN for the duration (prepare, convert and packing read it, and the
+    quantized operators dispatch on it when they run). The setting is process-wide, so overlapping users
+    (two threads each running an int8 backbone) share it: the first sets it, the last sets back what the first
+    found; a thread leaving early must not switch it under another one's running graph."""
+    global _engine_users, _engine_before
     if not int8_supported():
         engines = ", ".join(torch.backends.quantized.supported_engines)
         raise RuntimeError(f"this PyTorch has no {QUANTIZED_ENGINE} quantized engine (has: {engines}); "
                            "int8 needs an x86 CPU build")
-    before = torch.backends.quantized.engine
-    torch.backends.quantized.engine = QUANTIZED_ENGINE
+    with _ENGINE_LOCK:
+        if _engine_users == 0:
+            _engine_before = torch.backends.quantized.engine
+            torch.backends.quantized.engine = QUANTIZED_ENGINE
+        _engine_users += 1
     try:
         yield
     finally:
-        torch.backends.quantized.engine = before
+        with _ENGINE_LOCK:
+            _engine_users -= 1
+            if _engine_users == 0:
+                torch.backends.quantized.engine = _engine_before
 
 
 @contextlib.contextmanager
