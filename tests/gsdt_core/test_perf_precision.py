@@ -84,10 +84,11 @@ def _tracks(results: list[FrameResult]) -> list[list[tuple[int, str, tuple[float
 
 def _engine_pair() -> tuple[Engine, Engine, StreamOptions]:
     """fp32 and bf16 engines on one network: the bundled model when it exists, else a detecting random init.
-    With the bundled model the bf16 engine is the one the service runs (``auto``: bf16-mixed)."""
+    With the bundled model the bf16 engine is the one the service runs where it does not run int8 (``auto``
+    without a calibration: bf16-mixed), both at the service's input size ``auto``."""
     if DEFAULT_WEIGHTS.is_file():
-        fp32 = Engine.load(None, precision="fp32")
-        bf16 = Engine(fp32.model, precision="bf16", mixed=True)
+        fp32 = Engine.load(None, precision="fp32", auto_input_size=True)
+        bf16 = Engine(fp32.model, precision="bf16", mixed=True, auto_input_size=True)
         return fp32, bf16, StreamOptions(fps=25.0)
     cfg = light_config().replace(input_width=320, input_height=256, name="t-light")
     # Random features give many near-equal peaks; the threshold goes in the widest gap of the first 16 peaks.
@@ -173,16 +174,19 @@ def test_bf16_and_fp32_paths_give_the_same_tracks_on_real_frames(tmp_path: Path)
     # A flat heatmap peak may move by one feature-map cell under bf16: that is the box tolerance (original
     # pixels). The bundled model's scores sit close to its threshold, so a detection within bf16's error of it
     # may fall on either side and start or end a track a frame apart: most boxes and nearly all ids agree.
+    # Measured with gsdt-light-v4 on AMD Zen 4/5 (AVX-512 bf16): 81% of boxes, 92% of ids at input size auto
+    # (640x480 from frame 7); at a fixed 768x576 only 69% / 77%, where the clip's large people stand above the
+    # heights the model was trained on and its scores there are marginal (the model card's Input size).
     h, w = frames[0].shape[:2]
-    cfg = fp32.config
-    cell = cfg.down_ratio / min(cfg.input_width / w, cfg.input_height / h)
+    input_w, input_h = fp32.input_size_of(s32)
+    cell = fp32.config.down_ratio / min(input_w / w, input_h / h)
     boxes, ids = track_agreement(a, b, box_tol=cell + 1.0)
     assert boxes >= 0.75 and ids >= 0.9, f"bf16 vs fp32: {boxes:.0%} of boxes matched, {ids:.0%} ids agree"
     if DEFAULT_WEIGHTS.is_file():
-        # ... and the bf16 tracks are about as good against the ground truth. Measured with gsdt-light-v3: at its
-        # bands (tuned at auto) HOTA 52.4 fp32 vs 56.4 bf16-mixed, MOTA 58.1 vs 69.2; with a new-track threshold
-        # of 0.4, MOTA 71.8 vs 64.1, IDF1 84.1 vs 80.4 (scores at the band edge fall on either side: the model
-        # card's precision table). HOTA holds within 1.5; MOTA and IDF1 may not fall further than that.
+        # ... and the bf16 tracks are about as good against the ground truth. Measured with gsdt-light-v4 (fp32
+        # vs bf16-mixed): HOTA 66.0 vs 66.9, MOTA 80.3 vs 81.2, IDF1 85.6 vs 89.3 (scores at the threshold fall
+        # on either side: the model card's precision table). HOTA holds within 1.5; MOTA and IDF1 may not fall
+        # further than that.
         from gsdt_core.evaluation import evaluate
 
         gt = SAMPLE.parent / "gt" / "gt.txt"
