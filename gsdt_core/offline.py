@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import queue
+import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Generator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -142,6 +144,30 @@ def prefetched(engine: Engine, source: FrameSource,
         reader.join(timeout=5.0)
 
 
+@contextlib.contextmanager
+def _stop_signals_held(hold: bool) -> Iterator[None]:
+    """SIGINT and SIGTERM held while the block runs and delivered (to the handlers they had) when it ends.
+
+    A stop that lands between a frame's rows, its video frame and its count would leave that frame in one and
+    not the others: held, it ends the run after the frame is written everywhere or before it is written at all.
+    Only the main thread can set handlers; elsewhere (and without ``hold``) the block runs as it is."""
+    if not hold or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    stops = (signal.SIGINT, signal.SIGTERM)
+    handlers = {signum: signal.getsignal(signum) for signum in stops}
+    held: list[int] = []
+    for signum in stops:
+        signal.signal(signum, lambda signum, _frame: held.append(signum))
+    try:
+        yield
+    finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        if held:
+            signal.raise_signal(held[0])  # now to its own handler: Ctrl-C's KeyboardInterrupt, say
+
+
 def track_source(engine: Engine, source: FrameSource, output: Path, options: StreamOptions,
                  save_video: Path | None = None, progress: bool = True,
                  on_result: Callable[[FrameResult], None] | None = None,
@@ -151,7 +177,8 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
     Frame numbers in the file are the source's own (from 1). ``save_video`` also writes each frame with its boxes
     and ids drawn, with the codec its extension names (:mod:`gsdt_core.io.video`; checked before the first
     frame). With ``stop_on_interrupt``, Ctrl-C (KeyboardInterrupt) ends the loop instead of propagating: the
-    rows and the video hold every frame tracked so far, whole, and the summary says ``interrupted``.
+    rows and the video hold every frame tracked so far, whole, the summary counts those frames and says
+    ``interrupted`` (SIGINT and SIGTERM are held while a frame is written, so a stop never splits one).
     """
     state = engine.new_stream(options)
     video = AnnotatedVideoWriter(save_video, options.fps) if save_video is not None else None
@@ -173,16 +200,18 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                         chosen_at = frame_index
                     boxes = np.array([t.box for t in result.tracks], dtype=np.float64).reshape(-1, 4)
                     ltwh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
-                    writer.write_frame(frame_index, np.array([t.track_id for t in result.tracks], dtype=np.int64),
-                                       ltwh, np.array([t.score for t in result.tracks]))
-                    if source.live:
-                        writer.flush()  # a live run has no end to wait for: its rows are readable as they come
-                    ids.update(t.track_id for t in result.tracks)
-                    if video is not None:
-                        video.write(draw_tracks(image, result))
-                    if on_result is not None:
-                        on_result(result)
-                    bar.update(len(result.tracks))
+                    with _stop_signals_held(stop_on_interrupt):  # the frame written everywhere, or nowhere
+                        writer.write_frame(frame_index, np.array([t.track_id for t in result.tracks],
+                                                                 dtype=np.int64),
+                                           ltwh, np.array([t.score for t in result.tracks]))
+                        if source.live:
+                            writer.flush()  # a live run has no end to wait for: its rows are readable as they come
+                        ids.update(t.track_id for t in result.tracks)
+                        if video is not None:
+                            video.write(draw_tracks(image, result))
+                        if on_result is not None:
+                            on_result(result)
+                        bar.update(len(result.tracks))
             except KeyboardInterrupt:
                 if not stop_on_interrupt:
                     raise
