@@ -9,11 +9,10 @@ import signal
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import pytest
 
 from gsdt_core.io.mot import read_mot_results
-from gsdt_core.io.sources import MotSequenceSource
+from gsdt_core.io.sources import MotSequenceSource, VideoFileSource
 from gsdt_core.offline import track_source
 from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
 
@@ -38,15 +37,6 @@ def sigterm_stops() -> Iterator[None]:
     signal.signal(signal.SIGTERM, previous)
 
 
-def _video_frames(path: Path) -> int:
-    capture = cv2.VideoCapture(str(path))
-    count = 0
-    while capture.read()[0]:
-        count += 1
-    capture.release()
-    return count
-
-
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
 @pytest.mark.usefixtures("sigterm_stops")
 def test_a_stop_while_a_frame_is_written_ends_the_run_after_that_frame(engine: Engine, tmp_path: Path,
@@ -69,7 +59,7 @@ def test_a_stop_while_a_frame_is_written_ends_the_run_after_that_frame(engine: E
     assert summary.frames == STOP_AT
     frames = set(read_mot_results(out).frames.tolist())
     assert max(frames) == STOP_AT and len(frames) <= STOP_AT
-    assert _video_frames(video) == STOP_AT
+    assert sum(1 for _ in VideoFileSource(video)) == STOP_AT  # decoded as gsdt track would read it back
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers
 
 
