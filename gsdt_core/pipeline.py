@@ -15,7 +15,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import msgpack
 import numpy as np
@@ -515,6 +515,7 @@ class Engine:
                                   strict=True))
             return [merged[i] for i in range(len(states))]
         per_layer, boxes_lb, features, timings = self._detect(states, images, sizes[0])
+        self._probe_sizes(states, images, timings)
 
         t4 = time.perf_counter()
         results: list[FrameResult] = []
@@ -544,13 +545,42 @@ class Engine:
             r.timings_ms = dict(timings)
         return results
 
+    def _probe_sizes(self, states: Sequence[StreamState], images: Sequence[np.ndarray | PreparedFrame],
+                     timings: dict[str, float]) -> None:
+        """The input sizer's probe (``gsdt_core.input_sizer``): the frames of undecided ``auto`` streams that
+        want it run once more at their sizer's ``probe_size``, without tracklets, and the heights of the
+        detections there that could start a track (``high_thresh``) go to the sizer; ``timings["size_probe"]``
+        (ms, in ``total``) when it ran. A frame prepared without its original is not probed."""
+        probing = [i for i, (s, img) in enumerate(zip(states, images, strict=True))
+                   if s.sizer is not None and s.sizer.wants_probe
+                   and not (isinstance(img, PreparedFrame) and img.original is None)]
+        if not probing:
+            return
+        start = time.perf_counter()
+        by_size: dict[tuple[int, int], list[int]] = {}
+        for i in probing:
+            by_size.setdefault(cast(InputSizer, states[i].sizer).probe_size, []).append(i)
+        for size, group in by_size.items():
+            per_layer, lbs, _, _ = self._detect([states[i] for i in group], [images[i] for i in group], size,
+                                                tracklets=False)
+            for b, (i, lb) in enumerate(zip(group, lbs, strict=True)):
+                state, sizer = states[i], cast(InputSizer, states[i].sizer)
+                scores, boxes, _ = per_layer[self._layer_of(state)]
+                sc, bx = scores[b, :state.options.top_k], boxes[b, :state.options.top_k]
+                high = state.options.high_thresh if state.options.high_thresh is not None \
+                    else state.options.det_thresh
+                found = lb.to_original(bx[sc >= high])
+                sizer.observe_probe(found[:, 3] - found[:, 1], lb.orig_width, lb.orig_height)
+        timings["size_probe"] = (time.perf_counter() - start) * 1e3
+        timings["total"] += timings["size_probe"]
+
     def _detect(self, states: Sequence[StreamState], images: Sequence[np.ndarray | PreparedFrame],
-                size: tuple[int, int] | None = None
+                size: tuple[int, int] | None = None, tracklets: bool = True
                 ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], list[Letterbox], torch.Tensor,
                            dict[str, float]]:
-        """The network part of a step: letterbox, backbone, graph + GNN with the states' cached tracklets,
-        heads and peaks of every layer the states read; every frame is letterboxed to ``size`` (width, height;
-        None: the engine's).
+        """The network part of a step: letterbox, backbone, graph + GNN with the states' cached tracklets
+        (``tracklets`` False: none, as on a stream's first frame), heads and peaks of every layer the states
+        read; every frame is letterboxed to ``size`` (width, height; None: the engine's).
 
         Returns:
             layer -> (scores ``[B, K]``, boxes ``[B, K, 4]`` network-input pixels, embeddings ``[B, K, D]``) on
@@ -578,7 +608,8 @@ class Engine:
                 batch = batch.contiguous(memory_format=torch.channels_last)
         t1 = time.perf_counter()
 
-        tracklets = self._tracklets(states, boxes_lb)
+        graph_nodes = self._tracklets(states, boxes_lb) if tracklets \
+            else TrackletBatch.empty(self.model.channels, self.device)
         layers = sorted({self._layer_of(s) for s in states})
         with autocast_context(self.precision, self.device):
             features = net.backbone(batch)  # [B, C, h, w]
@@ -587,7 +618,7 @@ class Engine:
         # FLOPs; under bf16 they moved near-threshold scores enough to change tracks)
         mixed = self.mixed and self.precision.dtype is not None
         with autocast_context(self.precision, self.device) if not mixed else contextlib.nullcontext():
-            maps = layer_features(net, features, tracklets, layers,
+            maps = layer_features(net, features, graph_nodes, layers,
                                   dtype=torch.float32 if mixed else None)  # layer -> [B, C, h, w] (or factored)
             t3 = self._sync_time()
             k = max(s.options.top_k for s in states)

@@ -62,7 +62,8 @@ class ServiceMetrics:
         self.stage_latency = Histogram(
             "gsdt_stage_latency_seconds",
             "Per-frame latency by stage: image_decode, queue (waiting for the worker), engine (the whole "
-            "batched step) and its stages (letterbox, backbone, gnn_heads, decode, association, node_cache), "
+            "batched step) and its stages (letterbox, backbone, gnn_heads, decode, association, node_cache; "
+            "size_probe on an auto-size stream's first frames), "
             "total (frame received to result ready)",
             ["stage"],
             buckets=LATENCY_BUCKETS_S,

@@ -177,7 +177,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     if summary.input_size_chosen_at is not None and summary.input_size is not None:
         w, h = summary.input_size
         print(f"gsdt track: input size auto: {w}x{h} from frame {summary.input_size_chosen_at} on (the median "
-              "height of the first tracked people)", file=sys.stderr)
+              "height of the first people: tracked, or seen whole at the smallest size)", file=sys.stderr)
     print(f"gsdt track: {summary.frames} frames, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
                                            else ""), file=sys.stderr)

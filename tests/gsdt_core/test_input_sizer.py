@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gsdt_core.evaluation import evaluate
-from gsdt_core.input_sizer import InputSizer, choose_size, size_rungs
+from gsdt_core.input_sizer import PROBE_FRAMES, InputSizer, choose_size, size_rungs
 from gsdt_core.io.sources import open_source
 from gsdt_core.offline import TrackingSummary, track_source
 from gsdt_core.pipeline import Engine, StreamOptions, StreamState
@@ -18,6 +18,7 @@ from gsdt_core.training.subsequence import make_subsequence
 
 REPO = Path(__file__).resolve().parents[2]
 NEAR = REPO / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"  # people ~185 px tall at 768x576
+TUD = REPO.parent / "shared" / "data" / "TUD-Stadtmitte"  # its first frames: people ~260 px tall at 768x576
 BASE = (768, 576)
 
 
@@ -53,6 +54,39 @@ def test_the_sizer_decides_once_from_enough_boxes_in_base_input_pixels() -> None
         InputSizer(BASE, max_height=0.0)
 
 
+def test_the_probe_sees_people_whose_parts_alone_are_tracked_at_the_base() -> None:
+    sizer = InputSizer(BASE, max_height=150.0, boxes_needed=6)
+    assert sizer.probe_size == (384, 288) and sizer.wants_probe
+    # at the base the model tracks heads and legs of 200 px people: 120 px boxes, which alone would keep 768x576
+    assert not sizer.observe(np.full(4, 120.0), 768, 576)
+    assert not sizer.observe_probe(np.full(3, 200.0), 768, 576)  # 3 of the 6 the probe needs
+    assert sizer.probe_median_height == pytest.approx(200.0) and not sizer.decided
+    assert sizer.observe_probe(np.full(5, 200.0), 768, 576)  # full, and taller than the model learned: now
+    assert sizer.decided and sizer.size == (512, 384) and not sizer.wants_probe
+    # tracked boxes decide as before when the probe holds fewer than half the heights, with the larger median
+    # when it holds enough (parts only make people look shorter; the probe never makes a stream larger)
+    for probe, size in ((np.zeros(0), (768, 576)), (np.full(2, 300.0), (768, 576)), (np.full(3, 300.0), (384, 288)),
+                        (np.full(3, 60.0), (640, 480))):
+        sizer = InputSizer(BASE, max_height=150.0, boxes_needed=6)
+        sizer.observe_probe(probe, 768, 576)
+        sizer.observe(np.full(6, 160.0 if size == (640, 480) else 120.0), 768, 576)
+        assert sizer.decided and sizer.size == size, (probe, sizer.size)
+
+
+def test_the_probe_stops_after_its_frames_and_survives_a_snapshot() -> None:
+    sizer = InputSizer(BASE, max_height=150.0, boxes_needed=6)
+    sizer.observe_probe(np.full(2, 200.0), 1920, 1080)  # 200 px in a 1080p frame: 80 px in the base input
+    again = InputSizer.from_dict(sizer.to_dict())
+    assert again.probe_median_height == pytest.approx(80.0) and again.wants_probe
+    for _ in range(PROBE_FRAMES - 1):
+        again.observe_probe(np.zeros(0), 1920, 1080)  # nobody in sight: a far scene, or an empty one
+    assert not again.wants_probe and not again.decided
+    assert again.observe(np.full(6, 500.0), 1920, 1080) and again.size == (512, 384)  # the tracked boxes decide
+    old = {k: v for k, v in sizer.to_dict().items() if k not in ("probe", "probed_frames")}  # before the probe
+    assert InputSizer.from_dict(old).wants_probe
+    assert InputSizer((64, 64)).wants_probe is False  # the smallest rung is the base: nothing to probe
+
+
 def test_auto_is_an_input_size_option_and_nothing_else_is() -> None:
     assert StreamOptions(input_size="AUTO").input_size == "auto"
     with pytest.raises(ValueError, match="'auto'"):
@@ -85,6 +119,20 @@ def test_near_people_move_the_stream_to_a_smaller_input_and_are_tracked_better(b
     assert summary.input_size_chosen_at is not None and summary.input_size_chosen_at <= 15
     # measured on this clip (AMD, int8): HOTA 58.1 at 768x576 throughout, 64.4 with auto (640x480 from frame 7)
     assert auto > fixed + 2.0, f"auto {auto:.1f} vs fixed {fixed:.1f}"
+
+
+@pytest.mark.skipif(not TUD.is_dir(), reason="needs ../shared/data/TUD-Stadtmitte (its first frames)")
+def test_people_too_tall_for_the_base_are_measured_whole_at_the_probe(bundled: Engine, tmp_path: Path) -> None:
+    """TUD-Stadtmitte's first 40 frames (training frames of the bundled model: this checks the size choice, not
+    how the model generalises). Their people are ~260 px tall at 768x576, where the model tracks their heads,
+    torsos and legs: those boxes' median (~135 px) kept the stream at 768x576 before the probe (HOTA 23.8,
+    MOTA -25.9 here); measured whole at 384x288 they move it to 512x384 (HOTA 45.6, MOTA 42.8)."""
+    view = make_subsequence(TUD, 1, 40, tmp_path / "views")
+    fixed, _ = _track(bundled, view, None, tmp_path / "fixed.txt")
+    auto, summary = _track(bundled, view, "auto", tmp_path / "auto.txt")
+    assert summary.input_size in ((512, 384), (384, 288)), summary
+    assert summary.input_size_chosen_at is not None and summary.input_size_chosen_at <= 10
+    assert auto > fixed + 10.0, f"auto {auto:.1f} vs fixed {fixed:.1f}"
 
 
 def test_small_people_keep_the_full_input(bundled: Engine, far: Path, tmp_path: Path) -> None:
