@@ -344,6 +344,41 @@ def bench_engines(engines: dict[str, Engine], jpegs: Sequence[bytes], frames: in
     return out
 
 
+@dataclass
+class TrackRun:
+    """One stream run as ``gsdt track`` runs it (``track_fps``).
+
+    Attributes:
+        fps: timed frames per second, JPEG decode and ``Engine.step`` of each.
+        frames: timed frames; warmup: untimed frames before them.
+        input_size: the stream's network input after them (what ``auto`` chose).
+    """
+
+    fps: float
+    frames: int
+    warmup: int
+    input_size: list[int]
+
+
+def track_fps(engine: Engine, jpegs: Sequence[bytes], frames: int, warmup: int = 0, offset: int = 0,
+              fps: float = 25.0) -> TrackRun:
+    """Frames/s of one stream in this process, as ``gsdt track`` runs it: each JPEG decoded, then
+    ``Engine.step``, the stream's own input size (the engine's policy: ``auto`` where the engine was loaded with
+    ``auto_input_size``). ``jpegs`` from ``offset`` on, cycled; ``warmup`` frames first, not timed (the frames a
+    stream chooses its input size in), then ``frames`` timed: the in-process figure a service stream sending the
+    same frames after the same warm-up is compared with (``service.bench``)."""
+    if frames < 1 or not jpegs:
+        raise ValueError(f"need frames >= 1 and some JPEGs, got {frames} and {len(jpegs)}")
+    state = engine.new_stream(StreamOptions(fps=fps))
+    for i in range(warmup):
+        engine.step(state, decode_jpeg(jpegs[(offset + i) % len(jpegs)]))
+    start = time.perf_counter()
+    for i in range(warmup, warmup + frames):
+        engine.step(state, decode_jpeg(jpegs[(offset + i) % len(jpegs)]))
+    elapsed = time.perf_counter() - start
+    return TrackRun(frames / elapsed, frames, warmup, list(engine.input_size_of(state)))
+
+
 def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Path | None = None,
                  device: str = "cpu", seed: int = 0, calibration: str | Path | None = None) -> dict[str, Engine]:
     """Engines sharing one network: ``"fp32-eager"`` (the unoptimised reference), or a precision mode of

@@ -4,7 +4,10 @@ The server process builds the benchmark engine (``gsdt_core.bench.make_engines``
 model-only figures), warms it up before it listens, and serves ``service.app.create_app``. This process plays
 the clients: one thread per stream, each with its own session, sending the bundled TUD-Stadtmitte JPEG frames
 one after another and waiting for each result (REST ``POST /v1/sessions/{id}/frames`` or the WebSocket
-``/v1/sessions/{id}/stream``). Every request loop is bounded in count and time; only loopback is contacted.
+``/v1/sessions/{id}/stream``). Each stream first sends ``warmup`` frames that are not timed (a stream's first
+frames choose its input size, ``gsdt_core.input_sizer``): the figures are a running stream's, as
+``gsdt_core.bench.track_fps`` measures the in-process step they are compared with. Every request loop is
+bounded in count and time; only loopback is contacted.
 
 Run as a module (``python -m service.bench --serve CONFIG_JSON``) it is the server process.
 """
@@ -73,6 +76,7 @@ class ServiceBench:
     rss_hwm_mb: float
     startup_s: float
     runs: list[LoadResult] = field(default_factory=list)
+    warmup_frames: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -185,11 +189,12 @@ class BenchServer:
 
 
 def _stream_worker(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frames: int,
-                   barrier: threading.Barrier, out: dict, deadline: float) -> None:
-    """One stream: a session, ``frames`` frames in order (each waits for its result), latencies into ``out``;
-    a stream that fails records ``error`` (and its frames count as errors) instead of raising."""
+                   barrier: threading.Barrier, out: dict, deadline: float, warmup: int = 0) -> None:
+    """One stream: a session, ``warmup`` untimed frames, then ``frames`` frames in order (each waits for its
+    result), latencies into ``out``; a stream that fails records ``error`` (and its frames count as errors)
+    instead of raising."""
     try:
-        _stream(url, transport, jpegs, offset, frames, barrier, out, deadline)
+        _stream(url, transport, jpegs, offset, frames, barrier, out, deadline, warmup)
     except Exception as exc:  # noqa: BLE001 - reported in the result
         out["error"] = f"{type(exc).__name__}: {exc}"
         try:
@@ -199,7 +204,7 @@ def _stream_worker(url: str, transport: str, jpegs: Sequence[bytes], offset: int
 
 
 def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frames: int,
-            barrier: threading.Barrier, out: dict, deadline: float) -> None:
+            barrier: threading.Barrier, out: dict, deadline: float, warmup: int = 0) -> None:
     import httpx
 
     from api_schemas import FrameResponse
@@ -218,9 +223,13 @@ def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frame
         try:
             if transport == "ws":
                 with StreamClient.connect(url, sid) as ws:
+                    for i in range(warmup):
+                        ws.send(jpegs[(offset + i) % len(jpegs)])
+                        if not isinstance(ws.recv(timeout_s=120.0), FrameResponse):
+                            raise RuntimeError(f"warm-up frame {i + 1} got no result")
                     barrier.wait(120)
                     start = time.perf_counter()
-                    for i in range(frames):
+                    for i in range(warmup, warmup + frames):
                         if time.perf_counter() > deadline:
                             break
                         t = time.perf_counter()
@@ -234,9 +243,11 @@ def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frame
                     end = time.perf_counter()
                     ws.end()
             else:
+                for i in range(warmup):
+                    client.track(sid, jpegs[(offset + i) % len(jpegs)], frame_index=i + 1)
                 barrier.wait(120)
                 start = time.perf_counter()
-                for i in range(frames):
+                for i in range(warmup, warmup + frames):
                     if time.perf_counter() > deadline:
                         break
                     t = time.perf_counter()
@@ -261,14 +272,16 @@ def _server_step(timings: dict[str, float]) -> float:
 
 
 def run_load(server: BenchServer, transport: str, streams: int, frames_per_stream: int,
-             jpegs: Sequence[bytes], idle_rss_mb: float, max_seconds: float = 120.0) -> LoadResult:
-    """``streams`` concurrent streams of ``frames_per_stream`` frames each over ``transport``."""
+             jpegs: Sequence[bytes], idle_rss_mb: float, max_seconds: float = 120.0, warmup: int = 0) -> LoadResult:
+    """``streams`` concurrent streams of ``frames_per_stream`` timed frames each over ``transport``, each after
+    ``warmup`` untimed ones."""
     barrier = threading.Barrier(streams)
     outs: list[dict] = [{} for _ in range(streams)]
     deadline = time.perf_counter() + max_seconds
     threads = [
         threading.Thread(target=_stream_worker, name=f"bench-stream-{i}",
-                         args=(server.url, transport, jpegs, i * 5, frames_per_stream, barrier, outs[i], deadline),
+                         args=(server.url, transport, jpegs, i * 5, frames_per_stream, barrier, outs[i], deadline,
+                               warmup),
                          daemon=True)
         for i in range(streams)
     ]
@@ -308,9 +321,10 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
 
 
 def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int], frames_per_stream: int,
-                  transports: Sequence[str] = ("rest", "ws"), min_frames: int = 0) -> ServiceBench:
-    """Start one server for ``spec`` and run every (concurrency, transport); ``frames_per_stream`` frames each
-    (at least ``min_frames`` in all per run, spread over the streams)."""
+                  transports: Sequence[str] = ("rest", "ws"), min_frames: int = 0, warmup: int = 0) -> ServiceBench:
+    """Start one server for ``spec`` and run every (concurrency, transport); ``frames_per_stream`` timed frames
+    each (at least ``min_frames`` in all per run, spread over the streams), after ``warmup`` untimed ones per
+    stream."""
     from gsdt_core.config import ModelConfig
 
     cfg = ModelConfig.from_dict(spec["config"])
@@ -318,14 +332,14 @@ def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int]
         time.sleep(0.5)
         idle = server.rss_mb()
         result = ServiceBench(variant=spec["variant"], input=list(cfg.input_size), rss_idle_mb=idle,
-                              rss_hwm_mb=0.0, startup_s=server.startup_s)
+                              rss_hwm_mb=0.0, startup_s=server.startup_s, warmup_frames=warmup)
         # Each concurrency over every transport back to back, so that the transports of one row meet the same
         # spell of the host's load (one stream's REST and WS figures ran ~20 s apart before and differed by up
         # to 1.5x on this shared host; back to back, alternating by hand: 19.1 / 20.2 frames/s).
         for n in concurrency:
             for transport in transports:
                 per_stream = max(frames_per_stream, -(-min_frames // n))
-                result.runs.append(run_load(server, transport, n, per_stream, jpegs, idle))
+                result.runs.append(run_load(server, transport, n, per_stream, jpegs, idle, warmup=warmup))
         result.rss_hwm_mb = server.hwm_mb()
     return result
 

@@ -85,7 +85,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-batch", type=int, default=None,
                    help="the server's GSDT_MAX_BATCH (default: the service's, 1 on a CPU and 8 on a GPU)")
     p.add_argument("--service-frames", type=int, default=None,
-                   help="frames per stream (default 4; at least 16 in all per run)")
+                   help="timed frames per stream (default 4; at least 24 in all per run)")
+    p.add_argument("--service-warmup", type=int, default=None,
+                   help="untimed frames each service stream sends first, in which it chooses its input size "
+                   "(default 8, --quick 2); the in-process gsdt track figure the one-stream runs are compared "
+                   "with skips as many")
     soak = p.add_argument_group(
         "soak", "gsdt bench --soak --url URL: N concurrent streams of real frames against a running server (one "
         "gsdt serve or a proxy) for a duration, a line every --interval (frames/s, p50/p99, errors by kind, the "
@@ -168,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
         parse_variant,
         peak_rss_mb,
         sample_jpegs,
+        track_fps,
     )
     from gsdt_core.config import light_config, paper_config
     from gsdt_core.flops import count_flops
@@ -195,7 +200,11 @@ def run(args: argparse.Namespace) -> int:
     paper_frames = args.paper_frames or (1 if quick else 2)
     streams = args.streams or ([1, 4] if quick else [1, 4, 16])
     service_frames = args.service_frames or 4
-    min_service_frames = 0 if quick else 16
+    min_service_frames = 0 if quick else 24
+    service_warmup = args.service_warmup if args.service_warmup is not None else (2 if quick else 8)
+    if service_frames < 1 or service_warmup < 0:
+        raise ValueError(f"--service-frames must be at least 1 and --service-warmup at least 0, got "
+                         f"{service_frames} and {service_warmup}")
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     for v in variants:
         if v != "fp32-eager":
@@ -306,15 +315,29 @@ def run(args: argparse.Namespace) -> int:
         if args.light_input:
             cfg = cfg.replace(input_width=args.light_input[0], input_height=args.light_input[1])
         service: dict[str, Any] = {"input": list(cfg.input_size), "streams": streams, "transports": transports,
-                                   "frames_per_stream": service_frames, "variants": {}}
+                                   "frames_per_stream": service_frames, "warmup_frames": service_warmup,
+                                   "variants": {}, "inprocess_track": {}}
         for v in (variants[0], variants[-1]) if len(variants) > 1 else variants:
+            # The in-process figure the service is held to: one stream as gsdt track runs it (JPEG decode +
+            # step, input size auto), the same frames after the same warm-up, just before this variant's server.
+            track_engine = make_engines(cfg, [v], weights=light_weights, device=str(device),
+                                        calibration=args.calibration)[v]
+            track_engine.auto_input_size = True
+            track_engine.warmup()
+            one_frames = max(service_frames, min_service_frames)
+            track = track_fps(track_engine, jpegs, one_frames, warmup=service_warmup)
+            del track_engine
+            service["inprocess_track"][v] = vars(track)
+            log(f"in-process track ({v}): {track.fps:.2f} frames/s over {track.frames} frames after "
+                f"{track.warmup} (input {track.input_size[0]}x{track.input_size[1]})")
             log(f"service ({v}): streams {streams} over {transports}")
             server_batch = args.max_batch or Settings(device=str(device)).max_batch  # unset: the service's default
             spec = {"config": cfg.to_dict(), "variant": v, "weights": light_weights, "threads": args.threads,
                     "device": str(device),
                     "max_batch": args.max_batch,
                     "warmup_batches": sorted({1, min(server_batch, max(streams))})}
-            service_res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames)
+            service_res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames,
+                                        warmup=service_warmup)
             service["variants"][v] = service_res.to_dict()
         light = report["configs"].get("light")
         if light is not None:
@@ -325,6 +348,11 @@ def run(args: argparse.Namespace) -> int:
                 one = [r for r in res["runs"] if r["streams"] == 1]
                 res["one_stream_vs_inprocess"] = {r["transport"]: r["throughput_fps"] / inproc[v]
                                                   for r in one if inproc.get(v)}
+        for v, res in service["variants"].items():
+            # Against gsdt track's in-process figure (the yardstick): every run, one stream and in all.
+            track_fps_v = service["inprocess_track"][v]["fps"]
+            res["vs_inprocess_track"] = {f"{r['transport']}x{r['streams']}": r["throughput_fps"] / track_fps_v
+                                         for r in res["runs"]}
         for res in service["variants"].values():
             # The same ratio against the server's own step time in that run (not confounded by load drift).
             res["one_stream_vs_server_step"] = {
@@ -397,7 +425,8 @@ def format_report(report: dict[str, Any]) -> str:
         w, h = service["input"]
         lines.append("")
         lines.append(f"service end to end: light {w}x{h}, uvicorn on 127.0.0.1 (subprocess), JPEG frames, "
-                     f"each stream waits for its result before the next frame")
+                     f"each stream waits for its result before the next frame, timed after "
+                     f"{service.get('warmup_frames', 0)} untimed frames")
         names = list(service["variants"])
         lines.append(f"  {'transport streams':20s}" + "".join(
             f"{'|':>2s} {n:>10s}: {'fps':>6s} {'p50':>7s} {'p95':>7s} {'p99':>7s} {'min/max fps':>12s} "
@@ -430,6 +459,13 @@ def format_report(report: dict[str, Any]) -> str:
                          f"MiB, start-up + warm-up {res['startup_s']:.1f} s; one stream frames/s over the "
                          f"model-only in-process step: {ratio or 'n/a'}; over the server's own step in the same "
                          f"run: {ratio2 or 'n/a'}")
+            track = service.get("inprocess_track", {}).get(n)
+            if track:
+                ratio3 = ", ".join(f"{k}: {v:.2f}" for k, v in res.get("vs_inprocess_track", {}).items())
+                lines.append(f"  {n}: in-process, as gsdt track runs a stream (decode + step, input size auto): "
+                             f"{track['fps']:.2f} frames/s over {track['frames']} frames after {track['warmup']} "
+                             f"(input {track['input_size'][0]}x{track['input_size'][1]}); service frames/s in "
+                             f"all over it: {ratio3 or 'n/a'}")
     lines.append(f"\nwall time {report['wall_s']:.0f} s")
     return "\n".join(lines)
 

@@ -322,3 +322,19 @@ def test_precision_modes_parse_to_engine_arguments() -> None:
     assert parse_precision_mode("fp16-mixed") == ("fp16", True)
     with pytest.raises(ValueError, match="expected one of auto, fp32"):
         parse_precision_mode("bf16-fast")
+
+
+def test_track_fps_times_a_running_stream_at_the_size_it_chose() -> None:
+    """``track_fps`` (the in-process figure the service is held to) times only the frames after the warm-up, at
+    the stream's own input size: on the bundled clip's near people an ``auto`` stream has moved to 640x480."""
+    from gsdt_core.bench import sample_jpegs, track_fps
+
+    engine = Engine.load(None, precision="auto", auto_input_size=True)
+    jpegs = sample_jpegs()
+    run = track_fps(engine, jpegs, frames=3, warmup=10)
+    assert (run.frames, run.warmup) == (3, 10) and run.fps > 0
+    assert run.input_size in ([640, 480], [512, 384]), run
+    fixed = track_fps(Engine.load(None, precision="auto"), jpegs, frames=2, warmup=0)
+    assert fixed.input_size == [768, 576]
+    with pytest.raises(ValueError, match="frames >= 1"):
+        track_fps(engine, jpegs, frames=0)
