@@ -50,6 +50,9 @@ class LoadResult:
             read from the responses' ``timings_ms``: the in-process work, measured under the same load.
         overhead_ms: mean round trip - server_step_ms (HTTP/WebSocket, event loop, queueing, client).
         errors: requests that failed.
+        round_fps: with rounds (``merge_rounds``), each round's throughput in order; ``throughput_fps`` is then
+            their median, the latencies and ``server_step_ms`` / ``overhead_ms`` the frame-weighted means of the
+            rounds', the peaks and errors over all of them.
     """
 
     transport: str
@@ -66,6 +69,7 @@ class LoadResult:
     server_step_ms: float = 0.0
     overhead_ms: float = 0.0
     errors: int = 0
+    round_fps: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -320,11 +324,40 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
     )
 
 
+def merge_rounds(rounds: Sequence[LoadResult]) -> LoadResult:
+    """One transport's rounds at one concurrency as one result (``LoadResult.round_fps``): a burst of load from
+    elsewhere on the host spoils one round, not the figure."""
+    if not rounds:
+        raise ValueError("no rounds to merge")
+    frames = sum(r.frames for r in rounds)
+
+    def weighted(values: Sequence[float]) -> float:
+        return float(sum(v * r.frames for v, r in zip(values, rounds, strict=True)) / frames) if frames else 0.0
+
+    first = rounds[0]
+    return LoadResult(
+        transport=first.transport, streams=first.streams, frames=frames,
+        throughput_fps=float(np.median([r.throughput_fps for r in rounds])),
+        per_stream_fps_min=min(r.per_stream_fps_min for r in rounds),
+        per_stream_fps_max=max(r.per_stream_fps_max for r in rounds),
+        p50_ms=weighted([r.p50_ms for r in rounds]), p95_ms=weighted([r.p95_ms for r in rounds]),
+        p99_ms=weighted([r.p99_ms for r in rounds]),
+        rss_peak_mb=max(r.rss_peak_mb for r in rounds),
+        rss_per_session_mb=max(r.rss_per_session_mb for r in rounds),
+        server_step_ms=weighted([r.server_step_ms for r in rounds]),
+        overhead_ms=weighted([r.overhead_ms for r in rounds]),
+        errors=sum(r.errors for r in rounds),
+        round_fps=[r.throughput_fps for r in rounds],
+    )
+
+
 def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int], frames_per_stream: int,
-                  transports: Sequence[str] = ("rest", "ws"), min_frames: int = 0, warmup: int = 0) -> ServiceBench:
+                  transports: Sequence[str] = ("rest", "ws"), min_frames: int = 0, warmup: int = 0,
+                  one_stream_rounds: int = 1) -> ServiceBench:
     """Start one server for ``spec`` and run every (concurrency, transport); ``frames_per_stream`` timed frames
     each (at least ``min_frames`` in all per run, spread over the streams), after ``warmup`` untimed ones per
-    stream."""
+    stream. One stream runs in ``one_stream_rounds`` rounds that the transports take turns in, each a new
+    session (its own warm-up) with an equal share of the frames (``merge_rounds``)."""
     from gsdt_core.config import ModelConfig
 
     cfg = ModelConfig.from_dict(spec["config"])
@@ -337,9 +370,14 @@ def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int]
         # spell of the host's load (one stream's REST and WS figures ran ~20 s apart before and differed by up
         # to 1.5x on this shared host; back to back, alternating by hand: 19.1 / 20.2 frames/s).
         for n in concurrency:
-            for transport in transports:
-                per_stream = max(frames_per_stream, -(-min_frames // n))
-                result.runs.append(run_load(server, transport, n, per_stream, jpegs, idle, warmup=warmup))
+            per_stream = max(frames_per_stream, -(-min_frames // n))
+            rounds = max(1, one_stream_rounds) if n == 1 else 1
+            done: dict[str, list[LoadResult]] = {t: [] for t in transports}
+            for r in range(rounds):
+                for transport in (transports if r % 2 == 0 else list(reversed(transports))):
+                    done[transport].append(run_load(server, transport, n, max(1, -(-per_stream // rounds)),
+                                                    jpegs, idle, warmup=warmup))
+            result.runs.extend(merge_rounds(done[t]) if rounds > 1 else done[t][0] for t in transports)
         result.rss_hwm_mb = server.hwm_mb()
     return result
 

@@ -85,7 +85,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-batch", type=int, default=None,
                    help="the server's GSDT_MAX_BATCH (default: the service's, 1 on a CPU and 8 on a GPU)")
     p.add_argument("--service-frames", type=int, default=None,
-                   help="timed frames per stream (default 4; at least 24 in all per run)")
+                   help="timed frames per stream (default 4; one stream: at least 36, in 3 rounds the transports "
+                   "take turns in)")
     p.add_argument("--service-warmup", type=int, default=None,
                    help="untimed frames each service stream sends first, in which it chooses its input size "
                    "(default 8, --quick 2); the in-process gsdt track figure the one-stream runs are compared "
@@ -160,6 +161,7 @@ def _light_weights(arg: str | None) -> str | None:
 def run(args: argparse.Namespace) -> int:
     if args.soak:
         return run_soak(args)
+    import numpy as np
     import torch
 
     from gsdt_core.bench import (
@@ -200,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
     paper_frames = args.paper_frames or (1 if quick else 2)
     streams = args.streams or ([1, 4] if quick else [1, 4, 16])
     service_frames = args.service_frames or 4
-    min_service_frames = 0 if quick else 24
+    min_service_frames = 0 if quick else 36  # one stream: 3 rounds of 12 per transport
     service_warmup = args.service_warmup if args.service_warmup is not None else (2 if quick else 8)
     if service_frames < 1 or service_warmup < 0:
         raise ValueError(f"--service-frames must be at least 1 and --service-warmup at least 0, got "
@@ -324,12 +326,15 @@ def run(args: argparse.Namespace) -> int:
                                         calibration=args.calibration)[v]
             track_engine.auto_input_size = True
             track_engine.warmup()
-            one_frames = max(service_frames, min_service_frames)
-            track = track_fps(track_engine, jpegs, one_frames, warmup=service_warmup)
+            rounds = 1 if quick else 3  # as the one-stream service runs: the median of rounds, a stream each
+            one_frames = max(service_frames, -(-min_service_frames // rounds))
+            tracks = [track_fps(track_engine, jpegs, one_frames, warmup=service_warmup) for _ in range(rounds)]
             del track_engine
-            service["inprocess_track"][v] = vars(track)
-            log(f"in-process track ({v}): {track.fps:.2f} frames/s over {track.frames} frames after "
-                f"{track.warmup} (input {track.input_size[0]}x{track.input_size[1]})")
+            track = vars(tracks[0]) | {"fps": float(np.median([t.fps for t in tracks])),
+                                       "round_fps": [t.fps for t in tracks]}
+            service["inprocess_track"][v] = track
+            log(f"in-process track ({v}): {track['fps']:.2f} frames/s over {one_frames} frames after "
+                f"{service_warmup}, median of {rounds} (input {track['input_size'][0]}x{track['input_size'][1]})")
             log(f"service ({v}): streams {streams} over {transports}")
             server_batch = args.max_batch or Settings(device=str(device)).max_batch  # unset: the service's default
             spec = {"config": cfg.to_dict(), "variant": v, "weights": light_weights, "threads": args.threads,
@@ -337,7 +342,7 @@ def run(args: argparse.Namespace) -> int:
                     "max_batch": args.max_batch,
                     "warmup_batches": sorted({1, min(server_batch, max(streams))})}
             service_res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames,
-                                        warmup=service_warmup)
+                                        warmup=service_warmup, one_stream_rounds=1 if quick else 3)
             service["variants"][v] = service_res.to_dict()
         light = report["configs"].get("light")
         if light is not None:

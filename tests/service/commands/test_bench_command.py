@@ -32,3 +32,17 @@ def test_bench_service_part_warms_each_stream_up_and_compares_with_inprocess_tra
             ratio = res["vs_inprocess_track"][f"{transport}x{streams}"]
             assert ratio == pytest.approx(r["throughput_fps"] / track["fps"])
     assert "in-process, as gsdt track runs a stream" not in out.out  # --json: one object, no tables
+
+
+def test_one_stream_rounds_merge_into_their_median() -> None:
+    from service.bench import LoadResult, merge_rounds
+
+    def run(fps: float, frames: int, step: float) -> LoadResult:
+        return LoadResult("ws", 1, frames, fps, fps, fps, 40.0, 50.0, 60.0, 500.0, 1.0, step, 2.0, 0)
+
+    merged = merge_rounds([run(30.0, 12, 30.0), run(10.0, 12, 90.0), run(28.0, 12, 33.0)])  # one round spoilt
+    assert merged.throughput_fps == 28.0 and merged.round_fps == [30.0, 10.0, 28.0]
+    assert merged.frames == 36 and merged.server_step_ms == pytest.approx(51.0)
+    assert (merged.per_stream_fps_min, merged.per_stream_fps_max) == (10.0, 30.0)
+    with pytest.raises(ValueError, match="no rounds"):
+        merge_rounds([])
