@@ -402,6 +402,8 @@ def _serve(spec: dict) -> int:
         # Built by the app's lifespan on a thread that then ends, as the service builds its own (service.threads)
         engine = make_engines(cfg, [spec["variant"]], weights=spec.get("weights"),
                               device=spec.get("device", "cpu"))[spec["variant"]]
+        # as the service runs without GSDT_INPUT_SIZE: each session's input size its own (auto)
+        engine.auto_input_size = bool(spec.get("auto_input_size", True))
         engine.warmup(batch_sizes=tuple(spec.get("warmup_batches", (1,))), frames=2)
         return engine
 

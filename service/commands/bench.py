@@ -316,15 +316,20 @@ def run(args: argparse.Namespace) -> int:
         cfg = light_config()
         if args.light_input:
             cfg = cfg.replace(input_width=args.light_input[0], input_height=args.light_input[1])
+        # Sessions choose their input size (auto) as the service's do without GSDT_INPUT_SIZE, unless
+        # --light-input fixes it (then the service would run with GSDT_INPUT_SIZE set to it).
+        auto_size = not args.light_input
         service: dict[str, Any] = {"input": list(cfg.input_size), "streams": streams, "transports": transports,
+                                   "input_size_auto": auto_size,
                                    "frames_per_stream": service_frames, "warmup_frames": service_warmup,
                                    "variants": {}, "inprocess_track": {}}
         for v in (variants[0], variants[-1]) if len(variants) > 1 else variants:
             # The in-process figure the service is held to: one stream as gsdt track runs it (JPEG decode +
-            # step, input size auto), the same frames after the same warm-up, just before this variant's server.
+            # step, the sessions' input-size policy), the same frames after the same warm-up, just before this
+            # variant's server.
             track_engine = make_engines(cfg, [v], weights=light_weights, device=str(device),
                                         calibration=args.calibration)[v]
-            track_engine.auto_input_size = True
+            track_engine.auto_input_size = auto_size
             track_engine.warmup()
             rounds = 1 if quick else 3  # as the one-stream service runs: the median of rounds, a stream each
             one_frames = max(service_frames, -(-min_service_frames // rounds))
@@ -338,6 +343,7 @@ def run(args: argparse.Namespace) -> int:
             log(f"service ({v}): streams {streams} over {transports}")
             server_batch = args.max_batch or Settings(device=str(device)).max_batch  # unset: the service's default
             spec = {"config": cfg.to_dict(), "variant": v, "weights": light_weights, "threads": args.threads,
+                    "auto_input_size": auto_size,
                     "device": str(device),
                     "max_batch": args.max_batch,
                     "warmup_batches": sorted({1, min(server_batch, max(streams))})}
@@ -467,7 +473,8 @@ def format_report(report: dict[str, Any]) -> str:
             track = service.get("inprocess_track", {}).get(n)
             if track:
                 ratio3 = ", ".join(f"{k}: {v:.2f}" for k, v in res.get("vs_inprocess_track", {}).items())
-                lines.append(f"  {n}: in-process, as gsdt track runs a stream (decode + step, input size auto): "
+                lines.append(f"  {n}: in-process, as gsdt track runs a stream (decode + step, the service's input "
+                             f"size policy): "
                              f"{track['fps']:.2f} frames/s over {track['frames']} frames after {track['warmup']} "
                              f"(input {track['input_size'][0]}x{track['input_size'][1]}); service frames/s in "
                              f"all over it: {ratio3 or 'n/a'}")

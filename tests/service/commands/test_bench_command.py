@@ -20,6 +20,7 @@ def test_bench_service_part_warms_each_stream_up_and_compares_with_inprocess_tra
     assert code == 0, out.err
     service = json.loads(out.out)["service"]
     assert service["warmup_frames"] == 2 and set(service["variants"]) == {"fp32-eager", "fp32"}
+    assert service["input_size_auto"] is False  # --light-input fixes it, as GSDT_INPUT_SIZE would
     for variant, res in service["variants"].items():
         track = service["inprocess_track"][variant]
         assert (track["frames"], track["warmup"]) == (3, 2) and track["fps"] > 0
