@@ -107,3 +107,5 @@ def test_an_auto_session_tracks_as_an_auto_stream_of_the_engine(make_server, tud
         got = _rest(http, created.json()["session_id"], tud_jpegs)
         assert http.get(f"/v1/sessions/{created.json()['session_id']}").json()["input_size"] == [128, 96]
     assert _got(got) == _expected(engine, tud_images, "auto")
+    # the sizer's probe (the frame again at the smallest size) runs while the size is undecided, not after
+    assert got[0]["timings_ms"]["size_probe"] > 0 and "size_probe" not in got[-1]["timings_ms"]
