@@ -125,7 +125,7 @@ class InputSizer:
             return False
         median = float(np.median(self._heights))
         if len(self._probe) >= max(1, self.boxes_needed // 2):  # parts only make people look shorter
-            median = max(median, float(np.median(self._probe)))
+            median = max(median, self.probe_median_height or 0.0)
         self._decide(median)
         return True
 
@@ -138,7 +138,7 @@ class InputSizer:
         self._probed_frames += 1
         self._probe.extend(self._base_heights(heights, frame_width, frame_height,
                                               self.boxes_needed - len(self._probe)))
-        probe = float(np.median(self._probe)) if self._probe else 0.0
+        probe = self.probe_median_height or 0.0
         if len(self._probe) < self.boxes_needed or probe <= self.max_height:
             return False
         self._decide(max(probe, self.median_height or 0.0))

@@ -567,9 +567,7 @@ class Engine:
                 state, sizer = states[i], cast(InputSizer, states[i].sizer)
                 scores, boxes, _ = per_layer[self._layer_of(state)]
                 sc, bx = scores[b, :state.options.top_k], boxes[b, :state.options.top_k]
-                high = state.options.high_thresh if state.options.high_thresh is not None \
-                    else state.options.det_thresh
-                found = lb.to_original(bx[sc >= high])
+                found = lb.to_original(bx[sc >= state.tracker.config.high_thresh])
                 sizer.observe_probe(found[:, 3] - found[:, 1], lb.orig_width, lb.orig_height)
         timings["size_probe"] = (time.perf_counter() - start) * 1e3
         timings["total"] += timings["size_probe"]

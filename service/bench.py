@@ -324,6 +324,16 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
     )
 
 
+ONE_STREAM_ROUNDS = 3  # gsdt bench's one-stream runs, service and in-process alike (not --quick)
+
+
+def frames_per_round(frames_per_stream: int, min_frames: int, streams: int, rounds: int) -> int:
+    """Timed frames each stream sends in one round: ``frames_per_stream``, at least ``min_frames`` in all over the
+    streams, split equally over ``rounds`` (the in-process ``gsdt track`` figure takes as many, ``track_fps``)."""
+    per_stream = max(frames_per_stream, -(-min_frames // streams))
+    return max(1, -(-per_stream // rounds))
+
+
 def merge_rounds(rounds: Sequence[LoadResult]) -> LoadResult:
     """One transport's rounds at one concurrency as one result (``LoadResult.round_fps``): a burst of load from
     elsewhere on the host spoils one round, not the figure."""
@@ -370,13 +380,12 @@ def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int]
         # spell of the host's load (one stream's REST and WS figures ran ~20 s apart before and differed by up
         # to 1.5x on this shared host; back to back, alternating by hand: 19.1 / 20.2 frames/s).
         for n in concurrency:
-            per_stream = max(frames_per_stream, -(-min_frames // n))
             rounds = max(1, one_stream_rounds) if n == 1 else 1
+            frames = frames_per_round(frames_per_stream, min_frames, n, rounds)
             done: dict[str, list[LoadResult]] = {t: [] for t in transports}
             for r in range(rounds):
                 for transport in (transports if r % 2 == 0 else list(reversed(transports))):
-                    done[transport].append(run_load(server, transport, n, max(1, -(-per_stream // rounds)),
-                                                    jpegs, idle, warmup=warmup))
+                    done[transport].append(run_load(server, transport, n, frames, jpegs, idle, warmup=warmup))
             result.runs.extend(merge_rounds(done[t]) if rounds > 1 else done[t][0] for t in transports)
         result.rss_hwm_mb = server.hwm_mb()
     return result

@@ -202,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
     paper_frames = args.paper_frames or (1 if quick else 2)
     streams = args.streams or ([1, 4] if quick else [1, 4, 16])
     service_frames = args.service_frames or 4
-    min_service_frames = 0 if quick else 36  # one stream: 3 rounds of 12 per transport
+    min_service_frames = 0 if quick else 36  # one stream: ONE_STREAM_ROUNDS (3) rounds of 12 per transport
     service_warmup = args.service_warmup if args.service_warmup is not None else (2 if quick else 8)
     if service_frames < 1 or service_warmup < 0:
         raise ValueError(f"--service-frames must be at least 1 and --service-warmup at least 0, got "
@@ -310,7 +310,7 @@ def run(args: argparse.Namespace) -> int:
             entry["fraction_of_peak"] = entry["variants"][list(entry["variants"])[-1]]["fraction_of_peak"]
 
     if not args.skip_service:
-        from service.bench import bench_service
+        from service.bench import ONE_STREAM_ROUNDS, bench_service, frames_per_round
         from service.settings import Settings
 
         cfg = light_config()
@@ -323,6 +323,8 @@ def run(args: argparse.Namespace) -> int:
                                    "input_size_auto": auto_size,
                                    "frames_per_stream": service_frames, "warmup_frames": service_warmup,
                                    "variants": {}, "inprocess_track": {}}
+        stream_rounds = 1 if quick else ONE_STREAM_ROUNDS  # the one-stream runs': a stream each, the median round
+        one_frames = frames_per_round(service_frames, min_service_frames, 1, stream_rounds)
         for v in (variants[0], variants[-1]) if len(variants) > 1 else variants:
             # The in-process figure the service is held to: one stream as gsdt track runs it (JPEG decode +
             # step, the sessions' input-size policy), the same frames after the same warm-up, just before this
@@ -331,15 +333,15 @@ def run(args: argparse.Namespace) -> int:
                                         calibration=args.calibration)[v]
             track_engine.auto_input_size = auto_size
             track_engine.warmup()
-            rounds = 1 if quick else 3  # as the one-stream service runs: the median of rounds, a stream each
-            one_frames = max(service_frames, -(-min_service_frames // rounds))
-            tracks = [track_fps(track_engine, jpegs, one_frames, warmup=service_warmup) for _ in range(rounds)]
+            tracks = [track_fps(track_engine, jpegs, one_frames, warmup=service_warmup)
+                      for _ in range(stream_rounds)]
             del track_engine
             track = vars(tracks[0]) | {"fps": float(np.median([t.fps for t in tracks])),
                                        "round_fps": [t.fps for t in tracks]}
             service["inprocess_track"][v] = track
+            w, h = track["input_size"]
             log(f"in-process track ({v}): {track['fps']:.2f} frames/s over {one_frames} frames after "
-                f"{service_warmup}, median of {rounds} (input {track['input_size'][0]}x{track['input_size'][1]})")
+                f"{service_warmup}, median of {stream_rounds} (input {w}x{h})")
             log(f"service ({v}): streams {streams} over {transports}")
             server_batch = args.max_batch or Settings(device=str(device)).max_batch  # unset: the service's default
             spec = {"config": cfg.to_dict(), "variant": v, "weights": light_weights, "threads": args.threads,
@@ -348,7 +350,7 @@ def run(args: argparse.Namespace) -> int:
                     "max_batch": args.max_batch,
                     "warmup_batches": sorted({1, min(server_batch, max(streams))})}
             service_res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames,
-                                        warmup=service_warmup, one_stream_rounds=1 if quick else 3)
+                                        warmup=service_warmup, one_stream_rounds=stream_rounds)
             service["variants"][v] = service_res.to_dict()
         light = report["configs"].get("light")
         if light is not None:
