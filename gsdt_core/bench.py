@@ -352,12 +352,15 @@ class TrackRun:
         fps: timed frames per second, JPEG decode and ``Engine.step`` of each.
         frames: timed frames; warmup: untimed frames before them.
         input_size: the stream's network input after them (what ``auto`` chose).
+        cpu_ms_per_frame: CPU time of this process (all its threads, ``time.process_time``) per timed frame: the
+            work a frame costs, which a busy shared host stretches in wall time but much less in CPU time.
     """
 
     fps: float
     frames: int
     warmup: int
     input_size: list[int]
+    cpu_ms_per_frame: float = 0.0
 
 
 def track_fps(engine: Engine, jpegs: Sequence[bytes], frames: int, warmup: int = 0, offset: int = 0,
@@ -372,11 +375,11 @@ def track_fps(engine: Engine, jpegs: Sequence[bytes], frames: int, warmup: int =
     state = engine.new_stream(StreamOptions(fps=fps))
     for i in range(warmup):
         engine.step(state, decode_jpeg(jpegs[(offset + i) % len(jpegs)]))
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for i in range(warmup, warmup + frames):
         engine.step(state, decode_jpeg(jpegs[(offset + i) % len(jpegs)]))
-    elapsed = time.perf_counter() - start
-    return TrackRun(frames / elapsed, frames, warmup, list(engine.input_size_of(state)))
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
+    return TrackRun(frames / elapsed, frames, warmup, list(engine.input_size_of(state)), cpu * 1e3 / frames)
 
 
 def make_engines(config: ModelConfig, variants: Sequence[str], weights: str | Path | None = None,

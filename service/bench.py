@@ -3,11 +3,15 @@
 The server process builds the benchmark engine (``gsdt_core.bench.make_engines``: the same network as the
 model-only figures), warms it up before it listens, and serves ``service.app.create_app``. This process plays
 the clients: one thread per stream, each with its own session, sending the bundled TUD-Stadtmitte JPEG frames
-one after another and waiting for each result (REST ``POST /v1/sessions/{id}/frames`` or the WebSocket
-``/v1/sessions/{id}/stream``). Each stream first sends ``warmup`` frames that are not timed (a stream's first
-frames choose its input size, ``gsdt_core.input_sizer``): the figures are a running stream's, as
-``gsdt_core.bench.track_fps`` measures the in-process step they are compared with. Every request loop is
-bounded in count and time; only loopback is contacted.
+one after another (REST ``POST /v1/sessions/{id}/frames`` or the WebSocket ``/v1/sessions/{id}/stream``). A
+transport (``parse_transport``) is ``rest`` or ``ws``, each frame waiting for its result, or ``ws-wN``: a
+WebSocket stream that keeps N frames sent ahead of their results (``on_full=wait``), as ``gsdt stream --window N``
+sends a file. Each stream first sends ``warmup`` frames that are not timed (a stream's first frames choose its
+input size, ``gsdt_core.input_sizer``): the figures are a running stream's, as ``gsdt_core.bench.track_fps``
+measures the in-process step they are compared with. That in-process figure can be measured in the same run,
+in rounds between the service's (``bench_service(inprocess=...)``), so that each service figure has a baseline
+from the same minutes of a shared host. Every request loop is bounded in count and time; only loopback is
+contacted.
 
 Run as a module (``python -m service.bench --serve CONFIG_JSON``) it is the server process.
 """
@@ -23,7 +27,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -32,27 +37,50 @@ import numpy as np
 READY_LINE = "GSDT-BENCH-SERVER-READY"
 
 
+def parse_transport(name: str) -> tuple[str, int]:
+    """A benchmark transport -> ``(kind, window)``: ``rest`` and ``ws`` send each frame after the previous one's
+    result (window 1), ``ws-wN`` keeps N >= 1 frames of a WebSocket stream sent ahead of their results.
+
+    Raises ValueError naming what is accepted."""
+    if name == "rest":
+        return "rest", 1
+    if name == "ws":
+        return "ws", 1
+    window = name[len("ws-w"):] if name.startswith("ws-w") else ""
+    if window.isdigit() and int(window) >= 1:
+        return "ws", int(window)
+    raise ValueError(f"unknown transport {name!r}; expected rest, ws or ws-wN (N >= 1 frames ahead, e.g. ws-w2)")
+
+
 @dataclass
 class LoadResult:
     """One transport at one concurrency.
 
     Attributes:
-        transport: ``"rest"`` or ``"ws"``.
+        transport: ``"rest"``, ``"ws"`` or ``"ws-wN"`` (``parse_transport``).
         streams: concurrent streams (one session each).
         frames: frames sent in all (``streams * frames_per_stream``).
         throughput_fps: frames answered per second, all streams together (first send to last answer).
         per_stream_fps_min, per_stream_fps_max: the slowest and fastest stream's own frames/s.
-        p50_ms, p95_ms, p99_ms: round-trip latency of one frame (send to result), all streams pooled.
+        p50_ms, p95_ms, p99_ms: latency of one frame (send to result; with a window, the time it waits behind the
+            frames ahead of it included), all streams pooled.
         rss_peak_mb: the server's largest resident memory seen during the run (sampled every 20 ms).
         rss_per_session_mb: (rss_peak_mb - the server's RSS just before the run) / streams: what the live
             sessions and the batches they make add (the serialised session state itself is a few kB).
         server_step_ms: mean of the server's own ``engine`` (batched step) + ``image_decode`` time per frame,
             read from the responses' ``timings_ms``: the in-process work, measured under the same load.
         overhead_ms: mean round trip - server_step_ms (HTTP/WebSocket, event loop, queueing, client).
+        server_cpu_ms, client_cpu_ms: CPU time per answered frame of the server process (all its threads, from
+            ``/proc/<pid>/stat``) and of this one (the client threads, ``time.process_time``) over the run. On a
+            shared host, CPU time says what a frame costs where wall time also carries the host's other load;
+            the server's against ``gsdt_core.bench.TrackRun.cpu_ms_per_frame`` is the service's own overhead.
         errors: requests that failed.
         round_fps: with rounds (``merge_rounds``), each round's throughput in order; ``throughput_fps`` is then
             their median, the latencies and ``server_step_ms`` / ``overhead_ms`` the frame-weighted means of the
             rounds', the peaks and errors over all of them.
+        inprocess_fps: the in-process figure this run is held to (``bench_service(inprocess=...)``): the median of
+            the in-process rounds measured just before, between and just after this concurrency's service rounds;
+            0 when none was measured.
     """
 
     transport: str
@@ -70,10 +98,16 @@ class LoadResult:
     overhead_ms: float = 0.0
     errors: int = 0
     round_fps: list[float] = field(default_factory=list)
+    inprocess_fps: float = 0.0
+    server_cpu_ms: float = 0.0
+    client_cpu_ms: float = 0.0
 
 
 @dataclass
 class ServiceBench:
+    """One server's runs; ``inprocess_round_fps``: the in-process rounds in the order they ran (none without
+    ``inprocess``)."""
+
     variant: str
     input: list[int]
     rss_idle_mb: float
@@ -81,6 +115,7 @@ class ServiceBench:
     startup_s: float
     runs: list[LoadResult] = field(default_factory=list)
     warmup_frames: int = 0
+    inprocess_round_fps: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -102,6 +137,17 @@ def _proc_status(pid: int, key: str) -> float:
     except OSError:
         pass
     return 0.0
+
+
+def _proc_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (all its threads) from ``/proc/<pid>/stat``; 0 where unavailable."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
+    except (OSError, IndexError):
+        return 0.0
+    # fields[0] is the state (field 3 of proc(5)); utime and stime are fields 14 and 15
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 class _RssSampler:
@@ -211,7 +257,7 @@ def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frame
             barrier: threading.Barrier, out: dict, deadline: float, warmup: int = 0) -> None:
     import httpx
 
-    from api_schemas import FrameResponse
+    from api_schemas import FrameResponse, OnFull
     from service.client import StreamClient, TrackingClient
 
     lat: list[float] = []
@@ -225,20 +271,27 @@ def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frame
         created.raise_for_status()
         sid = str(created.json()["session_id"])
         try:
-            if transport == "ws":
-                with StreamClient.connect(url, sid) as ws:
+            kind, window = parse_transport(transport)
+            if kind == "ws":
+                # on_full=wait, as gsdt stream sends a file: a frame sent ahead waits in the server's queue
+                with StreamClient.connect(url, sid, on_full=OnFull.WAIT) as ws:
                     for i in range(warmup):
                         ws.send(jpegs[(offset + i) % len(jpegs)])
                         if not isinstance(ws.recv(timeout_s=120.0), FrameResponse):
                             raise RuntimeError(f"warm-up frame {i + 1} got no result")
                     barrier.wait(120)
                     start = time.perf_counter()
-                    for i in range(warmup, warmup + frames):
-                        if time.perf_counter() > deadline:
+                    sent_at: deque[float] = deque()  # the frames in flight, oldest first (results come in order)
+                    i = warmup
+                    while True:
+                        while i < warmup + frames and len(sent_at) < window and time.perf_counter() <= deadline:
+                            sent_at.append(time.perf_counter())
+                            ws.send(jpegs[(offset + i) % len(jpegs)])
+                            i += 1
+                        if not sent_at:
                             break
-                        t = time.perf_counter()
-                        ws.send(jpegs[(offset + i) % len(jpegs)])
                         msg = ws.recv(timeout_s=120.0)
+                        t = sent_at.popleft()
                         if isinstance(msg, FrameResponse):
                             lat.append((time.perf_counter() - t) * 1e3)
                             server.append(_server_step(msg.timings_ms))
@@ -279,7 +332,15 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
              jpegs: Sequence[bytes], idle_rss_mb: float, max_seconds: float = 120.0, warmup: int = 0) -> LoadResult:
     """``streams`` concurrent streams of ``frames_per_stream`` timed frames each over ``transport``, each after
     ``warmup`` untimed ones."""
-    barrier = threading.Barrier(streams)
+    if server.proc is None:
+        raise RuntimeError("the bench server is not running (use it as a context manager)")
+    pid = server.proc.pid
+    cpu_at_start: list[float] = []  # server, client: when every stream is warm, as the timed frames start
+
+    def timed_start() -> None:
+        cpu_at_start[:] = [_proc_cpu_s(pid), time.process_time()]
+
+    barrier = threading.Barrier(streams, action=timed_start)
     outs: list[dict] = [{} for _ in range(streams)]
     deadline = time.perf_counter() + max_seconds
     threads = [
@@ -290,13 +351,14 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
         for i in range(streams)
     ]
     before = server.rss_mb()
-    if server.proc is None:
-        raise RuntimeError("the bench server is not running (use it as a context manager)")
-    with _RssSampler(server.proc.pid) as sampler:
+    with _RssSampler(pid) as sampler:
         for t in threads:
             t.start()
         for t in threads:
             t.join(max_seconds + 240)
+    # from the timed start to the last stream's end (its session's deletion and the RSS sampler included)
+    server_cpu, client_cpu = ((_proc_cpu_s(pid) - cpu_at_start[0], time.process_time() - cpu_at_start[1])
+                              if cpu_at_start else (0.0, 0.0))
     done = [o for o in outs if "lat" in o]
     lat = [x for o in done for x in o["lat"]]
     steps = [x for o in done for x in o.get("server", [])]
@@ -321,6 +383,8 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
         server_step_ms=float(np.mean(steps)) if steps else 0.0,
         overhead_ms=float(np.mean(lat)) - float(np.mean(steps)) if steps else 0.0,
         errors=errors,
+        server_cpu_ms=server_cpu * 1e3 / len(lat),
+        client_cpu_ms=client_cpu * 1e3 / len(lat),
     )
 
 
@@ -358,16 +422,24 @@ def merge_rounds(rounds: Sequence[LoadResult]) -> LoadResult:
         overhead_ms=weighted([r.overhead_ms for r in rounds]),
         errors=sum(r.errors for r in rounds),
         round_fps=[r.throughput_fps for r in rounds],
+        server_cpu_ms=weighted([r.server_cpu_ms for r in rounds]),
+        client_cpu_ms=weighted([r.client_cpu_ms for r in rounds]),
     )
 
 
 def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int], frames_per_stream: int,
                   transports: Sequence[str] = ("rest", "ws"), min_frames: int = 0, warmup: int = 0,
-                  one_stream_rounds: int = 1) -> ServiceBench:
+                  one_stream_rounds: int = 1, inprocess: Callable[[], float] | None = None) -> ServiceBench:
     """Start one server for ``spec`` and run every (concurrency, transport); ``frames_per_stream`` timed frames
     each (at least ``min_frames`` in all per run, spread over the streams), after ``warmup`` untimed ones per
     stream. One stream runs in ``one_stream_rounds`` rounds that the transports take turns in, each a new
-    session (its own warm-up) with an equal share of the frames (``merge_rounds``)."""
+    session (its own warm-up) with an equal share of the frames (``merge_rounds``).
+
+    ``inprocess``: one round of the in-process figure the runs are held to (frames/s; it runs in this process
+    while the server idles), called before the first round and after every round, so that each run's
+    ``LoadResult.inprocess_fps`` comes from the same minutes as its own frames."""
+    for t in transports:
+        parse_transport(t)  # fail before the server starts
     from gsdt_core.config import ModelConfig
 
     cfg = ModelConfig.from_dict(spec["config"])
@@ -379,14 +451,28 @@ def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int]
         # Each concurrency over every transport back to back, so that the transports of one row meet the same
         # spell of the host's load (one stream's REST and WS figures ran ~20 s apart before and differed by up
         # to 1.5x on this shared host; back to back, alternating by hand: 19.1 / 20.2 frames/s).
+        baseline = result.inprocess_round_fps
+
+        def measure_inprocess() -> None:
+            if inprocess is not None:
+                baseline.append(float(inprocess()))
+                time.sleep(0.2)  # the in-process step's OpenMP threads stop spinning before the server's turn
+
+        measure_inprocess()
         for n in concurrency:
             rounds = max(1, one_stream_rounds) if n == 1 else 1
             frames = frames_per_round(frames_per_stream, min_frames, n, rounds)
+            first = len(baseline) - 1  # the round just before this concurrency's (shared with the one before)
             done: dict[str, list[LoadResult]] = {t: [] for t in transports}
             for r in range(rounds):
                 for transport in (transports if r % 2 == 0 else list(reversed(transports))):
                     done[transport].append(run_load(server, transport, n, frames, jpegs, idle, warmup=warmup))
-            result.runs.extend(merge_rounds(done[t]) if rounds > 1 else done[t][0] for t in transports)
+                measure_inprocess()
+            around = baseline[max(0, first):]
+            runs = [merge_rounds(done[t]) if rounds > 1 else done[t][0] for t in transports]
+            for run in runs:
+                run.inprocess_fps = float(np.median(around)) if around else 0.0
+            result.runs.extend(runs)
         result.rss_hwm_mb = server.hwm_mb()
     return result
 

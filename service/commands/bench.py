@@ -80,7 +80,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--streams", type=_ints, default=None,
                    help="service concurrency levels (default 1,4,16); with --soak one number (default 64)")
     p.add_argument("--transports", default=None,
-                   help="service transports (default rest,ws); with --soak the streams take them in turn "
+                   help="service transports (default rest,ws,ws-w2: REST and WebSocket with each frame waiting "
+                   "for its result, and a WebSocket stream with 2 frames sent ahead, as gsdt stream sends a "
+                   "file; ws-wN for N); with --soak the streams take them in turn "
                    "(default rest)")
     p.add_argument("--max-batch", type=int, default=None,
                    help="the server's GSDT_MAX_BATCH (default: the service's, 1 on a CPU and 8 on a GPU)")
@@ -165,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from gsdt_core.bench import (
+        TrackRun,
         bench_engines,
         compare_decoders,
         decode_jpeg,
@@ -178,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from gsdt_core.config import light_config, paper_config
     from gsdt_core.flops import count_flops
-    from gsdt_core.pipeline import StreamOptions
+    from gsdt_core.pipeline import Engine, StreamOptions
     from gsdt_core.precision import cpu_has_fast_bf16
 
     if args.threads:
@@ -217,10 +220,11 @@ def run(args: argparse.Namespace) -> int:
     for c in configs:
         if c not in ("paper", "light"):
             raise ValueError(f"unknown config {c!r}; expected paper or light")
-    transports = [t.strip() for t in (args.transports or "rest,ws").split(",") if t.strip()]
+    transports = [t.strip() for t in (args.transports or "rest,ws,ws-w2").split(",") if t.strip()]
+    from service.bench import parse_transport
+
     for t in transports:
-        if t not in ("rest", "ws"):
-            raise ValueError(f"unknown transport {t!r}; expected rest or ws")
+        parse_transport(t)  # fail before any measurement
 
     def log(msg: str) -> None:
         print(f"gsdt bench: {msg}", file=sys.stderr, flush=True)
@@ -329,20 +333,20 @@ def run(args: argparse.Namespace) -> int:
             # The in-process figure the service is held to: one stream as gsdt track runs it (JPEG decode +
             # step, the sessions' input-size policy), the same frames after the same warm-up, just before this
             # variant's server.
+            # The in-process figure the service is held to: one stream as gsdt track runs it (JPEG decode +
+            # step, the sessions' input-size policy), the same frames after the same warm-up, in rounds before,
+            # between and after the service's rounds (bench_service), each run held to the rounds around it.
             track_engine = make_engines(cfg, [v], weights=light_weights, device=str(device),
                                         calibration=args.calibration)[v]
             track_engine.auto_input_size = auto_size
             track_engine.warmup()
-            tracks = [track_fps(track_engine, jpegs, one_frames, warmup=service_warmup)
-                      for _ in range(stream_rounds)]
-            del track_engine
-            track = vars(tracks[0]) | {"fps": float(np.median([t.fps for t in tracks])),
-                                       "round_fps": [t.fps for t in tracks]}
-            service["inprocess_track"][v] = track
-            w, h = track["input_size"]
-            log(f"in-process track ({v}): {track['fps']:.2f} frames/s over {one_frames} frames after "
-                f"{service_warmup}, median of {stream_rounds} (input {w}x{h})")
-            log(f"service ({v}): streams {streams} over {transports}")
+            tracks: list[TrackRun] = []
+
+            def inprocess_round(engine: Engine = track_engine, runs: list[TrackRun] = tracks) -> float:
+                runs.append(track_fps(engine, jpegs, one_frames, warmup=service_warmup))
+                return runs[-1].fps
+
+            log(f"service ({v}): streams {streams} over {transports}, in-process rounds between")
             server_batch = args.max_batch or Settings(device=str(device)).max_batch  # unset: the service's default
             spec = {"config": cfg.to_dict(), "variant": v, "weights": light_weights, "threads": args.threads,
                     "auto_input_size": auto_size,
@@ -350,7 +354,16 @@ def run(args: argparse.Namespace) -> int:
                     "max_batch": args.max_batch,
                     "warmup_batches": sorted({1, min(server_batch, max(streams))})}
             service_res = bench_service(spec, jpegs, streams, service_frames, transports, min_service_frames,
-                                        warmup=service_warmup, one_stream_rounds=stream_rounds)
+                                        warmup=service_warmup, one_stream_rounds=stream_rounds,
+                                        inprocess=inprocess_round)
+            del track_engine
+            track = vars(tracks[0]) | {"fps": float(np.median([t.fps for t in tracks])),
+                                       "round_fps": [t.fps for t in tracks],
+                                       "cpu_ms_per_frame": float(np.median([t.cpu_ms_per_frame for t in tracks]))}
+            service["inprocess_track"][v] = track
+            w, h = track["input_size"]
+            log(f"in-process track ({v}): {track['fps']:.2f} frames/s over {one_frames} frames after "
+                f"{service_warmup}, median of {len(tracks)} rounds (input {w}x{h})")
             service["variants"][v] = service_res.to_dict()
         light = report["configs"].get("light")
         if light is not None:
@@ -361,11 +374,11 @@ def run(args: argparse.Namespace) -> int:
                 one = [r for r in res["runs"] if r["streams"] == 1]
                 res["one_stream_vs_inprocess"] = {r["transport"]: r["throughput_fps"] / inproc[v]
                                                   for r in one if inproc.get(v)}
-        for v, res in service["variants"].items():
-            # Against gsdt track's in-process figure (the issue's yardstick): every run, one stream and in all.
-            track_fps_v = service["inprocess_track"][v]["fps"]
-            res["vs_inprocess_track"] = {f"{r['transport']}x{r['streams']}": r["throughput_fps"] / track_fps_v
-                                         for r in res["runs"]}
+        for res in service["variants"].values():
+            # Against gsdt track's in-process figure (the issue's yardstick): every run, one stream and in all,
+            # each held to the in-process rounds measured around it (LoadResult.inprocess_fps).
+            res["vs_inprocess_track"] = {f"{r['transport']}x{r['streams']}": r["throughput_fps"] / r["inprocess_fps"]
+                                         for r in res["runs"] if r["inprocess_fps"] > 0}
         for res in service["variants"].values():
             # The same ratio against the server's own step time in that run (not confounded by load drift).
             res["one_stream_vs_server_step"] = {
@@ -438,7 +451,8 @@ def format_report(report: dict[str, Any]) -> str:
         w, h = service["input"]
         lines.append("")
         lines.append(f"service end to end: light {w}x{h}, uvicorn on 127.0.0.1 (subprocess), JPEG frames, "
-                     f"each stream waits for its result before the next frame, timed after "
+                     f"rest/ws: each stream waits for its result before the next frame, ws-wN: N frames ahead; "
+                     f"timed after "
                      f"{service.get('warmup_frames', 0)} untimed frames")
         names = list(service["variants"])
         lines.append(f"  {'transport streams':20s}" + "".join(
@@ -458,11 +472,13 @@ def format_report(report: dict[str, Any]) -> str:
                     cells += f" ({r['errors']} errors)"
             lines.append(f"  {key[0]:>9s} {key[1]:>10d}" + cells)
         lines.append(
-            "  server-side step (engine + JPEG decode, from the responses) and the rest of the round trip, ms:"
+            "  server-side step (engine + JPEG decode, from the responses) and the rest of the round trip, ms; CPU "
+            "ms per frame of the server and of the clients (this process):"
         )
         for key in runs[names[0]]:
             cells = "".join(f"   {n}: step {runs[n][key]['server_step_ms']:7.1f} + overhead "
-                            f"{runs[n][key]['overhead_ms']:7.1f}" for n in names if key in runs[n])
+                            f"{runs[n][key]['overhead_ms']:7.1f}, CPU {runs[n][key].get('server_cpu_ms', 0.0):6.1f}"
+                            f" / {runs[n][key].get('client_cpu_ms', 0.0):5.1f}" for n in names if key in runs[n])
             lines.append(f"  {key[0]:>9s} {key[1]:>10d}" + cells)
         for n in names:
             res = service["variants"][n]
@@ -475,11 +491,14 @@ def format_report(report: dict[str, Any]) -> str:
             track = service.get("inprocess_track", {}).get(n)
             if track:
                 ratio3 = ", ".join(f"{k}: {v:.2f}" for k, v in res.get("vs_inprocess_track", {}).items())
+                rounds = ", ".join(f"{x:.1f}" for x in track.get("round_fps", []))
                 lines.append(f"  {n}: in-process, as gsdt track runs a stream (decode + step, the service's input "
                              f"size policy): "
                              f"{track['fps']:.2f} frames/s over {track['frames']} frames after {track['warmup']} "
-                             f"(input {track['input_size'][0]}x{track['input_size'][1]}); service frames/s in "
-                             f"all over it: {ratio3 or 'n/a'}")
+                             f"(input {track['input_size'][0]}x{track['input_size'][1]}; rounds between the "
+                             f"service's: {rounds}; CPU {track.get('cpu_ms_per_frame', 0.0):.1f} ms per frame); "
+                             f"service frames/s in all over the rounds around each run: "
+                             f"{ratio3 or 'n/a'}")
     lines.append(f"\nwall time {report['wall_s']:.0f} s")
     return "\n".join(lines)
 
