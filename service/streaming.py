@@ -2,7 +2,9 @@
 
 A full queue drops its oldest frame (``on_full=drop``, the default: a live camera wants the newest frames) or
 stops reading the socket until there is room (``on_full=wait``: a file upload wants every frame; the kernel's
-socket buffers fill and TCP slows the sender).
+socket buffers fill and TCP slows the sender). A ``wait`` stream decodes its next frame while the frame before it
+is tracked, as ``gsdt track`` reads ahead; a ``drop`` stream does not take a frame early, so that a newer one can
+still replace it.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import json
 import logging
 import time
 from collections import deque
+from dataclasses import dataclass
 from enum import Enum
 
 from pydantic import ValidationError
@@ -19,6 +22,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
 from api_schemas import EndControl, ErrorKind, OnFull, ResultFormat, StreamEnd, StreamError
 from api_schemas.errors import ErrorBody
+from service.decoding import DecodedFrame
 from service.errors import (
     WS_CLOSE_CONFLICT,
     WS_CLOSE_INTERNAL,
@@ -45,6 +49,16 @@ def close_reason(error: ErrorKind, **extra: object) -> str:
     """A JSON close reason, within the 123 bytes a close frame allows."""
     reason = json.dumps({"error": error.value, **extra}, separators=(",", ":"))
     return reason if len(reason.encode()) <= 123 else json.dumps({"error": error.value})
+
+
+@dataclass
+class _TakenFrame:
+    """A frame out of the queue: its decode (started at once, on the decode pool), when it arrived, and the
+    dropped frames that take the indices before it."""
+
+    decoding: asyncio.Future[DecodedFrame]
+    received_at: float
+    skipped: int
 
 
 class StreamConnection:
@@ -205,51 +219,80 @@ class StreamConnection:
 
     # -- processing -------------------------------------------------------------------------------------
 
+    def _take(self) -> _TakenFrame:
+        """The oldest queued frame, out of the queue, its decode started."""
+        data, received_at = self._queue.popleft()
+        self.metrics.ws_queue_depth.dec()
+        self._room.set()
+        skipped, self._skipped = self._skipped, 0
+        decoding = asyncio.ensure_future(self.processor.decode(data, None, None, self.session.state.input_size))
+        return _TakenFrame(decoding, received_at, skipped)
+
+    def _give_back(self, skipped: int, ahead: _TakenFrame | None) -> None:
+        """The drops before a frame that took no index: they take the indices before the next frame, already
+        taken or still queued."""
+        if ahead is not None:
+            ahead.skipped += skipped
+        else:
+            self._skipped += skipped
+
     async def _process(self) -> None:
-        while True:
-            if self.phase is StreamPhase.CLOSED:
-                return
-            if not self._queue:
-                if self.phase is StreamPhase.ENDING:
-                    await self._finish()
+        frame: _TakenFrame | None = None
+        ahead: _TakenFrame | None = None  # on_full=wait: the next frame, decoding while the current one tracks
+        try:
+            while True:
+                if self.phase is StreamPhase.CLOSED:
                     return
-                self._wake.clear()
-                await self._wake.wait()
-                continue
-            data, received_at = self._queue.popleft()
-            self.metrics.ws_queue_depth.dec()
-            self._room.set()
-            skipped, self._skipped = self._skipped, 0
-            try:
-                if not self.session.is_open:
-                    raise ApiError(404, ErrorKind.SESSION_NOT_FOUND, "the session was deleted or evicted")
-                decoded = await self.processor.decode(data, None, None, self.session.state.input_size)
-                response = await self.processor.track(
-                    self.session, decoded, Transport.WS, skipped=skipped, received_at=received_at
-                )
-            except ApiError as exc:
-                self._skipped += skipped  # a refused frame takes no index; the drops stay pending
-                if exc.kind is ErrorKind.SESSION_NOT_FOUND:
-                    self.metrics.error(exc.kind)
-                    await self.close(WS_CLOSE_NOT_FOUND, close_reason(exc.kind, detail="session closed"))
+                if ahead is None and not self._queue:
+                    if self.phase is StreamPhase.ENDING:
+                        await self._finish()
+                        return
+                    self._wake.clear()
+                    await self._wake.wait()
+                    continue
+                frame, ahead = ahead or self._take(), None
+                try:
+                    if not self.session.is_open:
+                        raise ApiError(404, ErrorKind.SESSION_NOT_FOUND, "the session was deleted or evicted")
+                    decoded = await frame.decoding
+                    tracking = asyncio.ensure_future(self.processor.track(
+                        self.session, decoded, Transport.WS, skipped=frame.skipped, received_at=frame.received_at
+                    ))
+                    if self.on_full is OnFull.WAIT and self._queue:
+                        # started after the tracking task, so it runs second: the worker has this frame first
+                        ahead = self._take()
+                    response = await tracking
+                except ApiError as exc:
+                    self._give_back(frame.skipped, ahead)  # a refused frame takes no index; the drops stay pending
+                    if exc.kind is ErrorKind.SESSION_NOT_FOUND:
+                        self.metrics.error(exc.kind)
+                        await self.close(WS_CLOSE_NOT_FOUND, close_reason(exc.kind, detail="session closed"))
+                        return
+                    if exc.kind is ErrorKind.SESSION_CONFLICT:  # another replica advanced it: this copy is gone
+                        self.metrics.error(exc.kind)
+                        await self.close(WS_CLOSE_CONFLICT, close_reason(exc.kind, detail="reconnect"))
+                        return
+                    await self.send_error(exc.body)
+                    continue
+                except Exception:  # a bug, not bad input: say so and end this stream only
+                    log.exception("stream of session %s failed on a frame", self.session.session_id)
+                    self.metrics.error(ErrorKind.INTERNAL)
+                    await self.close(WS_CLOSE_INTERNAL, close_reason(ErrorKind.INTERNAL))
                     return
-                if exc.kind is ErrorKind.SESSION_CONFLICT:  # another replica advanced it: this copy is gone
-                    self.metrics.error(exc.kind)
-                    await self.close(WS_CLOSE_CONFLICT, close_reason(exc.kind, detail="reconnect"))
+                if response.replayed:
+                    self._give_back(frame.skipped, ahead)
+                else:
+                    self.frames_processed += 1
+                if not await self._send(encode_bytes(response, self.fmt)):
                     return
-                await self.send_error(exc.body)
-                continue
-            except Exception:  # a bug, not bad input: say so and end this stream only
-                log.exception("stream of session %s failed on a frame", self.session.session_id)
-                self.metrics.error(ErrorKind.INTERNAL)
-                await self.close(WS_CLOSE_INTERNAL, close_reason(ErrorKind.INTERNAL))
-                return
-            if response.replayed:
-                self._skipped += skipped
-            else:
-                self.frames_processed += 1
-            if not await self._send(encode_bytes(response, self.fmt)):
-                return
+        finally:
+            for unused in (frame, ahead):  # the stream ends: a decode whose frame is not processed is dropped
+                if unused is None:
+                    continue
+                if not unused.decoding.done():
+                    unused.decoding.cancel()  # the decode thread finishes; its result is not used
+                elif not unused.decoding.cancelled():
+                    unused.decoding.exception()  # retrieved: a bad frame never processed is not an error
 
     async def _finish(self) -> None:
         end = StreamEnd(

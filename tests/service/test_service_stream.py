@@ -325,3 +325,66 @@ def test_on_full_wait_with_a_bounded_window_survives_a_stall_longer_than_the_kee
     assert not failures, failures
     assert [m.frame_index for m in messages] == list(range(1, 41))  # type: ignore[union-attr]
     assert message.frames_processed == 40 and message.frames_dropped == 0
+
+
+class _OneAtATime(GatedEngine):
+    """The real engine; each frame waits in the worker for a permit (``permits.release(n)`` lets n through)."""
+
+    def __init__(self, engine: Engine) -> None:
+        super().__init__(engine)
+        self.permits = threading.Semaphore(0)
+
+    def step_batch(self, states: list, images: list) -> list:  # type: ignore[override]
+        self.entered.set()
+        assert self.permits.acquire(timeout=120), "the test never let the frame through"
+        return self.engine.step_batch(states, images)
+
+
+def test_on_full_wait_decodes_the_next_frame_while_one_tracks_and_keeps_the_order(
+    make_server: object, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    """A wait stream takes the next frame out of its queue and decodes it while the frame before it is in the worker
+    (as gsdt track reads ahead); a bad frame taken so still gets its error after the result before it and takes no
+    index. A drop stream takes nothing early: a newer frame can still replace a queued one."""
+    held = _OneAtATime(engine)
+    live: LiveServer = make_server(held)  # type: ignore[operator]
+    bad = tud_jpegs[2][: len(tud_jpegs[2]) // 2]
+    sid = _new_session(live.url)
+    with StreamClient.connect(live.url, sid, fmt=ResultFormat.JSON, on_full=OnFull.WAIT) as stream:
+        stream.send(tud_jpegs[0])
+        assert held.entered.wait(60), "frame 1 never reached the engine"
+        for data in (tud_jpegs[1], bad, tud_jpegs[2]):
+            stream.send(data)
+        wait_for(lambda: metrics(live.url)["gsdt_ws_queue_depth"] == 3, "three frames queued behind frame 1")
+        held.permits.release()  # frame 1 goes; frame 2 goes to the worker and waits there
+        first = stream.recv(60)
+        # frame 2 waits in the worker: the bad frame behind it was taken out of the queue to be decoded
+        wait_for(lambda: metrics(live.url)["gsdt_ws_queue_depth"] == 1, "the frame after frame 2 taken early")
+        held.permits.release(10)
+        messages = [first] + [stream.recv(60) for _ in range(3)]
+        stream.end()
+        end = stream.recv(60)
+    assert [type(m).__name__ for m in messages] == ["FrameResponse", "FrameResponse", "StreamError", "FrameResponse"]
+    assert messages[2].error.value == "truncated_image"  # type: ignore[union-attr]
+    results = [m for m in messages if isinstance(m, FrameResponse)]
+    assert [r.frame_index for r in results] == [1, 2, 3] and all(not r.dropped_frames for r in results)
+    assert isinstance(end, StreamEnd) and end.frames_processed == 3 and end.frames_dropped == 0
+    assert_same_run(results, run_in_process(engine, tud_images[:3], StreamOptions(fps=25)))
+
+    held.permits, held.entered = threading.Semaphore(0), threading.Event()  # the permits left over are gone
+    sid = _new_session(live.url)
+    with StreamClient.connect(live.url, sid, fmt=ResultFormat.JSON, on_full=OnFull.DROP) as stream:
+        stream.send(tud_jpegs[0])
+        assert held.entered.wait(60), "frame 1 never reached the engine"
+        for data in tud_jpegs[1:3]:
+            stream.send(data)
+        wait_for(lambda: metrics(live.url)["gsdt_ws_queue_depth"] == 2, "two frames queued behind frame 1")
+        held.permits.release()
+        first = stream.recv(60)
+        time.sleep(0.3)  # frame 2 in the worker: had frame 3 been taken early, the depth would be 0 by now
+        assert metrics(live.url)["gsdt_ws_queue_depth"] == 1
+        held.permits.release(10)
+        rest = [stream.recv(60) for _ in range(2)]
+        stream.end()
+        stream.recv(60)
+    assert [m.frame_index for m in [first, *rest]] == [1, 2, 3]  # type: ignore[union-attr]
