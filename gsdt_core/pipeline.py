@@ -24,13 +24,19 @@ import torch
 from gsdt_core.config import ModelConfig
 from gsdt_core.decode import DecodedDetections
 from gsdt_core.fastpath import build_inference_net, detect, layer_features, letterbox_into
-from gsdt_core.input_sizer import DEFAULT_MAX_PERSON_HEIGHT, InputSizer
+from gsdt_core.input_sizer import DEFAULT_MAX_PERSON_HEIGHT, InputSizer, size_rungs
 from gsdt_core.letterbox import Letterbox, PreparedFrame, letterbox_image, prepare_frame
 from gsdt_core.models.checkpoint import load_checkpoint
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
 from gsdt_core.precision import Precision, autocast_context, resolve_precision
-from gsdt_core.quantization import Calibration, calibration_for, int8_backbone, load_calibration
+from gsdt_core.quantization import (
+    Calibration,
+    Int8BackboneByShape,
+    calibration_for,
+    int8_backbone,
+    load_calibration,
+)
 from gsdt_core.tracking import Tracker, TrackerConfig, TrackState
 from gsdt_core.transfer import to_device
 from gsdt_core.weights import default_weights_path
@@ -417,7 +423,10 @@ class Engine:
         if self._net is None:
             if self.calibration is not None:  # int8: the fp32 fast path with the int8 backbone
                 net = build_inference_net(self.model, resolve_precision("fp32", self.device))
-                net.backbone = int8_backbone(self.model.backbone, self.calibration.state)
+                backbone, qparams = self.model.backbone, self.calibration.state
+                # one copy per input shape: PyTorch's int8 convolutions are fast only at their first call's shape
+                net.backbone = Int8BackboneByShape(int8_backbone(backbone, qparams),
+                                                   lambda: int8_backbone(backbone, qparams))
                 self._net = net
             else:
                 self._net = build_inference_net(self.model, self.precision, compile=self.compile,
@@ -430,7 +439,9 @@ class Engine:
 
     def warmup(self, batch_sizes: Sequence[int] = (1,), frames: int = 2) -> float:
         """Build the inference copy and run ``frames`` steps per batch size on grey frames, on throwaway streams,
-        so that first requests do not pay for it (oneDNN primitive creation). Returns the seconds it took."""
+        so that first requests do not pay for it (oneDNN primitive creation). With ``auto_input_size`` also one
+        stream at each smaller size a stream may move to (``size_rungs``; int8 builds its copy for each shape,
+        ``Int8BackboneByShape``). Returns the seconds it took."""
         start = time.perf_counter()
         cfg = self.config
         grey = np.full((cfg.input_height, cfg.input_width, 3), 127, dtype=np.uint8)
@@ -438,6 +449,11 @@ class Engine:
             states = [self.new_stream() for _ in range(int(b))]
             for _ in range(frames):
                 self.step_batch(states, [grey] * len(states))
+        if self.auto_input_size:
+            for size in size_rungs(cfg.input_size)[1:]:
+                state = self.new_stream(StreamOptions(input_size=size))
+                for _ in range(frames):
+                    self.step(state, grey)
         return time.perf_counter() - start
 
     @property

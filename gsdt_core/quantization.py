@@ -28,7 +28,8 @@ import io
 import pickle
 import threading
 import warnings
-from collections.abc import Iterable, Iterator, Sequence
+from collections import OrderedDict
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -399,6 +400,57 @@ class Int8MobileNetV2(nn.Module):
         with _onednn_engine():  # the quantized operators dispatch on the engine set when they run
             y = self.quantized(_normalize(x.float(), self.mean, self.std))
         return y.contiguous(memory_format=torch.channels_last)
+
+
+class Int8BackboneByShape(nn.Module):
+    """The int8 backbone with one converted copy per input shape ``[N, 3, H, W]``: the same function, the same
+    values to the bit, each copy first called at its own shape.
+
+    Why: PyTorch's oneDNN quantized convolution keeps the primitive of the first input shape it runs (its cache is
+    set once, on the first call) and prepares the primitive again on every call of any other shape. A stream
+    whose input size moved (``auto``: 768x576 -> 512x384) paid that on every one of the 61 convolutions: at 512x384
+    the shared backbone took 13.7 ms against 10.5 for a copy of its own (this repository's Zen 4, 2 threads).
+
+    ``make`` builds a copy (``int8_backbone``, ~0.3 s); ``first`` is the one already built, given to the first
+    shape seen. At most ``max_shapes`` copies (each ~3 MB of packed weights) are kept, the least recently used
+    dropped. Thread-safe: steps on two threads may ask for copies at once.
+    """
+
+    def __init__(self, first: nn.Module, make: Callable[[], nn.Module], max_shapes: int = 8) -> None:
+        super().__init__()
+        if max_shapes < 1:
+            raise ValueError(f"max_shapes must be at least 1, got {max_shapes}")
+        self._spare: nn.Module | None = first
+        self._make = make
+        self.max_shapes = max_shapes
+        self._copies: OrderedDict[tuple[int, ...], nn.Module] = OrderedDict()
+        self._lock = threading.Lock()
+        self.out_channels = int(getattr(first, "out_channels", 0))
+
+    @property
+    def shapes(self) -> list[tuple[int, ...]]:
+        """The input shapes that have a copy, least recently used first."""
+        with self._lock:
+            return list(self._copies)
+
+    def copy_for(self, shape: tuple[int, ...]) -> nn.Module:
+        """The copy of ``shape`` (built on first use)."""
+        with self._lock:
+            module = self._copies.get(shape)
+            if module is not None:
+                self._copies.move_to_end(shape)
+                return module
+            module, self._spare = self._spare, None
+            if module is None:
+                with torch.inference_mode(False), torch.no_grad():  # built as at load time, not as inference tensors
+                    module = self._make()
+            self._copies[shape] = module
+            while len(self._copies) > self.max_shapes:
+                self._copies.popitem(last=False)
+            return module
+
+    def forward(self, x: Tensor) -> Tensor:
+        return cast(Tensor, self.copy_for(tuple(x.shape))(x))
 
 
 def normalized_input(backbone: nn.Module, batch: Tensor) -> Tensor:

@@ -14,8 +14,10 @@ import torch
 from gsdt_core.pipeline import Engine
 from gsdt_core.quantization import (
     CalibrationError,
+    Int8BackboneByShape,
     calibration_frames,
     default_calibration_path,
+    int8_backbone,
     load_calibration,
     quantize_weights,
     upsample_through_fp32,
@@ -73,7 +75,7 @@ def test_int8_backbone_and_heatmap_agree_with_fp32_on_real_frames(engines: tuple
     vnni = _cpu_has_vnni()
     rel_bound, max_bound = (0.25, 0.12) if vnni else (0.4, 0.25)
     net32, net8 = fp32.network(), int8.network()
-    assert type(net8.backbone).__name__ == "Int8MobileNetV2"
+    assert type(net8.backbone).__name__ == "Int8BackboneByShape"
     assert int8.precision_mode == "int8"
     for image in frames:
         batch, _ = fp32._letterbox_batch([image])
@@ -95,7 +97,7 @@ def test_int8_upsamplings_run_through_fp32_with_the_quantized_kernels_values(eng
     kernel is scalar: 3-4x slower), which gives the quantized kernel's values on a real frame's stride-8 map
     but for rounding: no value more than one quantization step apart, under 2% of them one step apart."""
     fp32, int8 = engines
-    graph = int8.network().backbone.quantized.graph
+    graph = int8.network().backbone.copy_for((1, 3, 576, 768)).quantized.graph
     targets = [n.target for n in graph.nodes if n.op == "call_function"]
     assert torch.nn.functional.interpolate not in targets
     assert targets.count(upsample_through_fp32) == 3
@@ -284,3 +286,42 @@ def test_int8_backbones_on_two_threads_at_once_keep_the_engine_set(engines: tupl
     for out in outputs:
         assert torch.equal(out, expected)
     assert torch.backends.quantized.engine == before
+
+
+def test_int8_backbone_keeps_one_copy_per_input_shape_with_the_same_values(engines: tuple[Engine, Engine],
+                                                                          frames: list[np.ndarray]) -> None:
+    """PyTorch's oneDNN int8 convolution keeps the primitive of its first call's shape and prepares it again on every
+    call of another shape (a stream that moved from 768x576 to 512x384 paid that on all 61 convolutions), so each
+    input shape gets a converted copy of its own, first called at that shape: the values of a fresh
+    ``int8_backbone`` there to the bit; at most ``max_shapes`` copies, the least recently used dropped."""
+    fp32, int8 = engines
+    model = int8.model
+    qparams = int8.calibration.state  # type: ignore[union-attr]
+    built: list[torch.nn.Module] = []
+
+    def make() -> torch.nn.Module:
+        built.append(int8_backbone(model.backbone, qparams))
+        return built[-1]
+
+    by_shape = Int8BackboneByShape(make(), make, max_shapes=2)
+    sizes = [(768, 576), (512, 384), (768, 576), (384, 288)]
+    with torch.inference_mode():
+        for w, h in sizes:
+            batch, _ = fp32._letterbox_batch([frames[0]], (w, h))  # [1, 3, h, w]
+            fresh = int8_backbone(model.backbone, qparams)(batch)  # its first call at this shape
+            assert torch.equal(by_shape(batch), fresh), (w, h)
+    assert len(built) == 3  # 768x576, 512x384, 384x288: the first given, two built when first seen
+    assert by_shape.shapes == [(1, 3, 576, 768), (1, 3, 288, 384)]  # 512x384 dropped, least recently used
+    assert by_shape.copy_for((1, 3, 576, 768)) is built[0]
+    with pytest.raises(ValueError, match="max_shapes must be at least 1"):
+        Int8BackboneByShape(built[0], make, max_shapes=0)
+
+
+def test_int8_engine_warms_up_a_copy_for_each_size_an_auto_stream_may_move_to(engines: tuple[Engine, Engine]) -> None:
+    _, int8 = engines
+    engine = Engine(int8.model, "cpu", "int8", int8.weights_description, calibration=BUNDLED_CALIBRATION,
+                    auto_input_size=True)
+    engine.warmup()
+    backbone = engine.network().backbone
+    assert isinstance(backbone, Int8BackboneByShape)
+    assert sorted(backbone.shapes) == sorted((1, 3, h, w) for w, h in [(768, 576), (640, 480), (512, 384), (384, 288)])
