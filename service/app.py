@@ -13,7 +13,7 @@ from fastapi import FastAPI
 
 from service.decoding import ImageLimits
 from service.deps import Runtime
-from service.engine import frame_preparer, load_engine, state_factory, state_loader
+from service.engine import decode_threads, frame_preparer, load_engine, state_factory, state_loader
 from service.errors import install_error_handlers
 from service.memory import keep_freed_memory
 from service.metrics import ServiceMetrics
@@ -110,7 +110,7 @@ def create_app(
             live_streams=session_manager.live_count,
             on_batch=on_batch,
         )
-        decode_pool = ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="gsdt-decode")
+        decode_pool = ThreadPoolExecutor(decode_threads(settings), thread_name_prefix="gsdt-decode")
         processor = FrameProcessor(
             session_manager,
             worker,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -83,6 +84,15 @@ def state_loader(engine: Engine) -> Callable[[bytes], StreamState]:
     from gsdt_core.pipeline import StreamState
 
     return StreamState.from_bytes
+
+
+def decode_threads(settings: Settings) -> int:
+    """The decode pool's size: ``GSDT_DECODE_THREADS``, else 1 where this process may run on 2 CPUs or fewer, else
+    2. On 2 cores the network's two threads already fill them: with 16 streams, 1 decode thread gave 24.8 / 29.5
+    / 28.7 / 25.8 frames/s in all against 25.2 / 24.4 / 22.3 / 24.7 with 2 (WebSocket / REST, alternating)."""
+    if settings.decode_threads is not None:
+        return settings.decode_threads
+    return 1 if len(os.sched_getaffinity(0)) <= 2 else 2
 
 
 def frame_preparer(engine: Engine, settings: Settings

@@ -63,7 +63,13 @@ class Settings(BaseSettings):
         "has a stride of 32, so a smaller frame is less than one cell of it, all upsampled padding",
     )
     ws_queue_size: int = Field(default=4, ge=1, le=1024, description="frames buffered per WebSocket stream")
-    decode_threads: int = Field(default=2, ge=1, le=64)
+    decode_threads: int | None = Field(
+        default=None,
+        ge=1,
+        le=64,
+        description="image decoding threads; unset: 1 where this process may run on 2 CPUs or fewer (a second "
+        "decode thread there only competes with the network's threads), else 2",
+    )
     resize_in_decoder: bool | None = Field(
         default=None,
         description="resize each frame to the network input on its decode thread, ahead of its batch; unset: "

@@ -56,3 +56,18 @@ def test_batching_defaults_to_one_frame_on_a_cpu(monkeypatch: pytest.MonkeyPatch
     assert Settings(device="cuda:0").max_batch == 8
     monkeypatch.setenv("GSDT_MAX_BATCH", "4")
     assert Settings().max_batch == 4  # an explicit value always wins
+
+
+def test_decode_threads_default_to_one_on_two_cpus_and_the_variable_wins(monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.engine import decode_threads
+
+    monkeypatch.delenv("GSDT_DECODE_THREADS", raising=False)
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1})
+    assert Settings().decode_threads is None and decode_threads(Settings()) == 1
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: set(range(16)))
+    assert decode_threads(Settings()) == 2
+    monkeypatch.setenv("GSDT_DECODE_THREADS", "3")
+    assert decode_threads(Settings()) == 3
+    monkeypatch.setenv("GSDT_DECODE_THREADS", "0")
+    with pytest.raises(ValueError, match="decode_threads"):
+        Settings()
