@@ -425,8 +425,7 @@ class Engine:
                 net = build_inference_net(self.model, resolve_precision("fp32", self.device))
                 backbone, qparams = self.model.backbone, self.calibration.state
                 # one copy per input shape: PyTorch's int8 convolutions are fast only at their first call's shape
-                net.backbone = Int8BackboneByShape(int8_backbone(backbone, qparams),
-                                                   lambda: int8_backbone(backbone, qparams))
+                net.backbone = Int8BackboneByShape(lambda: int8_backbone(backbone, qparams))
                 self._net = net
             else:
                 self._net = build_inference_net(self.model, self.precision, compile=self.compile,

@@ -411,15 +411,17 @@ class Int8BackboneByShape(nn.Module):
     whose input size moved (``auto``: 768x576 -> 512x384) paid that on every one of the 61 convolutions: at 512x384
     the shared backbone took 13.7 ms against 10.5 for a copy of its own (this repository's Zen 4, 2 threads).
 
-    ``make`` builds a copy (``int8_backbone``, ~0.3 s); ``first`` is the one already built, given to the first
-    shape seen. At most ``max_shapes`` copies (each ~3 MB of packed weights) are kept, the least recently used
-    dropped. Thread-safe: steps on two threads may ask for copies at once.
+    ``make`` builds a copy (``int8_backbone``, ~0.3 s): once here, so that a calibration that does not fit fails
+    at once (that copy goes to the first shape seen), then for each new shape. At most ``max_shapes`` copies (each
+    ~3 MB of packed weights) are kept, the least recently used dropped. Thread-safe: steps on two threads may ask
+    for copies at once.
     """
 
-    def __init__(self, first: nn.Module, make: Callable[[], nn.Module], max_shapes: int = 8) -> None:
+    def __init__(self, make: Callable[[], nn.Module], max_shapes: int = 8) -> None:
         super().__init__()
         if max_shapes < 1:
             raise ValueError(f"max_shapes must be at least 1, got {max_shapes}")
+        first = make()
         self._spare: nn.Module | None = first
         self._make = make
         self.max_shapes = max_shapes

@@ -303,18 +303,18 @@ def test_int8_backbone_keeps_one_copy_per_input_shape_with_the_same_values(engin
         built.append(int8_backbone(model.backbone, qparams))
         return built[-1]
 
-    by_shape = Int8BackboneByShape(make(), make, max_shapes=2)
+    by_shape = Int8BackboneByShape(make, max_shapes=2)  # builds the first copy at once
     sizes = [(768, 576), (512, 384), (768, 576), (384, 288)]
     with torch.inference_mode():
         for w, h in sizes:
             batch, _ = fp32._letterbox_batch([frames[0]], (w, h))  # [1, 3, h, w]
             fresh = int8_backbone(model.backbone, qparams)(batch)  # its first call at this shape
             assert torch.equal(by_shape(batch), fresh), (w, h)
-    assert len(built) == 3  # 768x576, 512x384, 384x288: the first given, two built when first seen
+    assert len(built) == 3  # 768x576, 512x384, 384x288: the first built at construction, two when first seen
     assert by_shape.shapes == [(1, 3, 576, 768), (1, 3, 288, 384)]  # 512x384 dropped, least recently used
     assert by_shape.copy_for((1, 3, 576, 768)) is built[0]
     with pytest.raises(ValueError, match="max_shapes must be at least 1"):
-        Int8BackboneByShape(built[0], make, max_shapes=0)
+        Int8BackboneByShape(make, max_shapes=0)
 
 
 def test_int8_engine_warms_up_a_copy_for_each_size_an_auto_stream_may_move_to(engines: tuple[Engine, Engine]) -> None:
