@@ -31,6 +31,7 @@ import httpx
 import numpy as np
 
 from api_schemas import FrameResponse, OnFull, SessionOptions, StreamError
+from gsdt_core.procfs import proc_status_mib
 from service.client import ServiceError, ServiceUnavailable, StreamClient, StreamClosed, TrackingClient
 
 REPO = Path(__file__).resolve().parents[1]
@@ -194,17 +195,6 @@ def rss_from_metrics(text: str) -> float | None:
     """``process_resident_memory_bytes`` of a Prometheus exposition, in MiB."""
     m = _RSS_LINE.search(text)
     return float(m.group(1)) / 2**20 if m else None
-
-
-def _proc_rss_mib(pid: int) -> float | None:
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
 
 
 def _error_kind(exc: BaseException) -> str:
@@ -415,7 +405,7 @@ class Soak:
 
     def rss_mib(self) -> float | None:
         if self.pid:
-            return _proc_rss_mib(self.pid)
+            return proc_status_mib(self.pid, "VmRSS")
         try:
             response = self._http.get("/metrics")
         except httpx.HTTPError:

@@ -1,40 +1,24 @@
-"""End-to-end service benchmark: a real uvicorn server in a subprocess on 127.0.0.1, N concurrent streams.
-
-The server process builds the benchmark engine (``gsdt_core.bench.make_engines``: the same network as the
-model-only figures), warms it up before it listens, and serves ``service.app.create_app``. This process plays
-the clients: one thread per stream, each with its own session, sending the bundled TUD-Stadtmitte JPEG frames
-one after another (REST ``POST /v1/sessions/{id}/frames`` or the WebSocket ``/v1/sessions/{id}/stream``). A
-transport (``parse_transport``) is ``rest`` or ``ws``, each frame waiting for its result, or ``ws-wN``: a
-WebSocket stream that keeps N frames sent ahead of their results (``on_full=wait``), as ``gsdt stream --window N``
-sends a file. Each stream first sends ``warmup`` frames that are not timed (a stream's first frames choose its
-input size, ``gsdt_core.input_sizer``): the figures are a running stream's, as ``gsdt_core.bench.track_fps``
-measures the in-process step they are compared with. That in-process figure can be measured in the same run,
-in rounds between the service's (``bench_service(inprocess=...)``), so that each service figure has a baseline
-from the same minutes of a shared host. Every request loop is bounded in count and time; only loopback is
-contacted.
-
-Run as a module (``python -m service.bench --serve CONFIG_JSON``) it is the server process.
-"""
+"""The benchmark's clients: N concurrent streams against a ``BenchServer``, one thread per stream, each with its
+own session, sending the bundled TUD-Stadtmitte JPEG frames one after another (REST ``POST
+/v1/sessions/{id}/frames`` or the WebSocket ``/v1/sessions/{id}/stream``). A transport (``parse_transport``) is
+``rest`` or ``ws``, each frame waiting for its result, or ``ws-wN``: a WebSocket stream that keeps N frames sent
+ahead of their results (``on_full=wait``), as ``gsdt stream --window N`` sends a file. Each stream first sends
+``warmup`` frames that are not timed (a stream's first frames choose its input size, ``gsdt_core.input_sizer``):
+the figures are a running stream's, as ``gsdt_core.bench.track_fps`` measures the in-process step they are
+compared with. Every request loop is bounded in count and time; only loopback is contacted."""
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
-READY_LINE = "GSDT-BENCH-SERVER-READY"
+from gsdt_core.procfs import proc_cpu_s
+from service.bench.server import BenchServer, RssSampler
 
 
 def parse_transport(name: str) -> tuple[str, int]:
@@ -101,141 +85,6 @@ class LoadResult:
     inprocess_fps: float = 0.0
     server_cpu_ms: float = 0.0
     client_cpu_ms: float = 0.0
-
-
-@dataclass
-class ServiceBench:
-    """One server's runs; ``inprocess_round_fps``: the in-process rounds in the order they ran (none without
-    ``inprocess``)."""
-
-    variant: str
-    input: list[int]
-    rss_idle_mb: float
-    rss_hwm_mb: float
-    startup_s: float
-    runs: list[LoadResult] = field(default_factory=list)
-    warmup_frames: int = 0
-    inprocess_round_fps: list[float] = field(default_factory=list)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _proc_status(pid: int, key: str) -> float:
-    """A ``/proc/<pid>/status`` memory field (``VmRSS``, ``VmHWM``) in MiB; 0 where unavailable."""
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return 0.0
-
-
-def _proc_cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process (all its threads) from ``/proc/<pid>/stat``; 0 where unavailable."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
-    except (OSError, IndexError):
-        return 0.0
-    # fields[0] is the state (field 3 of proc(5)); utime and stime are fields 14 and 15
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-class _RssSampler:
-    """Samples a process's RSS in a thread; ``peak`` is the largest seen."""
-
-    def __init__(self, pid: int, interval_s: float = 0.02) -> None:
-        self.pid, self.interval_s, self.peak = pid, interval_s, 0.0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="rss-sampler", daemon=True)
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            self.peak = max(self.peak, _proc_status(self.pid, "VmRSS"))
-            self._stop.wait(self.interval_s)
-
-    def __enter__(self) -> _RssSampler:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join(5)
-
-
-class BenchServer:
-    """The server subprocess: ``with BenchServer(spec) as srv: srv.url``.
-
-    ``spec``: ``{"config": ModelConfig dict, "variant": str, "weights": str | None, "threads": int | None,
-    "max_batch": int, "warmup_batches": [int]}``.
-    """
-
-    def __init__(self, spec: dict, start_timeout_s: float = 240.0) -> None:
-        self.spec = dict(spec)
-        self.port = _free_port()
-        self.spec["port"] = self.port
-        self.start_timeout_s = start_timeout_s
-        self.proc: subprocess.Popen[str] | None = None
-        self.startup_s = 0.0
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def __enter__(self) -> BenchServer:
-        start = time.perf_counter()
-        env = dict(os.environ)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.bench", "--serve", json.dumps(self.spec)],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-        )
-        ready = threading.Event()
-        lines: list[str] = []
-
-        def read() -> None:
-            assert self.proc is not None and self.proc.stdout is not None
-            for line in self.proc.stdout:
-                lines.append(line)
-                if line.startswith(READY_LINE):
-                    ready.set()
-
-        threading.Thread(target=read, name="bench-server-stdout", daemon=True).start()
-        deadline = time.monotonic() + self.start_timeout_s
-        while not ready.wait(0.1):
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                err = self.proc.stderr.read() if self.proc.stderr and self.proc.poll() is not None else ""
-                self.__exit__(None, None, None)
-                raise RuntimeError(f"the benchmark server did not start: {err[-2000:]}")
-        self.startup_s = time.perf_counter() - start
-        return self
-
-    def rss_mb(self) -> float:
-        return _proc_status(self.proc.pid, "VmRSS") if self.proc else 0.0
-
-    def hwm_mb(self) -> float:
-        return _proc_status(self.proc.pid, "VmHWM") if self.proc else 0.0
-
-    def __exit__(self, *exc: object) -> None:
-        if self.proc is None:
-            return
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        if self.proc.stderr:
-            threading.Thread(target=self.proc.stderr.read, daemon=True).start()
 
 
 def _stream_worker(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frames: int,
@@ -338,7 +187,7 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
     cpu_at_start: list[float] = []  # server, client: when every stream is warm, as the timed frames start
 
     def timed_start() -> None:
-        cpu_at_start[:] = [_proc_cpu_s(pid), time.process_time()]
+        cpu_at_start[:] = [proc_cpu_s(pid), time.process_time()]
 
     barrier = threading.Barrier(streams, action=timed_start)
     outs: list[dict] = [{} for _ in range(streams)]
@@ -351,13 +200,13 @@ def run_load(server: BenchServer, transport: str, streams: int, frames_per_strea
         for i in range(streams)
     ]
     before = server.rss_mb()
-    with _RssSampler(pid) as sampler:
+    with RssSampler(pid) as sampler:
         for t in threads:
             t.start()
         for t in threads:
             t.join(max_seconds + 240)
     # from the timed start to the last stream's end (its session's deletion and the RSS sampler included)
-    server_cpu, client_cpu = ((_proc_cpu_s(pid) - cpu_at_start[0], time.process_time() - cpu_at_start[1])
+    server_cpu, client_cpu = ((proc_cpu_s(pid) - cpu_at_start[0], time.process_time() - cpu_at_start[1])
                               if cpu_at_start else (0.0, 0.0))
     done = [o for o in outs if "lat" in o]
     lat = [x for o in done for x in o["lat"]]
@@ -425,107 +274,3 @@ def merge_rounds(rounds: Sequence[LoadResult]) -> LoadResult:
         server_cpu_ms=weighted([r.server_cpu_ms for r in rounds]),
         client_cpu_ms=weighted([r.client_cpu_ms for r in rounds]),
     )
-
-
-def bench_service(spec: dict, jpegs: Sequence[bytes], concurrency: Sequence[int], frames_per_stream: int,
-                  transports: Sequence[str] = ("rest", "ws"), min_frames: int = 0, warmup: int = 0,
-                  one_stream_rounds: int = 1, inprocess: Callable[[], float] | None = None) -> ServiceBench:
-    """Start one server for ``spec`` and run every (concurrency, transport); ``frames_per_stream`` timed frames
-    each (at least ``min_frames`` in all per run, spread over the streams), after ``warmup`` untimed ones per
-    stream. One stream runs in ``one_stream_rounds`` rounds that the transports take turns in, each a new
-    session (its own warm-up) with an equal share of the frames (``merge_rounds``).
-
-    ``inprocess``: one round of the in-process figure the runs are held to (frames/s; it runs in this process
-    while the server idles), called before the first round and after every round, so that each run's
-    ``LoadResult.inprocess_fps`` comes from the same minutes as its own frames."""
-    for t in transports:
-        parse_transport(t)  # fail before the server starts
-    from gsdt_core.config import ModelConfig
-
-    cfg = ModelConfig.from_dict(spec["config"])
-    with BenchServer(spec) as server:
-        time.sleep(0.5)
-        idle = server.rss_mb()
-        result = ServiceBench(variant=spec["variant"], input=list(cfg.input_size), rss_idle_mb=idle,
-                              rss_hwm_mb=0.0, startup_s=server.startup_s, warmup_frames=warmup)
-        # Each concurrency over every transport back to back, so that the transports of one row meet the same
-        # spell of the host's load (one stream's REST and WS figures ran ~20 s apart before and differed by up
-        # to 1.5x on this shared host; back to back, alternating by hand: 19.1 / 20.2 frames/s).
-        baseline = result.inprocess_round_fps
-
-        def measure_inprocess() -> None:
-            if inprocess is not None:
-                baseline.append(float(inprocess()))
-                time.sleep(0.2)  # the in-process step's OpenMP threads stop spinning before the server's turn
-
-        measure_inprocess()
-        for n in concurrency:
-            rounds = max(1, one_stream_rounds) if n == 1 else 1
-            frames = frames_per_round(frames_per_stream, min_frames, n, rounds)
-            first = len(baseline) - 1  # the round just before this concurrency's (shared with the one before)
-            done: dict[str, list[LoadResult]] = {t: [] for t in transports}
-            for r in range(rounds):
-                for transport in (transports if r % 2 == 0 else list(reversed(transports))):
-                    done[transport].append(run_load(server, transport, n, frames, jpegs, idle, warmup=warmup))
-                measure_inprocess()
-            around = baseline[max(0, first):]
-            runs = [merge_rounds(done[t]) if rounds > 1 else done[t][0] for t in transports]
-            for run in runs:
-                run.inprocess_fps = float(np.median(around)) if around else 0.0
-            result.runs.extend(runs)
-        result.rss_hwm_mb = server.hwm_mb()
-    return result
-
-
-def _serve(spec: dict) -> int:
-    """The server process: build and warm up the engine, then serve until SIGINT/SIGTERM."""
-    import torch
-    import uvicorn
-
-    from gsdt_core.bench import make_engines
-    from gsdt_core.config import ModelConfig
-    from gsdt_core.pipeline import Engine
-    from service.app import create_app
-    from service.server import uvicorn_config
-    from service.settings import Settings
-
-    if spec.get("threads"):
-        torch.set_num_threads(int(spec["threads"]))
-    cfg = ModelConfig.from_dict(spec["config"])
-
-    def build(_settings: Settings) -> Engine:
-        # Built by the app's lifespan on a thread that then ends, as the service builds its own (service.threads)
-        engine = make_engines(cfg, [spec["variant"]], weights=spec.get("weights"),
-                              device=spec.get("device", "cpu"))[spec["variant"]]
-        # as the service runs without GSDT_INPUT_SIZE: each session's input size its own (auto)
-        engine.auto_input_size = bool(spec.get("auto_input_size", True))
-        engine.warmup(batch_sizes=tuple(spec.get("warmup_batches", (1,))), frames=2)
-        return engine
-
-    # Passed only when set: an unset max_batch is the service's own default (1 on a CPU, 8 on a GPU).
-    batch: dict[str, Any] = {"max_batch": int(spec["max_batch"])} if spec.get("max_batch") else {}
-    settings = Settings(host="127.0.0.1", port=int(spec["port"]), device=spec.get("device", "cpu"), **batch,
-                        max_sessions=max(64, int(spec.get("max_sessions", 64))), log_level="warning")
-    app = create_app(settings, engine=build)
-    server = uvicorn.Server(uvicorn_config(app, settings, log_level="warning"))
-
-    def announce() -> None:
-        while not server.started and not server.should_exit:
-            time.sleep(0.02)
-        if server.started:
-            print(READY_LINE, flush=True)
-
-    threading.Thread(target=announce, daemon=True).start()
-    server.run()
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="the gsdt bench server process (internal)")
-    parser.add_argument("--serve", required=True, help="JSON spec")
-    args = parser.parse_args(argv)
-    return _serve(json.loads(args.serve))
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
