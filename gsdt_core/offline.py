@@ -20,7 +20,7 @@ from gsdt_core.io.mot import MotResultWriter
 from gsdt_core.io.sources import FrameSource
 from gsdt_core.io.video import AnnotatedVideoWriter
 from gsdt_core.letterbox import PreparedFrame
-from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
+from gsdt_core.pipeline import Engine, FrameResult, StreamOptions, StreamState, TrackResult
 
 
 def id_colour(track_id: int) -> tuple[int, int, int]:
@@ -168,6 +168,39 @@ def _stop_signals_held(hold: bool) -> Iterator[None]:
             signal.raise_signal(held[0])  # now to its own handler: Ctrl-C's KeyboardInterrupt, say
 
 
+@dataclass(frozen=True)
+class TrackedFrame:
+    """One frame of a tracked source: its number (the source's, from 1), the BGR image ``[H, W, 3]`` as read, and
+    the result (``result.tracks``: id, ``box`` x1, y1, x2, y2 in the image's pixels, score, state)."""
+
+    frame_index: int
+    image: np.ndarray
+    result: FrameResult
+
+    @property
+    def tracks(self) -> list[TrackResult]:
+        """The frame's output tracks (``result.tracks``)."""
+        return self.result.tracks
+
+    def plot(self) -> np.ndarray:
+        """A copy of the image with each track's box and id drawn in its colour (:func:`draw_tracks`)."""
+        return draw_tracks(self.image, self.result)
+
+
+def track_frames(engine: Engine, source: FrameSource, state: StreamState) -> Generator[TrackedFrame, None, None]:
+    """Every frame of ``source`` through ``state``'s stream, in order, as it is tracked: a file's frames read and
+    resized ahead on a reader thread (:func:`prefetched`), a live source's as they come. Closing the generator
+    (the loop ends, ``break``, Ctrl-C) stops the reader; the source stays open (its owner closes it)."""
+    # a live source has its own reader (and may drop stale frames): no frames are held ahead of it
+    frames: Generator[tuple[int, np.ndarray, np.ndarray | PreparedFrame], None, None] = \
+        ((i, im, im) for i, im in source) if source.live else prefetched(engine, source, lambda: state.input_size)
+    try:
+        for frame_index, image, prepared in frames:
+            yield TrackedFrame(frame_index, image, engine.step(state, prepared))
+    finally:
+        frames.close()  # stops the reader thread
+
+
 def track_source(engine: Engine, source: FrameSource, output: Path, options: StreamOptions,
                  save_video: Path | None = None, progress: bool = True,
                  on_result: Callable[[FrameResult], None] | None = None,
@@ -187,17 +220,16 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
     chosen_at: int | None = None
     start = time.perf_counter()
     bar = Progress(source.name, source.num_frames, progress)
-    # a live source has its own reader (and may drop stale frames): no frames are held ahead of it
-    frames: Generator[tuple[int, np.ndarray, np.ndarray | PreparedFrame], None, None] = \
-        ((i, im, im) for i, im in source) if source.live else prefetched(engine, source, lambda: state.input_size)
+    frames = track_frames(engine, source, state)
     try:
         with MotResultWriter(output) as writer:
             try:
-                for frame_index, image, prepared in frames:
-                    decided = state.sizer is not None and state.sizer.decided
-                    result = engine.step(state, prepared)
+                decided = state.sizer is not None and state.sizer.decided
+                for frame in frames:  # each frame stepped as it comes
+                    frame_index, image, result = frame.frame_index, frame.image, frame.result
                     if state.sizer is not None and state.sizer.decided and not decided:
                         chosen_at = frame_index
+                    decided = state.sizer is not None and state.sizer.decided
                     boxes = np.array([t.box for t in result.tracks], dtype=np.float64).reshape(-1, 4)
                     ltwh = np.concatenate([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]], axis=1)
                     with _stop_signals_held(stop_on_interrupt):  # the frame written everywhere, or nowhere

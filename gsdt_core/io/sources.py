@@ -21,7 +21,7 @@ import sys
 import tempfile
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Sized
 from enum import Enum
 from pathlib import Path
 from types import TracebackType
@@ -310,6 +310,30 @@ class VideoFileSource(FrameSource):
         if self._capture is not None:
             self._capture.release()
             self._capture = None
+
+
+class ArraySource(FrameSource):
+    """Images the caller already has: any iterable of BGR uint8 arrays ``[H, W, 3]`` (a list, or a generator
+    reading a camera the caller's own way), frames from 1; a grey ``[H, W]`` image is taken as BGR. One pass for
+    a generator (read as the tracker asks, up to the prefetch ahead); a list may be iterated again.
+
+    Raises ValueError at the first item that is not such an image, naming its frame number and what it was."""
+
+    def __init__(self, frames: Iterable[np.ndarray], fps: float | None = None, name: str = "frames") -> None:
+        self._frames = frames
+        self.path = Path(name)
+        self.name = name
+        self.fps = fps
+        self.num_frames = len(frames) if isinstance(frames, Sized) else None
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        for index, image in enumerate(self._frames, start=1):
+            if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or not (
+                    image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)) or min(image.shape[:2]) < 1:
+                what = (f"a {image.dtype} array of shape {tuple(image.shape)}" if isinstance(image, np.ndarray)
+                        else f"a {type(image).__name__}")
+                raise ValueError(f"frame {index}: expected a BGR uint8 image [H, W, 3] (or grey [H, W]), got {what}")
+            yield index, cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
 
 
 class SourceOpenError(ValueError):
