@@ -12,6 +12,7 @@ import argparse
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -100,12 +101,10 @@ def _refuse_existing(path: Path, what: str, exist_ok: bool) -> None:
 def run(args: argparse.Namespace) -> int:
     from gsdt_core.io.sources import SourceKind, open_source, source_kind
     from gsdt_core.io.video import check_video_output
-    from gsdt_core.precision import parse_precision_mode
     from service.commands.info import parse_input_size
 
     chosen = parse_input_size(args.input_size) if args.input_size else None
     size = chosen if isinstance(chosen, tuple) else None  # None: auto, each stream's own (the default)
-    precision, mixed = parse_precision_mode(args.precision)
     kind = source_kind(args.source)
     gt: Path | None = None
     if args.eval is not None:
@@ -138,27 +137,30 @@ def run(args: argparse.Namespace) -> int:
             _refuse_existing(video, "the video", args.exist_ok)
         elif args.save_video is not None:
             video = Path(args.save_video)
-        return _track(args, source, output, video, gt, size, precision, mixed)
+        return _track(args, source, output, video, gt, size)
 
 
 def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: Path | None, gt: Path | None,
-           size: tuple[int, int] | None, precision: str, mixed: bool) -> int:
+           size: tuple[int, int] | None) -> int:
     """Load the model, track ``source`` into ``output`` (and ``video``), print where, score against ``gt``.
 
     Returns the exit code: 0, or 130 when Ctrl-C stopped a source that has an end (a live one ends so)."""
     from gsdt_core.io.sources import LiveSource
     from gsdt_core.offline import track_source
-    from gsdt_core.pipeline import Engine, StreamOptions
+    from gsdt_core.pipeline import AUTO_SIZE, StreamOptions
+    from gsdt_core.python_api import load_engine
 
-    engine = Engine.load(args.weights, device=args.device, input_size=size, precision=precision, mixed=mixed,
-                         calibration=args.calibration, auto_input_size=size is None)
+    start = time.perf_counter()
+    # loaded as gsdt_core.track loads it: the fused (or int8) network built and oneDNN's primitives created on
+    # throwaway streams before the first frame, as the service does at start-up, so that frames/s is the
+    # tracking rate and not the start-up
+    engine = load_engine(args.weights, device=args.device, precision=args.precision, input_size=size or AUTO_SIZE,
+                         calibration=args.calibration)
+    ready_s = time.perf_counter() - start
     live = source.live
-    # Build the fused (or int8) network and create oneDNN's primitives on throwaway streams before the first
-    # frame, as the service does at start-up, so that frames/s is the tracking rate and not the start-up.
-    warmup_s = engine.warmup(frames=1)
     print(f"gsdt track: model {engine.weights_description}; input {engine.config.input_width}x"
           f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device} (ready in "
-          f"{warmup_s:.1f} s); source {source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
+          f"{ready_s:.1f} s); source {source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
     fps = args.fps or source.fps or 30.0
     options = StreamOptions(fps=fps, layer=args.layer, **threshold_options(args))
     previous = signal.getsignal(signal.SIGTERM)

@@ -1,0 +1,163 @@
+"""Tracking from Python, in this process: ``gsdt_core.track(source)`` yields each frame's tracks as it goes.
+
+    import gsdt_core
+
+    for frame in gsdt_core.track("video.mp4"):          # or a folder, a MOT sequence, a URL, 0 (a camera)
+        for t in frame.tracks:                          # id, box (x1, y1, x2, y2 in the image's pixels), score
+            print(frame.frame_index, t.track_id, t.box, t.score)
+        cv2.imshow("gsdt", frame.plot())                # the image with boxes and ids drawn
+
+The same model, precision and input-size policy as ``gsdt track`` (and the service's defaults), so the same
+source gives the same rows; :func:`load_engine` loads once for many calls (``track(..., engine=engine)``).
+No web framework and no server: for another process or machine, use the service and ``service.client``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator, Iterable, Iterator
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+from gsdt_core.io.sources import ArraySource, FrameSource, open_source
+from gsdt_core.offline import TrackedFrame, track_frames
+from gsdt_core.pipeline import AUTO_SIZE, Engine, StreamOptions
+from gsdt_core.precision import DEFAULT_PRECISION_MODE, parse_precision_mode
+
+Source = str | Path | int | FrameSource | Iterable[np.ndarray]
+"""What :func:`track` takes: a path or URL (as ``gsdt track``), a camera index, an open :class:`FrameSource`, or
+BGR uint8 images ``[H, W, 3]`` (a list, a generator, an array ``[N, H, W, 3]``, or one image)."""
+
+
+def parse_size(size: str | tuple[int, int]) -> tuple[int, int] | None:
+    """``"auto"`` -> None (each stream's own choice); ``"768x576"`` or ``(768, 576)`` -> ``(768, 576)``.
+
+    Raises ValueError unless the width and height are positive multiples of 32 (the network's stride)."""
+    if isinstance(size, str):
+        text = size.strip().lower()
+        if text == AUTO_SIZE:
+            return None
+        try:
+            w, h = (int(v) for v in text.split("x"))
+        except ValueError:
+            raise ValueError(f"input_size: expected 'auto' or WxH such as '768x576', got {size!r}") from None
+    else:
+        w, h = (int(v) for v in size)
+    if w <= 0 or h <= 0 or w % 32 or h % 32:
+        raise ValueError(f"input_size: expected positive multiples of 32, got {w}x{h}")
+    return w, h
+
+
+def load_engine(weights: str | Path | None = None, *, device: str = "cpu",
+                precision: str = DEFAULT_PRECISION_MODE, input_size: str | tuple[int, int] = AUTO_SIZE,
+                calibration: str | Path | None = None) -> Engine:
+    """Load a checkpoint (None: the bundled model) as ``gsdt track`` does, ready to track.
+
+    ``precision``: ``auto`` (int8 on a CPU where the weights have their calibration artefact, else bf16 where it
+    runs fast, else fp32), ``fp32``, ``bf16``, ``bf16-mixed``, ``int8``... (:data:`PRECISION_MODES`).
+    ``input_size``: ``"auto"`` (the model's, or smaller for a stream whose people are tall), or a fixed
+    ``"WxH"`` / ``(w, h)``. The fused network is built and warmed up before this returns (a second or two), so
+    the first frame runs at the tracking rate.
+    """
+    size = parse_size(input_size)
+    mode, mixed = parse_precision_mode(precision)
+    engine = Engine.load(weights, device=device, input_size=size, precision=mode, mixed=mixed,
+                         calibration=calibration, auto_input_size=size is None)
+    engine.warmup(frames=1)
+    return engine
+
+
+def _frame_source(source: Source, fps: float | None, timeout_s: float) -> tuple[FrameSource, bool]:
+    """The source to read and whether :func:`track` opened it (and so closes it)."""
+    if isinstance(source, FrameSource):
+        return source, False
+    if isinstance(source, bool):  # a bool is an int: not a camera
+        raise TypeError(f"source: expected a path, URL, camera index, FrameSource or images, got {source!r}")
+    if isinstance(source, int):
+        source = str(source)
+    if isinstance(source, str | Path):
+        return open_source(source, open_timeout_s=timeout_s, read_timeout_s=timeout_s), True
+    if isinstance(source, np.ndarray) and (source.ndim == 2 or (source.ndim == 3 and source.shape[2] == 3)):
+        return ArraySource([source], fps=fps, name="image"), True
+    if isinstance(source, Iterable):
+        return ArraySource(source, fps=fps), True
+    raise TypeError(f"source: expected a path, URL, camera index, FrameSource or images, got a "
+                    f"{type(source).__name__}")
+
+
+class TrackStream(Iterator[TrackedFrame]):
+    """The frames of one tracked source, each tracked when asked for (:func:`track` returns one).
+
+    Iterate it once; ``close()`` (or ``with``, or the end of the source) stops the reader and closes a source
+    that :func:`track` opened. ``engine`` is the model it runs; ``state`` the stream's tracker state."""
+
+    def __init__(self, engine: Engine, source: FrameSource, options: StreamOptions, owned: bool) -> None:
+        self.engine = engine
+        self.source = source
+        self.state = engine.new_stream(options)
+        self._owned = owned
+        self._frames: Generator[TrackedFrame, None, None] = track_frames(engine, source, self.state)
+
+    def __next__(self) -> TrackedFrame:
+        try:
+            return next(self._frames)
+        except BaseException:  # the end, a bad frame or Ctrl-C: nothing more comes
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Stop reading and close the source if :func:`track` opened it; harmless to call twice."""
+        self._frames.close()
+        if self._owned:
+            self.source.close()
+
+    def __enter__(self) -> TrackStream:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 traceback: TracebackType | None) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if hasattr(self, "_frames"):  # not when __init__ failed
+            self.close()
+
+
+def track(source: Source, weights: str | Path | None = None, *, engine: Engine | None = None,
+          device: str = "cpu", precision: str = DEFAULT_PRECISION_MODE,
+          input_size: str | tuple[int, int] = AUTO_SIZE, calibration: str | Path | None = None,
+          fps: float | None = None, timeout_s: float = 10.0, **options: Any) -> TrackStream:
+    """Track ``source`` frame by frame: ``for frame in track(source)`` gives a :class:`TrackedFrame` per frame,
+    in order (``frame.frame_index`` from 1, ``frame.image`` BGR ``[H, W, 3]``, ``frame.tracks``: ``track_id``,
+    ``box`` x1, y1, x2, y2 in the image's pixels, ``score``, ``state``; ``frame.plot()``).
+
+    Args:
+        source: a video file, image folder, MOT sequence folder, stream URL or camera index (as ``gsdt track``),
+            an open :class:`FrameSource` (left open), or BGR uint8 images: a list, a generator, an array
+            ``[N, H, W, 3]``, or one image ``[H, W, 3]``.
+        weights, device, precision, input_size, calibration: the model, as :func:`load_engine` loads it; or
+        engine: one already loaded (these are then not used).
+        fps: the frame rate (default: the source's, else 30): how long a lost track is kept.
+        timeout_s: a stream or camera: seconds to wait for it to open and for each frame.
+        options: per-stream options of :class:`StreamOptions` (``det_thresh``, ``high_thresh``, ``layer``...).
+
+    A path where nothing is, a stream that does not open, weights that do not load or an unknown option fail
+    here, before the first frame; an image that is not BGR uint8 fails at its frame.
+    """
+    unknown = set(options) - set(StreamOptions.__dataclass_fields__) - {"fps", "input_size"}
+    if unknown:
+        raise TypeError(f"unknown stream option(s) {', '.join(sorted(unknown))}; expected some of "
+                        f"{', '.join(f for f in StreamOptions.__dataclass_fields__ if f not in ('fps', 'input_size'))}")
+    frames, owned = _frame_source(source, fps, timeout_s)
+    try:
+        if engine is None:
+            engine = load_engine(weights, device=device, precision=precision, input_size=input_size,
+                                 calibration=calibration)
+        stream_options = StreamOptions(fps=fps or frames.fps or 30.0, **options)
+        return TrackStream(engine, frames, stream_options, owned)
+    except BaseException:
+        if owned:
+            frames.close()
+        raise

@@ -1,0 +1,124 @@
+"""``gsdt_core.track``: tracking in this process gives the rows ``gsdt track`` writes, from a path or from images
+the caller holds; bad input fails before the first frame, or at the frame that is wrong, saying what came."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import gsdt_core
+from gsdt_core.io.mot import read_mot_rows
+from gsdt_core.io.sources import MotSequenceSource
+from gsdt_core.offline import TrackedFrame
+from gsdt_core.pipeline import Engine
+
+REPO = Path(__file__).resolve().parents[2]
+SAMPLE = REPO / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"
+
+
+@pytest.fixture(scope="module")
+def engine() -> Engine:
+    """The bundled model as ``gsdt track`` and the service load it by default (precision auto, size auto)."""
+    return gsdt_core.load_engine()
+
+
+def _rows(frames: Iterator[TrackedFrame]) -> np.ndarray:
+    """MOT rows ``frame, id, left, top, width, height, score`` rounded as ``gsdt track`` writes them."""
+    rows = [(f.frame_index, t.track_id, t.box[0], t.box[1], t.box[2] - t.box[0], t.box[3] - t.box[1], t.score)
+            for f in frames for t in f.tracks]
+    table = np.array(rows, dtype=np.float64).reshape(-1, 7)
+    return np.concatenate([table[:, :6].round(2), table[:, 6:].round(4)], axis=1)
+
+
+@pytest.fixture(scope="module")
+def command_rows(tmp_path_factory: pytest.TempPathFactory) -> np.ndarray:
+    """``gsdt track SAMPLE`` at its defaults, run as a user runs it."""
+    out = tmp_path_factory.mktemp("track") / "rows.txt"
+    done = subprocess.run([sys.executable, "-m", "service.cli", "track", str(SAMPLE), "-o", str(out), "--quiet"],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return read_mot_rows(out)[:, :7]
+
+
+def test_tracking_a_path_in_process_gives_the_rows_of_gsdt_track(engine: Engine, command_rows: np.ndarray) -> None:
+    rows = _rows(gsdt_core.track(SAMPLE, engine=engine))
+    assert len(rows) > 100 and len(np.unique(rows[:, 1])) >= 3  # people are tracked over the clip
+    np.testing.assert_allclose(rows, command_rows, atol=0.011)
+
+
+def test_images_the_caller_holds_are_tracked_as_the_files_are(engine: Engine, command_rows: np.ndarray) -> None:
+    paths = sorted((SAMPLE / "img1").glob("*.jpg"))
+    images = [cv2.imread(str(p)) for p in paths]
+    rows = _rows(gsdt_core.track(images, engine=engine, fps=MotSequenceSource(SAMPLE).fps))
+    np.testing.assert_allclose(rows, command_rows, atol=0.011)
+    stacked = _rows(gsdt_core.track(np.stack(images), engine=engine, fps=MotSequenceSource(SAMPLE).fps))
+    np.testing.assert_array_equal(stacked, rows)
+
+
+def test_a_frame_that_is_not_an_image_fails_at_that_frame(engine: Engine) -> None:
+    image = cv2.imread(str(next((SAMPLE / "img1").glob("*.jpg"))))
+
+    def frames() -> Iterator[np.ndarray]:
+        yield image
+        yield image
+        yield image.astype(np.float32)
+
+    stream = gsdt_core.track(frames(), engine=engine)
+    assert [f.frame_index for f in (next(stream), next(stream))] == [1, 2]
+    with pytest.raises(ValueError, match=r"frame 3: expected a BGR uint8 image .* got a float32 array of shape "
+                                         r"\(480, 640, 3\)"):
+        next(stream)
+    with pytest.raises(StopIteration):  # closed: nothing more comes
+        next(stream)
+
+
+def test_plot_draws_the_tracks_on_a_copy(engine: Engine) -> None:
+    with gsdt_core.track(SAMPLE, engine=engine) as stream:
+        frame = next(f for f in stream if f.tracks)
+    before = cv2.imread(str(SAMPLE / "img1" / f"{frame.frame_index:06d}.jpg"))
+    drawn = frame.plot()
+    np.testing.assert_array_equal(frame.image, before)  # the image as read, untouched
+    x1, y1, x2, y2 = (int(round(v)) for v in frame.tracks[0].box)
+    assert drawn.shape == before.shape and (drawn != before).any()
+    assert (drawn[max(y1, 0):y2, max(x1, 0):x2] != before[max(y1, 0):y2, max(x1, 0):x2]).any()
+
+
+@pytest.mark.parametrize(("kwargs", "error", "match"), [
+    ({"source": "/nonexistent/clip.mp4"}, FileNotFoundError, "/nonexistent/clip.mp4"),
+    ({"source": SAMPLE, "det_tresh": 0.5}, TypeError, "unknown stream option.*det_tresh.*det_thresh"),
+    ({"source": SAMPLE, "input_size": "700x500"}, ValueError, "multiples of 32, got 700x500"),
+    ({"source": SAMPLE, "precision": "fp8"}, ValueError, "unknown precision 'fp8'"),
+    ({"source": 3.5}, TypeError, "got a float"),
+])
+def test_bad_arguments_fail_before_the_model_loads(kwargs: dict[str, object], error: type[Exception],
+                                                    match: str) -> None:
+    with pytest.raises(error, match=match):
+        gsdt_core.track(**kwargs)  # type: ignore[arg-type]
+
+
+def test_import_gsdt_core_stays_light() -> None:
+    code = "import sys, gsdt_core; assert 'torch' not in sys.modules; gsdt_core.track; assert 'torch' in sys.modules"
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=120)
+
+
+def test_readme_python_api_example_runs_as_written() -> None:
+    text = (REPO / "README.md").read_text()
+    section = text[text.index("### Python API (in process)\n"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S)
+    assert code, "no python block after '### Python API (in process)'"
+    done = subprocess.run([sys.executable, "-c", code.group(1)], cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    *rows, last = done.stdout.splitlines()
+    frames = {int(line.split()[0]) for line in rows}
+    assert len(rows) > 100 and frames <= set(range(1, 40)) and len(frames) > 30
+    match = re.fullmatch(r"(\d+) boxes at det_thresh 0.5, plots in (\S+)", last)
+    assert match and 0 < int(match.group(1)) <= len(rows), last
+    assert len(list(Path(match.group(2)).glob("*.jpg"))) == 39
