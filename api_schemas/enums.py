@@ -55,6 +55,7 @@ class ErrorKind(str, Enum):
     INVALID_REQUEST = "invalid_request"
     NOT_FOUND = "not_found"
     METHOD_NOT_ALLOWED = "method_not_allowed"
+    CORS_REFUSED = "cors_refused"  # a browser's preflight from an origin, method or header GSDT_CORS_ORIGINS refuses
     MESSAGE_TOO_LARGE = "message_too_large"
     BAD_CONTROL_MESSAGE = "bad_control_message"
     CLIENT_DISCONNECTED = "client_disconnected"

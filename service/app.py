@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 
 from fastapi import FastAPI
 
+from service.cors import ServiceCorsMiddleware
 from service.decoding import ImageLimits
 from service.deps import Runtime
 from service.engine import decode_threads, frame_preparer, load_engine, state_factory, state_loader
@@ -177,6 +178,8 @@ def create_app(
     app.state.runtime = None
     app.state.metrics = None
     install_error_handlers(app)
+    if settings.cors_origins:
+        app.add_middleware(ServiceCorsMiddleware, origins=settings.cors_origins)
     for module in (health, sessions, frames, stream, metrics, docs, viewer):
         app.include_router(module.router)
     return app

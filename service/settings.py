@@ -79,6 +79,11 @@ class Settings(BaseSettings):
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field(
         default=(), description="comma-separated keys; empty: no authentication"
     )
+    cors_origins: Annotated[tuple[str, ...], NoDecode] = Field(
+        default=(),
+        description="comma-separated origins whose web pages may call the API from a browser (CORS), e.g. "
+        "https://app.example.com,http://localhost:3000, or * for any; empty: same-origin pages only",
+    )
     redis_url: str | None = Field(
         default=None,
         description="session store, e.g. redis://127.0.0.1:6379/0: every session's snapshot is written there after "
@@ -142,6 +147,20 @@ class Settings(BaseSettings):
     def _parse_keys(cls, value: object) -> object:
         if isinstance(value, str):
             return tuple(k.strip() for k in value.split(",") if k.strip())
+        return value
+
+    @field_validator("cors_origins", mode="before")
+    @classmethod
+    def _parse_origins(cls, value: object) -> object:
+        if isinstance(value, str):
+            value = tuple(o.strip() for o in value.split(",") if o.strip())
+        if isinstance(value, tuple | list):
+            for origin in value:
+                scheme, sep, rest = str(origin).partition("://")
+                if origin != "*" and (scheme not in ("http", "https") or not sep or not rest or "/" in rest):
+                    raise ValueError(f"expected origins such as https://app.example.com or http://localhost:3000 "
+                                     f"(scheme and host, no path or trailing slash), or *; got {origin!r}")
+            return tuple(value)
         return value
 
     @model_validator(mode="after")

@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import base64
 import os
-import shutil
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -22,8 +20,6 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from selenium import webdriver
-from selenium.webdriver.chrome.service import Service
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 
@@ -31,26 +27,18 @@ from gsdt_core.pipeline import Engine
 from service.engine import load_engine
 from service.settings import Settings
 
+from browser_helpers import chromium, require_browser
 from service_helpers import LiveServer, metrics
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE = ROOT / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179" / "img1"
 CLIP_FPS = 10  # the fake camera plays the clip at this rate, looping
-CHROMIUM = shutil.which("chromium")
-CHROMEDRIVER = shutil.which("chromedriver")
-IN_CI = os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
 RESULTS_DEADLINE_S = 120.0  # generous: 2 shared cores; the wait ends as soon as the condition holds
 
 
 @pytest.fixture(scope="module", autouse=True)
 def browser_present() -> None:
-    if CHROMIUM and CHROMEDRIVER:
-        return
-    missing = " and ".join(n for n, p in (("chromium", CHROMIUM), ("chromedriver", CHROMEDRIVER)) if not p)
-    message = f"{missing} not found: bash .ci/browser installs Debian's chromium and chromium-driver"
-    if IN_CI:
-        pytest.fail(message)
-    pytest.skip(message)
+    require_browser()
 
 
 @pytest.fixture(scope="module")
@@ -100,32 +88,6 @@ def webm_clip(tmp_path_factory: pytest.TempPathFactory) -> Path:
     writer.release()
     assert path.stat().st_size > 10_000, path
     return path
-
-
-@contextmanager
-def chromium(camera_clip: Path | None = None) -> Iterator[WebDriver]:
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM or ""
-    for arg in (
-        "--headless=new",
-        "--no-sandbox",  # CI runs as root
-        "--disable-dev-shm-usage",
-        "--disable-gpu",
-        "--window-size=900,1000",
-        "--use-fake-ui-for-media-stream",  # grant the camera without a prompt
-        "--use-fake-device-for-media-stream",
-        "--autoplay-policy=no-user-gesture-required",
-    ):
-        options.add_argument(arg)
-    if camera_clip is not None:
-        options.add_argument(f"--use-file-for-fake-video-capture={camera_clip}")
-    # Debian's driver, named: selenium's own driver manager (which would download one) is never run
-    driver = webdriver.Chrome(options=options, service=Service(executable_path=CHROMEDRIVER))
-    try:
-        driver.set_script_timeout(30)
-        yield driver
-    finally:
-        driver.quit()
 
 
 def counter(driver: WebDriver, name: str) -> int:
