@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from gsdt_core.io.sources import ArraySource, FrameSource, open_source
+from gsdt_core.io.sources import ArraySource, FrameSource, as_bgr_image, open_source
 from gsdt_core.offline import TrackedFrame, track_frames
-from gsdt_core.pipeline import AUTO_SIZE, Engine, StreamOptions
+from gsdt_core.pipeline import AUTO_SIZE, Engine, StreamOptions, StreamState
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, parse_precision_mode
 
 Source = str | Path | int | FrameSource | Iterable[np.ndarray]
@@ -87,6 +87,14 @@ def _frame_source(source: Source, fps: float | None, timeout_s: float) -> tuple[
                     f"{type(source).__name__}")
 
 
+def _check_options(options: dict[str, Any]) -> None:
+    """Raise TypeError for keywords that are not :class:`StreamOptions` fields (fps and input_size are named)."""
+    known = [f for f in StreamOptions.__dataclass_fields__ if f not in ("fps", "input_size")]
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise TypeError(f"unknown stream option(s) {', '.join(unknown)}; expected some of {', '.join(known)}")
+
+
 class TrackStream(Iterator[TrackedFrame]):
     """The frames of one tracked source, each tracked when asked for (:func:`track` returns one).
 
@@ -146,10 +154,7 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
     A path where nothing is, a stream that does not open, weights that do not load or an unknown option fail
     here, before the first frame; an image that is not BGR uint8 fails at its frame.
     """
-    unknown = set(options) - set(StreamOptions.__dataclass_fields__) - {"fps", "input_size"}
-    if unknown:
-        raise TypeError(f"unknown stream option(s) {', '.join(sorted(unknown))}; expected some of "
-                        f"{', '.join(f for f in StreamOptions.__dataclass_fields__ if f not in ('fps', 'input_size'))}")
+    _check_options(options)
     frames, owned = _frame_source(source, fps, timeout_s)
     try:
         if engine is None:
@@ -161,3 +166,38 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
         if owned:
             frames.close()
         raise
+
+
+class StreamTracker:
+    """One stream tracked frame by frame from the caller's own loop (a callback, a camera SDK, a queue):
+    ``tracker.update(image)`` tracks the next frame and returns its :class:`TrackedFrame`; the tracks and their
+    ids carry over from call to call. :func:`stream_tracker` makes one; ``state`` is the stream's tracker state.
+
+    A frame that is not a BGR uint8 image raises ValueError and counts for nothing: the stream goes on from the
+    frame before it."""
+
+    def __init__(self, engine: Engine, options: StreamOptions) -> None:
+        self.engine = engine
+        self.state: StreamState = engine.new_stream(options)
+        self.frame_index = 0  # the last frame tracked
+
+    def update(self, image: np.ndarray) -> TrackedFrame:
+        """Track the next frame: ``image`` BGR uint8 ``[H, W, 3]`` (or grey ``[H, W]``), any size."""
+        checked = as_bgr_image(image, self.frame_index + 1)
+        result = self.engine.step(self.state, checked)
+        self.frame_index += 1
+        return TrackedFrame(self.frame_index, checked, result)
+
+
+def stream_tracker(weights: str | Path | None = None, *, engine: Engine | None = None, device: str = "cpu",
+                   precision: str = DEFAULT_PRECISION_MODE, input_size: str | tuple[int, int] = AUTO_SIZE,
+                   calibration: str | Path | None = None, fps: float = 30.0, **options: Any) -> StreamTracker:
+    """A :class:`StreamTracker` for frames the caller pushes one at a time, at ``fps`` (how long a lost track is
+    kept). The model as :func:`load_engine` loads it, or ``engine``; ``options``: :class:`StreamOptions`
+    keywords (``det_thresh``, ...). Raises as :func:`track` does, before any frame."""
+    _check_options(options)
+    stream_options = StreamOptions(fps=fps, **options)
+    if engine is None:
+        engine = load_engine(weights, device=device, precision=precision, input_size=input_size,
+                             calibration=calibration)
+    return StreamTracker(engine, stream_options)

@@ -328,12 +328,20 @@ class ArraySource(FrameSource):
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         for index, image in enumerate(self._frames, start=1):
-            if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or not (
-                    image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)) or min(image.shape[:2]) < 1:
-                what = (f"a {image.dtype} array of shape {tuple(image.shape)}" if isinstance(image, np.ndarray)
-                        else f"a {type(image).__name__}")
-                raise ValueError(f"frame {index}: expected a BGR uint8 image [H, W, 3] (or grey [H, W]), got {what}")
-            yield index, cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
+            yield index, as_bgr_image(image, index)
+
+
+def as_bgr_image(image: object, frame_index: int) -> np.ndarray:
+    """``image`` as a BGR uint8 image ``[H, W, 3]``: itself, or a grey ``[H, W]`` one converted.
+
+    Raises ValueError naming ``frame_index`` and what came, for anything else (another dtype or shape, an
+    empty array, not an array)."""
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or not (
+            image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)) or min(image.shape[:2]) < 1:
+        what = (f"a {image.dtype} array of shape {tuple(image.shape)}" if isinstance(image, np.ndarray)
+                else f"a {type(image).__name__}")
+        raise ValueError(f"frame {frame_index}: expected a BGR uint8 image [H, W, 3] (or grey [H, W]), got {what}")
+    return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
 
 
 class SourceOpenError(ValueError):

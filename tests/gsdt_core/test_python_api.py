@@ -122,3 +122,19 @@ def test_readme_python_api_example_runs_as_written() -> None:
     match = re.fullmatch(r"(\d+) boxes at det_thresh 0.5, plots in (\S+)", last)
     assert match and 0 < int(match.group(1)) <= len(rows), last
     assert len(list(Path(match.group(2)).glob("*.jpg"))) == 39
+
+
+def test_frames_pushed_one_at_a_time_track_as_the_clip_and_a_bad_one_costs_nothing(
+        engine: Engine, command_rows: np.ndarray) -> None:
+    images = [cv2.imread(str(p)) for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    tracker = gsdt_core.stream_tracker(engine=engine, fps=MotSequenceSource(SAMPLE).fps)
+    frames = []
+    for k, image in enumerate(images):
+        if k == 10:
+            with pytest.raises(ValueError, match=r"frame 11: expected a BGR uint8 image .* got a list"):
+                tracker.update(image.tolist())  # type: ignore[arg-type]
+        frames.append(tracker.update(image))
+    assert [f.frame_index for f in frames] == list(range(1, len(images) + 1))
+    np.testing.assert_allclose(_rows(iter(frames)), command_rows, atol=0.011)
+    with pytest.raises(TypeError, match="unknown stream option"):
+        gsdt_core.stream_tracker(engine=engine, treshold=0.5)
