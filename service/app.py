@@ -20,6 +20,7 @@ from service.memory import keep_freed_memory
 from service.metrics import ServiceMetrics
 from service.openapi import service_openapi
 from service.processing import FrameProcessor
+from service.request_id import RequestIdMiddleware
 from service.routers import docs, frames, health, metrics, sessions, stream, viewer
 from service.sessions import SessionManager
 from service.settings import Settings
@@ -180,6 +181,7 @@ def create_app(
     install_error_handlers(app)
     if settings.cors_origins:
         app.add_middleware(ServiceCorsMiddleware, origins=settings.cors_origins)
+    app.add_middleware(RequestIdMiddleware)  # outermost: every response has the id, CORS preflights too
     for module in (health, sessions, frames, stream, metrics, docs, viewer):
         app.include_router(module.router)
     return app

@@ -20,9 +20,10 @@ from api_schemas import ErrorKind
 from service.errors import ApiError
 
 ALLOWED_METHODS = ("GET", "POST", "DELETE")
-ALLOWED_HEADERS = ("Authorization", "X-API-Key", "Content-Type")
-# the headers a page may read besides the CORS-safelisted ones: how long to wait before retrying, the auth scheme
-EXPOSED_HEADERS = ("Retry-After", "WWW-Authenticate")
+ALLOWED_HEADERS = ("Authorization", "X-API-Key", "Content-Type", "X-Request-ID")
+# the headers a page may read besides the CORS-safelisted ones: how long to wait before retrying, the auth scheme,
+# the request's id (service.request_id)
+EXPOSED_HEADERS = ("Retry-After", "WWW-Authenticate", "X-Request-ID")
 PREFLIGHT_MAX_AGE_S = 600
 
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
 import uvicorn
 from fastapi import FastAPI
-from uvicorn.config import LOGGING_CONFIG
 
+from service.logs import log_config
 from service.settings import Settings
 
 
@@ -31,17 +30,7 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: object) -> uvi
         "ws_per_message_deflate": False,
         "timeout_graceful_shutdown": 10,
         "proxy_headers": True,
-        "log_config": log_config(log_level),
+        "log_config": log_config(log_level, settings.log_format),
     }
     options.update(overrides)
     return uvicorn.Config(app, **options)
-
-
-def log_config(level: str) -> dict[str, Any]:
-    """uvicorn's logging, and the service's and the model's loggers (``service.*``, ``gsdt_core.*``) on the same
-    handler at ``level``: without them their records reach only Python's last-resort handler (warnings and up),
-    so the start-up report and the sweeper's evictions were never printed."""
-    config = copy.deepcopy(LOGGING_CONFIG)
-    for name in ("service", "gsdt_core"):
-        config["loggers"][name] = {"handlers": ["default"], "level": level.upper(), "propagate": False}
-    return config

@@ -37,6 +37,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", default=None, help="checkpoint (default: GSDT_WEIGHTS or the bundled model)")
     p.add_argument("--device", default=None, help="torch device (default: GSDT_DEVICE or cpu)")
     p.add_argument("--log-level", default=None, choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--log-format", default=None, choices=["text", "json"],
+                   help="text: uvicorn's lines; json: one JSON object per line, with the request id (default: "
+                   "GSDT_LOG_FORMAT or text)")
     p.set_defaults(run=run)
 
 
@@ -63,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
             "weights": args.weights,
             "device": args.device,
             "log_level": args.log_level,
+            "log_format": args.log_format,
         }.items()
         if value is not None
     }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -240,3 +241,40 @@ def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -
 def test_serve_refuses_more_than_one_worker(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["serve", "--workers", "2"]) == 2
     assert "--workers must be 1" in capsys.readouterr().err
+
+
+def test_serve_json_logs_are_one_object_a_line_with_the_request_id(weights: Path, tud_jpegs: list[bytes]) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_WARMUP": "false", "GSDT_TORCH_THREADS": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
+         "--log-format", "json"],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 180
+        while True:
+            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+            try:
+                if httpx.get(f"{url}/readyz", timeout=5).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, "gsdt serve did not become ready"
+            time.sleep(0.2)
+        trace = {"X-Request-ID": "trace-42"}
+        sid = httpx.post(f"{url}/v1/sessions", headers=trace).json()["session_id"]
+        assert httpx.post(f"{url}/v1/sessions/{sid}/frames", content=tud_jpegs[0], headers={
+            **trace, "Content-Type": "image/png"}).status_code == 415
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    lines = [json.loads(line) for line in out.splitlines() if line.strip()]  # every line: one JSON object
+    assert all({"time", "level", "logger", "message"} <= set(line) for line in lines), lines
+    assert any(line["logger"].startswith("service") and "ready" in line["message"] for line in lines), lines
+    access = [line for line in lines if line["logger"] == "uvicorn.access" and line.get("request_id") == "trace-42"]
+    assert [(a["method"], a["status"]) for a in access] == [("POST", 201), ("POST", 415)], lines
+    assert access[1]["path"] == f"/v1/sessions/{sid}/frames"
