@@ -155,10 +155,30 @@ def test_stream_over_a_websocket_is_lossless_with_a_window_beyond_the_servers_qu
     assert out.read_text() == tracked
 
 
-def test_stream_says_clearly_when_there_is_no_server(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+        return int(s.getsockname()[1])
+
+
+def _wait_ready(proc: subprocess.Popen[str], port: int, deadline_s: float = 180.0) -> str:
+    """The URL of the ``gsdt serve`` process ``proc`` once ``/readyz`` says ready; fails with its output if it
+    exits first, or at the deadline."""
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + deadline_s
+    while True:
+        assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+        try:
+            if httpx.get(f"{url}/readyz", timeout=5).status_code == 200:
+                return url
+        except httpx.TransportError:
+            pass
+        assert time.monotonic() < deadline, "gsdt serve did not become ready"
+        time.sleep(0.2)
+
+
+def test_stream_says_clearly_when_there_is_no_server(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    port = _free_port()
     code = main(["stream", str(TUD), "--url", f"http://127.0.0.1:{port}", "-o", str(tmp_path / "x.txt"),
                  "--no-progress"])
     err = capsys.readouterr().err
@@ -198,9 +218,7 @@ def test_stream_says_clearly_when_the_server_goes_away(
 
 
 def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -> None:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = _free_port()
     env = {**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_MAX_SESSIONS": "3", "GSDT_LOG_LEVEL": "warning",
            "GSDT_TORCH_THREADS": "1"}
     proc = subprocess.Popen(
@@ -209,19 +227,10 @@ def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
-        url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 180
-        while True:
-            assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else ""
-            try:
-                if httpx.get(f"{url}/readyz", timeout=5).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "gsdt serve did not become ready"
-            time.sleep(0.2)
+        url = _wait_ready(proc, port)
         sessions = httpx.get(f"{url}/v1/sessions").json()
         assert sessions["max_sessions"] == 3
         sid = httpx.post(f"{url}/v1/sessions").json()["session_id"]
@@ -244,9 +253,7 @@ def test_serve_refuses_more_than_one_worker(capsys: pytest.CaptureFixture[str]) 
 
 
 def test_serve_json_logs_are_one_object_a_line_with_the_request_id(weights: Path, tud_jpegs: list[bytes]) -> None:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = _free_port()
     env = {**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_WARMUP": "false", "GSDT_TORCH_THREADS": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
@@ -254,17 +261,7 @@ def test_serve_json_logs_are_one_object_a_line_with_the_request_id(weights: Path
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     try:
-        url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 180
-        while True:
-            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            try:
-                if httpx.get(f"{url}/readyz", timeout=5).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "gsdt serve did not become ready"
-            time.sleep(0.2)
+        url = _wait_ready(proc, port)
         trace = {"X-Request-ID": "trace-42"}
         sid = httpx.post(f"{url}/v1/sessions", headers=trace).json()["session_id"]
         assert httpx.post(f"{url}/v1/sessions/{sid}/frames", content=tud_jpegs[0], headers={
