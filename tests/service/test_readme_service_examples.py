@@ -50,3 +50,18 @@ def test_readme_python_client_example(server: LiveServer) -> None:
     assert [int(line.split()[0]) for line in lines[:-1]] == list(range(1, SAMPLE_FRAMES + 1))
     assert lines[-1] == f"{SAMPLE_FRAMES - 3} frames over the WebSocket"
     assert httpx.get(f"{server.url}/v1/sessions").json()["sessions"] == []
+
+
+def test_readme_asyncio_client_example(server: LiveServer) -> None:
+    text = (REPO / "README.md").read_text()
+    section = text[text.index("### Python client (SDK)\n"):]
+    blocks = re.findall(r"```python\n(.*?)```", section[:section.index("\n### ")], re.S)
+    code = next(b for b in blocks if "AsyncTrackingClient" in b)
+    assert "http://127.0.0.1:8000" in code
+    done = subprocess.run(
+        [sys.executable, "-c", code.replace("http://127.0.0.1:8000", server.url)],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    assert [int(line.split()[0]) for line in done.stdout.splitlines()] == list(range(1, SAMPLE_FRAMES + 1))
+    assert httpx.get(f"{server.url}/v1/sessions").json()["sessions"] == []

@@ -1,0 +1,82 @@
+"""The asyncio clients against a live server: the same tracks as in process over REST and over the WebSocket
+(sender and receiver as two tasks, a bounded window), and the same errors as the synchronous clients."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from api_schemas import ErrorKind, FrameResponse, OnFull, SessionOptions, StreamEnd
+from gsdt_core.pipeline import Engine, StreamOptions
+from service.client import (
+    AsyncStreamClient,
+    AsyncTrackingClient,
+    ServiceError,
+    ServiceUnavailable,
+    StreamClosed,
+    TrackingClient,
+)
+
+from service_helpers import LiveServer, assert_same_run, run_in_process
+
+
+def test_rest_then_websocket_track_as_in_process(server: LiveServer, engine: Engine, tud_jpegs: list[bytes],
+                                                 tud_images: list[np.ndarray]) -> None:
+    expected = run_in_process(engine, tud_images, StreamOptions(fps=25))
+
+    async def run() -> tuple[list[FrameResponse], StreamEnd, int]:
+        async with AsyncTrackingClient(server.url) as client:
+            assert (await client.health()).status == "ok" and (await client.ready()).ready
+            session = await client.create_session(SessionOptions(fps=25))
+            sid = session.session_id
+            results = [await client.track(sid, jpeg, frame_index=i) for i, jpeg in enumerate(tud_jpegs[:3], 1)]
+            async with await AsyncStreamClient.connect(client.base_url, sid, on_full=OnFull.WAIT,
+                                                       max_in_flight=3) as stream:
+                async def send_all() -> None:
+                    for jpeg in tud_jpegs[3:]:
+                        await stream.send(jpeg)
+                    await stream.end()
+
+                sender = asyncio.create_task(send_all())
+                while not isinstance(message := await stream.recv(timeout_s=60), StreamEnd):
+                    assert isinstance(message, FrameResponse), message
+                    results.append(message)
+                await sender
+            processed = (await client.get_session(sid)).frames_processed
+            assert sid in {s.session_id for s in (await client.list_sessions()).sessions}
+            await client.delete_session(sid)
+            return results, message, processed
+
+    results, end, processed = asyncio.run(run())
+    assert [r.frame_index for r in results] == list(range(1, len(tud_jpegs) + 1))
+    assert end.frames_processed == len(tud_jpegs) - 3 and processed == len(tud_jpegs)
+    assert_same_run(results, expected)
+
+
+def test_errors_are_the_sync_clients(server: LiveServer, tud_jpegs: list[bytes]) -> None:
+    with TrackingClient(server.url) as sync, pytest.raises(ServiceError) as sync_refused:
+        sync.get_session("nope")
+
+    async def run() -> None:
+        async with AsyncTrackingClient(server.url) as client:
+            with pytest.raises(ServiceError) as refused:
+                await client.get_session("nope")
+            assert refused.value.status == 404 and refused.value.body is not None
+            assert refused.value.body.error is ErrorKind.SESSION_NOT_FOUND
+            assert str(refused.value) == str(sync_refused.value)
+            sid = (await client.create_session()).session_id
+            with pytest.raises(ServiceError) as bad:
+                await client.track(sid, b"not an image")
+            assert bad.value.body is not None and bad.value.status == 400
+            assert (await client.track(sid, tud_jpegs[0])).frame_index == 1  # the session carries on
+        stream = await AsyncStreamClient.connect(server.url, "nope")
+        with pytest.raises(StreamClosed) as closed:
+            await stream.recv(timeout_s=30)
+        assert closed.value.code == 4404
+        async with AsyncTrackingClient("http://127.0.0.1:9") as nowhere:
+            with pytest.raises(ServiceUnavailable, match="cannot reach the tracking service"):
+                await nowhere.health()
+
+    asyncio.run(run())
