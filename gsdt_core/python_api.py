@@ -146,7 +146,8 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
             an open :class:`FrameSource` (left open), or BGR uint8 images: a list, a generator, an array
             ``[N, H, W, 3]``, or one image ``[H, W, 3]``.
         weights, device, precision, input_size, calibration: the model, as :func:`load_engine` loads it; or
-        engine: one already loaded (these are then not used).
+        engine: one already loaded (then only ``input_size`` is used: a fixed ``"WxH"`` is this stream's own,
+            ``"auto"`` the engine's policy).
         fps: the frame rate (default: the source's, else 30): how long a lost track is kept.
         timeout_s: a stream or camera: seconds to wait for it to open and for each frame.
         options: per-stream options of :class:`StreamOptions` (``det_thresh``, ``high_thresh``, ``layer``...).
@@ -157,10 +158,10 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
     _check_options(options)
     frames, owned = _frame_source(source, fps, timeout_s)
     try:
+        stream_options = StreamOptions(fps=fps or frames.fps or 30.0, input_size=parse_size(input_size), **options)
         if engine is None:
             engine = load_engine(weights, device=device, precision=precision, input_size=input_size,
                                  calibration=calibration)
-        stream_options = StreamOptions(fps=fps or frames.fps or 30.0, **options)
         return TrackStream(engine, frames, stream_options, owned)
     except BaseException:
         if owned:
@@ -193,10 +194,11 @@ def stream_tracker(weights: str | Path | None = None, *, engine: Engine | None =
                    precision: str = DEFAULT_PRECISION_MODE, input_size: str | tuple[int, int] = AUTO_SIZE,
                    calibration: str | Path | None = None, fps: float = 30.0, **options: Any) -> StreamTracker:
     """A :class:`StreamTracker` for frames the caller pushes one at a time, at ``fps`` (how long a lost track is
-    kept). The model as :func:`load_engine` loads it, or ``engine``; ``options``: :class:`StreamOptions`
-    keywords (``det_thresh``, ...). Raises as :func:`track` does, before any frame."""
+    kept). The model as :func:`load_engine` loads it, or ``engine`` (``input_size`` as in :func:`track`);
+    ``options``: :class:`StreamOptions` keywords (``det_thresh``, ...). Raises as :func:`track` does, before any
+    frame."""
     _check_options(options)
-    stream_options = StreamOptions(fps=fps, **options)
+    stream_options = StreamOptions(fps=fps, input_size=parse_size(input_size), **options)
     if engine is None:
         engine = load_engine(weights, device=device, precision=precision, input_size=input_size,
                              calibration=calibration)

@@ -138,3 +138,13 @@ def test_frames_pushed_one_at_a_time_track_as_the_clip_and_a_bad_one_costs_nothi
     np.testing.assert_allclose(_rows(iter(frames)), command_rows, atol=0.011)
     with pytest.raises(TypeError, match="unknown stream option"):
         gsdt_core.stream_tracker(engine=engine, treshold=0.5)
+
+
+def test_a_fixed_input_size_is_the_streams_own_with_a_loaded_engine(engine: Engine) -> None:
+    with gsdt_core.track(SAMPLE, engine=engine, input_size="512x384") as stream:
+        next(stream)
+        assert stream.state.input_size == (512, 384)
+    assert gsdt_core.stream_tracker(engine=engine, input_size=(384, 288)).state.input_size == (384, 288)
+    with gsdt_core.track(SAMPLE, engine=engine) as stream:  # auto: the engine's policy, the model's size at first
+        next(stream)
+        assert stream.state.input_size == (engine.config.input_width, engine.config.input_height)
