@@ -10,6 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING
 
 from fastapi import FastAPI
+from starlette.types import ASGIApp
 
 from service.cors import ServiceCorsMiddleware
 from service.decoding import ImageLimits
@@ -58,6 +59,20 @@ async def _watch_store(sessions_: SessionManager, store: RedisStore, interval_s:
             written = await sessions_.resync()
             log.info("session store back: %d snapshots written again", written)
         await store.refresh_ttl(sessions_.busy_ids())
+
+
+class ServiceApp(FastAPI):
+    """FastAPI with the request id and CORS outside Starlette's error middleware (which FastAPI puts outside
+    every ``add_middleware``): so the 500 of an unexpected exception carries ``X-Request-ID`` and the CORS
+    headers like every other response, and the server's log line of that exception has its request id."""
+
+    cors_origins: tuple[str, ...] = ()  # GSDT_CORS_ORIGINS; empty: no CORS middleware
+
+    def build_middleware_stack(self) -> ASGIApp:
+        app = super().build_middleware_stack()  # ServerErrorMiddleware -> ... -> ExceptionMiddleware -> routes
+        if self.cors_origins:
+            app = ServiceCorsMiddleware(app, self.cors_origins)
+        return RequestIdMiddleware(app)
 
 
 def create_app(
@@ -165,7 +180,7 @@ def create_app(
             if store is not None:
                 await store.close()
 
-    app = FastAPI(
+    app = ServiceApp(
         title="GSDT tracking service",
         version="1",
         description=API_DESCRIPTION,
@@ -179,9 +194,7 @@ def create_app(
     app.state.runtime = None
     app.state.metrics = None
     install_error_handlers(app)
-    if settings.cors_origins:
-        app.add_middleware(ServiceCorsMiddleware, origins=settings.cors_origins)
-    app.add_middleware(RequestIdMiddleware)  # outermost: every response has the id, CORS preflights too
+    app.cors_origins = settings.cors_origins
     for module in (health, sessions, frames, stream, metrics, docs, viewer):
         app.include_router(module.router)
     return app

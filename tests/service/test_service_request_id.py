@@ -3,10 +3,15 @@ new one, errors included."""
 
 from __future__ import annotations
 
+import json
 import re
 
 import httpx
+import pytest
 from websockets.sync.client import connect
+
+from gsdt_core.pipeline import Engine
+from service.settings import Settings
 
 from service_helpers import LiveServer
 
@@ -30,3 +35,23 @@ def test_each_response_has_an_id_the_clients_when_usable(server: LiveServer, tud
         assert ws.response is not None and ws.response.headers["x-request-id"] == "ws-7"
         ws.send(tud_jpegs[0])
         assert '"frame_index":1' in str(ws.recv(timeout=60)).replace(" ", "")
+
+
+def test_an_unexpected_error_carries_the_id_and_the_cors_headers(engine: Engine,
+                                                                  capfd: pytest.CaptureFixture[str]) -> None:
+    live = LiveServer(Settings(cors_origins="http://app.example", log_format="json"), engine)
+
+    def boom() -> None:
+        raise RuntimeError("a bug")
+
+    live.app.add_api_route("/boom", boom)  # a route with a bug, to reach Starlette's outermost error handler
+    with live, httpx.Client(base_url=live.url) as http:
+        response = http.get("/boom", headers={"X-Request-ID": "bug-1", "Origin": "http://app.example"})
+        assert response.status_code == 500 and response.json()["error"] == "internal"
+        assert response.headers["x-request-id"] == "bug-1"
+        assert response.headers["access-control-allow-origin"] == "http://app.example"
+        assert http.get("/healthz").status_code == 200  # the server carries on, on the same connection
+    logged = [json.loads(line) for line in capfd.readouterr().err.splitlines() if line.startswith("{")]
+    errors = [line for line in logged if line["level"] == "error"]
+    assert len(errors) == 1 and errors[0]["request_id"] == "bug-1", logged
+    assert "GET /boom" in errors[0]["message"] and "RuntimeError: a bug" in errors[0]["exception"]
