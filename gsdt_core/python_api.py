@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from gsdt_core.io.sources import ArraySource, FrameSource, as_bgr_image, open_source
+from gsdt_core.io.sources import ArraySource, FrameSource, as_bgr_image, open_source, source_kind
 from gsdt_core.offline import TrackedFrame, track_frames
 from gsdt_core.pipeline import AUTO_SIZE, Engine, StreamOptions, StreamState
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, parse_precision_mode
@@ -69,16 +69,20 @@ def load_engine(weights: str | Path | None = None, *, device: str = "cpu",
     return engine
 
 
-def _frame_source(source: Source, fps: float | None, timeout_s: float) -> tuple[FrameSource, bool]:
+def _frame_source(source: Source, fps: float | None, timeout_s: float, realtime: bool) -> tuple[FrameSource, bool]:
     """The source to read and whether :func:`track` opened it (and so closes it)."""
-    if isinstance(source, FrameSource):
-        return source, False
     if isinstance(source, bool):  # a bool is an int: not a camera
         raise TypeError(f"source: expected a path, URL, camera index, FrameSource or images, got {source!r}")
     if isinstance(source, int):
         source = str(source)
+    if realtime and not (isinstance(source, str | Path) and source_kind(source).live):
+        what = source_kind(source).value if isinstance(source, str | Path) else type(source).__name__
+        raise ValueError(f"realtime is for stream URLs and cameras, whose frames come whether or not they are "
+                         f"taken; {source} is a {what}, whose frames are all tracked")
+    if isinstance(source, FrameSource):
+        return source, False
     if isinstance(source, str | Path):
-        return open_source(source, open_timeout_s=timeout_s, read_timeout_s=timeout_s), True
+        return open_source(source, open_timeout_s=timeout_s, read_timeout_s=timeout_s, latest_only=realtime), True
     if isinstance(source, np.ndarray) and (source.ndim == 2 or (source.ndim == 3 and source.shape[2] == 3)):
         return ArraySource([source], fps=fps, name="image"), True
     if isinstance(source, Iterable):
@@ -136,7 +140,7 @@ class TrackStream(Iterator[TrackedFrame]):
 def track(source: Source, weights: str | Path | None = None, *, engine: Engine | None = None,
           device: str = "cpu", precision: str = DEFAULT_PRECISION_MODE,
           input_size: str | tuple[int, int] = AUTO_SIZE, calibration: str | Path | None = None,
-          fps: float | None = None, timeout_s: float = 10.0, **options: Any) -> TrackStream:
+          fps: float | None = None, timeout_s: float = 10.0, realtime: bool = False, **options: Any) -> TrackStream:
     """Track ``source`` frame by frame: ``for frame in track(source)`` gives a :class:`TrackedFrame` per frame,
     in order (``frame.frame_index`` from 1, ``frame.image`` BGR ``[H, W, 3]``, ``frame.tracks``: ``track_id``,
     ``box`` x1, y1, x2, y2 in the image's pixels, ``score``, ``state``; ``frame.plot()``).
@@ -150,13 +154,15 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
             ``"auto"`` the engine's policy).
         fps: the frame rate (default: the source's, else 30): how long a lost track is kept.
         timeout_s: a stream or camera: seconds to wait for it to open and for each frame.
+        realtime: a stream or camera: track the newest frame, skipping those that came while the tracker was
+            busy (as ``gsdt track --realtime``; frame numbers are the received ones, with gaps).
         options: per-stream options of :class:`StreamOptions` (``det_thresh``, ``high_thresh``, ``layer``...).
 
     A path where nothing is, a stream that does not open, weights that do not load or an unknown option fail
     here, before the first frame; an image that is not BGR uint8 fails at its frame.
     """
     _check_options(options)
-    frames, owned = _frame_source(source, fps, timeout_s)
+    frames, owned = _frame_source(source, fps, timeout_s, realtime)
     try:
         stream_options = StreamOptions(fps=fps or frames.fps or 30.0, input_size=parse_size(input_size), **options)
         if engine is None:

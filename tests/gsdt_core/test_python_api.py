@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from media_server import MediaServer
 
 import gsdt_core
 from gsdt_core.io.mot import read_mot_rows
@@ -148,3 +149,16 @@ def test_a_fixed_input_size_is_the_streams_own_with_a_loaded_engine(engine: Engi
     with gsdt_core.track(SAMPLE, engine=engine) as stream:  # auto: the engine's policy, the model's size at first
         next(stream)
         assert stream.state.input_size == (engine.config.input_width, engine.config.input_height)
+
+
+def test_realtime_takes_the_newest_frame_of_a_live_stream(engine: Engine) -> None:
+    jpegs = [p.read_bytes() for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    with MediaServer(SAMPLE, jpegs, fps=500.0) as server:  # far faster than the tracker
+        with gsdt_core.track(server.live_url, engine=engine, realtime=True, fps=25) as stream:
+            frames = [frame for _, frame in zip(range(8), stream, strict=False)]
+            skipped = stream.source.skipped  # type: ignore[attr-defined]
+    indices = [f.frame_index for f in frames]
+    assert indices == sorted(set(indices)) and indices[-1] > len(indices)  # received numbers, with gaps
+    assert skipped >= indices[-1] - len(indices)
+    with pytest.raises(ValueError, match="realtime is for stream URLs and cameras.*is a mot-sequence"):
+        gsdt_core.track(SAMPLE, engine=engine, realtime=True)
