@@ -21,7 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from gsdt_core.io.sources import ArraySource, FrameSource, as_bgr_image, open_source, source_kind
+from gsdt_core.io.sources import (
+    ArraySource,
+    FrameSource,
+    StridedSource,
+    as_bgr_image,
+    open_source,
+    source_kind,
+)
 from gsdt_core.offline import TrackedFrame, track_frames
 from gsdt_core.pipeline import AUTO_SIZE, Engine, StreamOptions, StreamState
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, parse_precision_mode
@@ -140,7 +147,8 @@ class TrackStream(Iterator[TrackedFrame]):
 def track(source: Source, weights: str | Path | None = None, *, engine: Engine | None = None,
           device: str = "cpu", precision: str = DEFAULT_PRECISION_MODE,
           input_size: str | tuple[int, int] = AUTO_SIZE, calibration: str | Path | None = None,
-          fps: float | None = None, timeout_s: float = 10.0, realtime: bool = False, **options: Any) -> TrackStream:
+          fps: float | None = None, timeout_s: float = 10.0, realtime: bool = False, vid_stride: int = 1,
+          **options: Any) -> TrackStream:
     """Track ``source`` frame by frame: ``for frame in track(source)`` gives a :class:`TrackedFrame` per frame,
     in order (``frame.frame_index`` from 1, ``frame.image`` BGR ``[H, W, 3]``, ``frame.tracks``: ``track_id``,
     ``box`` x1, y1, x2, y2 in the image's pixels, ``score``, ``state``; ``frame.plot()``).
@@ -156,6 +164,8 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
         timeout_s: a stream or camera: seconds to wait for it to open and for each frame.
         realtime: a stream or camera: track the newest frame, skipping those that came while the tracker was
             busy (as ``gsdt track --realtime``; frame numbers are the received ones, with gaps).
+        vid_stride: a file, folder, sequence or images: track frames 1, 1 + N, 1 + 2N, ... only (as ``gsdt
+            track --vid-stride``; their own numbers; the tracker runs at ``fps`` / N).
         options: per-stream options of :class:`StreamOptions` (``det_thresh``, ``high_thresh``, ``layer``...).
 
     A path where nothing is, a stream that does not open, weights that do not load or an unknown option fail
@@ -164,7 +174,10 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
     _check_options(options)
     frames, owned = _frame_source(source, fps, timeout_s, realtime)
     try:
-        stream_options = StreamOptions(fps=fps or frames.fps or 30.0, input_size=parse_size(input_size), **options)
+        if vid_stride != 1:
+            frames = StridedSource(frames, vid_stride)
+        rate = fps / vid_stride if fps else frames.fps or 30.0 / vid_stride  # the rate of the frames tracked
+        stream_options = StreamOptions(fps=rate, input_size=parse_size(input_size), **options)
         if engine is None:
             engine = load_engine(weights, device=device, precision=precision, input_size=input_size,
                                  calibration=calibration)

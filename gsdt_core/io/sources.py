@@ -162,6 +162,14 @@ class FrameSource(ABC):
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(frame_index, image)`` from the first frame; ``frame_index`` counts from 1."""
 
+    def frames(self, stride: int = 1) -> Iterator[tuple[int, np.ndarray]]:
+        """Frames ``1, 1 + stride, 1 + 2 * stride, ...`` with their own numbers. Here every frame is read and the
+        others dropped; a source that can skip a frame without decoding it (image files, a video's ``grab``)
+        does so."""
+        for index, image in self:
+            if (index - 1) % stride == 0:
+                yield index, image
+
     def close(self) -> None:  # noqa: B027 - an optional hook: sources that hold nothing inherit the no-op
         """Release held resources (a video capture); harmless to call twice."""
 
@@ -201,8 +209,11 @@ class ImageFolderSource(FrameSource):
         self.num_frames = len(self.files)
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
-        for index, file in enumerate(self.files, start=1):
-            yield index, _read_image(file)
+        return self.frames()
+
+    def frames(self, stride: int = 1) -> Iterator[tuple[int, np.ndarray]]:
+        for index in range(1, len(self.files) + 1, stride):  # the files in between are not read
+            yield index, _read_image(self.files[index - 1])
 
 
 class MotSequenceSource(FrameSource):
@@ -249,8 +260,12 @@ class MotSequenceSource(FrameSource):
         self.num_frames = len(self.files)
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        return self.frames()
+
+    def frames(self, stride: int = 1) -> Iterator[tuple[int, np.ndarray]]:
         expected = (self.info.im_height, self.info.im_width)
-        for index, file in enumerate(self.files, start=1):
+        for index in range(1, len(self.files) + 1, stride):  # the files in between are not read
+            file = self.files[index - 1]
             image = _read_image(file)
             if None not in expected and image.shape[:2] != expected:
                 raise ValueError(
@@ -292,12 +307,20 @@ class VideoFileSource(FrameSource):
         return capture
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        return self.frames()
+
+    def frames(self, stride: int = 1) -> Iterator[tuple[int, np.ndarray]]:
         if self._capture is None:
             raise ValueError(f"expected an open source, {self.path} is already closed")
         self._capture.release()  # rewind by reopening: seeking is unreliable for some codecs
         self._capture = self._open()
         index = 0
         while self._capture is not None:
+            if index % stride:  # a frame in between: demuxed and decoded (its successors need it), not converted
+                if not self._capture.grab():
+                    return
+                index += 1
+                continue
             ok, image = self._capture.read()
             if not ok:
                 return
@@ -329,6 +352,34 @@ class ArraySource(FrameSource):
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         for index, image in enumerate(self._frames, start=1):
             yield index, as_bgr_image(image, index)
+
+
+class StridedSource(FrameSource):
+    """Every ``stride``-th frame of a file, folder or sequence: frames ``1, 1 + stride, ...`` with their own
+    numbers (``gsdt track --vid-stride``); ``fps`` is the source's divided by ``stride`` (the rate the tracker
+    sees). Closing it closes the source.
+
+    Raises ValueError for a stride below 1, or for a live source (whose frames come as they are made: take the
+    newest with ``latest_only`` instead)."""
+
+    def __init__(self, source: FrameSource, stride: int) -> None:
+        if stride < 1:
+            raise ValueError(f"stride: expected a whole number of at least 1, got {stride}")
+        if source.live:
+            raise ValueError(f"stride is for files, folders and sequences; {source.name} is live (a stream or "
+                             "camera): track its newest frames instead (realtime)")
+        self.source = source
+        self.stride = stride
+        self.path = source.path
+        self.name = source.name
+        self.fps = source.fps / stride if source.fps else None
+        self.num_frames = -(-source.num_frames // stride) if source.num_frames is not None else None
+
+    def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
+        return self.source.frames(self.stride)
+
+    def close(self) -> None:
+        self.source.close()
 
 
 def as_bgr_image(image: object, frame_index: int) -> np.ndarray:

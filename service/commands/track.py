@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -70,8 +71,31 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime", action="store_true",
                    help="stream/camera: track the newest frame, skipping those that came while the tracker was busy "
                    "(keeps up with a source faster than the tracker; rows keep the received frame numbers, with gaps)")
+    p.add_argument("--vid-stride", type=_stride, default=1, metavar="N",
+                   help="file, folder or sequence: track every N-th frame (1, 1+N, 1+2N, ...; rows keep the "
+                   "source's frame numbers; the tracker runs at the source's rate / N; --eval scores those frames)")
     p.add_argument("--quiet", action="store_true", help="no progress")
     p.set_defaults(run=run)
+
+
+def _stride(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {value}")
+    return value
+
+
+def strided_ground_truth(gt: Path, stride: int, folder: Path) -> Path:
+    """``gt``'s rows of frames ``1, 1 + stride, ...`` only (the frames ``--vid-stride`` tracks), written to
+    ``folder/gt.txt``: the frames in between would otherwise count as missed."""
+    kept = [line for line in gt.read_text().splitlines()
+            if line.strip() and (int(float(line.replace(",", " ").split()[0])) - 1) % stride == 0]
+    out = folder / "gt.txt"
+    out.write_text("\n".join(kept) + "\n")
+    return out
 
 
 def next_run_dir(project: Path, name: str) -> Path:
@@ -99,7 +123,7 @@ def _refuse_existing(path: Path, what: str, exist_ok: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gsdt_core.io.sources import SourceKind, open_source, source_kind
+    from gsdt_core.io.sources import SourceKind, StridedSource, open_source, source_kind
     from gsdt_core.io.video import check_video_output
     from service.commands.info import parse_input_size
 
@@ -114,6 +138,9 @@ def run(args: argparse.Namespace) -> int:
         gt = Path(args.source) / "gt" / "gt.txt" if args.eval == AUTO else Path(args.eval)
         if not gt.is_file():
             raise FileNotFoundError(f"--eval: expected a ground-truth file at {gt}, found none")
+    if args.vid_stride > 1 and kind.live:
+        raise ValueError(f"--vid-stride is for files, folders and sequences; {args.source} is a {kind.value}, whose "
+                         "frames come as they are made: --realtime tracks the newest of them instead")
     if args.realtime and not kind.live:
         raise ValueError(f"--realtime is for streams and cameras; {args.source} is a {kind.value}, whose frames are "
                          "all tracked")
@@ -126,7 +153,8 @@ def run(args: argparse.Namespace) -> int:
         check_video_output(f"video{DEFAULT_VIDEO_EXTENSION}")
 
     with open_source(args.source, open_timeout_s=args.timeout, read_timeout_s=args.timeout,
-                     latest_only=args.realtime) as source:
+                     latest_only=args.realtime) as opened:
+        source = StridedSource(opened, args.vid_stride) if args.vid_stride > 1 else opened
         if args.output is not None:
             output: Path = args.output
         else:
@@ -161,7 +189,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     print(f"gsdt track: model {engine.weights_description}; input {engine.config.input_width}x"
           f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device} (ready in "
           f"{ready_s:.1f} s); source {source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
-    fps = args.fps or source.fps or 30.0
+    stride = args.vid_stride
+    fps = args.fps / stride if args.fps else source.fps or 30.0 / stride  # the rate of the frames tracked
     options = StreamOptions(fps=fps, layer=args.layer, **threshold_options(args))
     previous = signal.getsignal(signal.SIGTERM)
     if threading.current_thread() is threading.main_thread():
@@ -180,7 +209,9 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
         w, h = summary.input_size
         print(f"gsdt track: input size auto: {w}x{h} from frame {summary.input_size_chosen_at} on (the median "
               "height of the first people: tracked, or seen whole at the smallest size)", file=sys.stderr)
-    print(f"gsdt track: {summary.frames} frames, {summary.rows} rows, {summary.unique_ids} ids, "
+    tracked = f"{summary.frames} frames" + (f" (1 in {stride}: {summary.fps * stride:.1f} source frames/s)"
+                                            if stride > 1 else "")
+    print(f"gsdt track: {tracked}, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
                                            else ""), file=sys.stderr)
     print(f"gsdt track: results -> {output}", file=sys.stderr)
@@ -189,6 +220,10 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     if gt is not None and not summary.interrupted:
         from gsdt_core.evaluation import evaluate
 
-        report = evaluate(gt, output)
+        if stride > 1:
+            with tempfile.TemporaryDirectory() as folder:
+                report = evaluate(strided_ground_truth(gt, stride, Path(folder)), output)
+        else:
+            report = evaluate(gt, output)
         print(report.format_table())
     return 130 if summary.interrupted and not live else 0

@@ -162,3 +162,13 @@ def test_realtime_takes_the_newest_frame_of_a_live_stream(engine: Engine) -> Non
     assert skipped >= indices[-1] - len(indices)
     with pytest.raises(ValueError, match="realtime is for stream URLs and cameras.*is a mot-sequence"):
         gsdt_core.track(SAMPLE, engine=engine, realtime=True)
+
+
+def test_vid_stride_tracks_every_nth_frame_at_the_rate_they_come(engine: Engine) -> None:
+    with gsdt_core.track(SAMPLE, engine=engine, vid_stride=2) as stream:
+        frames = list(stream)
+        assert stream.state.options.fps == pytest.approx(MotSequenceSource(SAMPLE).fps / 2)  # type: ignore
+    assert [f.frame_index for f in frames] == list(range(1, 40, 2))
+    images = [cv2.imread(str(p)) for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    same = list(gsdt_core.track(images, engine=engine, fps=25, vid_stride=2))
+    np.testing.assert_array_equal(_rows(iter(same)), _rows(iter(frames)))

@@ -20,6 +20,7 @@ from gsdt_core.io.sources import (
     MotSequenceSource,
     SourceKind,
     SourceOpenError,
+    StridedSource,
     VideoFileSource,
     open_source,
     source_kind,
@@ -343,3 +344,32 @@ def test_latest_only_skips_the_frames_that_came_while_the_consumer_was_busy(tmp_
                     break
                 time.sleep(0.3)
         assert every == [1, 2, 3]
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_a_stride_gives_every_nth_frame_of_each_kind_with_its_own_number(tmp_path: Path, stride: int) -> None:
+    video = tmp_path / "clip.mp4"
+    _write_video(video, num_frames=8, fps=10.0)
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for k, path in enumerate(_tud_frames()[:7], start=1):
+        shutil.copy(path, folder / f"{k}.jpg")
+    for source in (MotSequenceSource(MOT17_05), ImageFolderSource(folder, fps=14.0), VideoFileSource(video)):
+        everything = list(source)
+        strided = StridedSource(source, stride)
+        got = list(strided)
+        assert [i for i, _ in got] == list(range(1, len(everything) + 1, stride)), source
+        for (index, image), (_, same) in zip(got, everything[::stride], strict=True):
+            assert np.array_equal(image, same), (source, index)  # the frame itself, not a neighbour
+        assert strided.num_frames == len(got) and strided.fps == pytest.approx(source.fps / stride)  # type: ignore
+        assert strided.name == source.name
+        strided.close()
+
+
+def test_a_stride_is_refused_below_1_and_for_a_live_source(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="at least 1, got 0"):
+        StridedSource(MotSequenceSource(MOT17_05), 0)
+    jpegs = [f.read_bytes() for f in _tud_frames()]
+    with MediaServer(tmp_path, jpegs) as server, open_source(server.live_url) as source:
+        with pytest.raises(ValueError, match="stride is for files, folders and sequences.*realtime"):
+            StridedSource(source, 2)

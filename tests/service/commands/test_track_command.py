@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 from media_server import MediaServer
 from rtsp_server import RtspServer
@@ -24,6 +25,7 @@ from service.cli import main
 from service_helpers import TUD, sequence_files
 
 REPO = Path(__file__).resolve().parents[3]
+SAMPLE = REPO / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"
 
 
 @pytest.fixture(scope="module")
@@ -202,3 +204,32 @@ def test_eval_without_gt_needs_a_mot_sequence(weights: Path, clip: Path, tmp_pat
     assert code == 2
     assert "--eval without GT needs a MOT sequence folder" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_vid_stride_tracks_every_nth_frame_and_scores_those(weights: Path, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "strided.txt"
+    code = main(["track", str(SAMPLE), "--weights", str(weights), "-o", str(out), "--vid-stride", "3", "--eval",
+                 "--quiet"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    frames = set(read_mot_results(out).frames.tolist())
+    assert frames and frames <= set(range(1, 40, 3)), frames  # the source's own numbers: 1, 4, 7, ...
+    assert "13 frames (1 in 3" in captured.err
+    assert "HOTA" in captured.out and "COMBINED" in captured.out
+    # scored on the tracked frames only: every ground-truth box there is found or missed, none of the others
+    row = next(line for line in captured.out.splitlines() if line.startswith("COMBINED")).split()
+    header = next(line for line in captured.out.splitlines() if "HOTA" in line).split()
+    gt_frames = read_mot_results(SAMPLE / "gt" / "gt.txt").frames
+    in_tracked = int(np.isin(gt_frames, list(range(1, 40, 3))).sum())
+    tp_plus_fn = round(float(row[header.index("Rcll")]) / 100 * in_tracked) + int(row[header.index("FN")])
+    assert 0 < in_tracked < len(gt_frames) and tp_plus_fn == in_tracked, captured.out
+
+
+def test_vid_stride_is_refused_for_a_live_source_before_the_model(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["track", "rtsp://127.0.0.1:9/none", "--vid-stride", "2", "-o", str(tmp_path / "x.txt")])
+    assert code == 2 and "--vid-stride is for files, folders and sequences" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # argparse: "expected a whole number of at least 1, got 0"
+        main(["track", str(SAMPLE), "--vid-stride", "0"])
+    assert "expected a whole number of at least 1, got 0" in capsys.readouterr().err
