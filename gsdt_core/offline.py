@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from gsdt_core.io.jsonl import JsonlResultWriter
 from gsdt_core.io.mot import MotResultWriter
 from gsdt_core.io.sources import FrameSource
 from gsdt_core.io.video import AnnotatedVideoWriter
@@ -204,17 +205,19 @@ def track_frames(engine: Engine, source: FrameSource, state: StreamState) -> Gen
 def track_source(engine: Engine, source: FrameSource, output: Path, options: StreamOptions,
                  save_video: Path | None = None, progress: bool = True,
                  on_result: Callable[[FrameResult], None] | None = None,
-                 stop_on_interrupt: bool = False) -> TrackingSummary:
+                 stop_on_interrupt: bool = False, save_json: Path | None = None) -> TrackingSummary:
     """Track every frame of ``source`` in order, writing MOT rows ``frame,id,left,top,width,height,score,-1,-1,-1``.
 
     Frame numbers in the file are the source's own (from 1). ``save_video`` also writes each frame with its boxes
     and ids drawn, with the codec its extension names (:mod:`gsdt_core.io.video`; checked before the first
-    frame). With ``stop_on_interrupt``, Ctrl-C (KeyboardInterrupt) ends the loop instead of propagating: the
-    rows and the video hold every frame tracked so far, whole, the summary counts those frames and says
+    frame). ``save_json`` also writes a JSON line per frame (:mod:`gsdt_core.io.jsonl`). With
+    ``stop_on_interrupt``, Ctrl-C (KeyboardInterrupt) ends the loop instead of propagating: the rows, the JSON
+    lines and the video hold every frame tracked so far, whole, the summary counts those frames and says
     ``interrupted`` (SIGINT and SIGTERM are held while a frame is written, so a stop never splits one).
     """
     state = engine.new_stream(options)
     video = AnnotatedVideoWriter(save_video, options.fps) if save_video is not None else None
+    json_lines = JsonlResultWriter(save_json) if save_json is not None else None
     ids: set[int] = set()
     interrupted = False
     chosen_at: int | None = None
@@ -236,8 +239,15 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                         writer.write_frame(frame_index, np.array([t.track_id for t in result.tracks],
                                                                  dtype=np.int64),
                                            ltwh, np.array([t.score for t in result.tracks]))
+                        if json_lines is not None:
+                            json_lines.write_frame(frame_index, [t.track_id for t in result.tracks],
+                                                   [t.box for t in result.tracks],
+                                                   [t.score for t in result.tracks],
+                                                   [t.state for t in result.tracks])
                         if source.live:
                             writer.flush()  # a live run has no end to wait for: its rows are readable as they come
+                            if json_lines is not None:
+                                json_lines.flush()
                         ids.update(t.track_id for t in result.tracks)
                         if video is not None:
                             video.write(draw_tracks(image, result))
@@ -254,6 +264,8 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
         bar.close()
         if video is not None:
             video.close()
+        if json_lines is not None:
+            json_lines.close()
     return TrackingSummary(frames=bar.frames, rows=rows, seconds=time.perf_counter() - start, unique_ids=len(ids),
                            interrupted=interrupted, input_size=engine.input_size_of(state),
                            input_size_chosen_at=chosen_at)

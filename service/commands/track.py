@@ -64,6 +64,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="also write a video with boxes and ids; the extension picks the codec: .webm VP8 (plays in "
                    "every browser; the default, next to the results), .mp4 H.264 (where this OpenCV can encode "
                    "it), .mkv VP8, .avi MJPG")
+    p.add_argument("--save-json", nargs="?", const=AUTO, default=None, metavar="OUT.jsonl",
+                   help="also write a JSON line per frame tracked, frames without tracks included: frame_index and "
+                   "tracks (track_id, box x1,y1,x2,y2, score, state: the service's result fields); default path: "
+                   "next to the results")
     p.add_argument("--eval", nargs="?", const=AUTO, default=None, metavar="GT",
                    help="score the result against ground truth (default: SOURCE/gt/gt.txt of a MOT sequence)")
     p.add_argument("--timeout", type=float, default=10.0,
@@ -146,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
                          "all tracked")
     if args.output is not None:
         _refuse_existing(args.output, "the result file", args.exist_ok)
+    if args.save_json not in (None, AUTO):
+        _refuse_existing(Path(args.save_json), "the JSON lines file", args.exist_ok)
     if args.save_video not in (None, AUTO):
         _refuse_existing(Path(args.save_video), "the video", args.exist_ok)
         check_video_output(args.save_video)
@@ -165,12 +171,19 @@ def run(args: argparse.Namespace) -> int:
             _refuse_existing(video, "the video", args.exist_ok)
         elif args.save_video is not None:
             video = Path(args.save_video)
-        return _track(args, source, output, video, gt, size)
+        json_lines: Path | None = None
+        if args.save_json == AUTO:
+            json_lines = output.with_suffix(".jsonl")
+            _refuse_existing(json_lines, "the JSON lines file", args.exist_ok)
+        elif args.save_json is not None:
+            json_lines = Path(args.save_json)
+        return _track(args, source, output, video, gt, size, json_lines)
 
 
 def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: Path | None, gt: Path | None,
-           size: tuple[int, int] | None) -> int:
-    """Load the model, track ``source`` into ``output`` (and ``video``), print where, score against ``gt``.
+           size: tuple[int, int] | None, json_lines: Path | None = None) -> int:
+    """Load the model, track ``source`` into ``output`` (and ``video``, ``json_lines``), print where, score
+    against ``gt``.
 
     Returns the exit code: 0, or 130 when Ctrl-C stopped a source that has an end (a live one ends so)."""
     from gsdt_core.io.sources import LiveSource
@@ -197,7 +210,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
         signal.signal(signal.SIGTERM, _stop)  # SIGTERM (docker stop, systemd, kill) stops as Ctrl-C does
     try:
         summary = track_source(engine, source, output, options, video, progress=not args.quiet,
-                               stop_on_interrupt=True)
+                               stop_on_interrupt=True, save_json=json_lines)
     finally:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, previous)
@@ -215,6 +228,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
                                            else ""), file=sys.stderr)
     print(f"gsdt track: results -> {output}", file=sys.stderr)
+    if json_lines is not None:
+        print(f"gsdt track: JSON lines -> {json_lines}", file=sys.stderr)
     if video is not None:
         print(f"gsdt track: video -> {video}", file=sys.stderr)
     if gt is not None and not summary.interrupted:

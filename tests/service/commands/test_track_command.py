@@ -6,6 +6,7 @@ every run is the real command, in process or as a real ``gsdt`` process.
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -233,3 +234,29 @@ def test_vid_stride_is_refused_for_a_live_source_before_the_model(tmp_path: Path
     with pytest.raises(SystemExit):  # argparse: "expected a whole number of at least 1, got 0"
         main(["track", str(SAMPLE), "--vid-stride", "0"])
     assert "expected a whole number of at least 1, got 0" in capsys.readouterr().err
+
+
+def test_save_json_has_a_line_per_frame_with_the_rows_tracks(weights: Path, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "rows.txt"
+    code = main(["track", str(SAMPLE), "--weights", str(weights), "-o", str(out), "--save-json", "--quiet",
+                 "--vid-stride", "2"])
+    err = capsys.readouterr().err
+    jsonl = out.with_suffix(".jsonl")
+    assert code == 0 and f"JSON lines -> {jsonl}" in err, err
+    lines = [json.loads(line) for line in jsonl.read_text().splitlines()]
+    assert [line["frame_index"] for line in lines] == list(range(1, 40, 2))  # every frame tracked, empty or not
+    rows = read_mot_results(out)
+    for line in lines:
+        here = rows.frames == line["frame_index"]
+        assert sorted(t["track_id"] for t in line["tracks"]) == sorted(rows.ids[here].tolist())
+        for t in line["tracks"]:
+            assert set(t) == {"track_id", "box", "score", "state"} and t["state"] in ("tracked", "lost")
+            x1, y1, x2, y2 = t["box"]
+            k = int(np.flatnonzero(here & (rows.ids == t["track_id"]))[0])
+            np.testing.assert_allclose([x1, y1, x2 - x1, y2 - y1], rows.boxes[k], atol=0.011)
+            assert t["score"] == pytest.approx(float(rows.scores[k]), abs=1e-4)
+    # an existing file is never overwritten silently
+    assert main(["track", str(SAMPLE), "--weights", str(weights), "-o", str(tmp_path / "b.txt"),
+                 "--save-json", str(jsonl), "--quiet"]) == 2
+    assert "the JSON lines file" in capsys.readouterr().err and not (tmp_path / "b.txt").exists()
