@@ -13,18 +13,16 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from types import TracebackType
-from typing import TextIO
+
+from gsdt_core.io.result_file import ResultFile
 
 
-class JsonlResultWriter:
+class JsonlResultWriter(ResultFile):
     """Write one JSON line per frame (a context manager); ``frames_written`` counts them."""
 
     def __init__(self, path: Path | str) -> None:
         """Open (create or truncate) ``path``; its parent folders are created."""
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._handle: TextIO | None = self.path.open("w", encoding="utf-8")
+        super().__init__(path)
         self.frames_written = 0
 
     def write_frame(self, frame_index: int, ids: Sequence[int], boxes_xyxy: Sequence[Sequence[float]],
@@ -32,31 +30,11 @@ class JsonlResultWriter:
         """The line of frame ``frame_index`` (from 1): ``K`` tracks, boxes ``[K, 4]`` x1, y1, x2, y2.
 
         Raises ValueError when the writer is closed or the sequences differ in length."""
-        if self._handle is None:
-            raise ValueError(f"expected an open writer, {self.path} is already closed")
         if not len(ids) == len(boxes_xyxy) == len(scores) == len(states):
             raise ValueError(f"expected ids, boxes, scores and states of one length, got {len(ids)}, "
                              f"{len(boxes_xyxy)}, {len(scores)} and {len(states)}")
         tracks = [{"track_id": int(i), "box": [round(float(v), 2) for v in box], "score": round(float(s), 4),
                    "state": str(state)}
                   for i, box, s, state in zip(ids, boxes_xyxy, scores, states, strict=True)]
-        self._handle.write(json.dumps({"frame_index": int(frame_index), "tracks": tracks},
-                                      separators=(",", ":")) + "\n")
+        self._write(json.dumps({"frame_index": int(frame_index), "tracks": tracks}, separators=(",", ":")) + "\n")
         self.frames_written += 1
-
-    def flush(self) -> None:
-        if self._handle is not None:
-            self._handle.flush()
-
-    def close(self) -> None:
-        """Flush and close the file (calling it twice is harmless)."""
-        if self._handle is not None:
-            self._handle.close()
-            self._handle = None
-
-    def __enter__(self) -> JsonlResultWriter:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 traceback: TracebackType | None) -> None:
-        self.close()

@@ -18,10 +18,10 @@ import re
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from types import TracebackType
-from typing import TextIO
 
 import numpy as np
+
+from gsdt_core.io.result_file import ResultFile
 
 MOT_PEDESTRIAN_CLASS = 1
 
@@ -298,7 +298,7 @@ def format_mot_row(frame: int, track_id: int, box_ltwh: np.ndarray | tuple[float
     return f"{int(frame)},{int(track_id)},{left:.2f},{top:.2f},{width:.2f},{height:.2f},{float(score):.4f},-1,-1,-1"
 
 
-class MotResultWriter:
+class MotResultWriter(ResultFile):
     """Write tracking results frame by frame to a MOTChallenge result file (a context manager).
 
     Example::
@@ -309,9 +309,7 @@ class MotResultWriter:
 
     def __init__(self, path: Path | str) -> None:
         """Open (create or truncate) ``path``; its parent folders are created."""
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._handle: TextIO | None = self.path.open("w", encoding="utf-8")
+        super().__init__(path)
         self.rows_written = 0
 
     def write_frame(self, frame: int, ids: np.ndarray, boxes_ltwh: np.ndarray, scores: np.ndarray) -> None:
@@ -344,27 +342,8 @@ class MotResultWriter:
         rows = zip(ids_arr.tolist(), boxes_arr, scores_arr.tolist(), strict=True)
         lines = [format_mot_row(frame, i, b, s) for i, b, s in rows]
         if lines:
-            self._handle.write("\n".join(lines) + "\n")
+            self._write("\n".join(lines) + "\n")
             self.rows_written += len(lines)
-
-    def flush(self) -> None:
-        """Push the rows written so far to the file (a live source's rows can be read while it runs)."""
-        if self._handle is not None:
-            self._handle.flush()
-
-    def close(self) -> None:
-        """Flush and close the file (calling it twice is harmless)."""
-        if self._handle is not None:
-            self._handle.close()
-            self._handle = None
-
-    def __enter__(self) -> MotResultWriter:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, traceback: TracebackType | None
-    ) -> None:
-        self.close()
 
 
 def write_mot_results(path: Path | str, tracks: MotTracks) -> Path:
