@@ -11,12 +11,13 @@ import time
 from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
-from gsdt_core.io.jsonl import JsonlResultWriter
+from gsdt_core.io.jsonl import JsonlResultWriter, frame_record
 from gsdt_core.io.mot import MotResultWriter
 from gsdt_core.io.sources import FrameSource
 from gsdt_core.io.video import AnnotatedVideoWriter
@@ -187,6 +188,13 @@ class TrackedFrame:
         """A copy of the image with each track's box and id drawn in its colour (:func:`draw_tracks`)."""
         return draw_tracks(self.image, self.result)
 
+    def to_dict(self) -> dict[str, Any]:
+        """The frame as ``gsdt track --save-json`` writes its line (:func:`gsdt_core.io.jsonl.frame_record`):
+        ``{"frame_index": ..., "tracks": [{"track_id", "box": [x1, y1, x2, y2], "score", "state"}]}``."""
+        tracks = self.result.tracks
+        return frame_record(self.frame_index, [t.track_id for t in tracks], [t.box for t in tracks],
+                            [t.score for t in tracks], [t.state for t in tracks])
+
 
 def track_frames(engine: Engine, source: FrameSource, state: StreamState) -> Generator[TrackedFrame, None, None]:
     """Every frame of ``source`` through ``state``'s stream, in order, as it is tracked: a file's frames read and
@@ -240,10 +248,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                                                                  dtype=np.int64),
                                            ltwh, np.array([t.score for t in result.tracks]))
                         if json_lines is not None:
-                            json_lines.write_frame(frame_index, [t.track_id for t in result.tracks],
-                                                   [t.box for t in result.tracks],
-                                                   [t.score for t in result.tracks],
-                                                   [t.state for t in result.tracks])
+                            json_lines.write_record(frame.to_dict())
                         if source.live:
                             writer.flush()  # a live run has no end to wait for: its rows are readable as they come
                             if json_lines is not None:

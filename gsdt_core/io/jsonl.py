@@ -13,8 +13,19 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from gsdt_core.io.result_file import ResultFile
+
+
+def frame_record(frame_index: int, ids: Sequence[int], boxes_xyxy: Sequence[Sequence[float]],
+                 scores: Sequence[float], states: Sequence[str]) -> dict[str, Any]:
+    """One frame's line as a dict: ``{"frame_index": ..., "tracks": [{"track_id", "box", "score", "state"}]}``
+    (boxes ``[K, 4]`` x1, y1, x2, y2 rounded to 2 decimals, scores to 4)."""
+    tracks = [{"track_id": int(i), "box": [round(float(v), 2) for v in box], "score": round(float(s), 4),
+               "state": str(state)}
+              for i, box, s, state in zip(ids, boxes_xyxy, scores, states, strict=True)]
+    return {"frame_index": int(frame_index), "tracks": tracks}
 
 
 class JsonlResultWriter(ResultFile):
@@ -33,8 +44,9 @@ class JsonlResultWriter(ResultFile):
         if not len(ids) == len(boxes_xyxy) == len(scores) == len(states):
             raise ValueError(f"expected ids, boxes, scores and states of one length, got {len(ids)}, "
                              f"{len(boxes_xyxy)}, {len(scores)} and {len(states)}")
-        tracks = [{"track_id": int(i), "box": [round(float(v), 2) for v in box], "score": round(float(s), 4),
-                   "state": str(state)}
-                  for i, box, s, state in zip(ids, boxes_xyxy, scores, states, strict=True)]
-        self._write(json.dumps({"frame_index": int(frame_index), "tracks": tracks}, separators=(",", ":")) + "\n")
+        self.write_record(frame_record(frame_index, ids, boxes_xyxy, scores, states))
+
+    def write_record(self, record: dict[str, Any]) -> None:
+        """A line already made by :func:`frame_record` (or ``TrackedFrame.to_dict``)."""
+        self._write(json.dumps(record, separators=(",", ":")) + "\n")
         self.frames_written += 1

@@ -3,6 +3,7 @@ the caller holds; bad input fails before the first frame, or at the frame that i
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -39,19 +40,32 @@ def _rows(frames: Iterator[TrackedFrame]) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def command_rows(tmp_path_factory: pytest.TempPathFactory) -> np.ndarray:
-    """``gsdt track SAMPLE`` at its defaults, run as a user runs it."""
+def command_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``gsdt track SAMPLE --save-json`` at its defaults, run as a user runs it: the result file's path."""
     out = tmp_path_factory.mktemp("track") / "rows.txt"
-    done = subprocess.run([sys.executable, "-m", "service.cli", "track", str(SAMPLE), "-o", str(out), "--quiet"],
-                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    done = subprocess.run([sys.executable, "-m", "service.cli", "track", str(SAMPLE), "-o", str(out), "--quiet",
+                           "--save-json"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    return read_mot_rows(out)[:, :7]
+    return out
 
 
-def test_tracking_a_path_in_process_gives_the_rows_of_gsdt_track(engine: Engine, command_rows: np.ndarray) -> None:
-    rows = _rows(gsdt_core.track(SAMPLE, engine=engine))
+@pytest.fixture(scope="module")
+def command_rows(command_run: Path) -> np.ndarray:
+    return read_mot_rows(command_run)[:, :7]
+
+
+def test_tracking_a_path_in_process_gives_the_rows_of_gsdt_track(engine: Engine, command_rows: np.ndarray,
+                                                                  command_run: Path) -> None:
+    frames = list(gsdt_core.track(SAMPLE, engine=engine))
+    rows = _rows(iter(frames))
     assert len(rows) > 100 and len(np.unique(rows[:, 1])) >= 3  # people are tracked over the clip
     np.testing.assert_allclose(rows, command_rows, atol=0.011)
+    lines = [json.loads(line) for line in command_run.with_suffix(".jsonl").read_text().splitlines()]
+    records = [frame.to_dict() for frame in frames]  # --save-json's lines
+    assert [(r["frame_index"], [(t["track_id"], t["state"]) for t in r["tracks"]]) for r in records] == \
+        [(r["frame_index"], [(t["track_id"], t["state"]) for t in r["tracks"]]) for r in lines]
+    numbers = [[*t["box"], t["score"]] for r in records for t in r["tracks"]]
+    np.testing.assert_allclose(numbers, [[*t["box"], t["score"]] for r in lines for t in r["tracks"]], atol=0.011)
 
 
 def test_images_the_caller_holds_are_tracked_as_the_files_are(engine: Engine, command_rows: np.ndarray) -> None:
