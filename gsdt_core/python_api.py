@@ -28,6 +28,7 @@ from gsdt_core.io.sources import (
     as_bgr_image,
     open_source,
     source_kind,
+    tracked_fps,
 )
 from gsdt_core.offline import TrackedFrame, track_frames
 from gsdt_core.pipeline import AUTO_SIZE, Engine, StreamOptions, StreamState
@@ -176,8 +177,7 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
     try:
         if vid_stride != 1:
             frames = StridedSource(frames, vid_stride)
-        rate = fps / vid_stride if fps else frames.fps or 30.0 / vid_stride  # the rate of the frames tracked
-        stream_options = StreamOptions(fps=rate, input_size=parse_size(input_size), **options)
+        stream_options = StreamOptions(fps=tracked_fps(frames, fps), input_size=parse_size(input_size), **options)
         if engine is None:
             engine = load_engine(weights, device=device, precision=precision, input_size=input_size,
                                  calibration=calibration)

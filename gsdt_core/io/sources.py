@@ -382,6 +382,16 @@ class StridedSource(FrameSource):
         self.source.close()
 
 
+def tracked_fps(source: FrameSource, recorded_fps: float | None = None) -> float:
+    """The rate of the frames ``source`` yields, as the tracker should see it: ``recorded_fps`` (what the caller
+    says the frames were recorded at, e.g. ``--fps``), else the source's own, else 30, each divided by the stride
+    of a :class:`StridedSource` (whose own ``fps`` is divided already)."""
+    stride = source.stride if isinstance(source, StridedSource) else 1
+    if recorded_fps:
+        return recorded_fps / stride
+    return source.fps or 30.0 / stride
+
+
 def as_bgr_image(image: object, frame_index: int) -> np.ndarray:
     """``image`` as a BGR uint8 image ``[H, W, 3]``: itself, or a grey ``[H, W]`` one converted.
 

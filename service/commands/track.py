@@ -186,7 +186,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     against ``gt``.
 
     Returns the exit code: 0, or 130 when Ctrl-C stopped a source that has an end (a live one ends so)."""
-    from gsdt_core.io.sources import LiveSource
+    from gsdt_core.io.sources import LiveSource, tracked_fps
     from gsdt_core.offline import track_source
     from gsdt_core.pipeline import AUTO_SIZE, StreamOptions
     from gsdt_core.python_api import load_engine
@@ -203,8 +203,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
           f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device} (ready in "
           f"{ready_s:.1f} s); source {source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
     stride = args.vid_stride
-    fps = args.fps / stride if args.fps else source.fps or 30.0 / stride  # the rate of the frames tracked
-    options = StreamOptions(fps=fps, layer=args.layer, **threshold_options(args))
+    options = StreamOptions(fps=tracked_fps(source, args.fps), layer=args.layer, **threshold_options(args))
     previous = signal.getsignal(signal.SIGTERM)
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _stop)  # SIGTERM (docker stop, systemd, kill) stops as Ctrl-C does
