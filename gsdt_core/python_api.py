@@ -26,6 +26,7 @@ from gsdt_core.io.sources import (
     FrameSource,
     StridedSource,
     as_bgr_image,
+    check_stride,
     open_source,
     source_kind,
     tracked_fps,
@@ -77,26 +78,41 @@ def load_engine(weights: str | Path | None = None, *, device: str = "cpu",
     return engine
 
 
-def _frame_source(source: Source, fps: float | None, timeout_s: float, realtime: bool) -> tuple[FrameSource, bool]:
-    """The source to read and whether :func:`track` opened it (and so closes it)."""
+def _frame_source(source: Source, fps: float | None, timeout_s: float, realtime: bool,
+                  vid_stride: int) -> tuple[FrameSource, bool]:
+    """The source to read (``vid_stride``'s frames of it) and whether :func:`track` opened it (and so closes it).
+    A stride or ``realtime`` the source cannot take is refused before it is opened."""
     if isinstance(source, bool):  # a bool is an int: not a camera
         raise TypeError(f"source: expected a path, URL, camera index, FrameSource or images, got {source!r}")
     if isinstance(source, int):
         source = str(source)
+    if vid_stride != 1 and isinstance(source, str | Path):
+        check_stride(vid_stride, str(source), source_kind(source).live)
     if realtime and not (isinstance(source, str | Path) and source_kind(source).live):
         what = source_kind(source).value if isinstance(source, str | Path) else type(source).__name__
         raise ValueError(f"realtime is for stream URLs and cameras, whose frames come whether or not they are "
                          f"taken; {source} is a {what}, whose frames are all tracked")
+    frames: FrameSource
     if isinstance(source, FrameSource):
-        return source, False
-    if isinstance(source, str | Path):
-        return open_source(source, open_timeout_s=timeout_s, read_timeout_s=timeout_s, latest_only=realtime), True
-    if isinstance(source, np.ndarray) and (source.ndim == 2 or (source.ndim == 3 and source.shape[2] == 3)):
-        return ArraySource([source], fps=fps, name="image"), True
-    if isinstance(source, Iterable):
-        return ArraySource(source, fps=fps), True
-    raise TypeError(f"source: expected a path, URL, camera index, FrameSource or images, got a "
-                    f"{type(source).__name__}")
+        frames, owned = source, False
+    elif isinstance(source, str | Path):
+        frames, owned = open_source(source, open_timeout_s=timeout_s, read_timeout_s=timeout_s,
+                                    latest_only=realtime), True
+    elif isinstance(source, np.ndarray) and (source.ndim == 2 or (source.ndim == 3 and source.shape[2] == 3)):
+        frames, owned = ArraySource([source], fps=fps, name="image"), True
+    elif isinstance(source, Iterable):
+        frames, owned = ArraySource(source, fps=fps), True
+    else:
+        raise TypeError(f"source: expected a path, URL, camera index, FrameSource or images, got a "
+                        f"{type(source).__name__}")
+    if vid_stride == 1:
+        return frames, owned
+    try:
+        return StridedSource(frames, vid_stride), owned
+    except ValueError:
+        if owned:
+            frames.close()
+        raise
 
 
 def _check_options(options: dict[str, Any]) -> None:
@@ -173,10 +189,8 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
     here, before the first frame; an image that is not BGR uint8 fails at its frame.
     """
     _check_options(options)
-    frames, owned = _frame_source(source, fps, timeout_s, realtime)
+    frames, owned = _frame_source(source, fps, timeout_s, realtime, vid_stride)
     try:
-        if vid_stride != 1:
-            frames = StridedSource(frames, vid_stride)
         stream_options = StreamOptions(fps=tracked_fps(frames, fps), input_size=parse_size(input_size), **options)
         if engine is None:
             engine = load_engine(weights, device=device, precision=precision, input_size=input_size,

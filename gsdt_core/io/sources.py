@@ -363,11 +363,7 @@ class StridedSource(FrameSource):
     newest with ``latest_only`` instead)."""
 
     def __init__(self, source: FrameSource, stride: int) -> None:
-        if stride < 1:
-            raise ValueError(f"stride: expected a whole number of at least 1, got {stride}")
-        if source.live:
-            raise ValueError(f"stride is for files, folders and sequences; {source.name} is live (a stream or "
-                             "camera): track its newest frames instead (realtime)")
+        check_stride(stride, source.name, source.live)
         self.source = source
         self.stride = stride
         self.path = source.path
@@ -380,6 +376,16 @@ class StridedSource(FrameSource):
 
     def close(self) -> None:
         self.source.close()
+
+
+def check_stride(stride: int, name: str, live: bool) -> None:
+    """Raise ValueError unless a :class:`StridedSource` of ``stride`` can read source ``name``: a stride of at
+    least 1, and a source that is not live (callers check a path's kind before they open it)."""
+    if stride < 1:
+        raise ValueError(f"stride: expected a whole number of at least 1, got {stride}")
+    if live:
+        raise ValueError(f"stride is for files, folders and sequences; {name} is live (a stream or camera): track "
+                         "its newest frames instead (realtime)")
 
 
 def tracked_fps(source: FrameSource, recorded_fps: float | None = None) -> float:

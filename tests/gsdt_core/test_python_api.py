@@ -186,3 +186,9 @@ def test_vid_stride_tracks_every_nth_frame_at_the_rate_they_come(engine: Engine)
     images = [cv2.imread(str(p)) for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
     same = list(gsdt_core.track(images, engine=engine, fps=25, vid_stride=2))
     np.testing.assert_array_equal(_rows(iter(same)), _rows(iter(frames)))
+
+
+def test_a_stride_of_a_live_source_is_refused_before_it_is_opened(engine: Engine) -> None:
+    # nothing listens there: opening it first would fail with "could not open", not with this
+    with pytest.raises(ValueError, match="stride is for files, folders and sequences.*realtime"):
+        gsdt_core.track("rtsp://127.0.0.1:9/none", engine=engine, vid_stride=2)
