@@ -21,7 +21,12 @@ from gsdt_core.io.result_file import ResultFile
 def frame_record(frame_index: int, ids: Sequence[int], boxes_xyxy: Sequence[Sequence[float]],
                  scores: Sequence[float], states: Sequence[str]) -> dict[str, Any]:
     """One frame's line as a dict: ``{"frame_index": ..., "tracks": [{"track_id", "box", "score", "state"}]}``
-    (boxes ``[K, 4]`` x1, y1, x2, y2 rounded to 2 decimals, scores to 4)."""
+    (boxes ``[K, 4]`` x1, y1, x2, y2 rounded to 2 decimals, scores to 4).
+
+    Raises ValueError when the sequences differ in length."""
+    if not len(ids) == len(boxes_xyxy) == len(scores) == len(states):
+        raise ValueError(f"expected ids, boxes, scores and states of one length, got {len(ids)}, "
+                         f"{len(boxes_xyxy)}, {len(scores)} and {len(states)}")
     tracks = [{"track_id": int(i), "box": [round(float(v), 2) for v in box], "score": round(float(s), 4),
                "state": str(state)}
               for i, box, s, state in zip(ids, boxes_xyxy, scores, states, strict=True)]
@@ -36,17 +41,8 @@ class JsonlResultWriter(ResultFile):
         super().__init__(path)
         self.frames_written = 0
 
-    def write_frame(self, frame_index: int, ids: Sequence[int], boxes_xyxy: Sequence[Sequence[float]],
-                    scores: Sequence[float], states: Sequence[str]) -> None:
-        """The line of frame ``frame_index`` (from 1): ``K`` tracks, boxes ``[K, 4]`` x1, y1, x2, y2.
-
-        Raises ValueError when the writer is closed or the sequences differ in length."""
-        if not len(ids) == len(boxes_xyxy) == len(scores) == len(states):
-            raise ValueError(f"expected ids, boxes, scores and states of one length, got {len(ids)}, "
-                             f"{len(boxes_xyxy)}, {len(scores)} and {len(states)}")
-        self.write_record(frame_record(frame_index, ids, boxes_xyxy, scores, states))
-
     def write_record(self, record: dict[str, Any]) -> None:
-        """A line already made by :func:`frame_record` (or ``TrackedFrame.to_dict``)."""
+        """The line of one frame, as :func:`frame_record` (or ``TrackedFrame.to_dict``) makes it; raises
+        ValueError when the writer is closed."""
         self._write(json.dumps(record, separators=(",", ":")) + "\n")
         self.frames_written += 1

@@ -7,14 +7,15 @@ from pathlib import Path
 
 import pytest
 
-from gsdt_core.io.jsonl import JsonlResultWriter
+from gsdt_core.io.jsonl import JsonlResultWriter, frame_record
 
 
 def test_a_line_per_frame_empty_ones_too(tmp_path: Path) -> None:
     path = tmp_path / "out" / "r.jsonl"
     with JsonlResultWriter(path) as writer:
-        writer.write_frame(1, [3, 5], [(1.004, 2.0, 30.126, 90.0), (40, 50, 60, 70)], [0.912345, 0.5], ["tracked"] * 2)
-        writer.write_frame(2, [], [], [], [])
+        writer.write_record(frame_record(1, [3, 5], [(1.004, 2.0, 30.126, 90.0), (40, 50, 60, 70)],
+                                         [0.912345, 0.5], ["tracked"] * 2))
+        writer.write_record(frame_record(2, [], [], [], []))
         assert writer.frames_written == 2
     lines = [json.loads(line) for line in path.read_text().splitlines()]
     assert lines == [
@@ -28,8 +29,8 @@ def test_a_line_per_frame_empty_ones_too(tmp_path: Path) -> None:
 def test_lengths_that_differ_and_a_closed_writer_are_refused(tmp_path: Path) -> None:
     writer = JsonlResultWriter(tmp_path / "r.jsonl")
     with pytest.raises(ValueError, match="one length, got 2, 1, 1 and 1"):
-        writer.write_frame(1, [1, 2], [(0, 0, 1, 1)], [0.5], ["tracked"])
+        frame_record(1, [1, 2], [(0, 0, 1, 1)], [0.5], ["tracked"])
     writer.close()
     writer.close()
     with pytest.raises(ValueError, match="already closed"):
-        writer.write_frame(1, [], [], [], [])
+        writer.write_record(frame_record(1, [], [], [], []))
