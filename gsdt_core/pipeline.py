@@ -37,6 +37,7 @@ from gsdt_core.quantization import (
     int8_backbone,
     load_calibration,
 )
+from gsdt_core.sizes import AUTO_SIZE
 from gsdt_core.tracking import Tracker, TrackerConfig, TrackState
 from gsdt_core.transfer import to_device
 from gsdt_core.weights import default_weights_path
@@ -49,7 +50,6 @@ PAPER_DET_THRESH = 0.4  # the paper: a new track from a detection scoring above 
 TRACKER_KEYS: tuple[str, ...] = ("det_thresh", "high_thresh", "new_track_thresh", "part_height_ratio",
                                  "part_containment", "part_similarity")
 _THRESHOLD_ORDER = ("det_thresh", "high_thresh", "new_track_thresh")
-AUTO_SIZE = "auto"  # StreamOptions.input_size: chosen per stream (gsdt_core.input_sizer)
 MIN_INPUT_SIDE, MAX_INPUT_SIDE = 64, 2048  # a stream's network input, pixels a side (multiples of 32)
 
 

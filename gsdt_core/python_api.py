@@ -32,31 +32,13 @@ from gsdt_core.io.sources import (
     tracked_fps,
 )
 from gsdt_core.offline import TrackedFrame, track_frames
-from gsdt_core.pipeline import AUTO_SIZE, Engine, StreamOptions, StreamState
+from gsdt_core.pipeline import Engine, StreamOptions, StreamState
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, parse_precision_mode
+from gsdt_core.sizes import AUTO_SIZE, parse_input_size
 
 Source = str | Path | int | FrameSource | Iterable[np.ndarray]
 """What :func:`track` takes: a path or URL (as ``gsdt track``), a camera index, an open :class:`FrameSource`, or
 BGR uint8 images ``[H, W, 3]`` (a list, a generator, an array ``[N, H, W, 3]``, or one image)."""
-
-
-def parse_size(size: str | tuple[int, int]) -> tuple[int, int] | None:
-    """``"auto"`` -> None (each stream's own choice); ``"768x576"`` or ``(768, 576)`` -> ``(768, 576)``.
-
-    Raises ValueError unless the width and height are positive multiples of 32 (the network's stride)."""
-    if isinstance(size, str):
-        text = size.strip().lower()
-        if text == AUTO_SIZE:
-            return None
-        try:
-            w, h = (int(v) for v in text.split("x"))
-        except ValueError:
-            raise ValueError(f"input_size: expected 'auto' or WxH such as '768x576', got {size!r}") from None
-    else:
-        w, h = (int(v) for v in size)
-    if w <= 0 or h <= 0 or w % 32 or h % 32:
-        raise ValueError(f"input_size: expected positive multiples of 32, got {w}x{h}")
-    return w, h
 
 
 def load_engine(weights: str | Path | None = None, *, device: str = "cpu",
@@ -70,7 +52,7 @@ def load_engine(weights: str | Path | None = None, *, device: str = "cpu",
     ``"WxH"`` / ``(w, h)``. The fused network is built and warmed up before this returns (a second or two), so
     the first frame runs at the tracking rate.
     """
-    size = parse_size(input_size)
+    size = parse_input_size(input_size)
     mode, mixed = parse_precision_mode(precision)
     engine = Engine.load(weights, device=device, input_size=size, precision=mode, mixed=mixed,
                          calibration=calibration, auto_input_size=size is None)
@@ -191,7 +173,7 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
     _check_options(options)
     frames, owned = _frame_source(source, fps, timeout_s, realtime, vid_stride)
     try:
-        stream_options = StreamOptions(fps=tracked_fps(frames, fps), input_size=parse_size(input_size), **options)
+        stream_options = StreamOptions(fps=tracked_fps(frames, fps), input_size=parse_input_size(input_size), **options)
         if engine is None:
             engine = load_engine(weights, device=device, precision=precision, input_size=input_size,
                                  calibration=calibration)
@@ -231,7 +213,7 @@ def stream_tracker(weights: str | Path | None = None, *, engine: Engine | None =
     ``options``: :class:`StreamOptions` keywords (``det_thresh``, ...). Raises as :func:`track` does, before any
     frame."""
     _check_options(options)
-    stream_options = StreamOptions(fps=fps, input_size=parse_size(input_size), **options)
+    stream_options = StreamOptions(fps=fps, input_size=parse_input_size(input_size), **options)
     if engine is None:
         engine = load_engine(weights, device=device, precision=precision, input_size=input_size,
                              calibration=calibration)

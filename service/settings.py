@@ -118,21 +118,12 @@ class Settings(BaseSettings):
     @field_validator("input_size", mode="before")
     @classmethod
     def _parse_size(cls, value: object) -> object:
-        if isinstance(value, str):
-            text = value.strip().lower()
-            if not text or text == "auto":
-                return None
-            parts = text.replace(",", "x").split("x")
-            if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-                raise ValueError(f"expected WIDTHxHEIGHT such as 640x384, got {value!r}")
-            return (int(parts[0]), int(parts[1]))
-        return value
+        from gsdt_core.sizes import parse_input_size
 
-    @field_validator("input_size")
-    @classmethod
-    def _check_size(cls, value: tuple[int, int] | None) -> tuple[int, int] | None:
-        if value is not None and (value[0] % 32 or value[1] % 32 or min(value) <= 0):
-            raise ValueError(f"input size must be positive multiples of 32, got {value[0]}x{value[1]}")
+        if isinstance(value, str):
+            return None if not value.strip() else parse_input_size(value.replace(",", "x"), "GSDT_INPUT_SIZE")
+        if isinstance(value, (tuple, list)):
+            return parse_input_size(value, "GSDT_INPUT_SIZE")
         return value
 
     @field_validator("precision")

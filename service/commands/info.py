@@ -21,21 +21,19 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"--size must look like 1088x608, got {text!r}") from None
-    if w % 32 or h % 32 or w <= 0 or h <= 0:
-        raise ValueError(f"--size must be positive multiples of 32, got {w}x{h}")
-    return w, h
+    """``--size``: ``WxH``, positive multiples of 32 (:func:`gsdt_core.sizes.parse_wxh`)."""
+    from gsdt_core.sizes import parse_wxh
+
+    return parse_wxh(text, "--size", "1088x608")
 
 
 def parse_input_size(text: str) -> tuple[int, int] | str:
-    """``--input-size``: ``WxH`` (as :func:`parse_size`) or ``auto`` (any case), a stream's own choice
-    (``StreamOptions.input_size``)."""
-    from gsdt_core.pipeline import AUTO_SIZE
+    """``--input-size``: ``WxH`` or ``auto`` (any case), a stream's own choice (``StreamOptions.input_size``)."""
+    from gsdt_core.sizes import AUTO_SIZE
+    from gsdt_core.sizes import parse_input_size as parse
 
-    return AUTO_SIZE if text.strip().lower() == AUTO_SIZE else parse_size(text)
+    size = parse(text, "--input-size")
+    return AUTO_SIZE if size is None else size
 
 
 def run(args: argparse.Namespace) -> int:

@@ -37,8 +37,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from gsdt_core.quantization import default_calibration_path, quantize_weights
+    from gsdt_core.sizes import parse_wxh
     from gsdt_core.weights import default_weights_path
-    from service.commands.info import parse_size
 
     weights = args.weights if args.weights is not None else default_weights_path()
     if not weights.is_file():
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     output = args.output or default_calibration_path(weights)
     if output.exists() and not args.exist_ok:
         raise ValueError(f"{output} exists; pass --exist-ok to overwrite it")
-    size = parse_size(args.input_size) if args.input_size else None
+    size = parse_wxh(args.input_size, "--input-size") if args.input_size else None
     start = time.perf_counter()
 
     def progress(done: int, total: int) -> None:

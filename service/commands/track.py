@@ -188,8 +188,9 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     Returns the exit code: 0, or 130 when Ctrl-C stopped a source that has an end (a live one ends so)."""
     from gsdt_core.io.sources import LiveSource, tracked_fps
     from gsdt_core.offline import track_source
-    from gsdt_core.pipeline import AUTO_SIZE, StreamOptions
+    from gsdt_core.pipeline import StreamOptions
     from gsdt_core.python_api import load_engine
+    from gsdt_core.sizes import AUTO_SIZE
 
     start = time.perf_counter()
     # loaded as gsdt_core.track loads it: the fused (or int8) network built and oneDNN's primitives created on

@@ -66,13 +66,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run, large_allocations=True)  # batch activations above 32 MiB: service.memory
 
 
-def _size(text: str) -> tuple[int, int]:
-    from service.commands.info import parse_size
-
-    return parse_size(text)
-
-
 def run(args: argparse.Namespace) -> int:
+    from gsdt_core.sizes import parse_wxh
     from gsdt_core.training.augment import AugmentSettings
     from gsdt_core.training.datasets import FrameRange, JDEDataset, MOTDataset, find_mot_sequences
     from gsdt_core.training.subsequence import make_subsequence, parse_range_spec
@@ -89,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if args.gnn_aggr is not None:
         changes["gnn_aggr"] = args.gnn_aggr
     if args.infer_size:
-        changes["input_width"], changes["input_height"] = _size(args.infer_size)
+        changes["input_width"], changes["input_height"] = parse_wxh(args.infer_size, "--infer-size")
     if changes:
         cfg = cfg.replace(**changes)
     sources: list[MOTDataset | JDEDataset] = []
@@ -102,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         sources.append(MOTDataset(seqs, min_visibility=args.min_visibility, keep=keep, name=path.name))
     for lst in args.jde:
         sources.append(JDEDataset(Path(lst)))
-    crop = _size(args.crop)
+    crop = parse_wxh(args.crop, "--crop", "384x384")
     dataset = build_dataset(sources, crop, args.seed, AugmentSettings(
         output_size=crop, mosaic_prob=args.mosaic, paste_prob=args.paste,
         median_height_range=_height_range(args.person_height)))

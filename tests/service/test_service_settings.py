@@ -31,7 +31,7 @@ def test_defaults_are_local_and_open(monkeypatch: pytest.MonkeyPatch) -> None:
 @pytest.mark.parametrize("value", ["640", "640x380", "axb", "0x0"])
 def test_bad_input_size_says_what_is_expected(monkeypatch: pytest.MonkeyPatch, value: str) -> None:
     monkeypatch.setenv("GSDT_INPUT_SIZE", value)
-    with pytest.raises(ValidationError, match="WIDTHxHEIGHT|multiples of 32"):
+    with pytest.raises(ValidationError, match="GSDT_INPUT_SIZE: expected (WxH|positive multiples of 32)"):
         Settings()
 
 
