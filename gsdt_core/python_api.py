@@ -14,7 +14,7 @@ No web framework and no server: for another process or machine, use the service 
 
 from __future__ import annotations
 
-from collections.abc import Generator, Iterable, Iterator
+from collections.abc import Generator, Iterable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -43,20 +43,23 @@ BGR uint8 images ``[H, W, 3]`` (a list, a generator, an array ``[N, H, W, 3]``, 
 
 def load_engine(weights: str | Path | None = None, *, device: str = "cpu",
                 precision: str = DEFAULT_PRECISION_MODE, input_size: str | tuple[int, int] = AUTO_SIZE,
-                calibration: str | Path | None = None) -> Engine:
+                calibration: str | Path | None = None, warmup_batches: Sequence[int] = (1,),
+                warmup_frames: int = 1) -> Engine:
     """Load a checkpoint (None: the bundled model) as ``gsdt track`` does, ready to track.
 
     ``precision``: ``auto`` (int8 on a CPU where the weights have their calibration artefact, else bf16 where it
     runs fast, else fp32), ``fp32``, ``bf16``, ``bf16-mixed``, ``int8``... (:data:`PRECISION_MODES`).
     ``input_size``: ``"auto"`` (the model's, or smaller for a stream whose people are tall), or a fixed
     ``"WxH"`` / ``(w, h)``. The fused network is built and warmed up before this returns (a second or two), so
-    the first frame runs at the tracking rate.
+    the first frame runs at the tracking rate: ``warmup_frames`` steps at each of ``warmup_batches`` (a server
+    batching streams warms up its largest batch too; ``()``: no warm-up).
     """
     size = parse_input_size(input_size)
     mode, mixed = parse_precision_mode(precision)
     engine = Engine.load(weights, device=device, input_size=size, precision=mode, mixed=mixed,
                          calibration=calibration, auto_input_size=size is None)
-    engine.warmup(frames=1)
+    if warmup_batches:
+        engine.warmup(warmup_batches, frames=warmup_frames)
     return engine
 
 

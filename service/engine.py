@@ -19,19 +19,16 @@ if TYPE_CHECKING:
 
 
 def load_engine(settings: Settings) -> Engine:
-    """The engine the settings describe (``GSDT_WEIGHTS`` unset: the bundled default model)."""
-    from gsdt_core.pipeline import Engine
-    from gsdt_core.precision import parse_precision_mode
+    """The engine the settings describe (``GSDT_WEIGHTS`` unset: the bundled default model), loaded as
+    ``gsdt track`` and ``gsdt_core.load_engine`` load it."""
+    from gsdt_core.python_api import load_engine as load
+    from gsdt_core.sizes import AUTO_SIZE
 
-    precision, mixed = parse_precision_mode(settings.precision)
-    # no GSDT_INPUT_SIZE: each stream's own ("auto", gsdt_core.input_sizer) unless its session sets one
-    engine = Engine.load(weights=settings.weights, device=settings.device, input_size=settings.input_size,
-                         precision=precision, mixed=mixed, calibration=settings.int8_calibration,
-                         auto_input_size=settings.input_size is None)
-    if settings.warmup:
-        # oneDNN builds its kernels for each batch size on first use (hundreds of ms): do it before /readyz
-        engine.warmup(sorted({1, settings.max_batch}))
-    return engine
+    # no GSDT_INPUT_SIZE: each stream's own ("auto", gsdt_core.input_sizer) unless its session sets one;
+    # warm-up: oneDNN builds its kernels for each batch size on first use (hundreds of ms): do it before /readyz
+    return load(settings.weights, device=settings.device, precision=settings.precision,
+                input_size=settings.input_size or AUTO_SIZE, calibration=settings.int8_calibration,
+                warmup_batches=sorted({1, settings.max_batch}) if settings.warmup else (), warmup_frames=2)
 
 
 def state_factory(engine: Engine) -> Callable[[SessionOptions], StreamState]:
