@@ -28,6 +28,7 @@ from gsdt_core.input_sizer import DEFAULT_MAX_PERSON_HEIGHT, InputSizer, size_ru
 from gsdt_core.letterbox import Letterbox, PreparedFrame, letterbox_image, prepare_frame
 from gsdt_core.models.checkpoint import load_checkpoint
 from gsdt_core.models.factory import build_model
+from gsdt_core.models.fingerprint import state_fingerprint
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
 from gsdt_core.precision import Precision, autocast_context, resolve_precision
 from gsdt_core.quantization import (
@@ -216,12 +217,15 @@ class StreamState:
         node_features: ``[T, C]`` float32 RoIAlign crops of the last frame's backbone map at those boxes, a tensor
             on the engine's device (kept there between frames: no copy back to the host per frame).
         sizer: the input-size choice of an ``"auto"`` stream, else None.
+        model: the fingerprint (``Engine.model_fingerprint``) of the network whose embeddings and tracklet
+            features the tracks carry; None: not recorded (a snapshot from before it was).
     """
 
     def __init__(self, options: StreamOptions, tracker: Tracker, channels: int,
-                 sizer: InputSizer | None = None) -> None:
+                 sizer: InputSizer | None = None, model: str | None = None) -> None:
         self.options = options
         self.tracker = tracker
+        self.model = model
         self.sizer = sizer
         self.node_ids = np.zeros((0,), dtype=np.int64)
         self.node_boxes = np.zeros((0, 4), dtype=np.float32)
@@ -266,6 +270,7 @@ class StreamState:
             "node_boxes": arr(self.node_boxes),
             "node_features": arr(self.node_features.detach().float().cpu().numpy()),
             "sizer": self.sizer.to_dict() if self.sizer is not None else None,
+            "model": self.model,
         }, use_bin_type=True)
 
     @classmethod
@@ -284,7 +289,10 @@ class StreamState:
         options = replace(options, **{k: getattr(tracker.config, k) for k in TRACKER_KEYS
                                       if getattr(options, k) is None})
         sizer = InputSizer.from_dict(blob["sizer"]) if blob.get("sizer") else None
-        state = cls(options, tracker, features.shape[1], sizer)
+        model = blob.get("model")
+        if model is not None and not isinstance(model, str):
+            raise ValueError(f"stream state: expected the model fingerprint as a string, got {model!r}")
+        state = cls(options, tracker, features.shape[1], sizer, model)
         state.node_ids = arr(blob["node_ids"])
         state.node_boxes = arr(blob["node_boxes"])
         state.node_features = torch.from_numpy(features.astype(np.float32, copy=False))
@@ -376,6 +384,7 @@ class Engine:
         # detections, then the tracklet crops), and the GPU stages' time shows up under "decode".
         self.stage_sync = False
         self._net: GSDT | None = None
+        self._fingerprint: str | None = None
         self._host_buffers: dict[tuple[int, int, int], np.ndarray] = {}
 
     @property
@@ -435,6 +444,17 @@ class Engine:
     def refresh(self) -> None:
         """Rebuild the fused inference copy on the next step (after the model's weights were changed)."""
         self._net = None
+        self._fingerprint = None
+
+    @property
+    def model_fingerprint(self) -> str:
+        """The SHA-256 of the model's weights (:func:`gsdt_core.models.fingerprint.state_fingerprint`): the
+        embeddings and tracklet features of this engine's streams belong to it. The same weights at another
+        precision or on another device have the same fingerprint. Computed on first use (a few ms for the light
+        model), again after :meth:`refresh`."""
+        if self._fingerprint is None:
+            self._fingerprint = state_fingerprint(self.model)
+        return self._fingerprint
 
     def warmup(self, batch_sizes: Sequence[int] = (1,), frames: int = 2) -> float:
         """Build the inference copy and run ``frames`` steps per batch size on grey frames, on throwaway streams,
@@ -482,7 +502,17 @@ class Engine:
         tracker = Tracker(options.tracker_config(), frame_rate=options.fps)
         sizer = InputSizer(self.config.input_size, self.max_person_height) if options.input_size == AUTO_SIZE \
             else None
-        return StreamState(options, tracker, self.model.channels, sizer)
+        return StreamState(options, tracker, self.model.channels, sizer, self.model_fingerprint)
+
+    def carry_on(self, state: StreamState, options: StreamOptions | None = None) -> StreamState:
+        """A stream of this engine continuing ``state``, which another model made (``state.model`` differs: a
+        snapshot from a replica running other weights, say): its tracks' embeddings and tracklet features are in
+        that model's feature space, so they end here; the frame count and the id counter go on, so the tracks
+        that follow get ids no earlier track had. ``options``: the stream's settings as first given (None: the
+        state's, whose unset thresholds were filled in with the other model's defaults)."""
+        fresh = self.new_stream(options if options is not None else state.options)
+        fresh.tracker.continue_numbering(state.tracker)
+        return fresh
 
     def step(self, state: StreamState, image: np.ndarray | PreparedFrame) -> FrameResult:
         return self.step_batch([state], [image])[0]
@@ -521,6 +551,11 @@ class Engine:
             raise ValueError("a batch must not hold two frames of the same stream")
         if not states:
             return []
+        for state in states:
+            if state.model is not None and state.model != self.model_fingerprint:
+                raise ValueError(f"a stream of model {state.model[:12]}... cannot run on model "
+                                 f"{self.model_fingerprint[:12]}...: its tracks' embeddings are the other "
+                                 "model's; Engine.carry_on(state) continues it with new tracks")
         sizes = [self.input_size_of(s) for s in states]
         if len(set(sizes)) > 1:  # one forward per input size, the results back in the streams' order
             merged: dict[int, FrameResult] = {}

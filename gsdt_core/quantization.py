@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import hashlib
 import io
 import pickle
 import threading
@@ -46,6 +45,7 @@ from gsdt_core.models.backbones.mobilenet import (
     _SeparableBlock,
     encoder_fpn,
 )
+from gsdt_core.models.fingerprint import state_fingerprint
 
 CALIBRATION_FORMAT = "gsdt-int8-calibration-v1"
 QUANTIZED_ENGINE = "onednn"
@@ -493,14 +493,7 @@ def int8_backbone(backbone: nn.Module, qparams: dict[str, Tensor]) -> Int8Mobile
 
 def backbone_fingerprint(backbone: nn.Module) -> str:
     """SHA-256 (hex) of the backbone's parameters and buffers, names and bytes: what a calibration belongs to."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(backbone.state_dict().items()):
-        t = tensor.detach().cpu().contiguous().reshape(-1)
-        digest.update(name.encode())
-        digest.update(str(t.dtype).encode())
-        digest.update(str(tuple(tensor.shape)).encode())
-        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return digest.hexdigest()
+    return state_fingerprint(backbone)
 
 
 @dataclass(frozen=True)

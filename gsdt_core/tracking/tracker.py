@@ -231,6 +231,13 @@ class Tracker:
         no track before it had."""
         self._tracks = []
 
+    def continue_numbering(self, other: Tracker) -> None:
+        """Take over ``other``'s frame count and id counter (this tracker must be new: no frame, no track), so
+        that its frames count on from ``other``'s and its tracks get ids that no track of ``other`` had."""
+        if self._frame_id or self._tracks or self._next_id != 1:
+            raise ValueError("continue_numbering: this tracker has run already")
+        self._frame_id, self._next_id = other._frame_id, other._next_id
+
     # ------------------------------------------------------------------ serialisation
     def to_bytes(self) -> bytes:
         """msgpack bytes of the complete state; :meth:`from_bytes` restores it bit-exactly."""
