@@ -14,8 +14,9 @@ from api_schemas.codec import (
 )
 from api_schemas.enums import ChannelOrder, ErrorKind, OnFull, ResultFormat, StreamMessageType, TrackState
 from api_schemas.errors import ErrorBody
-from api_schemas.frames import Box, FrameEnvelope, FrameResponse, FrameSizeChange, TrackOut
+from api_schemas.frames import Box, FrameEnvelope, FrameResponse, FrameSizeChange, ModelChange, TrackOut
 from api_schemas.health import Health, Readiness, StoreStatus
+from api_schemas.model import ModelInfo
 from api_schemas.sessions import SessionInfo, SessionList, SessionOptions
 from api_schemas.stream import EndControl, StreamEnd, StreamError
 
@@ -30,6 +31,8 @@ __all__ = [
     "FrameEnvelope",
     "FrameResponse",
     "FrameSizeChange",
+    "ModelChange",
+    "ModelInfo",
     "Health",
     "MsgpackDecodeError",
     "OnFull",

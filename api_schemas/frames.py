@@ -32,6 +32,21 @@ class FrameSizeChange(BaseModel):
     tracks_reset: bool = Field(default=True, description="the tracks before this frame were ended")
 
 
+class ModelChange(BaseModel):
+    """This frame ran on another model than the session's previous frame: the session moved (from the session
+    store) to a replica whose weights differ, in a rolling upgrade, say.
+
+    The session's tracks are reset (``tracks_reset``): their appearance embeddings and the GNN's tracklet features
+    are the other network's, which this one's cannot be compared with. The frame index and the id counter go on:
+    tracks after the change get ids that no earlier track had. The same weights at another precision or on another
+    device are the same model.
+    """
+
+    previous: str = Field(description="SHA-256 of the weights that ran the session's previous frame")
+    current: str = Field(description="SHA-256 of the weights that ran this frame (GET /v1/model)")
+    tracks_reset: bool = Field(default=True, description="the tracks before this frame were ended")
+
+
 class FrameResponse(BaseModel):
     """The tracker's output for one frame."""
 
@@ -52,6 +67,11 @@ class FrameResponse(BaseModel):
         default=None,
         description="set when this frame's width x height differs from the session's previous frame's (the "
         "tracks were reset); null otherwise",
+    )
+    model_changed: ModelChange | None = Field(
+        default=None,
+        description="set when this frame ran on other weights than the session's previous frame (it moved to a "
+        "replica with another model; the tracks were reset); null otherwise",
     )
 
 

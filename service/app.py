@@ -23,6 +23,7 @@ from service.openapi import service_openapi
 from service.processing import FrameProcessor
 from service.request_id import RequestIdMiddleware
 from service.routers import docs, frames, health, metrics, sessions, stream, viewer
+from service.routers import model as model_info
 from service.sessions import SessionManager
 from service.settings import Settings
 from service.startup import log_startup
@@ -139,6 +140,7 @@ def create_app(
                 min_side=settings.min_image_side,
             ),
             prepare=frame_preparer(model, settings),
+            model=getattr(model, "model_fingerprint", None),  # a stand-in engine may not say
         )
         service_metrics.bind(
             live_sessions=session_manager.live_count,
@@ -195,6 +197,6 @@ def create_app(
     app.state.metrics = None
     install_error_handlers(app)
     app.cors_origins = settings.cors_origins
-    for module in (health, sessions, frames, stream, metrics, docs, viewer):
+    for module in (health, model_info, sessions, frames, stream, metrics, docs, viewer):
         app.include_router(module.router)
     return app

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 from api_schemas import ErrorKind, SessionOptions
 from service.errors import ApiError
+from service.sessions import StateFactory
 from service.settings import Settings
 
 if TYPE_CHECKING:
@@ -31,13 +32,15 @@ def load_engine(settings: Settings) -> Engine:
                 warmup_batches=sorted({1, settings.max_batch}) if settings.warmup else (), warmup_frames=2)
 
 
-def state_factory(engine: Engine) -> Callable[[SessionOptions], StreamState]:
-    """Opens a tracker stream for a session, refusing a model layer the network does not have."""
+def state_factory(engine: Engine) -> StateFactory:
+    """Opens a tracker stream for a session, refusing a model layer the network does not have; with
+    ``previous`` (a stream another model made), one continuing it (``Engine.carry_on``: new tracks, ids going
+    on)."""
     from gsdt_core.pipeline import StreamOptions
 
     layers = int(engine.config.num_gnn_layers)
 
-    def new_state(options: SessionOptions) -> StreamState:
+    def new_state(options: SessionOptions, previous: StreamState | None = None) -> StreamState:
         if options.layer is not None and options.layer > layers:
             raise ApiError(
                 422,
@@ -47,22 +50,21 @@ def state_factory(engine: Engine) -> Callable[[SessionOptions], StreamState]:
                 received=options.layer,
             )
         try:
-            return engine.new_stream(
-                StreamOptions(
-                    fps=options.fps,
-                    layer=options.layer,
-                    det_thresh=options.det_thresh,
-                    high_thresh=options.high_thresh,
-                    new_track_thresh=options.new_track_thresh,
-                    part_height_ratio=options.part_height_ratio,
-                    part_containment=options.part_containment,
-                    part_similarity=options.part_similarity,
-                    embedding_thresh=options.embedding_thresh,
-                    iou_thresh=options.iou_thresh,
-                    max_lost_seconds=options.max_lost_seconds,
-                    input_size=options.input_size,
-                )
+            stream_options = StreamOptions(
+                fps=options.fps,
+                layer=options.layer,
+                det_thresh=options.det_thresh,
+                high_thresh=options.high_thresh,
+                new_track_thresh=options.new_track_thresh,
+                part_height_ratio=options.part_height_ratio,
+                part_containment=options.part_containment,
+                part_similarity=options.part_similarity,
+                embedding_thresh=options.embedding_thresh,
+                iou_thresh=options.iou_thresh,
+                max_lost_seconds=options.max_lost_seconds,
+                input_size=options.input_size,
             )
+            return engine.new_stream(stream_options) if previous is None else engine.carry_on(previous, stream_options)
         except ValueError as exc:  # thresholds that do not fit together (SessionOptions checks the usual cases)
             raise ApiError(
                 422,

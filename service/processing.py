@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import logging
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from api_schemas import ErrorKind, FrameResponse, FrameSizeChange, TrackOut, TrackState
+from api_schemas import ErrorKind, FrameResponse, FrameSizeChange, ModelChange, TrackOut, TrackState
 from service.decoding import BodyKind, DecodedFrame, ImageFormat, ImageLimits, decode_frame
 from service.errors import ApiError, session_not_found
 from service.metrics import ServiceMetrics, Transport
@@ -23,8 +25,18 @@ if TYPE_CHECKING:
     from gsdt_core.pipeline import FrameResult
 
 
+log = logging.getLogger(__name__)
+
 # Engine timing keys that are not per-stage milliseconds (the batch size is reported on its own).
 ENGINE_NOT_TIMINGS = frozenset({"batch_size"})
+
+
+@dataclass(frozen=True)
+class Resets:
+    """Why a frame's session started its tracks again before it (None: it did not for that reason)."""
+
+    size: FrameSizeChange | None = None  # the frames changed size
+    model: ModelChange | None = None  # the session came from a replica with other weights
 
 
 def to_response(
@@ -33,7 +45,7 @@ def to_response(
     output: JobOutput,
     decoded: DecodedFrame,
     dropped: list[int],
-    size_change: FrameSizeChange | None = None,
+    resets: Resets = Resets(),
 ) -> FrameResponse:
     result: FrameResult = output.result
     timings = {"image_decode": decoded.decode_ms, "queue": output.queue_ms}
@@ -59,7 +71,8 @@ def to_response(
         batch_size=output.batch_size,
         dropped_frames=dropped,
         timestamp=decoded.timestamp,
-        frame_size_changed=size_change,
+        frame_size_changed=resets.size,
+        model_changed=resets.model,
     )
 
 
@@ -80,8 +93,12 @@ class FrameProcessor:
         decode_pool: Executor,
         limits: ImageLimits,
         prepare: Callable[[np.ndarray, tuple[int, int] | None], PreparedFrame] | None = None,
+        model: str | None = None,
     ) -> None:
         self.sessions = sessions
+        # model: the fingerprint of the weights this replica runs (Engine.model_fingerprint); None: unknown, a
+        # session's tracks are never reset for coming from another model
+        self.model = model
         self.worker = worker
         self.metrics = metrics
         self.decode_pool = decode_pool
@@ -170,17 +187,13 @@ class FrameProcessor:
                 cached = self.replay(session, requested)
                 assert cached is not None
                 return cached
-            size = frame_size(decoded)
-            size_change = None
-            if session.frame_size is not None and session.frame_size != size:
-                size_change = FrameSizeChange(previous=session.frame_size, current=size)
-                session.state.forget_tracks()  # under the session lock: no step of this session is running
+            resets = self._resets(session, frame_size(decoded))  # under the session lock: no step of it runs
             try:
                 future = self.worker.submit(session.session_id, session.state, decoded.network_input)
             except WorkerStopped as exc:
                 raise ApiError(503, ErrorKind.NOT_READY, str(exc)) from exc
             finish = asyncio.ensure_future(
-                self._finish(session, future, order, decoded, skipped, transport, started, size_change)
+                self._finish(session, future, order, decoded, skipped, transport, started, resets)
             )
             handed_off = True
         finally:
@@ -199,7 +212,7 @@ class FrameProcessor:
         skipped: int,
         transport: Transport,
         started: float,
-        size_change: FrameSizeChange | None,
+        resets: Resets,
     ) -> FrameResponse:
         try:
             try:
@@ -211,7 +224,7 @@ class FrameProcessor:
                     500, ErrorKind.ENGINE_ERROR, f"the tracker failed on this frame: {type(exc).__name__}: {exc}"
                 ) from exc
             dropped = list(range(session.last_index + 1, frame_index))
-            response = to_response(session, frame_index, output, decoded, dropped, size_change)
+            response = to_response(session, frame_index, output, decoded, dropped, resets)
             session.frame_size = frame_size(decoded)
             session.last_index = frame_index
             session.last_response = response
@@ -228,6 +241,23 @@ class FrameProcessor:
             return response
         finally:
             session.lock.release()
+
+    def _resets(self, session: Session, size: tuple[int, int]) -> Resets:
+        """Start the session's tracks again where they cannot carry on into this frame: it came (from the store)
+        with another model's embeddings (a new stream of this model continues it), or the frames changed size
+        (its boxes and motion are in the old frames' pixels)."""
+        model = None
+        made_by = session.state.model
+        if self.model is not None and made_by is not None and made_by != self.model:
+            model = ModelChange(previous=made_by, current=self.model)
+            self.sessions.carry_on(session)
+            log.warning("session %s: its tracks were made by model %s, this replica runs %s: tracks reset",
+                        session.session_id, made_by[:12], self.model[:12])
+        size_change = None
+        if session.frame_size is not None and session.frame_size != size:
+            size_change = FrameSizeChange(previous=session.frame_size, current=size)
+            session.state.forget_tracks()
+        return Resets(size_change, model)
 
     def _observe(self, response: FrameResponse, transport: Transport) -> None:
         self.metrics.frames.labels(transport=transport.value).inc()

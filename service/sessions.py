@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from enum import Enum
 from functools import cache
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from pydantic import TypeAdapter, ValidationError
 
@@ -38,6 +38,13 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 TRANSIENT = "gsdt.transient"
+
+
+class StateFactory(Protocol):
+    """A session's tracker stream from its options (``service.engine.state_factory``); with ``previous``, a
+    stream continuing that one, which another model made (new tracks, the frame count and ids going on)."""
+
+    def __call__(self, options: SessionOptions, previous: StreamState | None = None) -> StreamState: ...
 
 
 def transient(**kwargs: Any) -> Any:
@@ -170,7 +177,7 @@ class SessionManager:
         self,
         max_sessions: int,
         ttl_s: float,
-        new_state: Callable[[SessionOptions], StreamState],
+        new_state: StateFactory,
         clock: Callable[[], float] = time.monotonic,
         on_evict: Callable[[Session], None] | None = None,
         max_per_tenant: int | None = None,
@@ -193,6 +200,11 @@ class SessionManager:
         # snapshots' TTL removes them)
         self._pending_deletes: set[str] = set()
         self.last_snapshot_bytes = 0  # state + meta of the last snapshot written (what one session costs in Redis)
+
+    def carry_on(self, session: Session) -> None:
+        """Give ``session`` a stream of this replica's model that continues its own, which another model made
+        (``Engine.carry_on``). Call it under the session's lock, between frames."""
+        session.state = self._new_state(session.options, session.state)
 
     def _expired(self, session: Session, now: float) -> bool:
         return not session.busy and now - session.last_activity > self.ttl_s

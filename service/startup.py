@@ -10,6 +10,7 @@ import json
 import logging
 from typing import TYPE_CHECKING, Any
 
+from api_schemas import ModelInfo
 from service.settings import Settings
 
 if TYPE_CHECKING:
@@ -50,6 +51,21 @@ def model_summary(engine: Engine) -> dict[str, Any]:
             emb_dim=config.emb_dim,
         )
     return summary
+
+
+def model_info(engine: Engine) -> ModelInfo:
+    """``GET /v1/model``: :func:`model_summary` with the weights' fingerprint and the tracker's default
+    thresholds."""
+    summary = model_summary(engine)
+    summary.pop("input_size", None)  # "WxH" for the log; (width, height) here
+    config = getattr(engine, "config", None)
+    defaults = getattr(engine, "tracker_defaults", {})
+    return ModelInfo(
+        fingerprint=getattr(engine, "model_fingerprint", None),
+        input_size=(int(config.input_width), int(config.input_height)) if config is not None else None,
+        tracker_defaults={k: float(v) for k, v in defaults.items()},
+        **summary,
+    )
 
 
 def log_startup(log: logging.Logger, settings: Settings, engine: Engine, torch_threads: int) -> None:

@@ -66,6 +66,7 @@ def test_openapi_documents_the_status_codes_each_route_answers(server: LiveServe
     assert codes == {
         ("get", "/healthz"): ["200"],
         ("get", "/readyz"): ["200", "503"],
+        ("get", "/v1/model"): ["200", "401"],
         ("post", "/v1/sessions"): ["201", "401", "422", "429"],
         ("get", "/v1/sessions"): ["200", "401"],
         ("get", "/v1/sessions/{session_id}"): ["200", "401", "404", "503"],

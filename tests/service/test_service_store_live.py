@@ -10,6 +10,7 @@ from collections.abc import Iterator
 import httpx
 import numpy as np
 import pytest
+import torch
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect as ws_connect
 
@@ -51,6 +52,7 @@ def test_a_session_moves_between_replicas_with_its_ids(
                 assert response.status_code == 200, response.text
                 body = response.json()
                 assert body["frame_index"] == index and "store" in body["timings_ms"]
+                assert body["model_changed"] is None  # the same weights on both replicas
                 got.append(body)
             for result, reference in zip(got, expected, strict=True):
                 assert_same_tracks(
@@ -70,6 +72,54 @@ def test_a_session_moves_between_replicas_with_its_ids(
             assert http.delete(f"{a.url}/v1/sessions/{session_id}").status_code == 204
             gone = http.post(f"{b.url}/v1/sessions/{session_id}/frames", content=tud_jpegs[0], headers=JPEG)
             assert gone.status_code == 404 and gone.json()["error"] == "session_not_found"
+
+
+def retrained(engine: Engine) -> Engine:
+    """``engine``'s network with its identity heads changed: another model (another fingerprint) that finds the
+    same people, as a replica of a newer checkpoint in a rolling upgrade would."""
+    other = detecting_engine()
+    other.model.load_state_dict(engine.model.state_dict())
+    with torch.no_grad():
+        for heads in other.model.heads:
+            heads.id[2].weight.mul_(-1.0)
+    other.refresh()
+    assert other.model_fingerprint != engine.model_fingerprint
+    return other
+
+
+def test_a_session_moving_to_a_replica_of_other_weights_starts_its_tracks_again(
+    redis_server: RedisServer, engine: Engine, tud_jpegs: list[bytes]
+) -> None:
+    settings = Settings(redis_url=redis_server.url, redis_retry_s=0.2)
+    newer = retrained(engine)
+    with LiveServer(settings, engine) as old, LiveServer(settings, newer) as new, \
+            httpx.Client(timeout=60) as http:
+        session_id = http.post(f"{old.url}/v1/sessions").json()["session_id"]
+
+        def send(server: LiveServer, index: int) -> dict:
+            response = http.post(f"{server.url}/v1/sessions/{session_id}/frames", params={"frame_index": index},
+                                 content=tud_jpegs[index - 1], headers=JPEG)
+            assert response.status_code == 200, response.text
+            return response.json()
+
+        before = [send(old, i) for i in range(1, 5)]
+        ids_before = {t["track_id"] for body in before for t in body["tracks"]}
+        assert ids_before and all(body["model_changed"] is None for body in before)
+        moved = send(new, 5)
+        assert moved["model_changed"] == {"previous": engine.model_fingerprint, "current": newer.model_fingerprint,
+                                          "tracks_reset": True}
+        assert moved["frame_index"] == 5 and not {t["track_id"] for t in moved["tracks"]} & ids_before
+        after = [send(new, i) for i in (6, 7)]
+        assert all(body["model_changed"] is None for body in after)  # the new model's tracks from here on
+        ids_after = {t["track_id"] for body in after for t in body["tracks"]}
+        assert ids_after and min(ids_after) > max(ids_before)  # no id is reused
+        info = http.get(f"{new.url}/v1/sessions/{session_id}").json()
+        assert info["frames_processed"] == 7 and info["last_frame_index"] == 7
+        back = send(old, 8)  # and back again (a rollback): reset once more, ids still going on
+        assert back["model_changed"] == {"previous": newer.model_fingerprint, "current": engine.model_fingerprint,
+                                         "tracks_reset": True}
+        assert not {t["track_id"] for t in back["tracks"]} & (ids_before | ids_after)
+        assert http.get(f"{new.url}/v1/model").json()["fingerprint"] == newer.model_fingerprint
 
 
 def test_store_down_gives_clear_errors_and_keeps_what_is_held(
