@@ -26,7 +26,17 @@ from websockets.asyncio.client import connect as ws_connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 from websockets.protocol import State
 
-from api_schemas import FrameResponse, Health, OnFull, Readiness, ResultFormat, SessionInfo, SessionList, SessionOptions
+from api_schemas import (
+    FrameResponse,
+    Health,
+    ModelInfo,
+    OnFull,
+    Readiness,
+    ResultFormat,
+    SessionInfo,
+    SessionList,
+    SessionOptions,
+)
 from service.client.common import (
     END_MESSAGE,
     WS_MAX_MESSAGE_BYTES,
@@ -92,6 +102,10 @@ class AsyncTrackingClient:
         except httpx.TransportError as exc:
             raise unreachable(self.base_url, exc) from exc
         return Readiness.model_validate_json(response.content)
+
+    async def model(self) -> ModelInfo:
+        """What the replica runs: the weights' fingerprint, the network, the precision, the default thresholds."""
+        return await self._call(Calls.model())
 
     async def create_session(self, options: SessionOptions | None = None) -> SessionInfo:
         return await self._call(Calls.create_session(options))

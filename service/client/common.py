@@ -19,6 +19,7 @@ from api_schemas import (
     ErrorKind,
     FrameResponse,
     Health,
+    ModelInfo,
     OnFull,
     ResultFormat,
     SessionInfo,
@@ -125,6 +126,10 @@ class Calls:
     @staticmethod
     def health() -> Call:
         return Call("GET", "/healthz", Health)
+
+    @staticmethod
+    def model() -> Call:
+        return Call("GET", "/v1/model", ModelInfo)
 
     @staticmethod
     def create_session(options: SessionOptions | None) -> Call:

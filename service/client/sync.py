@@ -12,7 +12,17 @@ from websockets.protocol import State
 from websockets.sync.client import ClientConnection
 from websockets.sync.client import connect as ws_connect
 
-from api_schemas import FrameResponse, Health, OnFull, Readiness, ResultFormat, SessionInfo, SessionList, SessionOptions
+from api_schemas import (
+    FrameResponse,
+    Health,
+    ModelInfo,
+    OnFull,
+    Readiness,
+    ResultFormat,
+    SessionInfo,
+    SessionList,
+    SessionOptions,
+)
 from service.client.common import (
     END_MESSAGE,
     WS_MAX_MESSAGE_BYTES,
@@ -78,6 +88,10 @@ class TrackingClient:
         except httpx.TransportError as exc:
             raise unreachable(self.base_url, exc) from exc
         return Readiness.model_validate_json(response.content)
+
+    def model(self) -> ModelInfo:
+        """What the replica runs: the weights' fingerprint, the network, the precision, the default thresholds."""
+        return self._call(Calls.model())
 
     def create_session(self, options: SessionOptions | None = None) -> SessionInfo:
         return self._call(Calls.create_session(options))

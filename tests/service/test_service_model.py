@@ -3,12 +3,15 @@ session gets by default; behind the API key like the other /v1 routes."""
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Callable
 
 import httpx
 import msgpack
+import pytest
 
 from gsdt_core.pipeline import Engine
+from service.client import AsyncTrackingClient, ServiceError, TrackingClient
 
 from service_helpers import LiveServer
 
@@ -38,3 +41,21 @@ def test_the_model_route_needs_the_key(make_server: Callable[..., LiveServer], e
         assert refused.status_code == 401 and refused.json()["error"] == "unauthorized"
         allowed = http.get("/v1/model", headers={"Authorization": "Bearer k1"})
         assert allowed.status_code == 200 and allowed.json()["fingerprint"] == engine.model_fingerprint
+
+
+def test_both_clients_read_it(make_server: Callable[..., LiveServer], engine: Engine) -> None:
+    live = make_server(api_keys=["k1"])
+    with TrackingClient(live.url, api_key="k1") as client:
+        info = client.model()
+        assert info.fingerprint == engine.model_fingerprint and info.input_size == (256, 192)
+    with TrackingClient(live.url, api_key="wrong", use_msgpack=False) as client, \
+            pytest.raises(ServiceError) as refused:
+        client.model()
+    assert refused.value.status == 401 and refused.value.body is not None
+    assert refused.value.body.error == "unauthorized"
+
+    async def read() -> str | None:
+        async with AsyncTrackingClient(live.url, api_key="k1", use_msgpack=True) as client:
+            return (await client.model()).fingerprint
+
+    assert asyncio.run(read()) == engine.model_fingerprint
