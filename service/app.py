@@ -23,10 +23,10 @@ from service.openapi import service_openapi
 from service.processing import FrameProcessor
 from service.request_id import RequestIdMiddleware
 from service.routers import docs, frames, health, metrics, sessions, stream, viewer
-from service.routers import model as model_info
+from service.routers import model as model_routes
 from service.sessions import SessionManager
 from service.settings import Settings
-from service.startup import log_startup
+from service.startup import log_startup, model_info
 from service.store import RedisStore
 from service.threads import run_in_passing_thread
 from service.worker import InferenceWorker
@@ -150,6 +150,8 @@ def create_app(
             store_up=None if store is None else (lambda: 1.0 if store.up else 0.0),
             snapshot_bytes=lambda: float(session_manager.last_snapshot_bytes),
         )
+        loaded = model_info(model)
+        service_metrics.set_model(loaded.fingerprint, loaded.config or "unknown", loaded.precision)
         worker.start()
         sweeper = asyncio.create_task(_sweep(session_manager, settings.sweep_interval_s), name="gsdt-sweeper")
         watcher = None
@@ -197,6 +199,6 @@ def create_app(
     app.state.metrics = None
     install_error_handlers(app)
     app.cors_origins = settings.cors_origins
-    for module in (health, model_info, sessions, frames, stream, metrics, docs, viewer):
+    for module in (health, model_routes, sessions, frames, stream, metrics, docs, viewer):
         app.include_router(module.router)
     return app

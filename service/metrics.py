@@ -17,6 +17,7 @@ from prometheus_client import (
     Gauge,
     GCCollector,
     Histogram,
+    Info,
     PlatformCollector,
     ProcessCollector,
     disable_created_metrics,
@@ -122,6 +123,16 @@ class ServiceMetrics:
         self.live_tracks = Gauge(
             "gsdt_live_tracks", "Tracks held by the trackers of all live sessions", registry=self.registry
         )
+        self.model = Info(
+            "gsdt_model",
+            "The model this replica runs: its weights' fingerprint (GET /v1/model), configuration and precision",
+            registry=self.registry,
+        )
+        self.model_changes = Counter(
+            "gsdt_sessions_model_changed",
+            "Sessions whose tracks were reset because they came (from the store) from a replica of other weights",
+            registry=self.registry,
+        )
         for kind in ErrorKind:
             self.errors.labels(kind=kind.value)
         for op in ("ping", "write", "load", "version", "delete", "refresh"):
@@ -147,6 +158,10 @@ class ServiceMetrics:
         self.store_up.set_function(store_up or (lambda: -1.0))
         if snapshot_bytes is not None:
             self.store_snapshot_bytes.set_function(snapshot_bytes)
+
+    def set_model(self, fingerprint: str | None, config: str, precision: str) -> None:
+        """``gsdt_model_info{fingerprint, config, precision} 1``: what to compare across replicas."""
+        self.model.info({"fingerprint": fingerprint or "unknown", "config": config, "precision": precision})
 
     def error(self, kind: ErrorKind) -> None:
         self.errors.labels(kind=kind.value).inc()

@@ -251,6 +251,7 @@ class FrameProcessor:
         if self.model is not None and made_by is not None and made_by != self.model:
             model = ModelChange(previous=made_by, current=self.model)
             self.sessions.carry_on(session)
+            self.metrics.model_changes.inc()
             log.warning("session %s: its tracks were made by model %s, this replica runs %s: tracks reset",
                         session.session_id, made_by[:12], self.model[:12])
         size_change = None

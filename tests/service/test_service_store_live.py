@@ -120,6 +120,10 @@ def test_a_session_moving_to_a_replica_of_other_weights_starts_its_tracks_again(
                                          "tracks_reset": True}
         assert not {t["track_id"] for t in back["tracks"]} & (ids_before | ids_after)
         assert http.get(f"{new.url}/v1/model").json()["fingerprint"] == newer.model_fingerprint
+        for server, weights in ((old, engine), (new, newer)):
+            text = http.get(f"{server.url}/metrics").text
+            assert f'gsdt_model_info{{config="service-test",fingerprint="{weights.model_fingerprint}"' in text
+            assert metric_values(text)["gsdt_sessions_model_changed_total"] == 1  # one move in, each
 
 
 def test_store_down_gives_clear_errors_and_keeps_what_is_held(
