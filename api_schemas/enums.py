@@ -60,6 +60,7 @@ class ErrorKind(str, Enum):
     BAD_CONTROL_MESSAGE = "bad_control_message"
     CLIENT_DISCONNECTED = "client_disconnected"
     NOT_READY = "not_ready"
+    SHUTTING_DOWN = "shutting_down"  # the replica is stopping: reconnect (elsewhere) and resume
     ENGINE_ERROR = "engine_error"
     INTERNAL = "internal"
 

@@ -6,7 +6,7 @@ All ``async def``: they only read the app state, the headers and the session tab
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Annotated
 
 from fastapi import Depends, Header, Request
@@ -19,6 +19,7 @@ from service.metrics import ServiceMetrics
 from service.processing import FrameProcessor
 from service.sessions import Session, SessionManager
 from service.settings import Settings
+from service.streaming import StreamConnection
 
 if TYPE_CHECKING:
     from gsdt_core.pipeline import Engine
@@ -33,6 +34,10 @@ class Runtime:
     sessions: SessionManager
     processor: FrameProcessor
     metrics: ServiceMetrics
+    # the WebSocket streams attached now (service.draining ends them before the server stops), and whether the
+    # server is stopping (readiness 503, new streams refused)
+    streams: set[StreamConnection] = field(default_factory=set)
+    draining: bool = False
 
 
 async def get_runtime(conn: HTTPConnection) -> Runtime:

@@ -16,6 +16,7 @@ WS_CLOSE_GOING_AWAY = 1001
 WS_CLOSE_UNSUPPORTED = 1003
 WS_CLOSE_TOO_BIG = 1009
 WS_CLOSE_INTERNAL = 1011
+WS_CLOSE_SERVICE_RESTART = 1012  # the replica is stopping (drained): reconnect, resume after last_frame_index
 WS_CLOSE_TRY_AGAIN = 1013  # the session store is down and the session is not on this replica
 WS_CLOSE_UNAUTHORIZED = 4401
 WS_CLOSE_NOT_FOUND = 4404

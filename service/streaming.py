@@ -28,6 +28,7 @@ from service.errors import (
     WS_CLOSE_INTERNAL,
     WS_CLOSE_NORMAL,
     WS_CLOSE_NOT_FOUND,
+    WS_CLOSE_SERVICE_RESTART,
     WS_CLOSE_TOO_BIG,
     ApiError,
 )
@@ -42,6 +43,7 @@ log = logging.getLogger(__name__)
 class StreamPhase(str, Enum):
     OPEN = "open"  # frames are read and processed
     ENDING = "ending"  # the client sent "end": the queue is drained, then the stream closes normally
+    DRAINING = "draining"  # the server is stopping: nothing more is read, the queue is processed, then 1012
     CLOSED = "closed"  # the client went away or the server closed the stream: stop now
 
 
@@ -94,16 +96,19 @@ class StreamConnection:
         self._room = asyncio.Event()  # the receiver (on_full=wait): a frame left the queue, or the phase changed
         self._send_lock = asyncio.Lock()
         self._skipped = 0
+        self._receiver: asyncio.Task[None] | None = None
+        self.finished = asyncio.Event()  # run() has returned: the stream is closed
         self.frames_processed = 0
         self.frames_dropped = 0
 
     async def run(self) -> None:
         receiver = asyncio.create_task(self._receive(), name=f"ws-recv-{self.session.session_id}")
+        self._receiver = receiver
         worker = asyncio.create_task(self._process(), name=f"ws-proc-{self.session.session_id}")
         try:
             done, _ = await asyncio.wait({receiver, worker}, return_when=asyncio.FIRST_COMPLETED)
-            if receiver in done and self.phase is StreamPhase.ENDING:
-                await worker  # drain the queue, send the end message, close
+            if receiver in done and self.phase in (StreamPhase.ENDING, StreamPhase.DRAINING):
+                await worker  # process the queue, then the end message (or the drain's close), close
             for task in (receiver, worker):
                 if not task.done():
                     task.cancel()
@@ -118,6 +123,23 @@ class StreamConnection:
             self.phase = StreamPhase.CLOSED
             self.metrics.ws_queue_depth.dec(len(self._queue))
             self._queue.clear()
+            self.finished.set()
+
+    def drain(self) -> None:
+        """The server is stopping: read nothing more, answer the frames already received, then close with 1012
+        and the last frame index, so that the client reconnects (to another replica) and resumes after it. A
+        stream the client is ending already ends as it asked."""
+        if self.phase is not StreamPhase.OPEN:
+            return
+        self.phase = StreamPhase.DRAINING
+        if self._receiver is not None:
+            self._receiver.cancel()  # a message not yet read is not acknowledged: the client resends it
+        self._wake.set()
+        self._room.set()
+
+    def shutdown_reason(self) -> str:
+        """The 1012 close reason: why, and the last frame this session has a result for."""
+        return close_reason(ErrorKind.SHUTTING_DOWN, detail="reconnect", last_frame_index=self.session.last_index)
 
     # -- sending ----------------------------------------------------------------------------------------
 
@@ -246,6 +268,9 @@ class StreamConnection:
                 if ahead is None and not self._queue:
                     if self.phase is StreamPhase.ENDING:
                         await self._finish()
+                        return
+                    if self.phase is StreamPhase.DRAINING:
+                        await self.close(WS_CLOSE_SERVICE_RESTART, self.shutdown_reason())
                         return
                     self._wake.clear()
                     await self._wake.wait()

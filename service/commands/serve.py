@@ -44,10 +44,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import uvicorn
     from pydantic import ValidationError
 
     from service.app import create_app
+    from service.draining import draining_server
     from service.server import uvicorn_config
     from service.settings import Settings
 
@@ -75,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         print(f"gsdt serve: error: invalid settings:\n{exc}", file=sys.stderr)
         return 2
-    server = uvicorn.Server(uvicorn_config(create_app(settings), settings))
+    app = create_app(settings)
+    server = draining_server(app, uvicorn_config(app, settings))
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         server.run()

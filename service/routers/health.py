@@ -38,6 +38,8 @@ async def readyz(request: Request) -> JSONResponse:
         free = runtime.sessions.free_count()
         if not worker_running:
             reasons.append(f"the inference worker is {runtime.processor.worker.state.value}")
+        if runtime.draining:
+            reasons.append("shutting down: WebSocket streams are being drained, new ones refused (1012)")
         session_store = runtime.sessions.store
         if session_store is not None:
             store = StoreStatus.UP if session_store.up else StoreStatus.DOWN
@@ -48,7 +50,7 @@ async def readyz(request: Request) -> JSONResponse:
                     f"({session_store.last_error or 'not reached yet'}); frames are served from memory, snapshots "
                     "resume when it is back"
                 )
-    ready = runtime is not None and worker_running
+    ready = runtime is not None and worker_running and not runtime.draining
     body = Readiness(
         ready=ready,
         degraded=degraded,

@@ -13,6 +13,7 @@ from service.deps import RuntimeDep
 from service.errors import (
     WS_CLOSE_CONFLICT,
     WS_CLOSE_NOT_FOUND,
+    WS_CLOSE_SERVICE_RESTART,
     WS_CLOSE_TRY_AGAIN,
     WS_CLOSE_UNAUTHORIZED,
     WS_CLOSE_UNSUPPORTED,
@@ -56,9 +57,14 @@ async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> 
     beside ``gsdt.v1`` (see service.auth).
     Close codes: 1000 end, 1003 bad query, 1009 message too large, 1011 internal error, 4401 unauthorized,
     4404 unknown (or deleted) session, 4409 another stream is attached (or another replica advanced the
-    session: reconnect), 1013 the session is not on this replica and the store is down (try again).
+    session: reconnect), 1013 the session is not on this replica and the store is down (try again), 1012 the
+    server is stopping (the frames received were answered: reconnect and resume after ``last_frame_index``).
     """
     await websocket.accept(subprotocol=accepted_subprotocol(websocket))
+    if runtime.draining:
+        runtime.metrics.error(ErrorKind.SHUTTING_DOWN)
+        await websocket.close(WS_CLOSE_SERVICE_RESTART, close_reason(ErrorKind.SHUTTING_DOWN, detail="reconnect"))
+        return
     error = authorization_error(websocket, runtime.settings.api_keys)
     if error is not None:
         runtime.metrics.error(error.kind)
@@ -99,7 +105,11 @@ async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> 
             max_message_bytes=runtime.settings.max_message_bytes,
             on_full=on_full,
         )
-        await connection.run()
+        runtime.streams.add(connection)
+        try:
+            await connection.run()
+        finally:
+            runtime.streams.discard(connection)
     finally:
         session.streaming = False
         runtime.sessions.touch(session)

@@ -14,12 +14,12 @@ import cv2
 import httpx
 import numpy as np
 import torch
-import uvicorn
 
 from api_schemas import FrameResponse
 from gsdt_core.config import ModelConfig
 from gsdt_core.pipeline import Engine, FrameResult, StreamOptions, StreamState
 from service.app import create_app
+from service.draining import DrainingServer, drain
 from service.server import uvicorn_config
 from service.settings import Settings
 
@@ -136,7 +136,7 @@ class LiveServer:
         self.settings = settings.model_copy(update={"host": "127.0.0.1", "port": self.port})
         self.app = create_app(self.settings, engine=engine)  # type: ignore[arg-type]
         config = uvicorn_config(self.app, self.settings, **{"log_level": "warning", **uvicorn_overrides})
-        self.server = uvicorn.Server(config)
+        self.server = DrainingServer(config, lambda: drain(self.app))  # as gsdt serve runs it
         self._thread = threading.Thread(
             target=self.server.run, kwargs={"sockets": [self._socket]}, name="uvicorn-test", daemon=True
         )
@@ -148,6 +148,11 @@ class LiveServer:
     @property
     def ws_url(self) -> str:
         return f"ws://127.0.0.1:{self.port}"
+
+    @property
+    def running(self) -> bool:
+        """The server's thread is alive (it ends when the server stops, e.g. after a drain)."""
+        return self._thread.is_alive()
 
     def __enter__(self) -> LiveServer:
         self._thread.start()

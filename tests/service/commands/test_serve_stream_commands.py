@@ -13,6 +13,8 @@ from pathlib import Path
 
 import httpx
 import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect as ws_connect
 
 from gsdt_core.precision import DEFAULT_PRECISION_MODE
 from service.cli import main
@@ -244,6 +246,40 @@ def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -
         except subprocess.TimeoutExpired:
             proc.kill()
             raise
+    assert code == 0
+
+
+def test_sigterm_drains_a_websocket_stream_before_gsdt_serve_exits(weights: Path, tud_jpegs: list[bytes]) -> None:
+    port = _free_port()
+    env = {**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_WARMUP": "false", "GSDT_TORCH_THREADS": "1",
+           "GSDT_LOG_LEVEL": "warning"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        url = _wait_ready(proc, port)
+        sid = httpx.post(f"{url}/v1/sessions").json()["session_id"]
+        with ws_connect(f"ws://127.0.0.1:{port}/v1/sessions/{sid}/stream?on_full=wait") as ws:
+            for jpeg in tud_jpegs[:6]:
+                ws.send(jpeg)
+            first = json.loads(ws.recv(timeout=60))
+            assert first["frame_index"] == 1
+            proc.send_signal(signal.SIGTERM)  # with frames in flight: what a container runtime sends
+            answered = [first]
+            with pytest.raises(ConnectionClosed) as closed:
+                while True:
+                    answered.append(json.loads(ws.recv(timeout=60)))
+        code = proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 1012, closed.value
+    reason = json.loads(closed.value.rcvd.reason)
+    assert reason["error"] == "shutting_down" and reason["last_frame_index"] == answered[-1]["frame_index"]
+    # every frame that reached the server before the signal was answered, in order, none dropped
+    assert [m["frame_index"] for m in answered] == list(range(1, len(answered) + 1))
+    assert len(answered) == 6, answered
     assert code == 0
 
 

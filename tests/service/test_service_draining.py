@@ -1,0 +1,85 @@
+"""Stopping a replica drains its WebSocket streams (service.draining) on a live server: readiness turns 503, new
+streams are closed 1012, an attached stream answers every frame it had received and closes 1012 with the last
+frame index to resume after; REST is served meanwhile."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import httpx
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect as ws_connect
+
+from gsdt_core.pipeline import Engine
+from service.settings import Settings
+
+from service_helpers import GatedEngine, LiveServer, metric_values, wait_for
+
+JPEG = {"Content-Type": "image/jpeg"}
+
+
+def test_a_stopping_server_answers_the_frames_it_received_then_closes_1012(
+    engine: Engine, tud_jpegs: list[bytes]
+) -> None:
+    gated = GatedEngine(engine)
+    gated.gate.clear()  # the first frame holds the worker: the next two wait in the stream's queue
+    with LiveServer(Settings(ws_queue_size=4), gated) as live, httpx.Client(base_url=live.url, timeout=60) as http:
+        streamed = http.post("/v1/sessions").json()["session_id"]
+        other = http.post("/v1/sessions").json()["session_id"]
+        with ws_connect(f"{live.ws_url}/v1/sessions/{streamed}/stream") as ws:
+            for jpeg in tud_jpegs[:3]:
+                ws.send(jpeg)
+            assert gated.entered.wait(30)
+            wait_for(lambda: metric_values(http.get("/metrics").text)["gsdt_ws_queue_depth"] == 2,
+                     "two frames queued behind the one in the step")
+            live.server.handle_exit(signal.SIGTERM, None)  # what SIGTERM calls (gsdt serve runs this server)
+            wait_for(lambda: http.get("/readyz").status_code == 503, "readiness to turn 503")
+            ready = http.get("/readyz").json()
+            assert ready["ready"] is False and any("shutting down" in r for r in ready["reasons"]), ready
+            with ws_connect(f"{live.ws_url}/v1/sessions/{other}/stream") as late, \
+                    pytest.raises(ConnectionClosed) as refused:
+                late.recv(timeout=30)
+            assert refused.value.rcvd is not None and refused.value.rcvd.code == 1012
+            assert json.loads(refused.value.rcvd.reason)["error"] == "shutting_down"
+            gated.gate.set()
+            answered = []
+            with pytest.raises(ConnectionClosed) as closed:
+                while True:
+                    answered.append(json.loads(ws.recv(timeout=30)))
+            assert [m["type"] for m in answered] == ["result"] * 3
+            assert [m["frame_index"] for m in answered] == [1, 2, 3]  # every frame received was answered
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1012
+            assert json.loads(closed.value.rcvd.reason) == {"error": "shutting_down", "detail": "reconnect",
+                                                            "last_frame_index": 3}
+        deadline = time.monotonic() + 30
+        while live.running and time.monotonic() < deadline:  # then the server stopped by itself
+            time.sleep(0.05)
+        assert not live.running, "the server did not stop after draining"
+
+
+def test_rest_is_served_while_a_server_drains(engine: Engine, tud_jpegs: list[bytes]) -> None:
+    gated = GatedEngine(engine)
+    gated.gate.clear()
+    with LiveServer(Settings(), gated) as live, httpx.Client(base_url=live.url, timeout=60) as http:
+        streamed = http.post("/v1/sessions").json()["session_id"]
+        plain = http.post("/v1/sessions").json()["session_id"]
+        with ws_connect(f"{live.ws_url}/v1/sessions/{streamed}/stream") as ws:
+            ws.send(tud_jpegs[0])
+            assert gated.entered.wait(30)
+            live.server.handle_exit(signal.SIGTERM, None)
+            wait_for(lambda: http.get("/readyz").status_code == 503, "readiness to turn 503")
+            answers: list[httpx.Response] = []
+            sender = threading.Thread(target=lambda: answers.append(http.post(
+                f"/v1/sessions/{plain}/frames", content=tud_jpegs[0], headers=JPEG)))
+            sender.start()
+            gated.gate.set()
+            sender.join(60)
+            assert answers and answers[0].status_code == 200 and answers[0].json()["frame_index"] == 1
+            with pytest.raises(ConnectionClosed) as closed:
+                while True:
+                    ws.recv(timeout=30)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1012
