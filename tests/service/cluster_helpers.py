@@ -80,6 +80,11 @@ class _Process:
             self.process.send_signal(signal.SIGKILL)
             self.process.wait(30)
 
+    def terminate(self) -> None:
+        """SIGTERM, as a container runtime stopping it sends (not waited for: it drains, then exits)."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.terminate()
+
     def stop(self) -> None:
         if self.process is not None and self.process.poll() is None:
             self.process.terminate()

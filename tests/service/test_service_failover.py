@@ -11,6 +11,7 @@ mid-stream (frames keep coming, /readyz says degraded, snapshots resume).
 
 from __future__ import annotations
 
+import json
 import statistics
 import threading
 import time
@@ -273,6 +274,58 @@ def test_websocket_stream_resumes_on_another_replica(
             f"reconnect(s); frames replayed from the snapshot: {replayed}")
     # only a frame in flight when the connection broke can have been answered twice (from the snapshot)
     assert set(replayed) <= in_flight_at_break
+    assert_same_as_reference(cluster, [got[i] for i in range(1, 40)])
+    assert frames_processed(cluster, session_id) == 39
+    cluster.revive()
+
+
+def test_websocket_stream_carries_on_through_a_rolling_restart(
+    cluster: Cluster, reference: list[FrameResponse], request: pytest.FixtureRequest
+) -> None:
+    """SIGTERM (not a crash) to the replica holding a stream with 4 frames in flight: it answers what it received
+    and closes 1012 with the frame to resume after; the client reconnects through the proxy and goes on. Nothing
+    is lost and nothing is answered twice: no frame comes back replayed."""
+    with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
+        session_id = http.post("/v1/sessions", json={"fps": 25}).json()["session_id"]
+    got: dict[int, FrameResponse] = {}
+    closes: list[tuple[int | None, dict[str, Any]]] = []
+    stopped: Replica | None = None
+    deadline = time.monotonic() + 120
+    while len(got) < 39:
+        assert time.monotonic() < deadline, f"the stream did not finish: {sorted(got)[-1:]} answered"
+        next_index = max(got, default=0) + 1  # after the last acknowledged frame
+        try:
+            stream = StreamClient.connect(cluster.proxy.url, session_id, on_full=OnFull.WAIT, open_timeout_s=5)
+        except Exception:  # noqa: BLE001  # the proxy has no replica for the session yet: try again
+            time.sleep(0.1)
+            continue
+        try:
+            with stream:
+                sent = next_index - 1
+                while len(got) < 39:
+                    while sent < 39 and sent - max(got, default=0) < 4:  # up to 4 frames in flight
+                        sent += 1
+                        stream.send(cluster.frames[sent - 1], frame_index=sent)
+                        if sent == KILL_AT and stopped is None:
+                            stopped = cluster.holder(session_id)
+                            stopped.terminate()
+                    message = stream.recv(timeout_s=60)
+                    assert isinstance(message, FrameResponse), message
+                    assert message.frame_index == max(got, default=0) + 1 and not message.replayed
+                    got[message.frame_index] = message
+                stream.end()
+                end = stream.recv(timeout_s=60)
+                assert isinstance(end, StreamEnd) and end.last_frame_index == 39
+        except StreamClosed as exc:
+            closes.append((exc.code, json.loads(exc.reason) if exc.reason.startswith("{") else {}))
+            time.sleep(0.1)
+    assert stopped is not None
+    drained = [reason for code, reason in closes if code == 1012 and "last_frame_index" in reason]
+    assert drained, f"no drained close: {closes}"
+    last = drained[0]["last_frame_index"]
+    assert drained[0]["error"] == "shutting_down" and KILL_AT - 4 <= last <= 39
+    _report(request, f"\nWebSocket rolling restart: {stopped.name} sent SIGTERM with frame {KILL_AT} sent and 4 in "
+            f"flight; closes {[code for code, _ in closes]}, the drained one after frame {last}; no frame replayed")
     assert_same_as_reference(cluster, [got[i] for i in range(1, 40)])
     assert frames_processed(cluster, session_id) == 39
     cluster.revive()
