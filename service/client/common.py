@@ -57,6 +57,16 @@ class StreamClosed(ServiceError):
         self.code = code
         self.reason = reason
 
+    @property
+    def resume_after(self) -> int | None:
+        """The frame index to send after on a new connection, where the server said (close 1012: it was
+        stopping, after answering every frame it had received); None: it did not say."""
+        try:
+            value = json.loads(self.reason).get("last_frame_index") if self.reason else None
+        except (ValueError, AttributeError):
+            return None
+        return value if isinstance(value, int) and not isinstance(value, bool) else None
+
 
 def frame_payload(
     frame: Frame, frame_index: int | None = None, timestamp: float | None = None

@@ -15,6 +15,8 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect as ws_connect
 
 from gsdt_core.pipeline import Engine
+from service.client import StreamClosed
+from service.client.common import closed_error
 from service.settings import Settings
 
 from service_helpers import GatedEngine, LiveServer, metric_values, wait_for
@@ -83,3 +85,7 @@ def test_rest_is_served_while_a_server_drains(engine: Engine, tud_jpegs: list[by
                 while True:
                     ws.recv(timeout=30)
             assert closed.value.rcvd is not None and closed.value.rcvd.code == 1012
+        sdk = closed_error(closed.value)  # what the Python client raises: where to resume
+        assert isinstance(sdk, StreamClosed) and sdk.code == 1012 and sdk.resume_after == 1
+        assert StreamClosed("x", 1012, "").resume_after is None
+        assert StreamClosed("x", 4409, '{"error":"session_busy"}').resume_after is None
