@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
+from collections import deque
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
@@ -181,6 +183,13 @@ def _stream_rest(
         progress.advance()
 
 
+# Close codes after which the stream is opened again and carries on: the server was stopping (it answered every
+# frame it had received and said where to resume), or the session was not reachable for a moment (store down,
+# another connection or replica held it); a balancer then routes the new connection to a replica that can.
+RECONNECT_CODES = frozenset({1012, 1013, 4409})
+MAX_RECONNECTS = 10
+
+
 def _stream_ws(
     args: argparse.Namespace,
     session_id: str,
@@ -189,10 +198,14 @@ def _stream_ws(
     writer: MotResultWriter,
     progress: Progress,
 ) -> None:
+    """Send ``frames`` over a WebSocket, at most ``--window`` unanswered, writing each result. When the server
+    closes the stream in a way that a new connection fixes (:data:`RECONNECT_CODES`: a replica stopping, say), it
+    connects again and resends the frames not yet answered, at most :data:`MAX_RECONNECTS` times."""
     from api_schemas import FrameResponse, OnFull, StreamEnd, StreamError
     from service.client import ServiceError, ServiceUnavailable, StreamClient, StreamClosed, StreamMessage
 
-    in_flight = 0
+    # read from the source and not answered (sent, or the next to send): sent again on a new connection
+    pending: deque[tuple[int, bytes | np.ndarray]] = deque()
 
     def handle(message: StreamMessage) -> bool:
         """Write one result; False at the end message."""
@@ -203,25 +216,47 @@ def _stream_ws(
         assert isinstance(message, FrameResponse)
         if message.dropped_frames:
             print(f"gsdt stream: warning: the server dropped frames {message.dropped_frames}", file=sys.stderr)
+        while pending and pending[0][0] <= message.frame_index:
+            pending.popleft()
         ids, boxes, scores = tracks_to_mot(message)
         writer.write_frame(message.frame_index, ids, boxes, scores)
         progress.advance()
         return True
 
-    # on_full=wait: a file is sent losslessly (the server reads no faster than it tracks); the window keeps the
-    # keepalive pongs from queueing behind frames the server is not reading.
-    with StreamClient.connect(args.url, session_id, api_key=api_key, on_full=OnFull.WAIT) as stream:
+    reconnects = 0
+    while True:
         try:
-            for index, frame in frames:
-                stream.send(frame, frame_index=index)
-                in_flight += 1
-                if in_flight >= args.window:
-                    handle(stream.recv(timeout_s=args.timeout))
-                    in_flight -= 1
-            stream.end()
-            while handle(stream.recv(timeout_s=args.timeout)):
-                pass
+            # on_full=wait: a file is sent losslessly (the server reads no faster than it tracks); the window keeps
+            # the keepalive pongs from queueing behind frames the server is not reading.
+            stream = StreamClient.connect(args.url, session_id, api_key=api_key, on_full=OnFull.WAIT)
+        except ServiceUnavailable:
+            if reconnects == 0 or reconnects >= MAX_RECONNECTS:  # no server at all, or none came back
+                raise
+            reconnects += 1  # a balancer between replicas for a moment: try again
+            time.sleep(min(0.2 * reconnects, 2.0))
+            continue
+        try:
+            with stream:
+                for index, frame in list(pending):  # what the last connection left unanswered
+                    stream.send(frame, frame_index=index)
+                for index, frame in frames:
+                    pending.append((index, frame))  # before the wait: a close during it leaves it to resend
+                    while len(pending) > args.window:
+                        handle(stream.recv(timeout_s=args.timeout))
+                    stream.send(frame, frame_index=index)
+                stream.end()
+                while handle(stream.recv(timeout_s=args.timeout)):
+                    pass
+                return
         except StreamClosed as exc:
-            raise ServiceUnavailable(str(exc)) from exc
+            if exc.code not in RECONNECT_CODES or reconnects >= MAX_RECONNECTS:
+                raise ServiceUnavailable(str(exc)) from exc
+            resume = exc.resume_after
+            while pending and resume is not None and pending[0][0] <= resume:
+                pending.popleft()  # answered before the close (its result came first)
+            reconnects += 1
+            print(f"gsdt stream: the server closed the stream ({exc}); reconnecting ({reconnects} of "
+                  f"{MAX_RECONNECTS}), resending from frame {pending[0][0] if pending else 'next'}", file=sys.stderr)
+            time.sleep(min(0.2 * reconnects, 2.0))
         except TimeoutError as exc:
             raise ServiceUnavailable(f"no result within {args.timeout:g} s") from exc

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import json
 import statistics
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -328,6 +330,43 @@ def test_websocket_stream_carries_on_through_a_rolling_restart(
             f"flight; closes {[code for code, _ in closes]}, the drained one after frame {last}; no frame replayed")
     assert_same_as_reference(cluster, [got[i] for i in range(1, 40)])
     assert frames_processed(cluster, session_id) == 39
+    cluster.revive()
+
+
+def test_gsdt_stream_carries_on_through_a_rolling_restart(cluster: Cluster, tmp_path: Path) -> None:
+    """`gsdt stream --ws` through the proxy, the replica streaming it sent SIGTERM after 5 frames: the command
+    reconnects, resends what was unanswered and writes the rows of a run without the restart, byte for byte."""
+    sample = SEQUENCE.parent
+
+    def stream(out: Path) -> subprocess.Popen[str]:
+        return subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "stream", str(sample), "--url", cluster.proxy.url, "--ws",
+             "--window", "4", "-o", str(out), "--no-progress"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )
+
+    plain = stream(tmp_path / "plain.txt")
+    output, _ = plain.communicate(timeout=120)
+    assert plain.returncode == 0, output
+    restarted = stream(tmp_path / "restarted.txt")
+    stopped: Replica | None = None
+    deadline = time.monotonic() + 60
+    while stopped is None and time.monotonic() < deadline and restarted.poll() is None:
+        for replica in cluster.replicas:
+            if not replica.alive:
+                continue
+            listed = httpx.get(f"{replica.url}/v1/sessions", timeout=10).json()["sessions"]
+            if any(s["streaming"] and s["frames_processed"] >= 5 for s in listed):
+                stopped = replica
+                replica.terminate()
+                break
+        time.sleep(0.02)
+    output, _ = restarted.communicate(timeout=120)
+    assert stopped is not None, "the stream ended before a replica could be stopped"
+    assert restarted.returncode == 0, output
+    assert "reconnecting" in output and "shutting_down" in output, output
+    assert (tmp_path / "restarted.txt").read_bytes() == (tmp_path / "plain.txt").read_bytes()
+    assert len((tmp_path / "plain.txt").read_text().splitlines()) > 39  # people in most of the 39 frames
     cluster.revive()
 
 
