@@ -80,10 +80,21 @@ class _Process:
             self.process.send_signal(signal.SIGKILL)
             self.process.wait(30)
 
+    terminated = False  # sent SIGTERM (it drains, then exits) and not started again since
+
     def terminate(self) -> None:
-        """SIGTERM, as a container runtime stopping it sends (not waited for: it drains, then exits)."""
+        """SIGTERM, as a container runtime stopping it sends (not waited for: see :meth:`wait_exit`)."""
         if self.process is not None and self.process.poll() is None:
             self.process.terminate()
+            self.terminated = True
+
+    def wait_exit(self, timeout_s: float) -> int | None:
+        """Its exit code once it has exited (None: it was never started)."""
+        if self.process is None:
+            return None
+        code = self.process.wait(timeout_s)
+        self.terminated = False
+        return code
 
     def stop(self) -> None:
         if self.process is not None and self.process.poll() is None:

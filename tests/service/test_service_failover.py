@@ -59,8 +59,11 @@ class Cluster:
         raise AssertionError(f"no replica streams session {session_id}")
 
     def revive(self) -> None:
-        """Start every killed replica again (same port) and wait until the proxy sees all three."""
+        """Start every killed or stopped replica again (same port) and wait until the proxy sees all three. A
+        replica sent SIGTERM is waited for first: it drains, then exits."""
         for replica in self.replicas:
+            if replica.terminated:
+                replica.wait_exit(30)
             if not replica.alive:
                 replica.start()
         for replica in self.replicas:
@@ -94,6 +97,15 @@ def cluster() -> Iterator[Cluster]:
         finally:
             for replica in replicas:
                 replica.stop()
+
+
+def connect_stream(cluster: Cluster, session_id: str) -> StreamClient | None:
+    """A WebSocket to the session through the proxy (on_full=wait); None while the proxy has no replica for it."""
+    try:
+        return StreamClient.connect(cluster.proxy.url, session_id, on_full=OnFull.WAIT, open_timeout_s=5)
+    except Exception:  # noqa: BLE001  # between replicas: the caller tries again
+        time.sleep(0.1)
+        return None
 
 
 def post_frame(http: httpx.Client, session_id: str, index: int, jpeg: bytes) -> tuple[dict[str, Any], str, list[str]]:
@@ -242,10 +254,8 @@ def test_websocket_stream_resumes_on_another_replica(
     deadline = time.monotonic() + 120
     while next_index <= 39:
         assert time.monotonic() < deadline, f"the stream did not finish: at frame {next_index}"
-        try:
-            stream = StreamClient.connect(cluster.proxy.url, session_id, on_full=OnFull.WAIT, open_timeout_s=5)
-        except Exception:  # noqa: BLE001  # the proxy has no replica for the session yet: try again
-            time.sleep(0.1)
+        stream = connect_stream(cluster, session_id)
+        if stream is None:
             continue
         try:
             with stream:
@@ -296,10 +306,8 @@ def test_websocket_stream_carries_on_through_a_rolling_restart(
     while len(got) < 39:
         assert time.monotonic() < deadline, f"the stream did not finish: {sorted(got)[-1:]} answered"
         next_index = max(got, default=0) + 1  # after the last acknowledged frame
-        try:
-            stream = StreamClient.connect(cluster.proxy.url, session_id, on_full=OnFull.WAIT, open_timeout_s=5)
-        except Exception:  # noqa: BLE001  # the proxy has no replica for the session yet: try again
-            time.sleep(0.1)
+        stream = connect_stream(cluster, session_id)
+        if stream is None:
             continue
         try:
             with stream:
@@ -330,6 +338,7 @@ def test_websocket_stream_carries_on_through_a_rolling_restart(
             f"flight; closes {[code for code, _ in closes]}, the drained one after frame {last}; no frame replayed")
     assert_same_as_reference(cluster, [got[i] for i in range(1, 40)])
     assert frames_processed(cluster, session_id) == 39
+    assert stopped.wait_exit(30) == 0  # drained, then a clean exit
     cluster.revive()
 
 
@@ -367,6 +376,7 @@ def test_gsdt_stream_carries_on_through_a_rolling_restart(cluster: Cluster, tmp_
     assert "reconnecting" in output and "shutting_down" in output, output
     assert (tmp_path / "restarted.txt").read_bytes() == (tmp_path / "plain.txt").read_bytes()
     assert len((tmp_path / "plain.txt").read_text().splitlines()) > 39  # people in most of the 39 frames
+    assert stopped.wait_exit(30) == 0
     cluster.revive()
 
 

@@ -219,18 +219,20 @@ def test_stream_says_clearly_when_the_server_goes_away(
     assert code == 3 and "the server went away after" in err and "rows so far are in" in err, err
 
 
-def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -> None:
+def _serve(weights: Path, *flags: str, **env: str) -> tuple[subprocess.Popen[str], int]:
+    """A real ``gsdt serve`` process on a free loopback port (the test model, one torch thread, ``env`` on top of
+    the environment), its output piped; and the port."""
     port = _free_port()
-    env = {**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_MAX_SESSIONS": "3", "GSDT_LOG_LEVEL": "warning",
-           "GSDT_TORCH_THREADS": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port), *flags],
+        cwd=REPO, env={**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_TORCH_THREADS": "1", **env},
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
+    return proc, port
+
+
+def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -> None:
+    proc, port = _serve(weights, GSDT_MAX_SESSIONS="3", GSDT_LOG_LEVEL="warning")
     try:
         url = _wait_ready(proc, port)
         sessions = httpx.get(f"{url}/v1/sessions").json()
@@ -250,13 +252,7 @@ def test_serve_command_runs_the_service(weights: Path, tud_jpegs: list[bytes]) -
 
 
 def test_sigterm_drains_a_websocket_stream_before_gsdt_serve_exits(weights: Path, tud_jpegs: list[bytes]) -> None:
-    port = _free_port()
-    env = {**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_WARMUP": "false", "GSDT_TORCH_THREADS": "1",
-           "GSDT_LOG_LEVEL": "warning"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
+    proc, port = _serve(weights, GSDT_WARMUP="false", GSDT_LOG_LEVEL="warning")
     try:
         url = _wait_ready(proc, port)
         sid = httpx.post(f"{url}/v1/sessions").json()["session_id"]
@@ -289,13 +285,7 @@ def test_serve_refuses_more_than_one_worker(capsys: pytest.CaptureFixture[str]) 
 
 
 def test_serve_json_logs_are_one_object_a_line_with_the_request_id(weights: Path, tud_jpegs: list[bytes]) -> None:
-    port = _free_port()
-    env = {**os.environ, "GSDT_WEIGHTS": str(weights), "GSDT_WARMUP": "false", "GSDT_TORCH_THREADS": "1"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-         "--log-format", "json"],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
+    proc, port = _serve(weights, "--log-format", "json", GSDT_WARMUP="false")
     try:
         url = _wait_ready(proc, port)
         trace = {"X-Request-ID": "trace-42"}
