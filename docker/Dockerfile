@@ -71,7 +71,8 @@ WORKDIR /home/gsdt
 EXPOSE 8000
 HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
     CMD ["/opt/gsdt/bin/python", "/opt/gsdt/healthcheck.py"]
-# uvicorn finishes the requests in flight on SIGTERM, then exits (graceful timeout 10 s).
+# SIGTERM: WebSocket streams are drained (at most 3 s, service/draining.py), uvicorn finishes the requests in
+# flight (graceful timeout 10 s), then it exits 0.
 STOPSIGNAL SIGTERM
 # Exec form: gsdt serve is PID 1 and receives the stop signal itself. Extra arguments go to `gsdt serve`; set the
 # port with GSDT_PORT rather than --port, so that the HEALTHCHECK (which reads GSDT_PORT) probes the same one.

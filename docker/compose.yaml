@@ -46,7 +46,8 @@ services:
       timeout: 5s
       start_period: 60s
       retries: 3
-    # SIGTERM: uvicorn answers the frames in flight and exits 0 (graceful timeout 10 s), before compose's kill.
+    # SIGTERM: the service drains its WebSocket streams (at most 3 s, service/draining.py), uvicorn answers the
+    # requests in flight (graceful timeout 10 s) and it exits 0, before compose's kill.
     stop_signal: SIGTERM
     stop_grace_period: 15s
     restart: unless-stopped
