@@ -17,6 +17,8 @@
     1006: "the connection was lost (server down, or the handshake was refused)",
     1009: "a frame was too large for the server",
     1011: "the server failed on a frame",
+    1012: "the server is stopping (a restart): Resume opens a new stream",
+    1013: "the session is on another replica and the session store does not answer: try again shortly",
     4401: "unauthorized: enter a valid API key",
     4404: "the session is gone (deleted, or evicted after being idle)",
     4409: "another stream is already attached to this session",
