@@ -14,6 +14,7 @@ No web framework and no server: for another process or machine, use the service 
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Generator, Iterable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -193,31 +194,62 @@ class StreamTracker:
     ids carry over from call to call. :func:`stream_tracker` makes one; ``state`` is the stream's tracker state.
 
     A frame that is not a BGR uint8 image raises ValueError and counts for nothing: the stream goes on from the
-    frame before it."""
+    frame before it. :meth:`snapshot` is the stream as bytes, for ``stream_tracker(resume=...)`` to go on from in
+    another process (a restart, another machine), as the service's replicas do."""
 
-    def __init__(self, engine: Engine, options: StreamOptions) -> None:
+    def __init__(self, engine: Engine, options: StreamOptions, resume: bytes | None = None) -> None:
         self.engine = engine
-        self.state: StreamState = engine.new_stream(options)
-        self.frame_index = 0  # the last frame tracked
+        if resume is None:
+            self.state: StreamState = engine.new_stream(options)
+            return
+        state = StreamState.from_bytes(resume)
+        if state.model is not None and state.model != engine.model_fingerprint:
+            warnings.warn(f"the snapshot was made by other weights ({state.model[:12]}..., these are "
+                          f"{engine.model_fingerprint[:12]}...): its tracks start again, the frame count and the ids "
+                          "go on", stacklevel=3)
+            state = engine.carry_on(state)
+        self.state = state
+
+    @property
+    def frame_index(self) -> int:
+        """The last frame tracked (0 before the first)."""
+        return int(self.state.frame_index)
 
     def update(self, image: np.ndarray) -> TrackedFrame:
         """Track the next frame: ``image`` BGR uint8 ``[H, W, 3]`` (or grey ``[H, W]``), any size."""
         checked = as_bgr_image(image, self.frame_index + 1)
         result = self.engine.step(self.state, checked)
-        self.frame_index += 1
         return TrackedFrame(self.frame_index, checked, result)
+
+    def snapshot(self) -> bytes:
+        """The stream as it is after the last frame (its tracks, Kalman states, embeddings, graph nodes, options
+        and the model's fingerprint): ``stream_tracker(resume=snapshot)`` goes on from it, with the same ids."""
+        return self.state.to_bytes()
 
 
 def stream_tracker(weights: str | Path | None = None, *, engine: Engine | None = None, device: str = "cpu",
                    precision: str = DEFAULT_PRECISION_MODE, input_size: str | tuple[int, int] = AUTO_SIZE,
-                   calibration: str | Path | None = None, fps: float = 30.0, **options: Any) -> StreamTracker:
+                   calibration: str | Path | None = None, fps: float | None = None, resume: bytes | None = None,
+                   **options: Any) -> StreamTracker:
     """A :class:`StreamTracker` for frames the caller pushes one at a time, at ``fps`` (how long a lost track is
-    kept). The model as :func:`load_engine` loads it, or ``engine`` (``input_size`` as in :func:`track`);
-    ``options``: :class:`StreamOptions` keywords (``det_thresh``, ...). Raises as :func:`track` does, before any
-    frame."""
+    kept; default 30). The model as :func:`load_engine` loads it, or ``engine`` (``input_size`` as in
+    :func:`track`); ``options``: :class:`StreamOptions` keywords (``det_thresh``, ...). Raises as :func:`track`
+    does, before any frame.
+
+    ``resume``: a :meth:`StreamTracker.snapshot` to go on from, with its own options (so ``fps``, ``input_size``
+    and ``options`` are refused beside it). A snapshot of other weights warns and starts its tracks again (their
+    embeddings are the other network's), the frame count and the ids going on."""
     _check_options(options)
-    stream_options = StreamOptions(fps=fps, input_size=parse_input_size(input_size), **options)
+    if resume is not None:
+        given = [name for name, set_ in (("fps", fps is not None), ("input_size", input_size != AUTO_SIZE),
+                                         *((k, True) for k in options)) if set_]
+        if given:
+            raise ValueError(f"resume: the stream goes on with the snapshot's options; got {', '.join(given)} too")
+        if not isinstance(resume, bytes):
+            raise TypeError(f"resume: expected the bytes of StreamTracker.snapshot(), got {type(resume).__name__}")
+    stream_options = StreamOptions(fps=30.0 if fps is None else fps, input_size=parse_input_size(input_size),
+                                   **options)
     if engine is None:
         engine = load_engine(weights, device=device, precision=precision, input_size=input_size,
                              calibration=calibration)
-    return StreamTracker(engine, stream_options)
+    return StreamTracker(engine, stream_options, resume)

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from media_server import MediaServer
 
 import gsdt_core
@@ -192,3 +193,40 @@ def test_a_stride_of_a_live_source_is_refused_before_it_is_opened(engine: Engine
     # nothing listens there: opening it first would fail with "could not open", not with this
     with pytest.raises(ValueError, match="stride is for files, folders and sequences.*realtime"):
         gsdt_core.track("rtsp://127.0.0.1:9/none", engine=engine, vid_stride=2)
+
+
+def test_a_stream_snapshot_resumes_with_the_same_tracks_and_ids(engine: Engine, command_rows: np.ndarray) -> None:
+    images = [cv2.imread(str(p)) for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    fps = MotSequenceSource(SAMPLE).fps
+    first = gsdt_core.stream_tracker(engine=engine, fps=fps)
+    before = [first.update(image) for image in images[:15]]
+    snapshot = first.snapshot()  # bytes: what another process would be handed
+    resumed = gsdt_core.stream_tracker(engine=engine, resume=snapshot)
+    assert resumed.frame_index == 15 and resumed.state.options == first.state.options
+    after = [resumed.update(image) for image in images[15:]]
+    assert after[0].frame_index == 16
+    np.testing.assert_allclose(_rows(iter(before + after)), command_rows, atol=0.011)  # as if never stopped
+    with pytest.raises(ValueError, match="resume: the stream goes on with the snapshot's options; got fps, "
+                                         "det_thresh too"):
+        gsdt_core.stream_tracker(engine=engine, resume=snapshot, fps=10, det_thresh=0.5)
+    with pytest.raises(TypeError, match="resume: expected the bytes of StreamTracker.snapshot"):
+        gsdt_core.stream_tracker(engine=engine, resume="snapshot")  # type: ignore[arg-type]
+
+
+def test_a_snapshot_of_other_weights_starts_its_tracks_again_with_ids_going_on(engine: Engine) -> None:
+    images = [cv2.imread(str(p)) for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    first = gsdt_core.stream_tracker(engine=engine, fps=25)
+    ids = {t.track_id for image in images[:10] for t in first.update(image).tracks}
+    assert ids
+    other = gsdt_core.load_engine(precision="fp32")  # then retrained: its identity heads differ
+    with torch.no_grad():
+        for heads in other.model.heads:
+            heads.id[-1].weight.mul_(-1.0)
+    other.refresh()
+    with pytest.warns(UserWarning, match="made by other weights .* its tracks start again"):
+        moved = gsdt_core.stream_tracker(engine=other, resume=first.snapshot())
+    assert moved.frame_index == 10 and moved.state.num_live_tracks == 0
+    later = [moved.update(image) for image in images[10:14]]
+    assert later[0].frame_index == 11
+    new_ids = {t.track_id for f in later for t in f.tracks}
+    assert new_ids and min(new_ids) > max(ids)
