@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
     from api_schemas import FrameResponse
     from gsdt_core.io.mot import MotResultWriter
-    from service.client import TrackingClient
+    from service.client import ServiceError, TrackingClient
 
 Frames = Iterator[tuple[int, "bytes | np.ndarray"]]
 
@@ -165,19 +165,36 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+# REST answers after which the same frame is sent again (README "What a client should retry"): a balancer between
+# replicas (502, 503, 504), another replica advanced the session (409 session_conflict); with the session store,
+# the next attempt lands on a replica that carries the session on. A repeat of the last index is answered from
+# the cache, so no frame is applied twice.
+RETRY_STATUSES = frozenset({502, 503, 504})
+REST_ATTEMPTS = 20
+
+
+def _retryable(exc: ServiceError) -> bool:
+    from service.client import ServiceUnavailable
+
+    if isinstance(exc, ServiceUnavailable) or exc.status in RETRY_STATUSES:
+        return True
+    return exc.status == 409 and exc.body is not None and exc.body.error.value == "session_conflict"
+
+
 def _stream_rest(
     client: TrackingClient, session_id: str, frames: Frames, writer: MotResultWriter, progress: Progress
 ) -> None:
-    from service.client import ServiceUnavailable
+    from service.client import ServiceError
 
     for index, frame in frames:
-        for attempt in range(3):  # a repeat of the same index is answered from the server's cache
+        for attempt in range(1, REST_ATTEMPTS + 1):
             try:
                 result = client.track(session_id, frame, frame_index=index)
                 break
-            except ServiceUnavailable:
-                if attempt == 2:
+            except ServiceError as exc:
+                if not _retryable(exc) or attempt == REST_ATTEMPTS:
                     raise
+                time.sleep(min(0.1 * attempt, 1.0))  # ~12 s in all: a replica's failover takes 1-3
         ids, boxes, scores = tracks_to_mot(result)
         writer.write_frame(result.frame_index, ids, boxes, scores)
         progress.advance()

@@ -342,15 +342,18 @@ def test_websocket_stream_carries_on_through_a_rolling_restart(
     cluster.revive()
 
 
-def test_gsdt_stream_carries_on_through_a_rolling_restart(cluster: Cluster, tmp_path: Path) -> None:
-    """`gsdt stream --ws` through the proxy, the replica streaming it sent SIGTERM after 5 frames: the command
-    reconnects, resends what was unanswered and writes the rows of a run without the restart, byte for byte."""
+@pytest.mark.parametrize("transport", ["ws", "rest"])
+def test_gsdt_stream_carries_on_when_its_replica_goes(cluster: Cluster, tmp_path: Path, transport: str) -> None:
+    """`gsdt stream` through the proxy, the replica holding its session stopped after 5 frames: over --ws sent
+    SIGTERM (a rolling restart: the command reconnects and resends what was unanswered), over REST SIGKILLed (a
+    crash: the command retries the frame). Either way it writes the rows of a run without it, byte for byte."""
     sample = SEQUENCE.parent
+    flags = ["--ws", "--window", "4"] if transport == "ws" else []
 
     def stream(out: Path) -> subprocess.Popen[str]:
         return subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "stream", str(sample), "--url", cluster.proxy.url, "--ws",
-             "--window", "4", "-o", str(out), "--no-progress"],
+            [sys.executable, "-m", "service.cli", "stream", str(sample), "--url", cluster.proxy.url, *flags,
+             "-o", str(out), "--no-progress"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )
 
@@ -365,18 +368,22 @@ def test_gsdt_stream_carries_on_through_a_rolling_restart(cluster: Cluster, tmp_
             if not replica.alive:
                 continue
             listed = httpx.get(f"{replica.url}/v1/sessions", timeout=10).json()["sessions"]
-            if any(s["streaming"] and s["frames_processed"] >= 5 for s in listed):
+            if any((s["streaming"] or transport == "rest") and s["frames_processed"] >= 5 for s in listed):
                 stopped = replica
-                replica.terminate()
+                if transport == "ws":
+                    replica.terminate()
+                else:
+                    replica.kill()
                 break
         time.sleep(0.02)
     output, _ = restarted.communicate(timeout=120)
     assert stopped is not None, "the stream ended before a replica could be stopped"
     assert restarted.returncode == 0, output
-    assert "reconnecting" in output and "shutting_down" in output, output
+    if transport == "ws":
+        assert "reconnecting" in output and "shutting_down" in output, output
+        assert stopped.wait_exit(30) == 0
     assert (tmp_path / "restarted.txt").read_bytes() == (tmp_path / "plain.txt").read_bytes()
     assert len((tmp_path / "plain.txt").read_text().splitlines()) > 39  # people in most of the 39 frames
-    assert stopped.wait_exit(30) == 0
     cluster.revive()
 
 
