@@ -128,6 +128,11 @@ class SessionInfo(BaseModel):
         "with input_size \"auto\" the one chosen so far (the model's until the choice); null: the server's fixed "
         "GSDT_INPUT_SIZE",
     )
+    model: str | None = Field(
+        default=None,
+        description="SHA-256 of the weights the session's tracks were made by (GET /v1/model's fingerprint; on "
+        "another replica's weights the next frame starts them again); null: not recorded",
+    )
 
 
 class SessionList(BaseModel):

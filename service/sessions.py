@@ -104,6 +104,7 @@ class Session:
             streaming=self.streaming,
             idle_ttl_s=ttl_s,
             input_size=self.state.input_size,
+            model=getattr(self.state, "model", None),  # a stand-in engine's state may not record it
         )
 
 

@@ -115,6 +115,7 @@ def test_a_session_moving_to_a_replica_of_other_weights_starts_its_tracks_again(
         assert ids_after and min(ids_after) > max(ids_before)  # no id is reused
         info = http.get(f"{new.url}/v1/sessions/{session_id}").json()
         assert info["frames_processed"] == 7 and info["last_frame_index"] == 7
+        assert info["model"] == newer.model_fingerprint  # its tracks are the new weights' now
         back = send(old, 8)  # and back again (a rollback): reset once more, ids still going on
         assert back["model_changed"] == {"previous": newer.model_fingerprint, "current": engine.model_fingerprint,
                                          "tracks_reset": True}
