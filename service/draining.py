@@ -23,7 +23,8 @@ from service.errors import WS_CLOSE_SERVICE_RESTART
 log = logging.getLogger(__name__)
 
 # Within docker's default 10 s stop timeout with uvicorn's graceful shutdown after it (a drained server has no
-# stream left for it to wait for). On 2 cores a full queue (4 frames) of 8 streams takes ~1 s.
+# stream left for it to wait for). At ~35 ms a frame (the light model at 512x384 on 2 cores), 8 streams with full
+# queues (4 frames and the one in the step each) would take ~1.4 s; more are closed with what they answered.
 DRAIN_TIMEOUT_S = 3.0
 
 
@@ -38,7 +39,10 @@ async def drain(app: FastAPI, timeout_s: float = DRAIN_TIMEOUT_S) -> None:
     for stream in streams:
         stream.drain()
     if streams:
-        await asyncio.wait([asyncio.ensure_future(s.finished.wait()) for s in streams], timeout=timeout_s)
+        waits = [asyncio.ensure_future(s.finished.wait()) for s in streams]
+        await asyncio.wait(waits, timeout=timeout_s)
+        for wait in waits:
+            wait.cancel()  # those of the streams still busy: closed below
     late = [s for s in streams if not s.finished.is_set()]
     for stream in late:
         await stream.close(WS_CLOSE_SERVICE_RESTART, stream.shutdown_reason())
