@@ -89,3 +89,24 @@ def test_rest_is_served_while_a_server_drains(engine: Engine, tud_jpegs: list[by
         assert isinstance(sdk, StreamClosed) and sdk.code == 1012 and sdk.resume_after == 1
         assert StreamClosed("x", 1012, "").resume_after is None
         assert StreamClosed("x", 4409, '{"error":"session_busy"}').resume_after is None
+
+
+def test_a_stream_still_busy_when_the_drain_times_out_is_closed_with_what_it_answered(
+    engine: Engine, tud_jpegs: list[bytes]
+) -> None:
+    gated = GatedEngine(engine)
+    with LiveServer(Settings(), gated) as live, httpx.Client(base_url=live.url, timeout=60) as http:
+        sid = http.post("/v1/sessions").json()["session_id"]
+        with ws_connect(f"{live.ws_url}/v1/sessions/{sid}/stream") as ws:
+            ws.send(tud_jpegs[0])
+            assert json.loads(ws.recv(timeout=30))["frame_index"] == 1
+            gated.entered.clear()
+            gated.gate.clear()  # frame 2 holds the worker past the drain's timeout
+            ws.send(tud_jpegs[1])
+            assert gated.entered.wait(30)
+            live.server.handle_exit(signal.SIGTERM, None)
+            with pytest.raises(ConnectionClosed) as closed:  # closed while frame 2 is still held: the timeout's
+                ws.recv(timeout=30)
+            gated.gate.set()  # the step ends; its result has no stream to go to
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1012
+        assert json.loads(closed.value.rcvd.reason)["last_frame_index"] == 1  # answered: frame 1; resend from 2
