@@ -13,6 +13,11 @@ WebSocket::
     with StreamClient.connect("http://127.0.0.1:8000", session.session_id) as stream:
         stream.send(jpeg_bytes)
         result = stream.recv()
+
+A whole sequence, carrying on through a replica that stops or fails (:mod:`service.client.resume`)::
+
+    for message in stream_frames("http://127.0.0.1:8000", session.session_id, enumerate(jpegs, start=1)):
+        ...
 """
 
 from service.client.aio import AsyncStreamClient, AsyncTrackingClient
@@ -26,6 +31,7 @@ from service.client.common import (
     parse_stream_message,
     websocket_url,
 )
+from service.client.resume import retryable, stream_frames, track_with_retries
 from service.client.sync import StreamClient, TrackingClient
 
 __all__ = [
@@ -40,5 +46,8 @@ __all__ = [
     "TrackingClient",
     "frame_payload",
     "parse_stream_message",
+    "retryable",
+    "stream_frames",
+    "track_with_retries",
     "websocket_url",
 ]

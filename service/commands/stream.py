@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
-from collections import deque
 from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
@@ -19,7 +17,7 @@ if TYPE_CHECKING:
 
     from api_schemas import FrameResponse
     from gsdt_core.io.mot import MotResultWriter
-    from service.client import ServiceError, TrackingClient
+    from service.client import TrackingClient
 
 Frames = Iterator[tuple[int, "bytes | np.ndarray"]]
 
@@ -165,46 +163,17 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-# REST answers after which the same frame is sent again (README "What a client should retry"): a balancer between
-# replicas (502, 503, 504), another replica advanced the session (409 session_conflict); with the session store,
-# the next attempt lands on a replica that carries the session on. A repeat of the last index is answered from
-# the cache, so no frame is applied twice.
-RETRY_STATUSES = frozenset({502, 503, 504})
-REST_ATTEMPTS = 20
-
-
-def _retryable(exc: ServiceError) -> bool:
-    from service.client import ServiceUnavailable
-
-    if isinstance(exc, ServiceUnavailable) or exc.status in RETRY_STATUSES:
-        return True
-    return exc.status == 409 and exc.body is not None and exc.body.error.value == "session_conflict"
-
-
 def _stream_rest(
     client: TrackingClient, session_id: str, frames: Frames, writer: MotResultWriter, progress: Progress
 ) -> None:
-    from service.client import ServiceError
+    """One POST per frame, each retried while the answer says to (``service.client.track_with_retries``)."""
+    from service.client import track_with_retries
 
     for index, frame in frames:
-        for attempt in range(1, REST_ATTEMPTS + 1):
-            try:
-                result = client.track(session_id, frame, frame_index=index)
-                break
-            except ServiceError as exc:
-                if not _retryable(exc) or attempt == REST_ATTEMPTS:
-                    raise
-                time.sleep(min(0.1 * attempt, 1.0))  # ~12 s in all: a replica's failover takes 1-3
+        result = track_with_retries(client, session_id, frame, index)
         ids, boxes, scores = tracks_to_mot(result)
         writer.write_frame(result.frame_index, ids, boxes, scores)
         progress.advance()
-
-
-# Close codes after which the stream is opened again and carries on: the server was stopping (it answered every
-# frame it had received and said where to resume), or the session was not reachable for a moment (store down,
-# another connection or replica held it); a balancer then routes the new connection to a replica that can.
-RECONNECT_CODES = frozenset({1012, 1013, 4409})
-MAX_RECONNECTS = 10
 
 
 def _stream_ws(
@@ -215,65 +184,25 @@ def _stream_ws(
     writer: MotResultWriter,
     progress: Progress,
 ) -> None:
-    """Send ``frames`` over a WebSocket, at most ``--window`` unanswered, writing each result. When the server
-    closes the stream in a way that a new connection fixes (:data:`RECONNECT_CODES`: a replica stopping, say), it
-    connects again and resends the frames not yet answered, at most :data:`MAX_RECONNECTS` times."""
-    from api_schemas import FrameResponse, OnFull, StreamEnd, StreamError
-    from service.client import ServiceError, ServiceUnavailable, StreamClient, StreamClosed, StreamMessage
+    """Over a WebSocket, at most ``--window`` unanswered, carrying on through a replica that stops
+    (``service.client.stream_frames``: reconnects and resends what was not answered)."""
+    from api_schemas import FrameResponse, StreamEnd, StreamError
+    from service.client import ServiceError, StreamClosed, stream_frames
 
-    # read from the source and not answered (sent, or the next to send): sent again on a new connection
-    pending: deque[tuple[int, bytes | np.ndarray]] = deque()
+    def reconnecting(closed: StreamClosed, count: int) -> None:
+        where = f"after frame {closed.resume_after}" if closed.resume_after is not None else "with what was unanswered"
+        print(f"gsdt stream: the server closed the stream ({closed}); reconnecting ({count}), resending {where}",
+              file=sys.stderr)
 
-    def handle(message: StreamMessage) -> bool:
-        """Write one result; False at the end message."""
+    for message in stream_frames(args.url, session_id, frames, api_key=api_key, window=args.window,
+                                 timeout_s=args.timeout, on_reconnect=reconnecting):
         if isinstance(message, StreamError):
             raise ServiceError(f"{message.error.value}: {message.detail}", body=message)
         if isinstance(message, StreamEnd):
-            return False
+            return
         assert isinstance(message, FrameResponse)
         if message.dropped_frames:
             print(f"gsdt stream: warning: the server dropped frames {message.dropped_frames}", file=sys.stderr)
-        while pending and pending[0][0] <= message.frame_index:
-            pending.popleft()
         ids, boxes, scores = tracks_to_mot(message)
         writer.write_frame(message.frame_index, ids, boxes, scores)
         progress.advance()
-        return True
-
-    reconnects = 0
-    while True:
-        try:
-            # on_full=wait: a file is sent losslessly (the server reads no faster than it tracks); the window keeps
-            # the keepalive pongs from queueing behind frames the server is not reading.
-            stream = StreamClient.connect(args.url, session_id, api_key=api_key, on_full=OnFull.WAIT)
-        except ServiceUnavailable:
-            if reconnects == 0 or reconnects >= MAX_RECONNECTS:  # no server at all, or none came back
-                raise
-            reconnects += 1  # a balancer between replicas for a moment: try again
-            time.sleep(min(0.2 * reconnects, 2.0))
-            continue
-        try:
-            with stream:
-                for index, frame in list(pending):  # what the last connection left unanswered
-                    stream.send(frame, frame_index=index)
-                for index, frame in frames:
-                    pending.append((index, frame))  # before the wait: a close during it leaves it to resend
-                    while len(pending) > args.window:
-                        handle(stream.recv(timeout_s=args.timeout))
-                    stream.send(frame, frame_index=index)
-                stream.end()
-                while handle(stream.recv(timeout_s=args.timeout)):
-                    pass
-                return
-        except StreamClosed as exc:
-            if exc.code not in RECONNECT_CODES or reconnects >= MAX_RECONNECTS:
-                raise ServiceUnavailable(str(exc)) from exc
-            resume = exc.resume_after
-            while pending and resume is not None and pending[0][0] <= resume:
-                pending.popleft()  # answered before the close (its result came first)
-            reconnects += 1
-            print(f"gsdt stream: the server closed the stream ({exc}); reconnecting ({reconnects} of "
-                  f"{MAX_RECONNECTS}), resending from frame {pending[0][0] if pending else 'next'}", file=sys.stderr)
-            time.sleep(min(0.2 * reconnects, 2.0))
-        except TimeoutError as exc:
-            raise ServiceUnavailable(f"no result within {args.timeout:g} s") from exc

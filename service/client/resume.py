@@ -1,0 +1,130 @@
+"""Sending a whole sequence of frames and carrying on through a replica that goes away: what ``gsdt stream`` does,
+for any client.
+
+:func:`stream_frames` sends frames over a WebSocket, at most ``window`` unanswered, and yields each result in
+order. When the server closes the stream in a way a new connection fixes (:data:`RECONNECT_CODES`: a replica
+stopping after its drain, the session store down for a moment, the session held elsewhere), it connects again
+and resends the frames not answered; through a balancer with the session store, another replica carries the
+session on and nothing is lost or applied twice. :func:`track_with_retries` is the same for one REST frame.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+
+from api_schemas import ErrorKind, FrameResponse, OnFull, StreamEnd, StreamError
+from service.client.common import Frame, ServiceError, ServiceUnavailable, StreamClosed
+from service.client.sync import StreamClient, TrackingClient
+
+# Close codes after which the stream is opened again: the server was stopping (1012: it answered every frame it
+# had received and said where to resume), the session store did not answer (1013), the session was held by
+# another connection or replica (4409).
+RECONNECT_CODES = frozenset({1012, 1013, 4409})
+MAX_RECONNECTS = 10
+# REST answers after which the same frame is sent again (the README's "What a client should retry"): a balancer
+# between replicas (502, 503, 504), another replica advanced the session (409 session_conflict). A repeat of the
+# last index is answered from the cache, so no frame is applied twice.
+RETRY_STATUSES = frozenset({502, 503, 504})
+REST_ATTEMPTS = 20
+
+
+def _backoff(attempt: int, step_s: float, cap_s: float) -> None:
+    time.sleep(min(step_s * attempt, cap_s))
+
+
+def stream_frames(
+    base_url: str,
+    session_id: str,
+    frames: Iterable[tuple[int, Frame]],
+    api_key: str | None = None,
+    window: int = 2,
+    timeout_s: float = 60.0,
+    max_reconnects: int = MAX_RECONNECTS,
+    on_reconnect: Callable[[StreamClosed, int], None] | None = None,
+) -> Iterator[FrameResponse | StreamError | StreamEnd]:
+    """Send ``frames`` (``(frame_index, frame)``, indices following the session's) over a WebSocket with
+    ``on_full=wait`` (nothing dropped), at most ``window`` unanswered; yield every result in order, a
+    :class:`StreamError` for a refused frame, and the :class:`StreamEnd` last.
+
+    Reconnects after a close in :data:`RECONNECT_CODES` (and when the first connection attempts after one fail: a
+    balancer between replicas), at most ``max_reconnects`` times, calling ``on_reconnect(closed, count)`` before
+    each; resends the frames not answered. Raises :class:`ServiceUnavailable` when the stream cannot go on (another
+    close, no result within ``timeout_s``, no server), :class:`ServiceError` as the client does.
+    """
+    if window < 1:
+        raise ValueError(f"window must be at least 1, got {window}")
+    source = iter(frames)
+    # read from the source and not answered (sent, or the next to send): sent again on a new connection
+    pending: deque[tuple[int, Frame]] = deque()
+    reconnects = 0
+
+    def answered(message: FrameResponse | StreamError | StreamEnd) -> None:
+        if isinstance(message, FrameResponse):
+            while pending and pending[0][0] <= message.frame_index:
+                pending.popleft()
+        elif isinstance(message, StreamError) and message.error is not ErrorKind.BAD_CONTROL_MESSAGE and pending:
+            pending.popleft()  # a refused frame is answered too
+
+    while True:
+        try:
+            stream = StreamClient.connect(base_url, session_id, api_key=api_key, on_full=OnFull.WAIT,
+                                          open_timeout_s=min(timeout_s, 30.0))
+        except ServiceUnavailable:
+            if reconnects == 0 or reconnects >= max_reconnects:  # no server at all, or none came back
+                raise
+            reconnects += 1
+            _backoff(reconnects, 0.2, 2.0)
+            continue
+        try:
+            with stream:
+                for index, frame in list(pending):  # what the last connection left unanswered
+                    stream.send(frame, frame_index=index)
+                for index, frame in source:
+                    pending.append((index, frame))  # before the wait: a close during it leaves it to resend
+                    while len(pending) > window:
+                        message = stream.recv(timeout_s=timeout_s)
+                        answered(message)
+                        yield message
+                    stream.send(frame, frame_index=index)
+                stream.end()
+                while True:
+                    message = stream.recv(timeout_s=timeout_s)
+                    answered(message)
+                    yield message
+                    if isinstance(message, StreamEnd):
+                        return
+        except StreamClosed as exc:
+            if exc.code not in RECONNECT_CODES or reconnects >= max_reconnects:
+                raise ServiceUnavailable(str(exc)) from exc
+            resume = exc.resume_after
+            while pending and resume is not None and pending[0][0] <= resume:
+                pending.popleft()  # answered before the close (its result came first)
+            reconnects += 1
+            if on_reconnect is not None:
+                on_reconnect(exc, reconnects)
+            _backoff(reconnects, 0.2, 2.0)
+        except TimeoutError as exc:
+            raise ServiceUnavailable(f"no result within {timeout_s:g} s") from exc
+
+
+def retryable(exc: ServiceError) -> bool:
+    """Whether the same REST frame should be sent again after ``exc`` (see :data:`RETRY_STATUSES`)."""
+    if isinstance(exc, ServiceUnavailable) or exc.status in RETRY_STATUSES:
+        return True
+    return exc.status == 409 and exc.body is not None and exc.body.error is ErrorKind.SESSION_CONFLICT
+
+
+def track_with_retries(client: TrackingClient, session_id: str, frame: Frame, frame_index: int,
+                       attempts: int = REST_ATTEMPTS) -> FrameResponse:
+    """``client.track`` of one frame, sent again (with a backoff, ~15 s in all) while the answer is
+    :func:`retryable`: a replica's failover behind a balancer takes 1-3 s."""
+    for attempt in range(1, attempts + 1):
+        try:
+            return client.track(session_id, frame, frame_index=frame_index)
+        except ServiceError as exc:
+            if not retryable(exc) or attempt == attempts:
+                raise
+            _backoff(attempt, 0.1, 1.0)
+    raise AssertionError("unreachable")  # attempts >= 1
