@@ -240,6 +240,11 @@ class StreamState:
     def num_live_tracks(self) -> int:
         return self.tracker.num_tracks
 
+    def made_by_other(self, fingerprint: str | None) -> bool:
+        """Whether this stream's tracks belong to other weights than those of ``fingerprint``
+        (``Engine.model_fingerprint``); a stream or a side that does not say (None) is taken as the same."""
+        return self.model is not None and fingerprint is not None and self.model != fingerprint
+
     @property
     def input_size(self) -> tuple[int, int] | None:
         """The network input ``(width, height)`` this stream's next frame is letterboxed to; None: the
@@ -552,8 +557,8 @@ class Engine:
         if not states:
             return []
         for state in states:
-            if state.model is not None and state.model != self.model_fingerprint:
-                raise ValueError(f"a stream of model {state.model[:12]}... cannot run on model "
+            if state.made_by_other(self.model_fingerprint):
+                raise ValueError(f"a stream of model {str(state.model)[:12]}... cannot run on model "
                                  f"{self.model_fingerprint[:12]}...: its tracks' embeddings are the other "
                                  "model's; Engine.carry_on(state) continues it with new tracks")
         sizes = [self.input_size_of(s) for s in states]

@@ -203,8 +203,8 @@ class StreamTracker:
             self.state: StreamState = engine.new_stream(options)
             return
         state = StreamState.from_bytes(resume)
-        if state.model is not None and state.model != engine.model_fingerprint:
-            warnings.warn(f"the snapshot was made by other weights ({state.model[:12]}..., these are "
+        if state.made_by_other(engine.model_fingerprint):
+            warnings.warn(f"the snapshot was made by other weights ({str(state.model)[:12]}..., these are "
                           f"{engine.model_fingerprint[:12]}...): its tracks start again, the frame count and the ids "
                           "go on", stacklevel=3)
             state = engine.carry_on(state)

@@ -247,13 +247,12 @@ class FrameProcessor:
         with another model's embeddings (a new stream of this model continues it), or the frames changed size
         (its boxes and motion are in the old frames' pixels)."""
         model = None
-        made_by = session.state.model
-        if self.model is not None and made_by is not None and made_by != self.model:
-            model = ModelChange(previous=made_by, current=self.model)
+        if session.state.made_by_other(self.model):  # both fingerprints known, and they differ
+            model = ModelChange(previous=str(session.state.model), current=str(self.model))
             self.sessions.carry_on(session)
             self.metrics.model_changes.inc()
             log.warning("session %s: its tracks were made by model %s, this replica runs %s: tracks reset",
-                        session.session_id, made_by[:12], self.model[:12])
+                        session.session_id, model.previous[:12], model.current[:12])
         size_change = None
         if session.frame_size is not None and session.frame_size != size:
             size_change = FrameSizeChange(previous=session.frame_size, current=size)
