@@ -129,6 +129,7 @@ def create_app(
             on_batch=on_batch,
         )
         decode_pool = ThreadPoolExecutor(decode_threads(settings), thread_name_prefix="gsdt-decode")
+        loaded = model_info(model)  # what this replica runs, for its whole life: /v1/model, metrics, the processor
         processor = FrameProcessor(
             session_manager,
             worker,
@@ -140,7 +141,7 @@ def create_app(
                 min_side=settings.min_image_side,
             ),
             prepare=frame_preparer(model, settings),
-            model=getattr(model, "model_fingerprint", None),  # a stand-in engine may not say
+            model=loaded.fingerprint,  # None where a stand-in engine does not say
         )
         service_metrics.bind(
             live_sessions=session_manager.live_count,
@@ -150,7 +151,6 @@ def create_app(
             store_up=None if store is None else (lambda: 1.0 if store.up else 0.0),
             snapshot_bytes=lambda: float(session_manager.last_snapshot_bytes),
         )
-        loaded = model_info(model)
         service_metrics.set_model(loaded.fingerprint, loaded.config or "unknown", loaded.precision)
         worker.start()
         sweeper = asyncio.create_task(_sweep(session_manager, settings.sweep_interval_s), name="gsdt-sweeper")
@@ -165,6 +165,7 @@ def create_app(
             sessions=session_manager,
             processor=processor,
             metrics=service_metrics,
+            model=loaded,
         )
         import torch
 

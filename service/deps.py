@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Annotated
 from fastapi import Depends, Header, Request
 from starlette.requests import HTTPConnection
 
-from api_schemas import ResultFormat
+from api_schemas import ModelInfo, ResultFormat
 from api_schemas.codec import MSGPACK_MEDIA_TYPES
 from service.auth import authorization_error, presented_key, tenant_of
 from service.metrics import ServiceMetrics
@@ -34,6 +34,7 @@ class Runtime:
     sessions: SessionManager
     processor: FrameProcessor
     metrics: ServiceMetrics
+    model: ModelInfo  # what this replica runs (GET /v1/model), read once at start-up
     # the WebSocket streams attached now (service.draining ends them before the server stops), and whether the
     # server is stopping (readiness 503, new streams refused)
     streams: set[StreamConnection] = field(default_factory=set)

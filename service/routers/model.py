@@ -7,7 +7,6 @@ from fastapi import APIRouter, Response
 from api_schemas import ModelInfo
 from service.deps import Authorized, ResultFormatDep, RuntimeDep
 from service.responses import UNAUTHORIZED_DOC, encode, negotiated_doc
-from service.startup import model_info
 
 router = APIRouter(prefix="/v1/model", tags=["model"], dependencies=[Authorized])
 
@@ -19,4 +18,4 @@ router = APIRouter(prefix="/v1/model", tags=["model"], dependencies=[Authorized]
     responses={200: negotiated_doc(ModelInfo, "the loaded model"), 401: UNAUTHORIZED_DOC},
 )
 async def get_model(runtime: RuntimeDep, fmt: ResultFormatDep) -> Response:
-    return encode(model_info(runtime.engine), fmt)
+    return encode(runtime.model, fmt)
