@@ -53,6 +53,13 @@ def close_reason(error: ErrorKind, **extra: object) -> str:
     return reason if len(reason.encode()) <= 123 else json.dumps({"error": error.value})
 
 
+def shutting_down_reason(last_frame_index: int | None = None) -> str:
+    """The 1012 close reason of a stopping server: reconnect, and (for a stream it drained) the last frame its
+    session has a result for, to resume after."""
+    extra = {} if last_frame_index is None else {"last_frame_index": last_frame_index}
+    return close_reason(ErrorKind.SHUTTING_DOWN, detail="reconnect", **extra)
+
+
 @dataclass
 class _TakenFrame:
     """A frame out of the queue: its decode (started at once, on the decode pool), when it arrived, and the
@@ -139,7 +146,7 @@ class StreamConnection:
 
     def shutdown_reason(self) -> str:
         """The 1012 close reason: why, and the last frame this session has a result for."""
-        return close_reason(ErrorKind.SHUTTING_DOWN, detail="reconnect", last_frame_index=self.session.last_index)
+        return shutting_down_reason(self.session.last_index)
 
     # -- sending ----------------------------------------------------------------------------------------
 

@@ -19,7 +19,7 @@ from service.errors import (
     WS_CLOSE_UNSUPPORTED,
     ApiError,
 )
-from service.streaming import StreamConnection, close_reason
+from service.streaming import StreamConnection, close_reason, shutting_down_reason
 
 router = APIRouter(tags=["stream"])
 
@@ -63,7 +63,7 @@ async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> 
     await websocket.accept(subprotocol=accepted_subprotocol(websocket))
     if runtime.draining:
         runtime.metrics.error(ErrorKind.SHUTTING_DOWN)
-        await websocket.close(WS_CLOSE_SERVICE_RESTART, close_reason(ErrorKind.SHUTTING_DOWN, detail="reconnect"))
+        await websocket.close(WS_CLOSE_SERVICE_RESTART, shutting_down_reason())
         return
     error = authorization_error(websocket, runtime.settings.api_keys)
     if error is not None:
