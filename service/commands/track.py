@@ -126,6 +126,19 @@ def _refuse_existing(path: Path, what: str, exist_ok: bool) -> None:
                          "leave -o out for a new run folder")
 
 
+def _also_written(flag: str | None, results: Path, suffix: str, what: str, exist_ok: bool) -> Path | None:
+    """Where an extra output flag (``--save-video``, ``--save-json``) writes: None without the flag, beside the
+    results with ``suffix`` when it names no path (refused if there, as :func:`_refuse_existing`), else its path
+    (checked before the source was opened)."""
+    if flag is None:
+        return None
+    if flag != AUTO:
+        return Path(flag)
+    path = results.with_suffix(suffix)
+    _refuse_existing(path, what, exist_ok)
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
     from gsdt_core.io.sources import SourceKind, StridedSource, open_source, source_kind
     from gsdt_core.io.video import check_video_output
@@ -165,18 +178,8 @@ def run(args: argparse.Namespace) -> int:
             output: Path = args.output
         else:
             output = next_run_dir(args.project, args.name) / f"{source.name}.txt"
-        video: Path | None = None
-        if args.save_video == AUTO:
-            video = output.with_suffix(DEFAULT_VIDEO_EXTENSION)
-            _refuse_existing(video, "the video", args.exist_ok)
-        elif args.save_video is not None:
-            video = Path(args.save_video)
-        json_lines: Path | None = None
-        if args.save_json == AUTO:
-            json_lines = output.with_suffix(".jsonl")
-            _refuse_existing(json_lines, "the JSON lines file", args.exist_ok)
-        elif args.save_json is not None:
-            json_lines = Path(args.save_json)
+        video = _also_written(args.save_video, output, DEFAULT_VIDEO_EXTENSION, "the video", args.exist_ok)
+        json_lines = _also_written(args.save_json, output, ".jsonl", "the JSON lines file", args.exist_ok)
         return _track(args, source, output, video, gt, size, json_lines)
 
 
