@@ -11,24 +11,20 @@ import msgpack
 import numpy as np
 import pytest
 import torch
+from engine_helpers import detecting_engine
 
-from gsdt_core.config import light_config
 from gsdt_core.pipeline import Engine, StreamOptions, StreamState
 
 FRAMES = sorted((Path(__file__).resolve().parents[1] / "data" / "MOT17-05-FRCNN" / "img1").glob("*.jpg"))
-CONFIG = light_config().replace(input_width=320, input_height=256, num_gnn_layers=2, name="test-identity")
 
 
 def _engine(seed: int, retrained: bool = False) -> Engine:
-    """A small random network whose heads report person-sized boxes (as tests/gsdt_core/test_pipeline_step.py);
-    ``retrained``: its identity heads changed, so another model that finds the same people."""
-    engine = Engine.from_config(CONFIG, seed=seed)
-    with torch.no_grad():
-        for heads in engine.model.heads:
-            heads.wh[2].bias.copy_(torch.tensor([8.0, 16.0]))
-            heads.hm[2].weight.mul_(100.0)
-            heads.hm[2].bias.fill_(-0.6)
-            if retrained:
+    """engine_helpers.detecting_engine; ``retrained``: its identity heads changed, so another model that finds
+    the same people."""
+    engine = detecting_engine(seed, name="test-identity")
+    if retrained:
+        with torch.no_grad():
+            for heads in engine.model.heads:
                 heads.id[2].weight.mul_(-1.0)
     return engine
 

@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from engine_helpers import detecting_engine
 
-from gsdt_core.config import light_config
 from gsdt_core.pipeline import Engine, StreamOptions, StreamState
 
 FRAMES = sorted((Path(__file__).resolve().parents[1] / "data" / "MOT17-05-FRCNN" / "img1").glob("*.jpg"))
@@ -18,18 +18,7 @@ FRAMES = sorted((Path(__file__).resolve().parents[1] / "data" / "MOT17-05-FRCNN"
 
 @pytest.fixture(scope="module")
 def engine() -> Engine:
-    cfg = light_config().replace(input_width=320, input_height=256, num_gnn_layers=2, name="test-small")
-    engine = Engine.from_config(cfg, seed=3)
-    # Random heads predict boxes of size ~0; give every layer's size head a person-like prior (8 x 16 cells, i.e.
-    # 32 x 64 input pixels) so that detections survive the tracker's box checks.
-    # Scaled heatmap logits spread the scores away from the threshold, so that float noise between batch
-    # compositions (a Linear over more tracklet rows rounds differently) does not flip a detection.
-    with torch.no_grad():
-        for heads in engine.model.heads:
-            heads.wh[2].bias.copy_(torch.tensor([8.0, 16.0]))
-            heads.hm[2].weight.mul_(100.0)
-            heads.hm[2].bias.fill_(-0.6)
-    return engine
+    return detecting_engine(seed=3)
 
 
 @pytest.fixture(scope="module")
