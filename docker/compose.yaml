@@ -32,6 +32,7 @@ services:
       GSDT_MAX_BATCH_WAIT_MS: "5"
       GSDT_MAX_IMAGE_BYTES: "16777216"
       GSDT_WS_QUEUE_SIZE: "4"
+      GSDT_DRAIN_TIMEOUT_S: "3"                         # on SIGTERM; keep it under stop_grace_period below
       # GSDT_TORCH_THREADS: "4"                        # match the CPU limit below
       # GSDT_API_KEYS: ${GSDT_API_KEYS:-}              # comma-separated; set: every route but the probes needs a key
       GSDT_LOG_LEVEL: info
@@ -46,7 +47,7 @@ services:
       timeout: 5s
       start_period: 60s
       retries: 3
-    # SIGTERM: the service drains its WebSocket streams (at most 3 s, service/draining.py), uvicorn answers the
+    # SIGTERM: the service drains its WebSocket streams (at most GSDT_DRAIN_TIMEOUT_S, service/draining.py), uvicorn answers the
     # requests in flight (graceful timeout 10 s) and it exits 0, before compose's kill.
     stop_signal: SIGTERM
     stop_grace_period: 15s

@@ -4,7 +4,8 @@ Draining: ``/readyz`` answers 503 (``"shutting down"``), so the balancer takes t
 closed at once with 1012 ``shutting_down``; each attached stream reads nothing more, answers the frames it has
 received and closes with 1012 and ``last_frame_index``, so its client reconnects (to another replica, with the
 session store) and resumes after that frame. REST requests are served as before. A stream still busy after
-``DRAIN_TIMEOUT_S`` is closed the same way with what it answered; uvicorn's own graceful shutdown follows.
+``GSDT_DRAIN_TIMEOUT_S`` (``Settings.drain_timeout_s``) is closed the same way with what it answered; uvicorn's own
+graceful shutdown follows.
 """
 
 from __future__ import annotations
@@ -22,20 +23,18 @@ from service.errors import WS_CLOSE_SERVICE_RESTART
 
 log = logging.getLogger(__name__)
 
-# Within docker's default 10 s stop timeout with uvicorn's graceful shutdown after it (a drained server has no
-# stream left for it to wait for). At ~35 ms a frame (the light model at 512x384 on 2 cores), 8 streams with full
-# queues (4 frames and the one in the step each) would take ~1.4 s; more are closed with what they answered.
-DRAIN_TIMEOUT_S = 3.0
 
-
-async def drain(app: FastAPI, timeout_s: float = DRAIN_TIMEOUT_S) -> None:
-    """Refuse new streams, end the attached ones after the frames they received (1012), readiness 503."""
+async def drain(app: FastAPI, timeout_s: float | None = None) -> None:
+    """Refuse new streams, end the attached ones after the frames they received (1012), readiness 503; a stream
+    not done after ``timeout_s`` (None: the settings' ``drain_timeout_s``) is closed with what it answered."""
     runtime = getattr(app.state, "runtime", None)
     if runtime is None:
         return
+    if timeout_s is None:
+        timeout_s = runtime.settings.drain_timeout_s
     runtime.draining = True
     streams = list(runtime.streams)
-    log.info("stopping: draining %d WebSocket stream(s) (at most %.0f s)", len(streams), timeout_s)
+    log.info("stopping: draining %d WebSocket stream(s) (at most %g s)", len(streams), timeout_s)
     for stream in streams:
         stream.drain()
     if streams:
@@ -47,7 +46,7 @@ async def drain(app: FastAPI, timeout_s: float = DRAIN_TIMEOUT_S) -> None:
     for stream in late:
         await stream.close(WS_CLOSE_SERVICE_RESTART, stream.shutdown_reason())
     if late:
-        log.warning("stopping: %d stream(s) were still busy after %.0f s and were closed", len(late), timeout_s)
+        log.warning("stopping: %d stream(s) were still busy after %g s and were closed", len(late), timeout_s)
 
 
 class DrainingServer(uvicorn.Server):

@@ -63,6 +63,14 @@ class Settings(BaseSettings):
         "has a stride of 32, so a smaller frame is less than one cell of it, all upsampled padding",
     )
     ws_queue_size: int = Field(default=4, ge=1, le=1024, description="frames buffered per WebSocket stream")
+    # 3 s: at ~35 ms a frame (the light model at 512x384 on 2 cores) 8 streams with full queues (4 frames and the
+    # one in the step each) take ~1.4 s; within docker's 10 s stop timeout with uvicorn's graceful shutdown after
+    drain_timeout_s: float = Field(
+        default=3.0, ge=0.0, le=3600.0,
+        description="on the first SIGTERM, how long attached WebSocket streams may take to answer the frames they "
+        "received before they are closed (1012) with what they answered; keep it under the orchestrator's stop "
+        "timeout (docker: 10 s) less uvicorn's graceful shutdown",
+    )
     decode_threads: int | None = Field(
         default=None,
         ge=1,

@@ -95,7 +95,8 @@ def test_a_stream_still_busy_when_the_drain_times_out_is_closed_with_what_it_ans
     engine: Engine, tud_jpegs: list[bytes]
 ) -> None:
     gated = GatedEngine(engine)
-    with LiveServer(Settings(), gated) as live, httpx.Client(base_url=live.url, timeout=60) as http:
+    settings = Settings(drain_timeout_s=0.5)  # GSDT_DRAIN_TIMEOUT_S; the default is 3 s
+    with LiveServer(settings, gated) as live, httpx.Client(base_url=live.url, timeout=60) as http:
         sid = http.post("/v1/sessions").json()["session_id"]
         with ws_connect(f"{live.ws_url}/v1/sessions/{sid}/stream") as ws:
             ws.send(tud_jpegs[0])
@@ -104,9 +105,12 @@ def test_a_stream_still_busy_when_the_drain_times_out_is_closed_with_what_it_ans
             gated.gate.clear()  # frame 2 holds the worker past the drain's timeout
             ws.send(tud_jpegs[1])
             assert gated.entered.wait(30)
+            signalled = time.monotonic()
             live.server.handle_exit(signal.SIGTERM, None)
             with pytest.raises(ConnectionClosed) as closed:  # closed while frame 2 is still held: the timeout's
                 ws.recv(timeout=30)
+            waited = time.monotonic() - signalled
             gated.gate.set()  # the step ends; its result has no stream to go to
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 1012
+        assert 0.5 <= waited < 2.5, f"closed {waited:.2f} s after the signal; the drain timeout set is 0.5 s"
         assert json.loads(closed.value.rcvd.reason)["last_frame_index"] == 1  # answered: frame 1; resend from 2
