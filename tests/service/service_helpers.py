@@ -126,12 +126,13 @@ class GatedEngine:
 
 
 class LiveServer:
-    """A real uvicorn server on 127.0.0.1 (a free port), in a thread, serving ``create_app``."""
+    """A real uvicorn server on 127.0.0.1 (a free port, or ``port``: e.g. a restart of a stopped one), in a
+    thread, serving ``create_app``."""
 
-    def __init__(self, settings: Settings, engine: object, **uvicorn_overrides: object) -> None:
+    def __init__(self, settings: Settings, engine: object, port: int = 0, **uvicorn_overrides: object) -> None:
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self._socket.bind(("127.0.0.1", 0))
+        self._socket.bind(("127.0.0.1", port))
         self.port = self._socket.getsockname()[1]
         self.settings = settings.model_copy(update={"host": "127.0.0.1", "port": self.port})
         self.app = create_app(self.settings, engine=engine)  # type: ignore[arg-type]

@@ -10,7 +10,9 @@ is made); it is always saved under the test's tmp folder.
 from __future__ import annotations
 
 import base64
+import contextlib
 import os
+import signal
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -28,7 +30,8 @@ from service.engine import load_engine
 from service.settings import Settings
 
 from browser_helpers import chromium, require_browser
-from service_helpers import LiveServer, metrics
+from cluster_helpers import RedisServer
+from service_helpers import LiveServer, metrics, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE = ROOT / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179" / "img1"
@@ -301,3 +304,48 @@ def test_api_key_for_rest_and_websocket(bundled_engine: Engine, camera_clip: Pat
         # REST with the Bearer header, then the WebSocket with the key as its subprotocol
         wait_until(driver, lambda: counter(driver, "results") >= 3, "3 results with the key")
         assert live_sessions(live, "viewer-key")[0]["streaming"]
+
+
+def body_state(driver: WebDriver) -> str:
+    return driver.find_element(By.TAG_NAME, "body").get_attribute("data-state") or ""
+
+
+@pytest.mark.parametrize("store", ["redis", "memory"])
+def test_webcam_stream_carries_on_through_a_server_restart(
+    bundled_engine: Engine, camera_clip: Path, store: str
+) -> None:
+    # A rolling restart under the page: the server drains (1012), stops, and another starts on the same address.
+    # With a session store the page opens the same session's stream again (its ids go on); without one the
+    # session died with the server (4404) and the page opens a new one. Either way it streams on, no error.
+    with contextlib.ExitStack() as stack:
+        settings = Settings()
+        if store == "redis":
+            redis_server = stack.enter_context(RedisServer())
+            settings = Settings(redis_url=redis_server.url, redis_retry_s=0.2)
+        first = stack.enter_context(LiveServer(settings, bundled_engine))
+        driver = stack.enter_context(chromium(camera_clip))
+        driver.get(f"{first.url}/viewer")
+        driver.find_element(By.ID, "camera").click()
+        wait_until(driver, lambda: counter(driver, "results") >= 6, "6 results before the restart")
+        (before,) = live_sessions(first)
+
+        first.server.handle_exit(signal.SIGTERM, None)  # as `docker stop`: drain, then stop
+        wait_until(driver, lambda: body_state(driver) == "reconnecting", "the page reconnecting", 60)
+        wait_for(lambda: not first.running, "the first server to stop")
+        first.__exit__(None, None, None)
+        answered = counter(driver, "results")
+        with LiveServer(settings, bundled_engine, port=first.port) as second:
+            wait_until(driver, lambda: counter(driver, "results") >= answered + 6 and body_state(driver) == "streaming",
+                       "6 results after the restart")
+            (after,) = live_sessions(second)
+            note = driver.find_element(By.ID, "note").text
+            assert driver.find_element(By.ID, "error").get_attribute("hidden") is not None, page_state(driver)
+            if store == "redis":
+                assert after["session_id"] == before["session_id"], (before, after)
+                assert after["frames_processed"] > before["frames_processed"], (before, after)
+                assert counter(driver, "resumes") == 1, page_state(driver)
+                assert "carried on" in note, note
+            else:
+                assert after["session_id"] != before["session_id"], (before, after)
+                assert counter(driver, "resumes") == 0, page_state(driver)
+                assert "no session store" in note and "a new session" in note, note

@@ -11,13 +11,20 @@
   const JPEG_QUALITY = 0.85;
   const SUBPROTOCOL = "gsdt.v1";
   const KEY_PREFIX = "gsdt.key.";
+  // Closes after which the session lives on (a replica stopping: 1012; the store not answering: 1013): the viewer
+  // opens the stream of the same session again, through the same origin (behind a balancer, another replica,
+  // which loads the session from the store), after each of these delays in turn; a failed attempt (1006: nothing
+  // listens yet) waits for the next. A session that did not survive (4404: one replica, no store) is replaced by
+  // a new one, whose ids start again.
+  const RESUME_CODES = new Set([1012, 1013]);
+  const RESUME_DELAYS_MS = [100, 250, 500, 1000, 2000, 3000, 5000, 5000, 5000, 8000]; // ~25 s in all
   const CLOSE_MEANINGS = {
     1000: "the stream ended",
     1003: "the server refused the stream's query",
     1006: "the connection was lost (server down, or the handshake was refused)",
     1009: "a frame was too large for the server",
     1011: "the server failed on a frame",
-    1012: "the server is stopping (a restart): Resume opens a new stream",
+    1012: "the server is stopping (a restart)",
     1013: "the session is on another replica and the session store does not answer: try again shortly",
     4401: "unauthorized: enter a valid API key",
     4404: "the session is gone (deleted, or evicted after being idle)",
@@ -42,6 +49,8 @@
     fileUrl: null,
     sessionId: null,
     ws: null,
+    resuming: null, // {attempt, timer} while the stream is being opened again after a restart; null otherwise
+    resumes: 0, // streams opened again after a restart (in this page)
     generation: 0, // bumped by every (re)start and stop: callbacks of an older stream see a stale number
     paused: false,
     ending: false, // the file ended and {"type": "end"} was sent
@@ -104,6 +113,7 @@
     d.boxesDrawn = String(viewer.boxesDrawn);
     d.idsSeen = String(viewer.idsSeen.size);
     d.frameErrors = String(viewer.frameErrors);
+    d.resumes = String(viewer.resumes);
   }
 
   const mean = (xs) => xs.reduce((a, b) => a + b, 0) / xs.length;
@@ -250,6 +260,7 @@
     viewer.sessionId = null;
     viewer.inFlight = [];
     viewer.ending = false;
+    stopResuming();
     if (ws !== null) {
       ws.onopen = ws.onmessage = ws.onclose = ws.onerror = null;
       if (ws.readyState === WebSocket.OPEN || ws.readyState === WebSocket.CONNECTING) ws.close(1000, "viewer");
@@ -280,10 +291,15 @@
     }
     viewer.sessionId = info.session_id;
     ui.session.textContent = info.session_id.slice(0, 8);
+    connectStream();
+  }
+
+  function connectStream() {
+    // The WebSocket of the current session (opened first, or again after a restart).
     const protocols = [SUBPROTOCOL];
     const key = apiKey();
     if (key) protocols.push(KEY_PREFIX + base64url(key));
-    const ws = new WebSocket(streamUrl(info.session_id), protocols);
+    const ws = new WebSocket(streamUrl(viewer.sessionId), protocols);
     ws.binaryType = "arraybuffer";
     viewer.ws = ws;
     ws.onopen = () => {
@@ -292,6 +308,40 @@
     };
     ws.onmessage = (event) => onMessage(event);
     ws.onclose = (event) => onClose(event);
+  }
+
+  function resumed() {
+    // The first answer on a stream opened again: the session carried on (the server accepts a stream before it
+    // looks the session up, so an open stream alone does not say so: a lost session closes it with 4404).
+    viewer.resumes += 1;
+    ui.note.textContent = `the server restarted: session ${viewer.sessionId.slice(0, 8)} carried on ` +
+      `(reconnected after ${viewer.resuming.attempt} attempt${viewer.resuming.attempt === 1 ? "" : "s"})`;
+    stopResuming();
+    clearError();
+  }
+
+  function stopResuming() {
+    if (viewer.resuming !== null && viewer.resuming.timer !== null) clearTimeout(viewer.resuming.timer);
+    viewer.resuming = null;
+  }
+
+  function resume(event) {
+    // Open the session's stream again after the next delay; false when every attempt has been made.
+    const attempt = viewer.resuming === null ? 0 : viewer.resuming.attempt;
+    if (attempt >= RESUME_DELAYS_MS.length) return false;
+    const generation = viewer.generation;
+    viewer.resuming = {
+      attempt: attempt + 1,
+      timer: setTimeout(() => {
+        if (generation !== viewer.generation || viewer.resuming === null) return; // stopped meanwhile
+        viewer.resuming.timer = null;
+        connectStream();
+      }, RESUME_DELAYS_MS[attempt]),
+    };
+    setState("reconnecting");
+    ui.note.textContent = `${CLOSE_MEANINGS[event.code] || `closed ${event.code}`}: reconnecting to session ` +
+      `${viewer.sessionId.slice(0, 8)} (attempt ${attempt + 1} of ${RESUME_DELAYS_MS.length})`;
+    return true;
   }
 
   function onMessage(event) {
@@ -304,6 +354,7 @@
       return;
     }
     const now = performance.now();
+    if (viewer.resuming !== null && (message.type === "result" || message.type === "error")) resumed();
     if (message.type === "result") {
       const dropped = (message.dropped_frames || []).length; // none while IN_FLIGHT <= the server's queue
       viewer.dropped += dropped;
@@ -338,6 +389,20 @@
       setState("ended");
       return;
     }
+    const carryOn = viewer.source !== null && viewer.sessionId !== null;
+    if (carryOn && (RESUME_CODES.has(event.code) || (viewer.resuming !== null && event.code === 1006))) {
+      if (resume(event)) return;
+    } else if (carryOn && viewer.resuming !== null && event.code === 4404) {
+      // the session did not survive the restart (one replica, sessions in its memory): a new one
+      const lost = viewer.sessionId.slice(0, 8);
+      viewer.sessionId = null; // gone: nothing to delete
+      openStream().then(() => {
+        ui.note.textContent = `the server restarted without session ${lost} (no session store): ` +
+          "a new session, ids start again";
+      });
+      return;
+    }
+    stopResuming();
     const meaning = CLOSE_MEANINGS[event.code] || "";
     let reason = event.reason;
     try {
@@ -469,7 +534,7 @@
     if (viewer.source === "file") {
       if (viewer.paused) ui.video.pause(); else ui.video.play().catch(() => {});
     }
-    if (!viewer.paused && viewer.ws === null) {
+    if (!viewer.paused && viewer.ws === null && viewer.resuming === null) {
       openStream(); // the stream closed meanwhile (e.g. the idle session was evicted): a new session
       return;
     }
