@@ -52,6 +52,7 @@ class ErrorKind(str, Enum):
     IMAGE_TOO_SMALL = "image_too_small"
     MALFORMED_MSGPACK = "malformed_msgpack"
     INVALID_ENVELOPE = "invalid_envelope"
+    INVALID_FORM = "invalid_form"  # a multipart/form-data frame that is malformed, has no image or other fields
     INVALID_REQUEST = "invalid_request"
     NOT_FOUND = "not_found"
     METHOD_NOT_ALLOWED = "method_not_allowed"

@@ -17,6 +17,7 @@ from pydantic import ValidationError
 from api_schemas import ChannelOrder, ErrorKind, FrameEnvelope, MsgpackDecodeError, unpack
 from api_schemas.codec import MSGPACK_MEDIA_TYPES
 from service.errors import ApiError
+from service.forms import FORM_MEDIA_TYPE, FormFrame, form_boundary, parse_form
 from service.settings import ENVELOPE_OVERHEAD
 
 if TYPE_CHECKING:
@@ -40,10 +41,20 @@ class BodyKind(str, Enum):
 
     ENCODED_IMAGE = "encoded_image"
     ENVELOPE = "envelope"
+    FORM = "form"  # multipart/form-data: an upload of the image file (service.forms)
 
 
+@dataclass(frozen=True)
+class BodyType:
+    """What a request's Content-Type says its body is: the kind, the image format it declares (encoded images),
+    and the whole header (a form's boundary is one of its parameters)."""
 
-ACCEPTED_CONTENT_TYPES = ["image/jpeg", "image/png", "application/msgpack"]
+    kind: BodyKind
+    declared: ImageFormat | None = None
+    content_type: str = ""
+
+
+ACCEPTED_CONTENT_TYPES = ["image/jpeg", "image/png", "application/msgpack", FORM_MEDIA_TYPE]
 _IMAGE_TYPES = {"image/jpeg": ImageFormat.JPEG, "image/jpg": ImageFormat.JPEG, "image/png": ImageFormat.PNG}
 
 
@@ -79,17 +90,21 @@ def media_type(content_type: str | None) -> str:
     return (content_type or "").split(";", 1)[0].strip().lower()
 
 
-def classify_content_type(content_type: str | None) -> tuple[BodyKind, ImageFormat | None]:
+def classify_content_type(content_type: str | None) -> BodyType:
     """Map a request Content-Type to what the body should hold, or raise 415."""
     mtype = media_type(content_type)
     if mtype in _IMAGE_TYPES:
-        return BodyKind.ENCODED_IMAGE, _IMAGE_TYPES[mtype]
+        return BodyType(BodyKind.ENCODED_IMAGE, _IMAGE_TYPES[mtype])
     if mtype in MSGPACK_MEDIA_TYPES:
-        return BodyKind.ENVELOPE, None
+        return BodyType(BodyKind.ENVELOPE)
+    if mtype == FORM_MEDIA_TYPE:
+        form_boundary(content_type or "")  # refused here (400) when it has none
+        return BodyType(BodyKind.FORM, content_type=content_type or "")
     raise ApiError(
         415,
         ErrorKind.UNSUPPORTED_MEDIA_TYPE,
-        "a frame must be sent as image/jpeg, image/png or an application/msgpack envelope",
+        "a frame must be sent as image/jpeg, image/png, an application/msgpack envelope or a "
+        "multipart/form-data upload of the image",
         expected=[*ACCEPTED_CONTENT_TYPES],  # copied as list[JsonScalar] (list is invariant in its items)
         received=mtype or "(no Content-Type)",
     )
@@ -273,21 +288,39 @@ def parse_envelope(data: bytes, limits: ImageLimits) -> FrameEnvelope:
         ) from exc
 
 
-def decode_frame(
-    data: bytes, kind: BodyKind | None, declared: ImageFormat | None, limits: ImageLimits
-) -> DecodedFrame:
-    """Decode one frame. ``kind`` None (WebSocket): encoded image if it has JPEG/PNG magic, else envelope."""
+def _form_image(data: bytes, content_type: str, limits: ImageLimits) -> tuple[bytes, ImageFormat | None, FormFrame]:
+    """The image of a form upload, with the format its part declares (None: told by its bytes)."""
+    form = parse_form(data, content_type, limits.max_bytes)
+    if form.media_type in _IMAGE_TYPES:
+        return form.image, _IMAGE_TYPES[form.media_type], form
+    if form.media_type in ("", "application/octet-stream"):
+        return form.image, None, form
+    raise ApiError(
+        415,
+        ErrorKind.UNSUPPORTED_MEDIA_TYPE,
+        "the form's file must be a JPEG or PNG image",
+        expected=["image/jpeg", "image/png", "application/octet-stream"],
+        received=form.media_type,
+    )
+
+
+def decode_frame(data: bytes, body: BodyType | None, limits: ImageLimits) -> DecodedFrame:
+    """Decode one frame. ``body`` None (WebSocket): encoded image if it has JPEG/PNG magic, else envelope."""
     start = time.perf_counter()
     if not data:
         check_size(data, limits)
     if len(data) > limits.max_bytes + ENVELOPE_OVERHEAD:
         check_size(data, limits)
-    if kind is None:
-        kind = BodyKind.ENCODED_IMAGE if sniff(data) is not None else BodyKind.ENVELOPE
+    if body is None:
+        body = BodyType(BodyKind.ENCODED_IMAGE if sniff(data) is not None else BodyKind.ENVELOPE)
     frame_index: int | None = None
     timestamp: float | None = None
-    if kind is BodyKind.ENCODED_IMAGE:
-        image = decode_encoded(data, declared, limits)
+    if body.kind is BodyKind.ENCODED_IMAGE:
+        image = decode_encoded(data, body.declared, limits)
+    elif body.kind is BodyKind.FORM:
+        encoded, declared, form = _form_image(data, body.content_type, limits)
+        frame_index, timestamp = form.frame_index, form.timestamp
+        image = decode_encoded(encoded, declared, limits)
     else:
         envelope = parse_envelope(data, limits)
         frame_index, timestamp = envelope.frame_index, envelope.timestamp

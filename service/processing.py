@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from api_schemas import ErrorKind, FrameResponse, FrameSizeChange, ModelChange, TrackOut, TrackState
-from service.decoding import BodyKind, DecodedFrame, ImageFormat, ImageLimits, decode_frame
+from service.decoding import BodyType, DecodedFrame, ImageLimits, decode_frame
 from service.errors import ApiError, session_not_found
 from service.metrics import ServiceMetrics, Transport
 from service.sessions import Session, SessionManager
@@ -108,16 +108,15 @@ class FrameProcessor:
         self.prepare = prepare
         self._finishing: set[asyncio.Task[FrameResponse]] = set()
 
-    async def decode(self, data: bytes, kind: BodyKind | None, declared: ImageFormat | None,
+    async def decode(self, data: bytes, body: BodyType | None,
                      input_size: tuple[int, int] | None = None) -> DecodedFrame:
-        """Decode (and, with ``prepare``, resize for the stream's network ``input_size``; None: the engine's)
-        on the decode pool."""
+        """Decode a request body of ``body``'s type (None: a WebSocket message, told by its bytes) and, with
+        ``prepare``, resize it for the stream's network ``input_size`` (None: the engine's), on the decode pool."""
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self.decode_pool, self._decode, data, kind, declared, input_size)
+        return await loop.run_in_executor(self.decode_pool, self._decode, data, body, input_size)
 
-    def _decode(self, data: bytes, kind: BodyKind | None, declared: ImageFormat | None,
-                input_size: tuple[int, int] | None) -> DecodedFrame:
-        frame = decode_frame(data, kind, declared, self.limits)
+    def _decode(self, data: bytes, body: BodyType | None, input_size: tuple[int, int] | None) -> DecodedFrame:
+        frame = decode_frame(data, body, self.limits)
         if self.prepare is None:
             return frame
         start = time.perf_counter()

@@ -254,7 +254,7 @@ class StreamConnection:
         self.metrics.ws_queue_depth.dec()
         self._room.set()
         skipped, self._skipped = self._skipped, 0
-        decoding = asyncio.ensure_future(self.processor.decode(data, None, None, self.session.state.input_size))
+        decoding = asyncio.ensure_future(self.processor.decode(data, None, self.session.state.input_size))
         return _TakenFrame(decoding, received_at, skipped)
 
     def _give_back(self, skipped: int, ahead: _TakenFrame | None) -> None:

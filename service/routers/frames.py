@@ -9,20 +9,34 @@ from fastapi import APIRouter, Query, Request, Response
 from starlette.requests import ClientDisconnect
 
 from api_schemas import ErrorKind, FrameResponse
-from service.decoding import ACCEPTED_CONTENT_TYPES, classify_content_type
+from service.decoding import ACCEPTED_CONTENT_TYPES, BodyKind, classify_content_type
 from service.deps import Authorized, ProcessorDep, ResultFormatDep, SessionDep, SettingsDep
 from service.errors import ApiError
+from service.forms import FORM_MEDIA_TYPE
 from service.metrics import Transport
 from service.responses import SESSION_NOT_FOUND_DOC, UNAUTHORIZED_DOC, encode, error_doc, negotiated_doc
 
 router = APIRouter(prefix="/v1/sessions", tags=["frames"], dependencies=[Authorized])
 
 _BINARY = {"schema": {"type": "string", "format": "binary"}}
+_FORM = {  # what Swagger UI shows as a file picker (/docs: "Try it out")
+    "schema": {
+        "type": "object",
+        "required": ["file"],
+        "properties": {
+            "file": {"type": "string", "format": "binary", "description": "the image: JPEG or PNG"},
+            "frame_index": {"type": "integer", "minimum": 1, "description": "as the query parameter"},
+            "timestamp": {"type": "number", "description": "seconds, echoed in the result"},
+        },
+    },
+    "encoding": {"file": {"contentType": "image/jpeg, image/png, application/octet-stream"}},
+}
 _BODY_DOC = {
     "requestBody": {
         "required": True,
-        "description": "an encoded image, or a msgpack map {image | array + shape, frame_index?, timestamp?}",
-        "content": {ctype: _BINARY for ctype in ACCEPTED_CONTENT_TYPES},
+        "description": "an encoded image, a msgpack map {image | array + shape, frame_index?, timestamp?}, or a "
+        "form upload of the image (multipart/form-data: one file, optional frame_index and timestamp fields)",
+        "content": {ctype: _FORM if ctype == FORM_MEDIA_TYPE else _BINARY for ctype in ACCEPTED_CONTENT_TYPES},
     }
 }
 
@@ -67,7 +81,7 @@ def _too_large(size: int, limit: int) -> ApiError:
     openapi_extra=_BODY_DOC,
     responses={
         200: negotiated_doc(FrameResponse, "the frame's tracks"),
-        400: error_doc("not an image, truncated, empty, malformed msgpack or envelope, client went away"),
+        400: error_doc("not an image, truncated, empty, malformed msgpack, envelope or form, client went away"),
         401: UNAUTHORIZED_DOC,
         404: SESSION_NOT_FOUND_DOC,
         409: error_doc(
@@ -95,17 +109,18 @@ async def post_frame(
     ] = None,
 ) -> Response:
     received_at = time.perf_counter()
-    kind, declared = classify_content_type(request.headers.get("content-type"))
+    body_type = classify_content_type(request.headers.get("content-type"))
     cached = processor.replay(session, frame_index)
     if cached is not None:
         return encode(cached, fmt)
     body = await read_body(request, settings.max_message_bytes)
-    decoded = await processor.decode(body, kind, declared, session.state.input_size)
+    decoded = await processor.decode(body, body_type, session.state.input_size)
     if frame_index is not None and decoded.frame_index is not None and frame_index != decoded.frame_index:
+        where = "form" if body_type.kind is BodyKind.FORM else "envelope"
         raise ApiError(
             400,
-            ErrorKind.INVALID_ENVELOPE,
-            "frame_index in the query and in the envelope differ",
+            ErrorKind.INVALID_FORM if body_type.kind is BodyKind.FORM else ErrorKind.INVALID_ENVELOPE,
+            f"frame_index in the query and in the {where} differ",
             expected=frame_index,
             received=decoded.frame_index,
         )

@@ -34,6 +34,7 @@ def test_readme_curl_example(server: LiveServer) -> None:
                           timeout=120)
     assert done.returncode == 0, done.stderr
     assert '"frame_index":1' in done.stdout and '"tracks":' in done.stdout, done.stdout
+    assert '"frame_index":2' in done.stdout, done.stdout  # the form upload
     after = {s["session_id"] for s in httpx.get(f"{server.url}/v1/sessions").json()["sessions"]}
     assert after == before  # $SID was set: the DELETE found the session
 

@@ -107,7 +107,7 @@ def test_specific_error_bodies(limited: LiveServer, tud_jpegs: list[bytes]) -> N
     with httpx.Client(base_url=limited.url) as http:
         sid = http.post("/v1/sessions").json()["session_id"]
         wrong = http.post(f"/v1/sessions/{sid}/frames", content=b"x", headers={"Content-Type": "text/plain"}).json()
-        assert wrong["expected"] == ["image/jpeg", "image/png", "application/msgpack"]
+        assert wrong["expected"] == ["image/jpeg", "image/png", "application/msgpack", "multipart/form-data"]
         assert wrong["received"] == "text/plain"
         pixels = http.post(
             f"/v1/sessions/{sid}/frames", content=LARGE_JPEG.read_bytes(), headers={"Content-Type": "image/jpeg"}
