@@ -29,6 +29,13 @@ log = logging.getLogger(__name__)
 
 # Engine timing keys that are not per-stage milliseconds (the batch size is reported on its own).
 ENGINE_NOT_TIMINGS = frozenset({"batch_size"})
+# A REST frame with a frame_index up to ORDER_WINDOW past the next one (a client with several requests of one
+# session in flight, whose later frame was decoded first) waits for the frames before it: at most ORDER_WAIT_S, and
+# only while another request of the session is in flight (or for ORDER_ALONE_S without one); then it is refused
+# as out of order (409).
+ORDER_WINDOW = 8
+ORDER_WAIT_S = 10.0
+ORDER_ALONE_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -124,6 +131,14 @@ class FrameProcessor:
         return dataclasses.replace(frame, prepared=prepared, prepare_ms=(time.perf_counter() - start) * 1e3)
 
     @staticmethod
+    async def _wait_for_turn(session: Session, requested: int) -> None:
+        """A REST frame that comes before the frames ahead of it waits for them (``ORDER_WINDOW`` and the limits
+        above); then ``_order`` takes it, or refuses it (409 with ``expected_frame_index``) if they never came."""
+        ahead = requested - (session.last_index + 1)
+        if 0 < ahead <= ORDER_WINDOW:
+            await session.wait_for_frame(requested - 1, ORDER_WAIT_S, ORDER_ALONE_S)
+
+    @staticmethod
     def _order(session: Session, requested: int | None, skipped: int) -> int | FrameResponse:
         """The index this frame takes, or the cached result of a repeated last index; 409 otherwise."""
         expected = session.last_index + 1 + skipped
@@ -168,6 +183,8 @@ class FrameProcessor:
         """
         started = received_at if received_at is not None else time.perf_counter()
         requested = requested_index if requested_index is not None else decoded.frame_index
+        if transport is Transport.REST and requested is not None:
+            await self._wait_for_turn(session, requested)
         await session.lock.acquire()
         handed_off = False  # once _finish owns the lock, it releases it
         try:
@@ -225,7 +242,7 @@ class FrameProcessor:
             dropped = list(range(session.last_index + 1, frame_index))
             response = to_response(session, frame_index, output, decoded, dropped, resets)
             session.frame_size = frame_size(decoded)
-            session.last_index = frame_index
+            session.advanced(frame_index)
             session.last_response = response
             self.sessions.touch(session)
             # The snapshot (GSDT_REDIS_URL): after the worker is done with the frame (it runs other sessions' frames

@@ -11,6 +11,7 @@ one line in ``Session`` and nothing else.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import logging
@@ -18,7 +19,7 @@ import threading
 import time
 import typing
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from enum import Enum
@@ -82,6 +83,50 @@ class Session:
     # processed since then that are not in the store (it was down)
     store_version: int | None = transient(default=None)
     dirty: bool = transient(default=False)
+    # set (and replaced) when a frame is recorded or a REST request of the session ends: what a REST frame sent
+    # ahead of its predecessors waits on; requests: the REST requests of this session being answered now
+    progress: asyncio.Event = transient(default_factory=asyncio.Event)
+    requests: int = transient(default=0)
+
+    def _signal(self) -> None:
+        done, self.progress = self.progress, asyncio.Event()
+        done.set()
+
+    def advanced(self, frame_index: int) -> None:
+        """Record that frame ``frame_index`` is the last processed, waking the frames waiting for their turn."""
+        self.last_index = frame_index
+        self._signal()
+
+    @contextlib.contextmanager
+    def request(self) -> Iterator[None]:
+        """A REST request of this session, from its arrival to its answer (whatever the answer)."""
+        self.requests += 1
+        try:
+            yield
+        finally:
+            self.requests -= 1
+            self._signal()
+
+    async def wait_for_frame(self, frame_index: int, timeout_s: float, alone_s: float) -> bool:
+        """Wait (inside a :meth:`request`) until frame ``frame_index`` has been processed or the session is
+        closed: True. False after ``timeout_s``, or once no other request of the session has been in flight for
+        ``alone_s`` (nothing that could be that frame is coming)."""
+        start = time.monotonic()
+        alone_since: float | None = None
+        while self.last_index < frame_index and self.is_open:
+            now = time.monotonic()
+            if self.requests > 1:
+                alone_since = None
+            elif alone_since is None:
+                alone_since = now
+            limit = start + timeout_s if alone_since is None else min(start + timeout_s, alone_since + alone_s)
+            if now >= limit:
+                return False
+            try:
+                await asyncio.wait_for(self.progress.wait(), limit - now)
+            except TimeoutError:
+                continue  # the limits are looked at again
+        return True
 
     @property
     def busy(self) -> bool:

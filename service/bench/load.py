@@ -1,11 +1,12 @@
 """The benchmark's clients: N concurrent streams against a ``BenchServer``, one thread per stream, each with its
 own session, sending the bundled TUD-Stadtmitte JPEG frames one after another (REST ``POST
 /v1/sessions/{id}/frames`` or the WebSocket ``/v1/sessions/{id}/stream``). A transport (``parse_transport``) is
-``rest`` or ``ws``, each frame waiting for its result, or ``ws-wN``: a WebSocket stream that keeps N frames sent
-ahead of their results (``on_full=wait``), as ``gsdt stream --window N`` sends a file. Each stream first sends
-``warmup`` frames that are not timed (a stream's first frames choose its input size, ``gsdt_core.input_sizer``):
-the figures are a running stream's, as ``gsdt_core.bench.track_fps`` measures the in-process step they are
-compared with. Every request loop is bounded in count and time; only loopback is contacted."""
+``rest`` or ``ws``, each frame waiting for its result, ``ws-wN``: a WebSocket stream that keeps N frames sent
+ahead of their results (``on_full=wait``), as ``gsdt stream --window N`` sends a file, or ``rest-wN``: N REST
+requests of the stream in flight, each with its ``frame_index`` (the server takes them in order). Each stream
+first sends ``warmup`` frames that are not timed (a stream's first frames choose its input size,
+``gsdt_core.input_sizer``): the figures are a running stream's, as ``gsdt_core.bench.track_fps`` measures the
+in-process step they are compared with. Every request loop is bounded in count and time; only loopback is contacted."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,17 +25,17 @@ from service.bench.server import BenchServer, RssSampler
 
 def parse_transport(name: str) -> tuple[str, int]:
     """A benchmark transport -> ``(kind, window)``: ``rest`` and ``ws`` send each frame after the previous one's
-    result (window 1), ``ws-wN`` keeps N >= 1 frames of a WebSocket stream sent ahead of their results.
+    result (window 1), ``ws-wN`` / ``rest-wN`` keep N >= 1 frames of the stream sent ahead of their results.
 
     Raises ValueError naming what is accepted."""
-    if name == "rest":
-        return "rest", 1
-    if name == "ws":
-        return "ws", 1
-    window = name[len("ws-w"):] if name.startswith("ws-w") else ""
-    if window.isdigit() and int(window) >= 1:
-        return "ws", int(window)
-    raise ValueError(f"unknown transport {name!r}; expected rest, ws or ws-wN (N >= 1 frames ahead, e.g. ws-w2)")
+    for kind in ("rest", "ws"):
+        if name == kind:
+            return kind, 1
+        window = name[len(kind) + 2:] if name.startswith(f"{kind}-w") else ""
+        if window.isdigit() and int(window) >= 1:
+            return kind, int(window)
+    raise ValueError(f"unknown transport {name!r}; expected rest, ws, rest-wN or ws-wN (N >= 1 frames ahead, e.g. "
+                     "ws-w2)")
 
 
 @dataclass
@@ -41,7 +43,7 @@ class LoadResult:
     """One transport at one concurrency.
 
     Attributes:
-        transport: ``"rest"``, ``"ws"`` or ``"ws-wN"`` (``parse_transport``).
+        transport: ``"rest"``, ``"ws"``, ``"rest-wN"`` or ``"ws-wN"`` (``parse_transport``).
         streams: concurrent streams (one session each).
         frames: frames sent in all (``streams * frames_per_stream``).
         throughput_fps: frames answered per second, all streams together (first send to last answer).
@@ -153,16 +155,25 @@ def _stream(url: str, transport: str, jpegs: Sequence[bytes], offset: int, frame
                     client.track(sid, jpegs[(offset + i) % len(jpegs)], frame_index=i + 1)
                 barrier.wait(120)
                 start = time.perf_counter()
-                for i in range(warmup, warmup + frames):
-                    if time.perf_counter() > deadline:
-                        break
-                    t = time.perf_counter()
-                    try:
-                        resp = client.track(sid, jpegs[(offset + i) % len(jpegs)], frame_index=i + 1)
-                        lat.append((time.perf_counter() - t) * 1e3)
-                        server.append(_server_step(resp.timings_ms))
-                    except Exception:  # noqa: BLE001 - counted, the run goes on
-                        errors += 1
+                # ``window`` requests in flight (each on a pool thread, over the client's connection pool), their
+                # answers read in order; window 1: each frame after the previous one's result
+                with ThreadPoolExecutor(window, thread_name_prefix="bench-rest") as pool:
+                    pending: deque[tuple[float, Future[FrameResponse]]] = deque()
+                    i = warmup
+                    while True:
+                        while i < warmup + frames and len(pending) < window and time.perf_counter() <= deadline:
+                            pending.append((time.perf_counter(), pool.submit(
+                                client.track, sid, jpegs[(offset + i) % len(jpegs)], frame_index=i + 1)))
+                            i += 1
+                        if not pending:
+                            break
+                        t, answer = pending.popleft()
+                        try:
+                            resp = answer.result()
+                            lat.append((time.perf_counter() - t) * 1e3)
+                            server.append(_server_step(resp.timings_ms))
+                        except Exception:  # noqa: BLE001 - counted, the run goes on
+                            errors += 1
                 end = time.perf_counter()
         finally:
             try:

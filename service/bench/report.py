@@ -13,7 +13,7 @@ def format_service_report(service: dict[str, Any]) -> list[str]:
     w, h = service["input"]
     lines.append("")
     lines.append(f"service end to end: light {w}x{h}, uvicorn on 127.0.0.1 (subprocess), JPEG frames, "
-                 f"rest/ws: each stream waits for its result before the next frame, ws-wN: N frames ahead; "
+                 f"rest/ws: each stream waits for its result before the next frame, ws-wN / rest-wN: N frames ahead; "
                  f"timed after "
                  f"{service.get('warmup_frames', 0)} untimed frames")
     names = list(service["variants"])

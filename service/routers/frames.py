@@ -113,18 +113,19 @@ async def post_frame(
     cached = processor.replay(session, frame_index)
     if cached is not None:
         return encode(cached, fmt)
-    body = await read_body(request, settings.max_message_bytes)
-    decoded = await processor.decode(body, body_type, session.state.input_size)
-    if frame_index is not None and decoded.frame_index is not None and frame_index != decoded.frame_index:
-        where = "form" if body_type.kind is BodyKind.FORM else "envelope"
-        raise ApiError(
-            400,
-            ErrorKind.INVALID_FORM if body_type.kind is BodyKind.FORM else ErrorKind.INVALID_ENVELOPE,
-            f"frame_index in the query and in the {where} differ",
-            expected=frame_index,
-            received=decoded.frame_index,
+    with session.request():  # counted while in flight: a frame sent ahead waits for its turn only while others are
+        body = await read_body(request, settings.max_message_bytes)
+        decoded = await processor.decode(body, body_type, session.state.input_size)
+        if frame_index is not None and decoded.frame_index is not None and frame_index != decoded.frame_index:
+            where = "form" if body_type.kind is BodyKind.FORM else "envelope"
+            raise ApiError(
+                400,
+                ErrorKind.INVALID_FORM if body_type.kind is BodyKind.FORM else ErrorKind.INVALID_ENVELOPE,
+                f"frame_index in the query and in the {where} differ",
+                expected=frame_index,
+                received=decoded.frame_index,
+            )
+        response = await processor.track(
+            session, decoded, Transport.REST, requested_index=frame_index, received_at=received_at
         )
-    response = await processor.track(
-        session, decoded, Transport.REST, requested_index=frame_index, received_at=received_at
-    )
     return encode(response, fmt)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import threading
+import time
 
 import cv2
 import httpx
@@ -143,6 +145,71 @@ def test_frame_order_409_and_idempotent_replay(server: LiveServer, tud_jpegs: li
             headers={"Content-Type": "application/msgpack"},
         )
         assert fourth.status_code == 409 and fourth.json()["expected_frame_index"] == 4
+
+
+def test_a_frame_that_comes_before_its_predecessor_waits_for_it(
+    server: LiveServer, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    # Two requests of one session in flight on two connections, the later frame first (it was sent, or decoded,
+    # first): it waits for frame 1 instead of a 409, and the run is the in-process one.
+    expected = run_in_process(engine, tud_images[:2])
+    sid = _session(server.url)
+    url = f"{server.url}/v1/sessions/{sid}/frames"
+    answers: dict[int, httpx.Response] = {}
+
+    def post(index: int) -> None:
+        with httpx.Client(timeout=60) as http:
+            answers[index] = http.post(url, params={"frame_index": index}, content=tud_jpegs[index - 1],
+                                       headers=JPEG)
+
+    second = threading.Thread(target=post, args=(2,))
+    second.start()
+    time.sleep(0.2)  # frame 2 is in, waiting (alone it would be refused after 0.5 s)
+    post(1)
+    second.join(60)
+    assert answers[1].status_code == answers[2].status_code == 200, (answers[1].text, answers[2].text)
+    got = [FrameResponse.model_validate_json(answers[i].content) for i in (1, 2)]
+    assert [g.frame_index for g in got] == [1, 2]
+    assert_same_run(got, expected)
+
+
+def test_pipelined_rest_frames_with_their_index_track_as_in_process(
+    server: LiveServer, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    # An asyncio client with 4 frames in flight (what the README suggests for REST throughput): in order.
+    frames = len(tud_jpegs)
+    expected = run_in_process(engine, tud_images)
+    sid = _session(server.url)
+
+    async def run() -> list[FrameResponse]:
+        window = asyncio.Semaphore(4)
+        async with httpx.AsyncClient(base_url=server.url, timeout=60) as http:
+            async def send(index: int) -> FrameResponse:
+                async with window:
+                    response = await http.post(f"/v1/sessions/{sid}/frames", params={"frame_index": index},
+                                               content=tud_jpegs[index - 1], headers=JPEG)
+                assert response.status_code == 200, response.text
+                return FrameResponse.model_validate_json(response.content)
+
+            return list(await asyncio.gather(*(send(i) for i in range(1, frames + 1))))
+
+    got = asyncio.run(run())
+    assert [g.frame_index for g in got] == list(range(1, frames + 1))
+    assert_same_run(got, expected)
+
+
+def test_a_frame_whose_predecessor_never_comes_is_refused(server: LiveServer, tud_jpegs: list[bytes]) -> None:
+    sid = _session(server.url)
+    url = f"{server.url}/v1/sessions/{sid}/frames"
+    with httpx.Client(timeout=60) as http:
+        start = time.monotonic()
+        gap = http.post(url, params={"frame_index": 2}, content=tud_jpegs[1], headers=JPEG)
+        waited = time.monotonic() - start
+        assert gap.status_code == 409 and gap.json()["expected_frame_index"] == 1, gap.text
+        assert waited < 5.0, f"refused after {waited:.1f} s: with no other request in flight it waits 0.5 s"
+        far = http.post(url, params={"frame_index": 50}, content=tud_jpegs[1], headers=JPEG)  # past the window
+        assert far.status_code == 409 and far.json()["expected_frame_index"] == 1
+        assert http.get(f"{server.url}/v1/sessions/{sid}").json()["frames_processed"] == 0
 
 
 def test_two_parallel_sessions_are_independent(

@@ -58,10 +58,10 @@ def test_one_stream_rounds_merge_into_their_median() -> None:
 def test_transports_name_their_window() -> None:
     from service.bench import parse_transport
 
-    assert [parse_transport(t) for t in ("rest", "ws", "ws-w1", "ws-w2", "ws-w16")] == [
-        ("rest", 1), ("ws", 1), ("ws", 1), ("ws", 2), ("ws", 16)]
-    for bad in ("ws-w0", "ws-w", "ws-wx", "rest-w2", "http"):
-        with pytest.raises(ValueError, match="expected rest, ws or ws-wN"):
+    assert [parse_transport(t) for t in ("rest", "ws", "ws-w1", "ws-w2", "ws-w16", "rest-w2")] == [
+        ("rest", 1), ("ws", 1), ("ws", 1), ("ws", 2), ("ws", 16), ("rest", 2)]
+    for bad in ("ws-w0", "ws-w", "ws-wx", "rest-w0", "rest-2", "http"):
+        with pytest.raises(ValueError, match="expected rest, ws, rest-wN or ws-wN"):
             parse_transport(bad)
 
 
@@ -69,4 +69,4 @@ def test_bench_refuses_an_unknown_transport_before_measuring(capsys: pytest.Capt
     code = main(["bench", "--json", "--quick", "--configs", "light", "--transports", "rest,ws-w0"])
     out = capsys.readouterr()
     assert code != 0 and out.out == ""
-    assert "unknown transport 'ws-w0'; expected rest, ws or ws-wN" in out.err
+    assert "unknown transport 'ws-w0'; expected rest, ws, rest-wN or ws-wN" in out.err
