@@ -31,7 +31,7 @@ from service.client.common import (
     parse_stream_message,
     websocket_url,
 )
-from service.client.resume import retryable, stream_frames, track_with_retries
+from service.client.resume import retryable, stream_frames, track_frames, track_with_retries
 from service.client.sync import StreamClient, TrackingClient
 
 __all__ = [
@@ -48,6 +48,7 @@ __all__ = [
     "parse_stream_message",
     "retryable",
     "stream_frames",
+    "track_frames",
     "track_with_retries",
     "websocket_url",
 ]

@@ -5,7 +5,9 @@ for any client.
 order. When the server closes the stream in a way a new connection fixes (:data:`RECONNECT_CODES`: a replica
 stopping after its drain, the session store down for a moment, the session held elsewhere), it connects again
 and resends the frames not answered; through a balancer with the session store, another replica carries the
-session on and nothing is lost or applied twice. :func:`track_with_retries` is the same for one REST frame.
+session on and nothing is lost or applied twice. :func:`track_with_retries` is the same for one REST frame, and
+:func:`track_frames` for a sequence over REST, at most ``window`` requests in flight (the server takes a session's
+frames in order by their ``frame_index``).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 
 from api_schemas import ErrorKind, FrameResponse, OnFull, StreamEnd, StreamError
 from service.client.common import Frame, ServiceError, ServiceUnavailable, StreamClosed
@@ -128,3 +131,47 @@ def track_with_retries(client: TrackingClient, session_id: str, frame: Frame, fr
                 raise
             _backoff(attempt, 0.1, 1.0)
     raise AssertionError("unreachable")  # attempts >= 1
+
+
+def _out_of_turn(exc: ServiceError, frame_index: int) -> bool:
+    """A 409 ``frame_order`` that wants a frame before ``frame_index``: one still on its way (e.g. being retried)."""
+    body = exc.body
+    return (exc.status == 409 and body is not None and body.error is ErrorKind.FRAME_ORDER
+            and body.expected_frame_index is not None and body.expected_frame_index < frame_index)
+
+
+def _in_turn(client: TrackingClient, session_id: str, frame: Frame, frame_index: int,
+             before: Future[FrameResponse] | None) -> FrameResponse:
+    """One frame of :func:`track_frames`: refused as out of turn while the frame ``before`` it is still being sent
+    (the server waits for a predecessor only while another request of the session is in flight, and a retry's
+    backoff leaves a gap), it is sent again once that one is answered."""
+    try:
+        return track_with_retries(client, session_id, frame, frame_index)
+    except ServiceError as exc:
+        if before is None or not _out_of_turn(exc, frame_index):
+            raise
+        before.result()  # answered (or its error is this frame's too)
+        return track_with_retries(client, session_id, frame, frame_index)
+
+
+def track_frames(client: TrackingClient, session_id: str, frames: Iterable[tuple[int, Frame]],
+                 window: int = 2) -> Iterator[FrameResponse]:
+    """Send ``(frame_index, frame)`` pairs (in order) over REST with at most ``window`` requests in flight, each
+    retried as :func:`track_with_retries`; yield the results in order. With 2 in flight each frame's upload and
+    decode overlap the step of the one before (README, Performance: "REST with requests in flight")."""
+    if window < 1:
+        raise ValueError(f"window must be at least 1, got {window}")
+    with ThreadPoolExecutor(window, thread_name_prefix="gsdt-rest") as pool:
+        pending: deque[Future[FrameResponse]] = deque()
+        before: Future[FrameResponse] | None = None
+        try:
+            for frame_index, frame in frames:
+                while len(pending) >= window:
+                    yield pending.popleft().result()
+                before = pool.submit(_in_turn, client, session_id, frame, frame_index, before)
+                pending.append(before)
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for future in pending:
+                future.cancel()  # not started yet: never sent

@@ -56,8 +56,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--window",
         type=int,
         default=2,
-        help="WebSocket: frames sent ahead of their results (the stream is opened with on_full=wait, so "
-        "nothing is dropped; keep it at most the server's queue size + 1 so that keepalives get through)",
+        help="frames sent ahead of their results: over REST, requests in flight (the server takes them in order); "
+        "over the WebSocket the stream is opened with on_full=wait, so nothing is dropped (keep it at most the "
+        "server's queue size + 1 so that keepalives get through)",
     )
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for one result")
     p.add_argument("--keep-session", action="store_true", help="do not delete the session at the end")
@@ -141,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
                 if args.ws:
                     _stream_ws(args, session.session_id, api_key, frames, writer, progress)
                 else:
-                    _stream_rest(client, session.session_id, frames, writer, progress)
+                    _stream_rest(client, session.session_id, frames, writer, progress, args.window)
         except ServiceUnavailable as exc:
             print(
                 f"gsdt stream: error: the server went away after {progress.frames} frames: {exc}; "
@@ -164,13 +165,14 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _stream_rest(
-    client: TrackingClient, session_id: str, frames: Frames, writer: MotResultWriter, progress: Progress
+    client: TrackingClient, session_id: str, frames: Frames, writer: MotResultWriter, progress: Progress,
+    window: int,
 ) -> None:
-    """One POST per frame, each retried while the answer says to (``service.client.track_with_retries``)."""
-    from service.client import track_with_retries
+    """One POST per frame, ``window`` of them in flight, each retried while the answer says to
+    (``service.client.track_frames``)."""
+    from service.client import track_frames
 
-    for index, frame in frames:
-        result = track_with_retries(client, session_id, frame, index)
+    for result in track_frames(client, session_id, frames, window=window):
         ids, boxes, scores = tracks_to_mot(result)
         writer.write_frame(result.frame_index, ids, boxes, scores)
         progress.advance()
