@@ -14,6 +14,7 @@ from service.deps import Authorized, ProcessorDep, ResultFormatDep, SessionDep, 
 from service.errors import ApiError
 from service.forms import FORM_MEDIA_TYPE
 from service.metrics import Transport
+from service.processing import ORDER_WINDOW
 from service.responses import SESSION_NOT_FOUND_DOC, UNAUTHORIZED_DOC, encode, error_doc, negotiated_doc
 
 router = APIRouter(prefix="/v1/sessions", tags=["frames"], dependencies=[Authorized])
@@ -85,7 +86,9 @@ def _too_large(size: int, limit: int) -> ApiError:
         401: UNAUTHORIZED_DOC,
         404: SESSION_NOT_FOUND_DOC,
         409: error_doc(
-            "frame_index out of order (the body has expected_frame_index), a WebSocket stream is attached, or "
+            f"frame_index out of order (the body has expected_frame_index; a frame up to {ORDER_WINDOW} ahead "
+            "first waits for the ones before it while another request of the session is in flight), a WebSocket "
+            "stream is attached, or "
             "session_conflict: another replica advanced the session (retry: the next request loads the current one)"
         ),
         413: error_doc("body or image over the byte or pixel limit"),
