@@ -21,7 +21,7 @@ from gsdt_core.pipeline import Engine
 from service.bench.load import ONE_STREAM_ROUNDS, LoadResult, frames_per_round, merge_rounds, parse_transport, run_load
 from service.bench.server import BenchServer
 
-DEFAULT_TRANSPORTS = ("rest", "ws", "ws-w2")
+DEFAULT_TRANSPORTS = ("rest", "rest-w2", "ws", "ws-w2")
 
 
 def _no_log(_msg: str) -> None:

@@ -80,10 +80,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--streams", type=_ints, default=None,
                    help="service concurrency levels (default 1,4,16); with --soak one number (default 64)")
     p.add_argument("--transports", default=None,
-                   help="service transports (default rest,ws,ws-w2: REST and WebSocket with each frame waiting "
-                   "for its result, and a WebSocket stream with 2 frames sent ahead, as gsdt stream sends a "
-                   "file; ws-wN for N, rest-wN: N REST requests of a stream in flight); with --soak the streams "
-                   "take them in turn (default rest)")
+                   help="service transports (default rest,rest-w2,ws,ws-w2: REST and WebSocket with each frame "
+                   "waiting for its result, and with 2 frames sent ahead, as gsdt stream sends a file; rest-wN / "
+                   "ws-wN for N); with --soak the streams take them in turn (default rest)")
     p.add_argument("--max-batch", type=int, default=None,
                    help="the server's GSDT_MAX_BATCH (default: the service's, 1 on a CPU and 8 on a GPU)")
     p.add_argument("--service-frames", type=int, default=None,

@@ -29,7 +29,7 @@ def test_bench_service_part_warms_each_stream_up_and_compares_with_inprocess_tra
         rounds = res["inprocess_round_fps"]
         assert len(rounds) == 3 and rounds == track["round_fps"] and min(rounds) > 0
         runs = {(r["transport"], r["streams"]): r for r in res["runs"]}
-        assert set(runs) == {(t, n) for t in ("rest", "ws", "ws-w2") for n in (1, 2)}
+        assert set(runs) == {(t, n) for t in ("rest", "rest-w2", "ws", "ws-w2") for n in (1, 2)}
         for (transport, streams), r in runs.items():
             assert r["errors"] == 0, r
             assert r["frames"] == 3 * streams  # the warm-up frames are not counted
