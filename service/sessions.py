@@ -83,10 +83,12 @@ class Session:
     # processed since then that are not in the store (it was down)
     store_version: int | None = transient(default=None)
     dirty: bool = transient(default=False)
-    # set (and replaced) when a frame is recorded or a REST request of the session ends: what a REST frame sent
-    # ahead of its predecessors waits on; requests: the REST requests of this session being answered now
+    # set (and replaced) when a frame is recorded or a REST request of the session ends or stops waiting: what a
+    # REST frame sent ahead of its predecessors waits on; requests: the REST requests of this session being
+    # answered now, waiting: those of them waiting for the frames before theirs
     progress: asyncio.Event = transient(default_factory=asyncio.Event)
     requests: int = transient(default=0)
+    waiting: int = transient(default=0)
 
     def _signal(self) -> None:
         done, self.progress = self.progress, asyncio.Event()
@@ -109,24 +111,30 @@ class Session:
 
     async def wait_for_frame(self, frame_index: int, timeout_s: float, alone_s: float) -> bool:
         """Wait (inside a :meth:`request`) until frame ``frame_index`` has been processed or the session is
-        closed: True. False after ``timeout_s``, or once no other request of the session has been in flight for
-        ``alone_s`` (nothing that could be that frame is coming)."""
+        closed: True. False after ``timeout_s``, or once no other request of the session that is not waiting
+        itself (one being uploaded, decoded or stepped) has been in flight for ``alone_s``: nothing that could be
+        that frame is coming."""
         start = time.monotonic()
         alone_since: float | None = None
-        while self.last_index < frame_index and self.is_open:
-            now = time.monotonic()
-            if self.requests > 1:
-                alone_since = None
-            elif alone_since is None:
-                alone_since = now
-            limit = start + timeout_s if alone_since is None else min(start + timeout_s, alone_since + alone_s)
-            if now >= limit:
-                return False
-            try:
-                await asyncio.wait_for(self.progress.wait(), limit - now)
-            except TimeoutError:
-                continue  # the limits are looked at again
-        return True
+        self.waiting += 1
+        try:
+            while self.last_index < frame_index and self.is_open:
+                now = time.monotonic()
+                if self.requests > self.waiting:
+                    alone_since = None
+                elif alone_since is None:
+                    alone_since = now
+                limit = start + timeout_s if alone_since is None else min(start + timeout_s, alone_since + alone_s)
+                if now >= limit:
+                    return False
+                try:
+                    await asyncio.wait_for(self.progress.wait(), limit - now)
+                except TimeoutError:
+                    continue  # the limits are looked at again
+            return True
+        finally:
+            self.waiting -= 1
+            self._signal()
 
     @property
     def busy(self) -> bool:

@@ -210,6 +210,27 @@ def test_a_frame_whose_predecessor_never_comes_is_refused(server: LiveServer, tu
         far = http.post(url, params={"frame_index": 50}, content=tud_jpegs[1], headers=JPEG)  # past the window
         assert far.status_code == 409 and far.json()["expected_frame_index"] == 1
         assert http.get(f"{server.url}/v1/sessions/{sid}").json()["frames_processed"] == 0
+        assert http.post(url, params={"frame_index": 1}, content=tud_jpegs[0], headers=JPEG).status_code == 200
+
+    # frames 3 and 4 in flight together, frame 2 never sent: each waits only while a request that is not waiting
+    # itself is in flight, so both are refused soon, not after the 10 s limit
+    answers: dict[int, httpx.Response] = {}
+
+    def post(index: int) -> None:
+        with httpx.Client(timeout=60) as client:
+            answers[index] = client.post(url, params={"frame_index": index}, content=tud_jpegs[index - 1],
+                                         headers=JPEG)
+
+    start = time.monotonic()
+    threads = [threading.Thread(target=post, args=(i,)) for i in (3, 4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    waited = time.monotonic() - start
+    for index in (3, 4):
+        assert answers[index].status_code == 409 and answers[index].json()["expected_frame_index"] == 2
+    assert waited < 5.0, f"refused after {waited:.1f} s"
 
 
 def test_two_parallel_sessions_are_independent(
