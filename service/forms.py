@@ -14,6 +14,8 @@ the byte limit, on the decode thread pool; nothing is spooled to disk.
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass, field
 from email.message import Message
 
@@ -133,6 +135,11 @@ def _number(part: _Part, name: str) -> str:
     return text.decode("utf-8", errors="replace").strip()
 
 
+def _binary(media_type: str) -> bool:
+    """A part's media type that says it holds a file (some clients give text fields ``text/plain``)."""
+    return media_type.startswith("image/") or media_type == "application/octet-stream"
+
+
 def parse_form(body: bytes, content_type: str, max_bytes: int) -> FormFrame:
     """The image and fields of a ``multipart/form-data`` frame; 400 (``invalid_form``) for a form that is
     malformed, has no file or two, or fields other than ``FORM_FIELDS``; 413 for a part over ``max_bytes``."""
@@ -146,7 +153,7 @@ def parse_form(body: bytes, content_type: str, max_bytes: int) -> FormFrame:
                 raise _invalid(f"the form field {name} is given twice", expected=f"one {name}",
                                received=f"two {name}")
             fields[name] = _number(part, name)
-        elif filename is not None or part.media_type() or part.size > MAX_FIELD_BYTES:
+        elif filename is not None or _binary(part.media_type()) or part.size > MAX_FIELD_BYTES:
             files.append(part)  # a file (by its filename or media type), or a field too long to be anything else
         else:
             raise _invalid(
@@ -162,7 +169,7 @@ def parse_form(body: bytes, content_type: str, max_bytes: int) -> FormFrame:
     timestamp: float | None = None
     if "frame_index" in fields:
         text = fields["frame_index"]
-        if not text.isdigit() or int(text) < 1:
+        if not re.fullmatch(r"[0-9]{1,18}", text) or int(text) < 1:
             raise _invalid("the form field frame_index must be an integer >= 1", expected="an integer >= 1",
                            received=text[:32])
         frame_index = int(text)
@@ -170,8 +177,8 @@ def parse_form(body: bytes, content_type: str, max_bytes: int) -> FormFrame:
         try:
             timestamp = float(fields["timestamp"])
         except ValueError:
-            timestamp = float("nan")
-        if timestamp != timestamp or timestamp in (float("inf"), float("-inf")):
+            timestamp = math.nan
+        if not math.isfinite(timestamp):
             raise _invalid("the form field timestamp must be a finite number (seconds)", expected="a number",
                            received=fields["timestamp"][:32])
     (image,) = files

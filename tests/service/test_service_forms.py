@@ -70,7 +70,11 @@ def _bad_forms(jpeg: bytes) -> dict[str, tuple[dict[str, tuple], dict[str, str] 
     return {
         "a tracker option as a field": ({"file": image}, {"conf": "0.5"}, 400, "invalid_form",
                                         "unexpected form field 'conf'"),
+        "a tracker option as a text/plain part": ({"file": image, "det_thresh": (None, b"0.3", "text/plain")}, None,
+                                                  400, "invalid_form", "unexpected form field 'det_thresh'"),
         "no file": ({"frame_index": (None, b"1")}, None, 400, "invalid_form", "has 0"),
+        "frame_index not ASCII digits": ({"file": image}, {"frame_index": "\u00b2"}, 400, "invalid_form",
+                                         "frame_index must be an integer >= 1"),
         "two files": ({"a": image, "b": image}, None, 400, "invalid_form", "has 2"),
         "frame_index 0": ({"file": image}, {"frame_index": "0"}, 400, "invalid_form",
                           "frame_index must be an integer >= 1"),
