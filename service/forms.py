@@ -14,6 +14,7 @@ the byte limit, on the decode thread pool; nothing is spooled to disk.
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 from dataclasses import dataclass, field
@@ -25,6 +26,10 @@ from python_multipart.multipart import MultipartParser
 from api_schemas import ErrorKind
 from api_schemas.errors import ErrorValue
 from service.errors import ApiError
+
+# python-multipart logs a warning for each malformed form before it raises; that form is answered 400 and counted
+# in gsdt_errors_total already, so one bad client would otherwise write a log line per request
+logging.getLogger("python_multipart").setLevel(logging.ERROR)
 
 FORM_MEDIA_TYPE = "multipart/form-data"
 FORM_FIELDS = ("frame_index", "timestamp")  # the fields a form may have beside its file

@@ -3,6 +3,8 @@ file, against a live server: the same tracks as plain image bodies, the form's f
 
 from __future__ import annotations
 
+import logging
+import random
 import shutil
 import subprocess
 from pathlib import Path
@@ -14,6 +16,7 @@ import pytest
 
 from api_schemas import FrameResponse
 from gsdt_core.pipeline import Engine, StreamOptions
+from service.errors import ApiError
 from service.forms import FORM_FIELDS, parse_form
 
 from service_helpers import LiveServer, assert_same_run, run_in_process
@@ -145,3 +148,39 @@ def test_the_openapi_document_offers_the_form(server: LiveServer) -> None:
     assert form["required"] == ["file"] and form["properties"]["file"]["format"] == "binary"
     assert set(form["properties"]) == {"file", *FORM_FIELDS}
     assert {"image/jpeg", "image/png", "application/msgpack"} <= set(content)
+
+
+def test_mutated_forms_are_read_or_refused_and_never_crash(tud_jpegs: list[bytes],
+                                                         caplog: pytest.LogCaptureFixture) -> None:
+    # 3000 seeded mutations of a real form (bytes changed, cut, inserted, deleted; the boundary parameter
+    # mangled): each parses or is an ApiError (400, 413 or 415), never another exception (a 500), and the
+    # parser's own warnings stay out of the log (each refusal is answered and counted already).
+    body, content_type = form_body({"file": ("a.jpg", tud_jpegs[0][:4000], "image/jpeg")},
+                                   {"frame_index": "3", "timestamp": "1.5"})
+    rng = random.Random(0)
+    outcomes: dict[str, int] = {}
+    with caplog.at_level(logging.WARNING):
+        for _ in range(3000):
+            mutated = bytearray(body)
+            op = rng.randrange(4)
+            at = rng.randrange(len(mutated))
+            if op == 0:
+                for _ in range(rng.randint(1, 8)):
+                    mutated[rng.randrange(len(mutated))] = rng.randrange(256)
+            elif op == 1:
+                del mutated[at:]
+            elif op == 2:
+                mutated[at:at] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 40)))
+            else:
+                del mutated[at:at + rng.randint(1, 200)]
+            ctype = content_type if rng.random() > 0.05 else content_type.replace(
+                "boundary=", rng.choice(['boundary="', "boundary=;", "charset=x; boundary=", "boundary= "]))
+            try:
+                parse_form(bytes(mutated), ctype, 1 << 20)
+                outcome = "parsed"
+            except ApiError as exc:
+                assert exc.status_code in (400, 413, 415), exc.body
+                outcome = exc.body.error.value
+            outcomes[outcome] = outcomes.get(outcome, 0) + 1
+    assert set(outcomes) <= {"parsed", "invalid_form"} and outcomes.get("invalid_form", 0) > 500, outcomes
+    assert not [r for r in caplog.records if r.name.startswith("python_multipart")]
