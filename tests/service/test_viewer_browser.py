@@ -100,7 +100,13 @@ def counter(driver: WebDriver, name: str) -> int:
 def page_state(driver: WebDriver) -> str:
     body = driver.find_element(By.TAG_NAME, "body")
     error = driver.find_element(By.ID, "error").text
-    return f"state={body.get_attribute('data-state')!r} results={body.get_attribute('data-results')} error={error!r}"
+    note = driver.find_element(By.ID, "note").text
+    inner = driver.execute_script(
+        "const v = window.gsdtViewer && window.gsdtViewer.viewer; if (!v) return null;"
+        "return {inFlight: v.inFlight.length, encoding: v.encoding, session: v.sessionId,"
+        " resuming: v.resuming !== null, ws: v.ws === null ? null : v.ws.readyState};")
+    return (f"state={body.get_attribute('data-state')!r} results={body.get_attribute('data-results')} "
+            f"error={error!r} note={note!r} viewer={inner}")
 
 
 def wait_until(driver: WebDriver, condition: Callable[[], bool], what: str,
@@ -329,6 +335,9 @@ def test_webcam_stream_carries_on_through_a_server_restart(
         wait_until(driver, lambda: counter(driver, "results") >= 6, "6 results before the restart")
         (before,) = live_sessions(first)
 
+        # a slow page (CPU throttled 8x, as a busy host makes it): its JPEG encoder is still busy with a frame of
+        # the closed stream when the new one opens (a race that once stalled the new stream)
+        driver.execute_cdp_cmd("Emulation.setCPUThrottlingRate", {"rate": 8})
         first.server.handle_exit(signal.SIGTERM, None)  # as `docker stop`: drain, then stop
         wait_until(driver, lambda: body_state(driver) == "reconnecting", "the page reconnecting", 60)
         wait_for(lambda: not first.running, "the first server to stop")

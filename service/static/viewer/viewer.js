@@ -445,7 +445,12 @@
     const generation = viewer.generation;
     capture.toBlob((blob) => {
       viewer.encoding = false;
-      if (generation !== viewer.generation || viewer.ws !== ws || ws.readyState !== WebSocket.OPEN) return;
+      if (generation !== viewer.generation || viewer.ws !== ws || ws.readyState !== WebSocket.OPEN) {
+        // this frame's stream is gone; a stream opened meanwhile found the encoder busy and sent nothing, and no
+        // answer will come to ask again: it gets a frame of its own now
+        pump();
+        return;
+      }
       if (viewer.paused) return; // paused while encoding: this frame is not sent
       if (blob === null) {
         fail("the browser could not encode the frame as JPEG");
