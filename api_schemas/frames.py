@@ -84,7 +84,7 @@ class FrameEnvelope(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    image: bytes | None = Field(default=None, description="an encoded JPEG or PNG image")
+    image: bytes | None = Field(default=None, description="an encoded JPEG, PNG or WebP image")
     array: bytes | None = Field(default=None, description="raw uint8 pixels, C-contiguous")
     shape: list[int] | None = Field(
         default=None, min_length=2, max_length=3, description="[H, W] or [H, W, C] with C in 1, 3, 4"

@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 
 JPEG_MAGIC = b"\xff\xd8\xff"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+RIFF_MAGIC, WEBP_FOURCC = b"RIFF", b"WEBP"  # a WebP file: RIFF, its size (4 bytes), WEBP, then its chunks
 PNG_IEND = b"IEND\xaeB`\x82"
 JPEG_EOI = b"\xff\xd9"
 # SOFn markers carry the frame size; C4 (DHT), C8 (JPG) and CC (DAC) share the range but are not SOFs.
@@ -34,6 +35,7 @@ _JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 class ImageFormat(str, Enum):
     JPEG = "image/jpeg"
     PNG = "image/png"
+    WEBP = "image/webp"
 
 
 class BodyKind(str, Enum):
@@ -54,8 +56,10 @@ class BodyType:
     content_type: str = ""
 
 
-ACCEPTED_CONTENT_TYPES = ["image/jpeg", "image/png", "application/msgpack", FORM_MEDIA_TYPE]
-_IMAGE_TYPES = {"image/jpeg": ImageFormat.JPEG, "image/jpg": ImageFormat.JPEG, "image/png": ImageFormat.PNG}
+ACCEPTED_CONTENT_TYPES = ["image/jpeg", "image/png", "image/webp", "application/msgpack", FORM_MEDIA_TYPE]
+IMAGE_MEDIA_TYPES = ["image/jpeg", "image/png", "image/webp"]
+_IMAGE_TYPES = {"image/jpeg": ImageFormat.JPEG, "image/jpg": ImageFormat.JPEG, "image/png": ImageFormat.PNG,
+                "image/webp": ImageFormat.WEBP}
 
 
 @dataclass(frozen=True)
@@ -103,7 +107,7 @@ def classify_content_type(content_type: str | None) -> BodyType:
     raise ApiError(
         415,
         ErrorKind.UNSUPPORTED_MEDIA_TYPE,
-        "a frame must be sent as image/jpeg, image/png, an application/msgpack envelope or a "
+        "a frame must be sent as image/jpeg, image/png, image/webp, an application/msgpack envelope or a "
         "multipart/form-data upload of the image",
         expected=[*ACCEPTED_CONTENT_TYPES],  # copied as list[JsonScalar] (list is invariant in its items)
         received=mtype or "(no Content-Type)",
@@ -115,6 +119,8 @@ def sniff(data: bytes) -> ImageFormat | None:
         return ImageFormat.JPEG
     if data.startswith(PNG_MAGIC):
         return ImageFormat.PNG
+    if data.startswith(RIFF_MAGIC) and data[8:12] == WEBP_FOURCC:
+        return ImageFormat.WEBP
     return None
 
 
@@ -122,6 +128,27 @@ def _png_size(data: bytes) -> tuple[int, int]:
     if len(data) < 24 or data[12:16] != b"IHDR":
         raise _truncated("PNG", "the IHDR header is missing")
     return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def _webp_size(data: bytes) -> tuple[int, int]:
+    """Width and height from a WebP's first chunk: ``VP8 `` (lossy: 14 bits each after the key frame's start
+    code), ``VP8L`` (lossless: 14 bits each, minus one, after the 0x2f signature) or ``VP8X`` (extended: the
+    canvas, 24 bits each, minus one)."""
+    if len(data) < 30:
+        raise _truncated("WebP", "the first chunk's header is missing")
+    chunk = data[12:16]
+    if chunk == b"VP8 ":
+        if data[23:26] != b"\x9d\x01\x2a":
+            raise ApiError(400, ErrorKind.INVALID_IMAGE, "corrupt WebP: no VP8 key frame start code", received="webp")
+        return int.from_bytes(data[26:28], "little") & 0x3FFF, int.from_bytes(data[28:30], "little") & 0x3FFF
+    if chunk == b"VP8L":
+        if data[20] != 0x2F:
+            raise ApiError(400, ErrorKind.INVALID_IMAGE, "corrupt WebP: no VP8L signature", received="webp")
+        bits = int.from_bytes(data[21:25], "little")
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if chunk == b"VP8X":
+        return int.from_bytes(data[24:27], "little") + 1, int.from_bytes(data[27:30], "little") + 1
+    raise ApiError(400, ErrorKind.INVALID_IMAGE, f"corrupt WebP: unknown first chunk {chunk!r}", received="webp")
 
 
 def _jpeg_size(data: bytes) -> tuple[int, int]:
@@ -212,15 +239,15 @@ def to_bgr(image: np.ndarray, order: ChannelOrder = ChannelOrder.BGR) -> np.ndar
 
 
 def decode_encoded(data: bytes, declared: ImageFormat | None, limits: ImageLimits) -> np.ndarray:
-    """Decode JPEG or PNG bytes; refuse other formats, mismatches, truncation and oversize images."""
+    """Decode JPEG, PNG or WebP bytes; refuse other formats, mismatches, truncation and oversize images."""
     check_size(data, limits)
     found = sniff(data)
     if found is None:
         raise ApiError(
             400,
             ErrorKind.INVALID_IMAGE,
-            "the bytes are not a JPEG or PNG image",
-            expected=declared.value if declared else ["image/jpeg", "image/png"],
+            "the bytes are not a JPEG, PNG or WebP image",
+            expected=declared.value if declared else [*IMAGE_MEDIA_TYPES],
             received=f"bytes starting {data[:8].hex()}",
         )
     if declared is not None and found is not declared:
@@ -235,10 +262,14 @@ def decode_encoded(data: bytes, declared: ImageFormat | None, limits: ImageLimit
         width, height = _jpeg_size(data)
         if not data.rstrip(b"\x00").endswith(JPEG_EOI):
             raise _truncated("JPEG", "the end-of-image marker is missing")
-    else:
+    elif found is ImageFormat.PNG:
         width, height = _png_size(data)
         if not data.endswith(PNG_IEND):
             raise _truncated("PNG", "the IEND chunk is missing")
+    else:
+        width, height = _webp_size(data)
+        if len(data) < int.from_bytes(data[4:8], "little") + 8:
+            raise _truncated("WebP", "the data ends before the size its RIFF header gives")
     _check_pixels(width, height, limits)
     image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
@@ -298,14 +329,14 @@ def _form_image(data: bytes, content_type: str, limits: ImageLimits) -> tuple[by
     raise ApiError(
         415,
         ErrorKind.UNSUPPORTED_MEDIA_TYPE,
-        "the form's file must be a JPEG or PNG image",
-        expected=["image/jpeg", "image/png", "application/octet-stream"],
+        "the form's file must be a JPEG, PNG or WebP image",
+        expected=[*IMAGE_MEDIA_TYPES, "application/octet-stream"],
         received=form.media_type,
     )
 
 
 def decode_frame(data: bytes, body: BodyType | None, limits: ImageLimits) -> DecodedFrame:
-    """Decode one frame. ``body`` None (WebSocket): encoded image if it has JPEG/PNG magic, else envelope."""
+    """Decode one frame. ``body`` None (WebSocket): encoded image if it has JPEG/PNG/WebP magic, else envelope."""
     start = time.perf_counter()
     if not data:
         check_size(data, limits)

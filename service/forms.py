@@ -2,11 +2,11 @@
 ``curl -F file=@frame.jpg``, ``requests.post(url, files={"file": f})``, ``httpx``'s ``files=``, a browser's
 ``<form enctype="multipart/form-data">``, Swagger UI's file picker.
 
-The form holds one file part, the image (any field name; JPEG or PNG, its part's Content-Type checked against the
-bytes as a plain body's is, ``application/octet-stream`` or none: told by its bytes), and optionally the fields
-``frame_index`` (an integer >= 1, as the query parameter) and ``timestamp`` (seconds). Anything else is refused
-with what was expected: tracker options belong to the session (``POST /v1/sessions``), not to a frame, and a
-field that would be silently ignored (``conf=0.5``) is a bug the client should hear about.
+The form holds one file part, the image (any field name; JPEG, PNG or WebP, its part's Content-Type checked
+against the bytes as a plain body's is, ``application/octet-stream`` or none: told by its bytes), and optionally
+the fields ``frame_index`` (an integer >= 1, as the query parameter) and ``timestamp`` (seconds). Anything else is
+refused with what was expected: tracker options belong to the session (``POST /v1/sessions``), not to a frame, and
+a field that would be silently ignored (``conf=0.5``) is a bug the client should hear about.
 
 Parsed by python-multipart (the parser FastAPI and Starlette use for forms) from the body already read within
 the byte limit, on the decode thread pool; nothing is spooled to disk.

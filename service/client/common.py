@@ -71,7 +71,7 @@ class StreamClosed(ServiceError):
 def frame_payload(
     frame: Frame, frame_index: int | None = None, timestamp: float | None = None
 ) -> tuple[bytes, str]:
-    """Body and Content-Type for one frame: encoded bytes as they are (JPEG/PNG sniffed), or a msgpack
+    """Body and Content-Type for one frame: encoded bytes as they are (JPEG/PNG/WebP sniffed), or a msgpack
     envelope for an array (BGR uint8 ``[H, W]``/``[H, W, C]``) or when an index or timestamp is given."""
     if isinstance(frame, np.ndarray):
         if frame.dtype != np.uint8:
@@ -81,6 +81,8 @@ def frame_payload(
         if frame_index is None and timestamp is None:
             if frame.startswith(b"\x89PNG"):
                 return frame, "image/png"
+            if frame.startswith(b"RIFF") and frame[8:12] == b"WEBP":
+                return frame, "image/webp"
             return frame, "image/jpeg"
         envelope = {"image": bytes(frame)}
     if frame_index is not None:

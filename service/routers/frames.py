@@ -25,12 +25,12 @@ _FORM = {  # what Swagger UI shows as a file picker (/docs: "Try it out")
         "type": "object",
         "required": ["file"],
         "properties": {
-            "file": {"type": "string", "format": "binary", "description": "the image: JPEG or PNG"},
+            "file": {"type": "string", "format": "binary", "description": "the image: JPEG, PNG or WebP"},
             "frame_index": {"type": "integer", "minimum": 1, "description": "as the query parameter"},
             "timestamp": {"type": "number", "description": "seconds, echoed in the result"},
         },
     },
-    "encoding": {"file": {"contentType": "image/jpeg, image/png, application/octet-stream"}},
+    "encoding": {"file": {"contentType": "image/jpeg, image/png, image/webp, application/octet-stream"}},
 }
 _BODY_DOC = {
     "requestBody": {

@@ -48,7 +48,7 @@ def _query_choice(websocket: WebSocket, name: str, default: E) -> E:
 
 @router.websocket("/v1/sessions/{session_id}/stream")
 async def stream(websocket: WebSocket, session_id: str, runtime: RuntimeDep) -> None:
-    """Binary messages: JPEG/PNG bytes or msgpack envelopes. Text: ``{"type": "end"}``.
+    """Binary messages: JPEG/PNG/WebP bytes or msgpack envelopes. Text: ``{"type": "end"}``.
 
     Query ``format=json`` (default: results as JSON text) or ``format=msgpack`` (binary results);
     ``on_full=drop`` (default: a full queue drops its oldest frame, reported) or ``on_full=wait`` (the server

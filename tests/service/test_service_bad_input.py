@@ -30,6 +30,8 @@ def limited(engine: Engine) -> object:
 def _bad_inputs(jpeg: bytes, image: np.ndarray) -> list[tuple[str, bytes, str | None, int, str]]:
     """(case, body, content type, status, error kind)."""
     png = cv2.imencode(".png", image[:150, :200])[1].tobytes()
+    webp = cv2.imencode(".webp", image[:150, :200])[1].tobytes()
+    large_webp = cv2.imencode(".webp", cv2.resize(image, (1280, 720)), [cv2.IMWRITE_WEBP_QUALITY, 30])[1].tobytes()
     big_array = np.zeros((481, 640, 3), dtype=np.uint8)
     return [
         ("not an image", b"GIF89a definitely not a frame", "image/jpeg", 400, "invalid_image"),
@@ -41,6 +43,11 @@ def _bad_inputs(jpeg: bytes, image: np.ndarray) -> list[tuple[str, bytes, str | 
         ("no content type", jpeg, None, 415, "unsupported_media_type"),
         ("JSON body", b'{"image": "x"}', "application/json", 415, "unsupported_media_type"),
         ("PNG sent as JPEG", png, "image/jpeg", 415, "unsupported_media_type"),
+        ("WebP sent as JPEG", webp, "image/jpeg", 415, "unsupported_media_type"),
+        ("truncated WebP", webp[: len(webp) // 2], "image/webp", 400, "truncated_image"),
+        ("WebP header only", webp[:20], "image/webp", 400, "truncated_image"),
+        ("WebP with an unknown first chunk", webp[:12] + b"ABCD" + webp[16:], "image/webp", 400, "invalid_image"),
+        ("WebP with too many pixels", large_webp, "image/webp", 413, "image_too_large"),
         ("too many bytes", b"\xff\xd8\xff" + bytes(MAX_BYTES + 8192), "image/jpeg", 413, "image_too_large"),
         ("too many pixels", LARGE_JPEG.read_bytes(), "image/jpeg", 413, "image_too_large"),
         (
@@ -107,7 +114,8 @@ def test_specific_error_bodies(limited: LiveServer, tud_jpegs: list[bytes]) -> N
     with httpx.Client(base_url=limited.url) as http:
         sid = http.post("/v1/sessions").json()["session_id"]
         wrong = http.post(f"/v1/sessions/{sid}/frames", content=b"x", headers={"Content-Type": "text/plain"}).json()
-        assert wrong["expected"] == ["image/jpeg", "image/png", "application/msgpack", "multipart/form-data"]
+        assert wrong["expected"] == ["image/jpeg", "image/png", "image/webp", "application/msgpack",
+                                     "multipart/form-data"]
         assert wrong["received"] == "text/plain"
         pixels = http.post(
             f"/v1/sessions/{sid}/frames", content=LARGE_JPEG.read_bytes(), headers={"Content-Type": "image/jpeg"}

@@ -84,9 +84,9 @@ def _bad_forms(jpeg: bytes) -> dict[str, tuple[dict[str, tuple], dict[str, str] 
         "timestamp not a number": ({"file": image}, {"timestamp": "noon"}, 400, "invalid_form",
                                    "timestamp must be a finite number"),
         "a GIF": ({"file": ("a.gif", b"GIF89a", "image/gif")}, None, 415, "unsupported_media_type",
-                  "must be a JPEG or PNG"),
+                  "must be a JPEG, PNG or WebP"),
         "not an image": ({"file": ("a.txt", b"hello", "application/octet-stream")}, None, 400, "invalid_image",
-                         "not a JPEG or PNG"),
+                         "not a JPEG, PNG or WebP"),
         "a truncated JPEG": ({"file": ("a.jpg", jpeg[: len(jpeg) // 2], "image/jpeg")}, None, 400,
                              "truncated_image", "truncated"),
     }

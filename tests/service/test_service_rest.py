@@ -271,6 +271,31 @@ def test_two_parallel_sessions_are_independent(
     assert min(ids_tud) == 1 and min(ids_mot) == 1  # each session numbers its own tracks
 
 
+def _webp(image: np.ndarray, quality: int) -> bytes:
+    ok, data = cv2.imencode(".webp", image, [cv2.IMWRITE_WEBP_QUALITY, quality])
+    assert ok, "this OpenCV cannot write WebP"
+    return data.tobytes()
+
+
+def test_webp_frames_of_each_kind_track_as_their_pixels_do(
+    server: LiveServer, engine: Engine, tud_images: list[np.ndarray]
+) -> None:
+    # lossy (chunk VP8), lossless (VP8L) and lossy with an alpha channel (VP8X): each sized from its header, then
+    # decoded; the tracks are the in-process run on the decoded pixels (alpha dropped)
+    bgra = cv2.cvtColor(tud_images[2], cv2.COLOR_BGR2BGRA)
+    bgra[:40, :40, 3] = 0  # an alpha that is not all opaque: the encoder writes VP8X
+    frames = [_webp(tud_images[0], 90), _webp(tud_images[1], 101), _webp(bgra, 90)]
+    assert [f[12:16] for f in frames] == [b"VP8 ", b"VP8L", b"VP8X"]
+    decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
+    expected = run_in_process(engine, decoded)
+    sid = _session(server.url)
+    with TrackingClient(server.url) as client:  # the client sends WebP bytes as image/webp
+        got = [client.track(sid, frame) for frame in frames]
+    assert [g.frame_index for g in got] == [1, 2, 3]
+    assert_same_run(got, expected)
+    assert sum(len(e.tracks) for e in expected) > 0
+
+
 def test_grey_and_four_channel_images_are_converted(
     server: LiveServer, engine: Engine, tud_images: list[np.ndarray]
 ) -> None:

@@ -6,6 +6,7 @@ import json
 import threading
 import time
 
+import cv2
 import httpx
 import numpy as np
 import pytest
@@ -150,6 +151,24 @@ def test_ws_bad_frames_get_error_messages_and_the_stream_goes_on(
     ]
     assert all(isinstance(e, StreamError) and e.detail for e in errors)
     assert [r.frame_index for r in results] == [1, 2]  # type: ignore[union-attr]
+    assert_same_run(results, expected)  # type: ignore[arg-type]
+
+
+def test_ws_webp_frames_are_told_by_their_bytes(
+    server: LiveServer, engine: Engine, tud_images: list[np.ndarray]
+) -> None:
+    webps = [cv2.imencode(".webp", image, [cv2.IMWRITE_WEBP_QUALITY, 90])[1].tobytes() for image in tud_images[:2]]
+    expected = run_in_process(engine, [cv2.imdecode(np.frombuffer(w, np.uint8), cv2.IMREAD_COLOR) for w in webps],
+                              StreamOptions(fps=25))
+    sid = _new_session(server.url)
+    with connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
+        results = []
+        for webp in webps:
+            ws.send(webp)
+            results.append(parse_stream_message(ws.recv(timeout=60)))
+        ws.send(webps[0][: len(webps[0]) // 2])
+        truncated = parse_stream_message(ws.recv(timeout=60))
+    assert isinstance(truncated, StreamError) and truncated.error.value == "truncated_image"
     assert_same_run(results, expected)  # type: ignore[arg-type]
 
 
