@@ -543,7 +543,8 @@
       openStream(); // the stream closed meanwhile (e.g. the idle session was evicted): a new session
       return;
     }
-    setState(viewer.paused ? "paused" : "streaming");
+    // while the stream is being opened again the state stays "reconnecting" (the reopened stream sets its own)
+    setState(viewer.resuming !== null ? "reconnecting" : viewer.paused ? "paused" : "streaming");
     pump();
   }
 
