@@ -79,6 +79,8 @@ def _bad_forms(jpeg: bytes) -> dict[str, tuple[dict[str, tuple], dict[str, str] 
         "frame_index not ASCII digits": ({"file": image}, {"frame_index": "\u00b2"}, 400, "invalid_form",
                                          "frame_index must be an integer >= 1"),
         "two files": ({"a": image, "b": image}, None, 400, "invalid_form", "has 2"),
+        "more parts than a frame has": ({"file": image, "a": (None, b"1"), "b": (None, b"2"), "c": (None, b"3")},
+                                        None, 400, "invalid_form", "at most 3 parts"),
         "frame_index 0": ({"file": image}, {"frame_index": "0"}, 400, "invalid_form",
                           "frame_index must be an integer >= 1"),
         "timestamp not a number": ({"file": image}, {"timestamp": "noon"}, 400, "invalid_form",
