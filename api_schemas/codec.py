@@ -13,6 +13,12 @@ MSGPACK_MEDIA_TYPE = "application/msgpack"
 MSGPACK_MEDIA_TYPES = frozenset({"application/msgpack", "application/x-msgpack", "application/vnd.msgpack"})
 
 
+def media_type(content_type: str | None) -> str:
+    """A Content-Type's (or one Accept entry's) media type: ``'Image/JPEG; q=1'`` -> ``'image/jpeg'``; missing ->
+    ``''``."""
+    return (content_type or "").split(";", 1)[0].strip().lower()
+
+
 class MsgpackDecodeError(ValueError):
     """The bytes are not one well-formed msgpack object."""
 

@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from api_schemas import ChannelOrder, ErrorKind, FrameEnvelope, MsgpackDecodeError, unpack
-from api_schemas.codec import MSGPACK_MEDIA_TYPES
+from api_schemas.codec import MSGPACK_MEDIA_TYPES, media_type
 from service.errors import ApiError
 from service.forms import FORM_MEDIA_TYPE, FormFrame, form_boundary, parse_form
 from service.settings import ENVELOPE_OVERHEAD
@@ -87,11 +87,6 @@ class DecodedFrame:
     @property
     def network_input(self) -> np.ndarray | PreparedFrame:
         return self.image if self.prepared is None else self.prepared
-
-
-def media_type(content_type: str | None) -> str:
-    """``'image/jpeg; q=1'`` -> ``'image/jpeg'``; missing -> ``''``."""
-    return (content_type or "").split(";", 1)[0].strip().lower()
 
 
 def classify_content_type(content_type: str | None) -> BodyType:

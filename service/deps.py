@@ -13,7 +13,7 @@ from fastapi import Depends, Header, Request
 from starlette.requests import HTTPConnection
 
 from api_schemas import ModelInfo, ResultFormat
-from api_schemas.codec import MSGPACK_MEDIA_TYPES
+from api_schemas.codec import MSGPACK_MEDIA_TYPES, media_type
 from service.auth import authorization_error, presented_key, tenant_of
 from service.metrics import ServiceMetrics
 from service.processing import FrameProcessor
@@ -110,7 +110,7 @@ MetricsDep = Annotated[ServiceMetrics, Depends(get_metrics)]
 def wants_msgpack(accept: str | None) -> bool:
     if not accept:
         return False
-    return any(part.split(";", 1)[0].strip().lower() in MSGPACK_MEDIA_TYPES for part in accept.split(","))
+    return any(media_type(part) in MSGPACK_MEDIA_TYPES for part in accept.split(","))
 
 
 async def get_result_format(accept: Annotated[str | None, Header()] = None) -> ResultFormat:

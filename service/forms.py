@@ -24,6 +24,7 @@ from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser
 
 from api_schemas import ErrorKind
+from api_schemas.codec import media_type
 from api_schemas.errors import ErrorValue
 from service.errors import ApiError
 
@@ -61,7 +62,7 @@ class _Part:
         return (name if isinstance(name, str) else None), filename
 
     def media_type(self) -> str:
-        return self.headers.get("content-type", "").split(";", 1)[0].strip().lower()
+        return media_type(self.headers.get("content-type"))
 
     @property
     def data(self) -> bytes:
