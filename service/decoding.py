@@ -56,10 +56,9 @@ class BodyType:
     content_type: str = ""
 
 
-ACCEPTED_CONTENT_TYPES = ["image/jpeg", "image/png", "image/webp", "application/msgpack", FORM_MEDIA_TYPE]
-IMAGE_MEDIA_TYPES = ["image/jpeg", "image/png", "image/webp"]
-_IMAGE_TYPES = {"image/jpeg": ImageFormat.JPEG, "image/jpg": ImageFormat.JPEG, "image/png": ImageFormat.PNG,
-                "image/webp": ImageFormat.WEBP}
+IMAGE_MEDIA_TYPES = [f.value for f in ImageFormat]
+ACCEPTED_CONTENT_TYPES = [*IMAGE_MEDIA_TYPES, "application/msgpack", FORM_MEDIA_TYPE]
+_IMAGE_TYPES = {**{f.value: f for f in ImageFormat}, "image/jpg": ImageFormat.JPEG}
 
 
 @dataclass(frozen=True)

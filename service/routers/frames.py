@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query, Request, Response
 from starlette.requests import ClientDisconnect
 
 from api_schemas import ErrorKind, FrameResponse
-from service.decoding import ACCEPTED_CONTENT_TYPES, BodyKind, classify_content_type
+from service.decoding import ACCEPTED_CONTENT_TYPES, IMAGE_MEDIA_TYPES, BodyKind, classify_content_type
 from service.deps import Authorized, ProcessorDep, ResultFormatDep, SessionDep, SettingsDep
 from service.errors import ApiError
 from service.forms import FORM_MEDIA_TYPE
@@ -30,7 +30,7 @@ _FORM = {  # what Swagger UI shows as a file picker (/docs: "Try it out")
             "timestamp": {"type": "number", "description": "seconds, echoed in the result"},
         },
     },
-    "encoding": {"file": {"contentType": "image/jpeg, image/png, image/webp, application/octet-stream"}},
+    "encoding": {"file": {"contentType": ", ".join([*IMAGE_MEDIA_TYPES, "application/octet-stream"])}},
 }
 _BODY_DOC = {
     "requestBody": {
@@ -120,11 +120,11 @@ async def post_frame(
         body = await read_body(request, settings.max_message_bytes)
         decoded = await processor.decode(body, body_type, session.state.input_size)
         if frame_index is not None and decoded.frame_index is not None and frame_index != decoded.frame_index:
-            where = "form" if body_type.kind is BodyKind.FORM else "envelope"
+            form = body_type.kind is BodyKind.FORM
             raise ApiError(
                 400,
-                ErrorKind.INVALID_FORM if body_type.kind is BodyKind.FORM else ErrorKind.INVALID_ENVELOPE,
-                f"frame_index in the query and in the {where} differ",
+                ErrorKind.INVALID_FORM if form else ErrorKind.INVALID_ENVELOPE,
+                f"frame_index in the query and in the {'form' if form else 'envelope'} differ",
                 expected=frame_index,
                 received=decoded.frame_index,
             )
