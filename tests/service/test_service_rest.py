@@ -147,6 +147,13 @@ def test_frame_order_409_and_idempotent_replay(server: LiveServer, tud_jpegs: li
         assert fourth.status_code == 409 and fourth.json()["expected_frame_index"] == 4
 
 
+def _post_indexed(url: str, jpegs: list[bytes], index: int, answers: dict[int, httpx.Response]) -> None:
+    """POST frame ``index`` of ``jpegs`` with its frame_index on a connection of its own (run it on a thread to
+    have several requests of one session in flight); its answer goes into ``answers``."""
+    with httpx.Client(timeout=60) as http:
+        answers[index] = http.post(url, params={"frame_index": index}, content=jpegs[index - 1], headers=JPEG)
+
+
 def test_a_frame_that_comes_before_its_predecessor_waits_for_it(
     server: LiveServer, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
 ) -> None:
@@ -156,16 +163,10 @@ def test_a_frame_that_comes_before_its_predecessor_waits_for_it(
     sid = _session(server.url)
     url = f"{server.url}/v1/sessions/{sid}/frames"
     answers: dict[int, httpx.Response] = {}
-
-    def post(index: int) -> None:
-        with httpx.Client(timeout=60) as http:
-            answers[index] = http.post(url, params={"frame_index": index}, content=tud_jpegs[index - 1],
-                                       headers=JPEG)
-
-    second = threading.Thread(target=post, args=(2,))
+    second = threading.Thread(target=_post_indexed, args=(url, tud_jpegs, 2, answers))
     second.start()
     time.sleep(0.2)  # frame 2 is in, waiting (alone it would be refused after 0.5 s)
-    post(1)
+    _post_indexed(url, tud_jpegs, 1, answers)
     second.join(60)
     assert answers[1].status_code == answers[2].status_code == 200, (answers[1].text, answers[2].text)
     got = [FrameResponse.model_validate_json(answers[i].content) for i in (1, 2)]
@@ -215,14 +216,8 @@ def test_a_frame_whose_predecessor_never_comes_is_refused(server: LiveServer, tu
     # frames 3 and 4 in flight together, frame 2 never sent: each waits only while a request that is not waiting
     # itself is in flight, so both are refused soon, not after the 10 s limit
     answers: dict[int, httpx.Response] = {}
-
-    def post(index: int) -> None:
-        with httpx.Client(timeout=60) as client:
-            answers[index] = client.post(url, params={"frame_index": index}, content=tud_jpegs[index - 1],
-                                         headers=JPEG)
-
     start = time.monotonic()
-    threads = [threading.Thread(target=post, args=(i,)) for i in (3, 4)]
+    threads = [threading.Thread(target=_post_indexed, args=(url, tud_jpegs, i, answers)) for i in (3, 4)]
     for thread in threads:
         thread.start()
     for thread in threads:
