@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from gsdt_core.config import ModelConfig
+from gsdt_core.counting import CounterSpec, CounterTotals, Crossing, StreamCounters, check_counters
 from gsdt_core.decode import DecodedDetections
 from gsdt_core.fastpath import build_inference_net, detect, layer_features, letterbox_into
 from gsdt_core.input_sizer import DEFAULT_MAX_PERSON_HEIGHT, InputSizer, size_rungs
@@ -114,6 +115,8 @@ class StreamOptions:
             (``Engine.auto_input_size``: ``"auto"``, else the engine's size). Streams of different sizes in one
             batch run as one forward per size. See the model card's "Input size": 512x384 suits near-field
             cameras (people above ~150 px) and runs ~1.5x faster than the default 768x576.
+        counters: lines and zones to count the stream's tracks on (:mod:`gsdt_core.counting`; names unique, at
+            most 16); each is a ``CounterSpec`` or its ``to_dict()`` mapping.
 
     Unset thresholds are resolved against set ones (:meth:`resolve`): a stream that sets only ``det_thresh``
     above the model's ``high_thresh`` gets ``high_thresh = new_track_thresh = det_thresh``, and so on; set
@@ -133,8 +136,11 @@ class StreamOptions:
     part_containment: float | None = None
     part_similarity: float | None = None
     input_size: tuple[int, int] | str | None = None
+    counters: tuple[CounterSpec, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "counters", check_counters(
+            [c if isinstance(c, CounterSpec) else CounterSpec.from_dict(c) for c in self.counters]))
         if isinstance(self.input_size, str):
             if self.input_size.strip().lower() != AUTO_SIZE:
                 raise ValueError(f"input_size must be (width, height) or 'auto', got {self.input_size!r}")
@@ -204,6 +210,8 @@ class FrameResult:
     frame_index: int
     tracks: list[TrackResult]
     timings_ms: dict[str, float] = field(default_factory=dict)
+    counts: list[CounterTotals] = field(default_factory=list)  # each counter's totals after this frame
+    crossings: list[Crossing] = field(default_factory=list)  # the tracks counted in this frame
 
 
 class StreamState:
@@ -217,6 +225,7 @@ class StreamState:
         node_features: ``[T, C]`` float32 RoIAlign crops of the last frame's backbone map at those boxes, a tensor
             on the engine's device (kept there between frames: no copy back to the host per frame).
         sizer: the input-size choice of an ``"auto"`` stream, else None.
+        counters: the stream's counters (``options.counters``), their totals and what they know of its tracks.
         model: the fingerprint (``Engine.model_fingerprint``) of the network whose embeddings and tracklet
             features the tracks carry; None: not recorded (a snapshot from before it was).
     """
@@ -227,6 +236,7 @@ class StreamState:
         self.tracker = tracker
         self.model = model
         self.sizer = sizer
+        self.counters = StreamCounters(options.counters)
         self.node_ids = np.zeros((0,), dtype=np.int64)
         self.node_boxes = np.zeros((0, 4), dtype=np.float32)
         self.node_features = torch.zeros((0, channels), dtype=torch.float32)
@@ -260,6 +270,7 @@ class StreamState:
         self.node_ids = np.zeros((0,), dtype=np.int64)
         self.node_boxes = np.zeros((0, 4), dtype=np.float32)
         self.node_features = self.node_features[:0]
+        self.counters.forget_tracks()
         if self.sizer is not None:
             self.sizer.reset()  # another camera, perhaps: its people decide again
 
@@ -269,13 +280,14 @@ class StreamState:
 
         return msgpack.packb({
             "format": STATE_FORMAT,
-            "options": asdict(self.options),
+            "options": {**asdict(self.options), "counters": [c.to_dict() for c in self.options.counters]},
             "tracker": self.tracker.to_bytes(),
             "node_ids": arr(self.node_ids),
             "node_boxes": arr(self.node_boxes),
             "node_features": arr(self.node_features.detach().float().cpu().numpy()),
             "sizer": self.sizer.to_dict() if self.sizer is not None else None,
             "model": self.model,
+            "counters": self.counters.to_dict() if len(self.counters) else None,
         }, use_bin_type=True)
 
     @classmethod
@@ -301,6 +313,7 @@ class StreamState:
         state.node_ids = arr(blob["node_ids"])
         state.node_boxes = arr(blob["node_boxes"])
         state.node_features = torch.from_numpy(features.astype(np.float32, copy=False))
+        state.counters = StreamCounters.from_dict(options.counters, blob.get("counters"))
         return state
 
 
@@ -517,6 +530,9 @@ class Engine:
         state's, whose unset thresholds were filled in with the other model's defaults)."""
         fresh = self.new_stream(options if options is not None else state.options)
         fresh.tracker.continue_numbering(state.tracker)
+        if fresh.options.counters == state.options.counters:  # the counts so far go on, without the old tracks
+            fresh.counters = state.counters
+            fresh.counters.forget_tracks()
         return fresh
 
     def step(self, state: StreamState, image: np.ndarray | PreparedFrame) -> FrameResult:
@@ -584,11 +600,15 @@ class Engine:
                 tracked = [o.box for o in outputs if o.state is TrackState.TRACKED]
                 heights = np.array([b[3] - b[1] for b in tracked], dtype=np.float64)
                 state.sizer.observe(heights, lb.orig_width, lb.orig_height)
-            results.append(FrameResult(
-                frame_index=state.tracker.frame_id,
-                tracks=[TrackResult(o.track_id, _clip_box(o.box, lb.orig_width, lb.orig_height), float(o.score),
-                                    _state_name(o.state)) for o in outputs],
-            ))
+            tracks = [TrackResult(o.track_id, _clip_box(o.box, lb.orig_width, lb.orig_height), float(o.score),
+                                  _state_name(o.state)) for o in outputs]
+            result = FrameResult(frame_index=state.tracker.frame_id, tracks=tracks)
+            if len(state.counters):  # on the boxes as reported, so that a client can check them
+                result.crossings = state.counters.update(
+                    [(t.track_id, t.box) for t in tracks if t.state == TrackState.TRACKED.value],
+                    state.tracker.track_ids)
+                result.counts = state.counters.totals()
+            results.append(result)
         t5 = time.perf_counter()
         self._cache_nodes(states, boxes_lb, features)
         t6 = time.perf_counter()

@@ -130,6 +130,11 @@ class Tracker:
         return len(self._tracks)
 
     @property
+    def track_ids(self) -> frozenset[int]:
+        """Ids of the tracks held in memory (tentative + tracked + lost)."""
+        return frozenset(t.track_id for t in self._tracks)
+
+    @property
     def state_counts(self) -> dict[TrackState, int]:
         """Tracks held per state (REMOVED is always 0: removed tracks are forgotten)."""
         counts = {state: 0 for state in TrackState}

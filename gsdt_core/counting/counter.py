@@ -1,0 +1,121 @@
+"""One counter's running totals and what it remembers of each live track."""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any
+
+from gsdt_core.counting.geometry import (
+    Point,
+    anchor_point,
+    distance_to_boundary,
+    inside_polygon,
+    move_crosses,
+    signed_distance,
+)
+from gsdt_core.counting.spec import CounterKind, CounterSpec
+
+
+class CountEvent(str, Enum):
+    """ENTERED: a line crossed from its left-hand side to its right-hand side, or a zone entered; EXITED: the
+    reverse (``CounterSpec``)."""
+
+    ENTERED = "entered"
+    EXITED = "exited"
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """A track counted in one frame: ``counter`` (its name), the track's id, and which way."""
+
+    counter: str
+    track_id: int
+    event: CountEvent
+
+
+@dataclass(frozen=True)
+class CounterTotals:
+    """A counter's totals after a frame: ``entered`` / ``exited`` since the stream began; ``inside``: a zone's
+    tracks inside it in this frame (None for a line)."""
+
+    name: str
+    kind: CounterKind
+    entered: int
+    exited: int
+    inside: int | None
+
+
+class Counter:
+    """The totals of one :class:`CounterSpec` and, for each live track it has seen, where the track last stood
+    clear of the line or the zone's edge (by at least ``margin``): its side (+1 right-hand / inside, -1
+    left-hand / outside) and its anchor there. A track's side changes only from such a place to another, so a
+    crossing is counted once however its box jitters on the line, and a track lost while it crossed is counted
+    when it is seen again on the other side (the move from where it was last seen meets the line)."""
+
+    def __init__(self, spec: CounterSpec) -> None:
+        self.spec = spec
+        self.entered = 0
+        self.exited = 0
+        self._sides: dict[int, tuple[int, Point]] = {}
+
+    def observe(self, track_id: int, box: Sequence[float]) -> CountEvent | None:
+        """A tracked box (x1, y1, x2, y2 pixels) of ``track_id`` in this frame: the event it makes, if any."""
+        p = anchor_point(box, self.spec.anchor)
+        side = self._side(p)
+        if side == 0:
+            return None  # within the margin: where it stood before still holds
+        before = self._sides.get(track_id)
+        self._sides[track_id] = (side, p)
+        if before is None or before[0] == side:
+            return None
+        a, b = self.spec.points[0], self.spec.points[1]
+        if self.spec.kind is CounterKind.LINE and not move_crosses(a, b, before[1], p):
+            return None  # went round an end of the line
+        if side > 0:
+            self.entered += 1
+            return CountEvent.ENTERED
+        self.exited += 1
+        return CountEvent.EXITED
+
+    def inside(self, track_ids: Collection[int]) -> int:
+        """How many of ``track_ids`` stand inside the zone (by where they last stood clear of its edge)."""
+        return sum(1 for t in track_ids if (s := self._sides.get(t)) is not None and s[0] > 0)
+
+    def totals(self, tracked: Collection[int]) -> CounterTotals:
+        inside = self.inside(tracked) if self.spec.kind is CounterKind.ZONE else None
+        return CounterTotals(self.spec.name, self.spec.kind, self.entered, self.exited, inside)
+
+    def keep(self, live: Collection[int]) -> None:
+        """Forget the tracks that are not in ``live`` (ended): what a counter remembers stays bounded by the
+        stream's live tracks."""
+        for track_id in [t for t in self._sides if t not in live]:
+            del self._sides[track_id]
+
+    def forget_tracks(self) -> None:
+        self._sides.clear()
+
+    def _side(self, p: Point) -> int:
+        spec = self.spec
+        if spec.kind is CounterKind.LINE:
+            d = signed_distance(spec.points[0], spec.points[1], p)
+            return 0 if abs(d) < spec.margin or d == 0 else (1 if d > 0 else -1)
+        if distance_to_boundary(spec.points, p) < spec.margin:
+            return 0
+        return 1 if inside_polygon(spec.points, p) else -1
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"entered": self.entered, "exited": self.exited,
+                "sides": [[t, s, p[0], p[1]] for t, (s, p) in self._sides.items()]}
+
+    def load(self, data: Mapping[str, Any]) -> None:
+        """Totals and track sides written by :meth:`to_dict`; raises ValueError on anything else."""
+        try:
+            entered, exited = int(data["entered"]), int(data["exited"])
+            sides = {int(t): (int(s), (float(x), float(y))) for t, s, x, y in data["sides"]}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"counter {self.spec.name!r}: unreadable state ({exc})") from None
+        if entered < 0 or exited < 0 or any(s not in (-1, 1) for s, _ in sides.values()):
+            raise ValueError(f"counter {self.spec.name!r}: state out of range")
+        self.entered, self.exited, self._sides = entered, exited, sides

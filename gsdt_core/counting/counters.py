@@ -1,0 +1,72 @@
+"""A stream's counters, updated with its tracks frame by frame."""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Mapping, Sequence
+from typing import Any
+
+from gsdt_core.counting.counter import Counter, CounterTotals, Crossing
+from gsdt_core.counting.spec import CounterSpec, check_counters
+
+
+class StreamCounters:
+    """Every counter of one stream (``specs``, names unique), fed each frame's tracked boxes.
+
+    Typical use, after the tracker's update of a frame::
+
+        crossings = counters.update([(o.track_id, o.box) for o in outputs], tracker.track_ids)
+        totals = counters.totals()
+    """
+
+    def __init__(self, specs: Sequence[CounterSpec]) -> None:
+        self._counters = [Counter(s) for s in check_counters(specs)]
+        self._tracked: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self._counters)
+
+    @property
+    def specs(self) -> tuple[CounterSpec, ...]:
+        return tuple(c.spec for c in self._counters)
+
+    def update(self, tracked: Sequence[tuple[int, Sequence[float]]], live: Collection[int]) -> list[Crossing]:
+        """One frame: ``tracked`` the (track id, box x1, y1, x2, y2 pixels) of the frame's tracked tracks,
+        ``live`` the ids of every track the tracker still holds (tracked, lost, tentative); a counter forgets the
+        others. Returns the frame's crossings, in counter then track order."""
+        crossings: list[Crossing] = []
+        self._tracked = [t for t, _ in tracked]
+        for counter in self._counters:
+            for track_id, box in tracked:
+                event = counter.observe(track_id, box)
+                if event is not None:
+                    crossings.append(Crossing(counter.spec.name, track_id, event))
+            counter.keep(live)
+        return crossings
+
+    def totals(self) -> list[CounterTotals]:
+        """Each counter's totals after the latest frame (zones: who is inside in that frame)."""
+        return [c.totals(self._tracked) for c in self._counters]
+
+    def forget_tracks(self) -> None:
+        """The stream's tracks were dropped (new ids follow): totals stay, what each counter knew of them goes."""
+        self._tracked = []
+        for counter in self._counters:
+            counter.forget_tracks()
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"tracked": list(self._tracked), "counters": [c.to_dict() for c in self._counters]}
+
+    @classmethod
+    def from_dict(cls, specs: Sequence[CounterSpec], data: Mapping[str, Any] | None) -> StreamCounters:
+        """The counters of ``specs`` with the state :meth:`to_dict` wrote (None: from zero, e.g. a snapshot from
+        before counters)."""
+        out = cls(specs)
+        if data is None:
+            return out
+        states = data.get("counters") if isinstance(data, Mapping) else None
+        if not isinstance(states, list) or len(states) != len(out._counters):
+            raise ValueError(f"stream counters: expected the state of {len(out._counters)} counters, got {data!r}")
+        for counter, state in zip(out._counters, states, strict=True):
+            counter.load(state)
+        out._tracked = [int(t) for t in data.get("tracked", [])]
+        return out
