@@ -12,6 +12,7 @@ from api_schemas.codec import (
     to_msgpack,
     unpack,
 )
+from api_schemas.counters import Anchor, CounterCounts, CounterIn, CounterKind, CountEvent, CountEventOut
 from api_schemas.enums import ChannelOrder, ErrorKind, OnFull, ResultFormat, StreamMessageType, TrackState
 from api_schemas.errors import ErrorBody
 from api_schemas.frames import Box, FrameEnvelope, FrameResponse, FrameSizeChange, ModelChange, TrackOut
@@ -21,6 +22,12 @@ from api_schemas.sessions import SessionInfo, SessionList, SessionOptions
 from api_schemas.stream import EndControl, StreamEnd, StreamError
 
 __all__ = [
+    "Anchor",
+    "CountEvent",
+    "CountEventOut",
+    "CounterCounts",
+    "CounterIn",
+    "CounterKind",
     "JSON_MEDIA_TYPE",
     "MSGPACK_MEDIA_TYPE",
     "Box",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from api_schemas.counters import CounterCounts, CountEventOut
 from api_schemas.enums import ChannelOrder, StreamMessageType, TrackState
 
 Box = tuple[float, float, float, float]
@@ -72,6 +73,13 @@ class FrameResponse(BaseModel):
         default=None,
         description="set when this frame ran on other weights than the session's previous frame (it moved to a "
         "replica with another model; the tracks were reset); null otherwise",
+    )
+    counts: list[CounterCounts] = Field(
+        default_factory=list,
+        description="each of the session's counters' totals after this frame (empty without counters)",
+    )
+    count_events: list[CountEventOut] = Field(
+        default_factory=list, description="the tracks counted in this frame: which counter, which way"
     )
 
 

@@ -7,6 +7,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from api_schemas.counters import MAX_COUNTERS, CounterCounts, CounterIn
+
 # A stream's network input, pixels a side: the backbone's stride (32) divides it; a service caps it below the
 # engine's own limit so that one stream cannot ask for a frame many times the default's cost.
 MIN_INPUT_SIDE, MAX_INPUT_SIDE = 64, 1920
@@ -84,6 +86,14 @@ class SessionOptions(BaseModel):
         "people want the default (the model card's \"Input size\")",
         examples=[[512, 384], "auto"],
     )
+    counters: list[CounterIn] = Field(
+        default_factory=list,
+        max_length=MAX_COUNTERS,
+        description=f"lines and zones to count the session's tracks on (at most {MAX_COUNTERS}, names unique); "
+        "each frame's result then carries every counter's totals (counts) and the tracks counted in it "
+        "(count_events)",
+        examples=[[{"name": "door", "kind": "line", "points": [[320, 0], [320, 480]]}]],
+    )
 
     @model_validator(mode="after")
     def _input_size_fits_the_network(self) -> SessionOptions:
@@ -109,6 +119,14 @@ class SessionOptions(BaseModel):
                 )
         return self
 
+    @model_validator(mode="after")
+    def _counter_names_unique(self) -> SessionOptions:
+        names = [c.name for c in self.counters]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"counter names must be unique in a session: {twice} given more than once")
+        return self
+
 
 class SessionInfo(BaseModel):
     """One live session."""
@@ -132,6 +150,10 @@ class SessionInfo(BaseModel):
         default=None,
         description="SHA-256 of the weights the session's tracks were made by (GET /v1/model's fingerprint; on "
         "another replica's weights the next frame starts them again); null: not recorded",
+    )
+    counts: list[CounterCounts] = Field(
+        default_factory=list,
+        description="each counter's totals after the session's latest frame (options.counters; empty without)",
     )
 
 

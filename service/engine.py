@@ -7,6 +7,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from api_schemas import ErrorKind, SessionOptions
+from service.counts import counter_specs
 from service.errors import ApiError
 from service.sessions import StateFactory
 from service.settings import Settings
@@ -49,6 +50,7 @@ def state_factory(engine: Engine) -> StateFactory:
                 expected=f"0..{layers} or null (the last layer)",
                 received=options.layer,
             )
+        counters = counter_specs(options.counters)
         try:
             stream_options = StreamOptions(
                 fps=options.fps,
@@ -63,6 +65,7 @@ def state_factory(engine: Engine) -> StateFactory:
                 iou_thresh=options.iou_thresh,
                 max_lost_seconds=options.max_lost_seconds,
                 input_size=options.input_size,
+                counters=counters,
             )
             return engine.new_stream(stream_options) if previous is None else engine.carry_on(previous, stream_options)
         except ValueError as exc:  # thresholds that do not fit together (SessionOptions checks the usual cases)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from api_schemas import ErrorKind, FrameResponse, FrameSizeChange, ModelChange, TrackOut, TrackState
+from service.counts import counts_out, events_out
 from service.decoding import BodyType, DecodedFrame, ImageLimits, decode_frame
 from service.errors import ApiError, session_not_found
 from service.metrics import ServiceMetrics, Transport
@@ -80,6 +81,8 @@ def to_response(
         timestamp=decoded.timestamp,
         frame_size_changed=resets.size,
         model_changed=resets.model,
+        counts=counts_out(result.counts),
+        count_events=events_out(result.crossings),
     )
 
 

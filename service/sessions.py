@@ -30,6 +30,7 @@ from pydantic import TypeAdapter, ValidationError
 
 from api_schemas import ErrorKind, FrameResponse, SessionInfo, SessionOptions
 from service.auth import ANONYMOUS_TENANT
+from service.counts import counts_out
 from service.errors import ApiError, session_not_found
 from service.store import RedisStore, StoreUnavailable, WriteOutcome
 
@@ -158,6 +159,7 @@ class Session:
             idle_ttl_s=ttl_s,
             input_size=self.state.input_size,
             model=getattr(self.state, "model", None),  # a stand-in engine's state may not record it
+            counts=counts_out(self.state.counters.totals()) if hasattr(self.state, "counters") else [],
         )
 
 

@@ -1,0 +1,45 @@
+"""Counters between the wire (``api_schemas.counters``) and the stream (``gsdt_core.counting``)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from api_schemas import ErrorKind
+from api_schemas.counters import CounterCounts, CounterIn, CounterKind, CountEvent, CountEventOut
+from gsdt_core.counting import Anchor as GsdtAnchor
+from gsdt_core.counting import CounterKind as GsdtKind
+from gsdt_core.counting import CounterSpec, check_counters
+from service.errors import ApiError
+
+
+def counter_specs(counters: Sequence[CounterIn]) -> tuple[CounterSpec, ...]:
+    """A session's counters as ``StreamOptions.counters`` takes them.
+
+    Raises:
+        ApiError: 422 ``invalid_request`` naming the counter that does not hold (a line of other than two
+            points, a zone enclosing no area, two counters of one name).
+    """
+    try:
+        return check_counters([CounterSpec(name=c.name, kind=GsdtKind(c.kind.value), points=tuple(c.points),
+                                           anchor=GsdtAnchor(c.anchor.value), margin=c.margin) for c in counters])
+    except ValueError as exc:
+        raise ApiError(
+            422,
+            ErrorKind.INVALID_REQUEST,
+            f"counters: {exc}",
+            expected="lines of 2 distinct points and zones of 3 to 64 points enclosing an area, names unique",
+            received=[f"{c.name}: {c.kind.value} of {len(c.points)} points" for c in counters],
+        ) from exc
+
+
+def counts_out(totals: Sequence[Any]) -> list[CounterCounts]:
+    """``CounterTotals`` of a stream (``FrameResult.counts``, ``StreamCounters.totals()``) for the wire."""
+    return [CounterCounts(name=t.name, kind=CounterKind(t.kind.value), entered=t.entered, exited=t.exited,
+                          inside=t.inside) for t in totals]
+
+
+def events_out(crossings: Sequence[Any]) -> list[CountEventOut]:
+    """``Crossing`` records of a frame (``FrameResult.crossings``) for the wire."""
+    return [CountEventOut(counter=c.counter, track_id=int(c.track_id), event=CountEvent(c.event.value))
+            for c in crossings]

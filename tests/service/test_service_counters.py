@@ -1,0 +1,162 @@
+"""Counting lines and zones of a session (SessionOptions.counters) through a live server running the bundled
+model on the bundled clip (39 frames of people walking): each frame's result carries the counters' totals and the
+tracks counted in it, as the engine counts in process, over REST (JSON and msgpack) and the WebSocket;
+GET /v1/sessions/{id} gives the totals; bad counters are refused 422 saying which, and nothing is created."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import httpx
+import msgpack
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from api_schemas import FrameResponse, SessionInfo, StreamEnd
+from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
+from gsdt_core.python_api import load_engine
+from service.client import parse_stream_message
+from service.counts import counter_specs
+from service.settings import Settings
+
+from service_helpers import LiveServer, assert_same_run, run_in_process
+
+CLIP = Path(__file__).resolve().parents[2] / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179" / "img1"
+
+
+@pytest.fixture(scope="module")
+def bundled() -> Engine:
+    return load_engine(input_size="512x384")  # the bundled model; a fixed size: the same forward for every run
+
+
+@pytest.fixture(scope="module")
+def clip_jpegs() -> list[bytes]:
+    return [p.read_bytes() for p in sorted(CLIP.glob("*.jpg"))]
+
+
+@pytest.fixture(scope="module")
+def clip_images(clip_jpegs: list[bytes]) -> list[np.ndarray]:
+    return [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in clip_jpegs]
+
+
+@pytest.fixture(scope="module")
+def counting_server(bundled: Engine) -> Iterator[LiveServer]:
+    with LiveServer(Settings(), bundled) as live:
+        yield live
+
+
+def _counters(engine: Engine, images: list[np.ndarray]) -> list[dict]:
+    """Lines at the octiles of the tracks' feet x in a plain in-process run, and a zone over the lower half
+    of their feet: where the test network's tracks go is its own, so the counters are put where they cross."""
+    plain = run_in_process(engine, images, StreamOptions(fps=25))
+    xs = sorted((t.box[0] + t.box[2]) / 2 for r in plain for t in r.tracks)
+    ys = sorted(t.box[3] for r in plain for t in r.tracks)
+    lines = [{"name": f"x{q}", "kind": "line", "points": [[xs[len(xs) * q // 8], -10], [xs[len(xs) * q // 8], 600]],
+              "margin": 0.5} for q in range(1, 8)]
+    y = ys[len(ys) // 2]
+    zone = {"name": "lower", "kind": "zone", "points": [[-10, y], [700, y], [700, 600], [-10, 600]], "anchor": "center"}
+    return [*lines, zone]
+
+
+def _expected(engine: Engine, images: list[np.ndarray], counters: list[dict]) -> list[FrameResult]:
+    from api_schemas import SessionOptions
+
+    specs = counter_specs(SessionOptions(counters=counters).counters)  # type: ignore[arg-type]  # validated here
+    expected = run_in_process(engine, images, StreamOptions(fps=25, counters=specs))
+    assert sum(len(r.crossings) for r in expected) >= 3, "the run counted nothing: the test would be void"
+    return expected
+
+
+def _same_counts(got: list[FrameResponse], expected: list[FrameResult]) -> None:
+    assert_same_run(got, expected)
+    for g, e in zip(got, expected, strict=True):
+        assert [(c.counter, c.track_id, c.event.value) for c in g.count_events] == \
+            [(c.counter, c.track_id, c.event.value) for c in e.crossings]
+        assert [(c.name, c.kind.value, c.entered, c.exited, c.inside) for c in g.counts] == \
+            [(c.name, c.kind.value, c.entered, c.exited, c.inside) for c in e.counts]
+
+
+@pytest.mark.parametrize("fmt", ["json", "msgpack"])
+def test_rest_results_carry_the_counts(counting_server: LiveServer, bundled: Engine, clip_jpegs: list[bytes],
+                                       clip_images: list[np.ndarray], fmt: str) -> None:
+    server = counting_server
+    counters = _counters(bundled, clip_images)
+    expected = _expected(bundled, clip_images, counters)
+    accept = {"Accept": "application/msgpack"} if fmt == "msgpack" else {}
+    with httpx.Client(base_url=server.url, timeout=60) as http:
+        created = http.post("/v1/sessions", json={"fps": 25, "counters": counters})
+        assert created.status_code == 201, created.text
+        sid = created.json()["session_id"]
+        assert [c["name"] for c in created.json()["options"]["counters"]] == [c["name"] for c in counters]
+        assert created.json()["counts"] == [{"name": c["name"], "kind": c["kind"], "entered": 0, "exited": 0,
+                                             "inside": 0 if c["kind"] == "zone" else None} for c in counters]
+        got = []
+        for jpeg in clip_jpegs:
+            r = http.post(f"/v1/sessions/{sid}/frames", content=jpeg,
+                          headers={"Content-Type": "image/jpeg", **accept})
+            assert r.status_code == 200, r.text
+            body = msgpack.unpackb(r.content) if fmt == "msgpack" else r.json()
+            got.append(FrameResponse.model_validate(body))
+        _same_counts(got, expected)
+        info = SessionInfo.model_validate(http.get(f"/v1/sessions/{sid}").json())
+        assert info.counts == got[-1].counts
+        http.delete(f"/v1/sessions/{sid}")
+
+
+def test_websocket_results_carry_the_counts(counting_server: LiveServer, bundled: Engine, clip_jpegs: list[bytes],
+                                            clip_images: list[np.ndarray]) -> None:
+    server = counting_server
+    counters = _counters(bundled, clip_images)
+    expected = _expected(bundled, clip_images, counters)
+    with httpx.Client(base_url=server.url, timeout=60) as http:
+        sid = http.post("/v1/sessions", json={"fps": 25, "counters": counters}).json()["session_id"]
+    got: list[FrameResponse] = []
+    with connect(f"{server.ws_url}/v1/sessions/{sid}/stream?on_full=wait") as ws:
+        for jpeg in clip_jpegs:
+            ws.send(jpeg)
+        ws.send(json.dumps({"type": "end"}))
+        while not isinstance(message := parse_stream_message(ws.recv(timeout=60)), StreamEnd):
+            got.append(message)  # type: ignore[arg-type]
+    _same_counts(got, expected)
+
+
+BAD = {
+    "a line of 3 points": ({"name": "a", "kind": "line", "points": [[0, 0], [1, 1], [2, 0]]},
+                           "line 'a': expected 2 points"),
+    "a line of one point twice": ({"name": "a", "kind": "line", "points": [[5, 5], [5, 5]]},
+                                  "its two points are the same"),
+    "a zone of no area": ({"name": "z", "kind": "zone", "points": [[0, 0], [1, 1], [2, 2]]}, "enclose no area"),
+    "a zone of 2 points": ({"name": "z", "kind": "zone", "points": [[0, 0], [1, 1]]},
+                           "expected 3 to 64 points, got 2"),
+    "a point of 3 numbers": ({"name": "a", "kind": "line", "points": [[0, 0, 0], [1, 1]]},
+                             "body.counters.0.points.0"),
+    "one point": ({"name": "a", "kind": "line", "points": [[0, 0]]}, "body.counters.0.points: List should have"),
+    "an unknown kind": ({"name": "a", "kind": "circle", "points": [[0, 0], [1, 1]]}, "body.counters.0.kind"),
+    "a name with a space": ({"name": "front door", "kind": "line", "points": [[0, 0], [1, 1]]},
+                            "body.counters.0.name: String should match pattern"),
+    "an unknown field": ({"name": "a", "kind": "line", "points": [[0, 0], [1, 1]], "colour": "red"},
+                         "body.counters.0.colour: Extra inputs are not permitted"),
+    "a negative margin": ({"name": "a", "kind": "line", "points": [[0, 0], [1, 1]], "margin": -1},
+                          "body.counters.0.margin"),
+    "a far point": ({"name": "a", "kind": "line", "points": [[0, 0], [1e7, 1]]}, "is not within +-100000 pixels"),
+}
+
+
+def test_bad_counters_are_refused_with_a_clear_422(server: LiveServer) -> None:
+    with httpx.Client(base_url=server.url, timeout=60) as http:
+        before = len(http.get("/v1/sessions").json()["sessions"])
+        for what, (counter, detail) in BAD.items():
+            refused = http.post("/v1/sessions", json={"counters": [counter]})
+            assert refused.status_code == 422, what
+            assert refused.json()["error"] == "invalid_request", refused.text
+            assert detail in refused.json()["detail"], (what, refused.json())
+        line = {"kind": "line", "points": [[0, 0], [1, 1]]}
+        twice = http.post("/v1/sessions", json={"counters": [{"name": "d", **line}, {"name": "d", **line}]})
+        assert twice.status_code == 422 and "unique in a session: ['d']" in twice.json()["detail"], twice.text
+        many = http.post("/v1/sessions", json={"counters": [{"name": f"l{i}", **line} for i in range(17)]})
+        assert many.status_code == 422 and "at most 16" in many.json()["detail"], many.text
+        assert len(http.get("/v1/sessions").json()["sessions"]) == before  # nothing was created
