@@ -8,7 +8,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Generator, Iterator
+from collections.abc import Callable, Generator, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from gsdt_core.counting import CounterKind, CounterSpec, CounterTotals
 from gsdt_core.io.jsonl import JsonlResultWriter, frame_record
 from gsdt_core.io.mot import MotResultWriter
 from gsdt_core.io.sources import FrameSource
@@ -33,9 +34,26 @@ def id_colour(track_id: int) -> tuple[int, int, int]:
     return int(b), int(g), int(r)
 
 
-def draw_tracks(image: np.ndarray, result: FrameResult) -> np.ndarray:
-    """A copy of ``image`` (BGR) with each track's box and id drawn in its colour."""
+def draw_counters(out: np.ndarray, counters: Sequence[CounterSpec], result: FrameResult) -> None:
+    """Each counter's line or zone on ``out`` (BGR, drawn in place), its totals beside its first point."""
+    totals = {t.name: t for t in result.counts}
+    for spec in counters:
+        pts = np.array([[int(round(x)), int(round(y))] for x, y in spec.points], dtype=np.int32)
+        cv2.polylines(out, [pts], spec.kind is CounterKind.ZONE, (0, 255, 255), 2)
+        t = totals.get(spec.name)
+        label = spec.name if t is None else f"{spec.name} in {t.entered} out {t.exited}" + (
+            f" now {t.inside}" if t.inside is not None else "")
+        x, y = int(pts[0][0]), int(pts[0][1])
+        h, w = out.shape[:2]
+        cv2.putText(out, label, (min(max(4, x + 4), w - 8), min(max(16, y + 16), h - 6)), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.55, (0, 255, 255), 2)
+
+
+def draw_tracks(image: np.ndarray, result: FrameResult, counters: Sequence[CounterSpec] = ()) -> np.ndarray:
+    """A copy of ``image`` (BGR) with each track's box and id drawn in its colour, and ``counters`` (the stream's
+    ``options.counters``) with their totals."""
     out = image.copy()
+    draw_counters(out, counters, result)
     for t in result.tracks:
         x1, y1, x2, y2 = (int(round(v)) for v in t.box)
         colour = id_colour(t.track_id)
@@ -58,6 +76,7 @@ class TrackingSummary:
     interrupted: bool = False
     input_size: tuple[int, int] | None = None
     input_size_chosen_at: int | None = None
+    counts: tuple[CounterTotals, ...] = ()  # each counter's totals after the last frame
 
     @property
     def fps(self) -> float:
@@ -184,16 +203,23 @@ class TrackedFrame:
         """The frame's output tracks (``result.tracks``)."""
         return self.result.tracks
 
-    def plot(self) -> np.ndarray:
-        """A copy of the image with each track's box and id drawn in its colour (:func:`draw_tracks`)."""
-        return draw_tracks(self.image, self.result)
+    def plot(self, counters: Sequence[CounterSpec] = ()) -> np.ndarray:
+        """A copy of the image with each track's box and id drawn in its colour, and ``counters``
+        (:func:`draw_tracks`)."""
+        return draw_tracks(self.image, self.result, counters)
 
     def to_dict(self) -> dict[str, Any]:
         """The frame as ``gsdt track --save-json`` writes its line (:func:`gsdt_core.io.jsonl.frame_record`):
         ``{"frame_index": ..., "tracks": [{"track_id", "box": [x1, y1, x2, y2], "score", "state"}]}``."""
         tracks = self.result.tracks
-        return frame_record(self.frame_index, [t.track_id for t in tracks], [t.box for t in tracks],
-                            [t.score for t in tracks], [t.state for t in tracks])
+        record = frame_record(self.frame_index, [t.track_id for t in tracks], [t.box for t in tracks],
+                              [t.score for t in tracks], [t.state for t in tracks])
+        if self.result.counts:  # the fields of the service's result (api_schemas.FrameResponse)
+            record["counts"] = [{"name": t.name, "kind": t.kind.value, "entered": t.entered, "exited": t.exited,
+                                 "inside": t.inside} for t in self.result.counts]
+            record["count_events"] = [{"counter": c.counter, "track_id": c.track_id, "event": c.event.value}
+                                      for c in self.result.crossings]
+        return record
 
 
 def track_frames(engine: Engine, source: FrameSource, state: StreamState) -> Generator[TrackedFrame, None, None]:
@@ -255,7 +281,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                                 json_lines.flush()
                         ids.update(t.track_id for t in result.tracks)
                         if video is not None:
-                            video.write(draw_tracks(image, result))
+                            video.write(draw_tracks(image, result, options.counters))
                         if on_result is not None:
                             on_result(result)
                         bar.update(len(result.tracks))
@@ -273,4 +299,4 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
             json_lines.close()
     return TrackingSummary(frames=bar.frames, rows=rows, seconds=time.perf_counter() - start, unique_ids=len(ids),
                            interrupted=interrupted, input_size=engine.input_size_of(state),
-                           input_size_chosen_at=chosen_at)
+                           input_size_chosen_at=chosen_at, counts=tuple(state.counters.totals()))

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from service.commands.counters import add_counter_flags, counters_from_args, format_totals
 from service.commands.thresholds import add_threshold_flags, threshold_options
 
 if TYPE_CHECKING:
@@ -44,6 +45,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="the session's own network input, e.g. 512x384 for a near-field camera, or auto (default: "
                    "the server's); the rows equal `gsdt track --input-size WxH`'s")
     add_threshold_flags(p)
+    add_counter_flags(p)
     p.add_argument(
         "--encoding",
         choices=FRAME_ENCODINGS,
@@ -117,9 +119,10 @@ def run(args: argparse.Namespace) -> int:
     if args.window < 1:
         print("gsdt stream: error: --window must be at least 1", file=sys.stderr)
         return 2
+    counters = [c.to_dict() for c in counters_from_args(args)]  # refused before the source is opened
     source = open_source(args.source)
     fps = args.fps or source.fps or 30.0
-    options: dict[str, Any] = {"fps": fps, "layer": args.layer, **threshold_options(args)}
+    options: dict[str, Any] = {"fps": fps, "layer": args.layer, **threshold_options(args), "counters": counters}
     if args.input_size:
         from service.commands.info import parse_input_size
 
@@ -155,6 +158,9 @@ def run(args: argparse.Namespace) -> int:
             return 4
         finally:
             progress.close()
+        if counters:
+            for line in format_totals(client.get_session(session.session_id).counts):
+                print(f"gsdt stream: {line}", file=sys.stderr)
         if not args.keep_session:
             try:
                 client.delete_session(session.session_id)

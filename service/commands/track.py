@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 
 from gsdt_core.io.video import DEFAULT_VIDEO_EXTENSION
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, PRECISION_MODES
+from service.commands.counters import add_counter_flags, counters_from_args, format_totals
 from service.commands.thresholds import add_threshold_flags, threshold_options
 
 if TYPE_CHECKING:
@@ -57,6 +58,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="int8 and auto: the calibration artefact (default: W.int8.pt beside the weights W.pt)")
     p.add_argument("--layer", type=int, default=None, help="heads of this GNN layer (default: the last; 0: pre-GNN)")
     add_threshold_flags(p)
+    add_counter_flags(p)
     p.add_argument("--input-size", default=None, metavar="WxH|auto",
                    help="network input size (default auto: the model's, or smaller where the people are taller "
                    "than the model was trained on; see the model card's \"Input size\")")
@@ -146,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
 
     chosen = parse_input_size(args.input_size) if args.input_size else None
     size = chosen if isinstance(chosen, tuple) else None  # None: auto, each stream's own (the default)
+    counters_from_args(args)  # a --line / --zone that does not hold is refused before the source is opened
     kind = source_kind(args.source)
     gt: Path | None = None
     if args.eval is not None:
@@ -207,7 +210,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
           f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device} (ready in "
           f"{ready_s:.1f} s); source {source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
     stride = args.vid_stride
-    options = StreamOptions(fps=tracked_fps(source, args.fps), layer=args.layer, **threshold_options(args))
+    options = StreamOptions(fps=tracked_fps(source, args.fps), layer=args.layer, **threshold_options(args),
+                            counters=counters_from_args(args))
     previous = signal.getsignal(signal.SIGTERM)
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _stop)  # SIGTERM (docker stop, systemd, kill) stops as Ctrl-C does
@@ -230,6 +234,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     print(f"gsdt track: {tracked}, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
                                            else ""), file=sys.stderr)
+    for line in format_totals(summary.counts):
+        print(f"gsdt track: {line}", file=sys.stderr)
     print(f"gsdt track: results -> {output}", file=sys.stderr)
     if json_lines is not None:
         print(f"gsdt track: JSON lines -> {json_lines}", file=sys.stderr)

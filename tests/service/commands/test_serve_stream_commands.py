@@ -67,6 +67,47 @@ def test_track_and_serve_share_the_default_precision() -> None:
     assert args.precision == Settings().precision == DEFAULT_PRECISION_MODE
 
 
+COUNTERS = ["--line", "west=160,0,160,480", "--line", "east=420,480,420,0",
+            "--zone", "lower-left=0,200,300,200,300,480,0,480"]
+
+
+def _totals(err: str, command: str) -> list[str]:
+    return [line for line in err.splitlines() if line.startswith(f"gsdt {command}: ") and " entered, " in line]
+
+
+def test_track_and_stream_count_the_same(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--line`` / ``--zone`` with the bundled model on its clip (people walking across): ``gsdt track`` prints
+    each counter's totals and writes them in every JSON line; ``gsdt stream`` to a default server prints the same
+    totals (the same rows, so the same crossings)."""
+    jsonl = tmp_path / "track.jsonl"
+    assert main(["track", str(SAMPLE), "-o", str(tmp_path / "track.txt"), "--quiet", "--save-json", str(jsonl),
+                 *COUNTERS]) == 0
+    tracked = _totals(capsys.readouterr().err, "track")
+    assert [t.split(":")[1] for t in tracked] == [" line west", " line east", " zone lower-left"]
+    last = json.loads(jsonl.read_text().splitlines()[-1])
+    assert [f"gsdt track: {c['kind']} {c['name']}: {c['entered']} entered, {c['exited']} exited"
+            + (f", {c['inside']} inside in the last frame" if c["inside"] is not None else "")
+            for c in last["counts"]] == tracked
+    events = [e for line in jsonl.read_text().splitlines() for e in json.loads(line)["count_events"]]
+    assert len(events) == sum(c["entered"] + c["exited"] for c in last["counts"]) >= 2, last["counts"]
+    with LiveServer(Settings(), load_engine(Settings())) as bundled:
+        assert main(["stream", str(SAMPLE), "--url", bundled.url, "-o", str(tmp_path / "stream.txt"),
+                     "--no-progress", *COUNTERS]) == 0
+    streamed = _totals(capsys.readouterr().err, "stream")
+    assert [t.replace("gsdt stream:", "gsdt track:") for t in streamed] == tracked
+    assert (tmp_path / "stream.txt").read_bytes() == (tmp_path / "track.txt").read_bytes()
+
+
+def test_bad_counters_are_refused_before_the_source_is_opened(tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    out = ["-o", str(tmp_path / "out.txt")]
+    for command, extra in (("track", out), ("stream", [*out, "--url", "http://127.0.0.1:9"])):
+        assert main([command, "no-such-source", *extra, "--line", "door=1,2,3,4,5"]) == 2
+        assert "--line 'door=1,2,3,4,5': expected pairs of coordinates x,y, got 5 numbers" in capsys.readouterr().err
+        assert main([command, "no-such-source", *extra, "--zone", "z=0,0,1,1,2,2"]) == 2
+        assert "zone 'z': its points enclose no area" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("extra", [[], ["--ws"]], ids=["rest-raw", "ws-raw"])
 def test_stream_of_the_sample_clip_is_byte_identical_to_track(
     loaded_server: LiveServer, sample_tracked: str, tmp_path: Path, extra: list[str],
