@@ -7,13 +7,15 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
+import numpy as np
+
 from gsdt_core.counting.geometry import (
     Point,
-    anchor_point,
-    distance_to_boundary,
+    anchor_points,
+    distances_to_boundary,
     inside_polygon,
     move_crosses,
-    signed_distance,
+    signed_distances,
 )
 from gsdt_core.counting.spec import CounterKind, CounterSpec
 
@@ -60,24 +62,28 @@ class Counter:
         self.exited = 0
         self._sides: dict[int, tuple[int, Point]] = {}
 
-    def observe(self, track_id: int, box: Sequence[float]) -> CountEvent | None:
-        """A tracked box (x1, y1, x2, y2 pixels) of ``track_id`` in this frame: the event it makes, if any."""
-        p = anchor_point(box, self.spec.anchor)
-        side = self._side(p)
-        if side == 0:
-            return None  # within the margin: where it stood before still holds
-        before = self._sides.get(track_id)
-        self._sides[track_id] = (side, p)
-        if before is None or before[0] == side:
-            return None
-        a, b = self.spec.points[0], self.spec.points[1]
-        if self.spec.kind is CounterKind.LINE and not move_crosses(a, b, before[1], p):
-            return None  # went round an end of the line
-        if side > 0:
-            self.entered += 1
-            return CountEvent.ENTERED
-        self.exited += 1
-        return CountEvent.EXITED
+    def observe(self, track_ids: Sequence[int], boxes: np.ndarray) -> list[tuple[int, CountEvent]]:
+        """A frame's tracked boxes (``[N, 4]`` x1, y1, x2, y2 pixels) of ``track_ids`` ``[N]``: the events they
+        make, in that order."""
+        points = anchor_points(boxes, self.spec.anchor)  # [N, 2]
+        events = []
+        for track_id, side, p in zip(track_ids, self._sides_of(points), points.tolist(), strict=True):
+            if side == 0:
+                continue  # within the margin: where it stood before still holds
+            before = self._sides.get(track_id)
+            self._sides[track_id] = (side, (p[0], p[1]))
+            if before is None or before[0] == side:
+                continue
+            a, b = self.spec.points[0], self.spec.points[1]
+            if self.spec.kind is CounterKind.LINE and not move_crosses(a, b, before[1], (p[0], p[1])):
+                continue  # went round an end of the line
+            if side > 0:
+                self.entered += 1
+                events.append((track_id, CountEvent.ENTERED))
+            else:
+                self.exited += 1
+                events.append((track_id, CountEvent.EXITED))
+        return events
 
     def inside(self, track_ids: Collection[int]) -> int:
         """How many of ``track_ids`` stand inside the zone (by where they last stood clear of its edge)."""
@@ -96,14 +102,17 @@ class Counter:
     def forget_tracks(self) -> None:
         self._sides.clear()
 
-    def _side(self, p: Point) -> int:
+    def _sides_of(self, points: np.ndarray) -> list[int]:
+        """+1 / -1 / 0 (within the margin) for each anchor ``[N, 2]``."""
         spec = self.spec
         if spec.kind is CounterKind.LINE:
-            d = signed_distance(spec.points[0], spec.points[1], p)
-            return 0 if abs(d) < spec.margin or d == 0 else (1 if d > 0 else -1)
-        if distance_to_boundary(spec.points, p) < spec.margin:
-            return 0
-        return 1 if inside_polygon(spec.points, p) else -1
+            d = signed_distances(spec.points[0], spec.points[1], points)
+            side = np.where(d > 0, 1, -1)
+            side[(np.abs(d) < spec.margin) | (d == 0)] = 0
+        else:
+            side = np.where(inside_polygon(spec.points, points), 1, -1)
+            side[distances_to_boundary(spec.points, points) < spec.margin] = 0
+        return [int(v) for v in side]
 
     def to_dict(self) -> dict[str, Any]:
         return {"entered": self.entered, "exited": self.exited,

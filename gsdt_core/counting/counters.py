@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Collection, Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
 from gsdt_core.counting.counter import Counter, CounterTotals, Crossing
 from gsdt_core.counting.spec import CounterSpec, check_counters
 
@@ -34,12 +36,10 @@ class StreamCounters:
         ``live`` the ids of every track the tracker still holds (tracked, lost, tentative); a counter forgets the
         others. Returns the frame's crossings, in counter then track order."""
         crossings: list[Crossing] = []
-        self._tracked = [t for t, _ in tracked]
+        self._tracked = [int(t) for t, _ in tracked]
+        boxes = np.array([b for _, b in tracked], dtype=np.float64).reshape(-1, 4)
         for counter in self._counters:
-            for track_id, box in tracked:
-                event = counter.observe(track_id, box)
-                if event is not None:
-                    crossings.append(Crossing(counter.spec.name, track_id, event))
+            crossings += [Crossing(counter.spec.name, t, e) for t, e in counter.observe(self._tracked, boxes)]
             counter.keep(live)
         return crossings
 
