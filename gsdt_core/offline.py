@@ -197,16 +197,17 @@ class TrackedFrame:
     frame_index: int
     image: np.ndarray
     result: FrameResult
+    counters: tuple[CounterSpec, ...] = ()  # the stream's (``StreamOptions.counters``), for ``plot``
 
     @property
     def tracks(self) -> list[TrackResult]:
         """The frame's output tracks (``result.tracks``)."""
         return self.result.tracks
 
-    def plot(self, counters: Sequence[CounterSpec] = ()) -> np.ndarray:
-        """A copy of the image with each track's box and id drawn in its colour, and ``counters``
-        (:func:`draw_tracks`)."""
-        return draw_tracks(self.image, self.result, counters)
+    def plot(self) -> np.ndarray:
+        """A copy of the image with each track's box and id drawn in its colour, and the stream's counting lines
+        and zones with their totals (:func:`draw_tracks`)."""
+        return draw_tracks(self.image, self.result, self.counters)
 
     def to_dict(self) -> dict[str, Any]:
         """The frame as ``gsdt track --save-json`` writes its line (:func:`gsdt_core.io.jsonl.frame_record`):
@@ -231,7 +232,7 @@ def track_frames(engine: Engine, source: FrameSource, state: StreamState) -> Gen
         ((i, im, im) for i, im in source) if source.live else prefetched(engine, source, lambda: state.input_size)
     try:
         for frame_index, image, prepared in frames:
-            yield TrackedFrame(frame_index, image, engine.step(state, prepared))
+            yield TrackedFrame(frame_index, image, engine.step(state, prepared), state.options.counters)
     finally:
         frames.close()  # stops the reader thread
 
@@ -263,7 +264,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
             try:
                 decided = state.sizer is not None and state.sizer.decided
                 for frame in frames:  # each frame stepped as it comes
-                    frame_index, image, result = frame.frame_index, frame.image, frame.result
+                    frame_index, result = frame.frame_index, frame.result
                     if state.sizer is not None and state.sizer.decided and not decided:
                         chosen_at = frame_index
                     decided = state.sizer is not None and state.sizer.decided
@@ -281,7 +282,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                                 json_lines.flush()
                         ids.update(t.track_id for t in result.tracks)
                         if video is not None:
-                            video.write(draw_tracks(image, result, options.counters))
+                            video.write(frame.plot())
                         if on_result is not None:
                             on_result(result)
                         bar.update(len(result.tracks))

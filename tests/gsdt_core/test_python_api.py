@@ -17,6 +17,8 @@ import torch
 from media_server import MediaServer
 
 import gsdt_core
+import gsdt_core.offline
+from gsdt_core.counting import CounterKind, CounterSpec
 from gsdt_core.io.mot import read_mot_rows
 from gsdt_core.io.sources import MotSequenceSource
 from gsdt_core.offline import TrackedFrame
@@ -104,6 +106,21 @@ def test_plot_draws_the_tracks_on_a_copy(engine: Engine) -> None:
     x1, y1, x2, y2 = (int(round(v)) for v in frame.tracks[0].box)
     assert drawn.shape == before.shape and (drawn != before).any()
     assert (drawn[max(y1, 0):y2, max(x1, 0):x2] != before[max(y1, 0):y2, max(x1, 0):x2]).any()
+
+
+def test_counters_count_and_plot_draws_them(engine: Engine) -> None:
+    line = CounterSpec("west", CounterKind.LINE, ((160.0, 0.0), (160.0, 479.0)))
+    with gsdt_core.track(SAMPLE, engine=engine, counters=[line]) as stream:
+        frames = list(stream)
+    assert [len(f.result.counts) for f in frames] == [1] * len(frames)
+    assert sum(len(f.result.crossings) for f in frames) == frames[-1].result.counts[0].exited + \
+        frames[-1].result.counts[0].entered
+    record = frames[-1].to_dict()
+    assert record["counts"] == [{"name": "west", "kind": "line", "entered": frames[-1].result.counts[0].entered,
+                                 "exited": frames[-1].result.counts[0].exited, "inside": None}]
+    drawn, plain = frames[0].plot(), gsdt_core.offline.draw_tracks(frames[0].image, frames[0].result)
+    column = drawn[:, 159:162]
+    assert (column != plain[:, 159:162]).any(axis=2).mean() > 0.8  # the line, drawn down the frame
 
 
 @pytest.mark.parametrize(("kwargs", "error", "match"), [
