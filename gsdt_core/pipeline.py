@@ -45,6 +45,7 @@ from gsdt_core.transfer import to_device
 from gsdt_core.weights import default_weights_path
 
 STATE_FORMAT = "gsdt-stream-v1"
+FIXED_OPTIONS = ("fps", "layer", "input_size", "top_k")  # what a stream keeps for its life (Engine.reconfigure)
 PAPER_DET_THRESH = 0.4  # the paper: a new track from a detection scoring above 0.4
 
 
@@ -511,12 +512,37 @@ class Engine:
         recorded = self.config.extras.get("person_height")
         return float(recorded[1]) if recorded else DEFAULT_MAX_PERSON_HEIGHT
 
-    def new_stream(self, options: StreamOptions | None = None) -> StreamState:
+    def _resolved(self, options: StreamOptions | None) -> StreamOptions:
+        """``options`` as a stream of this engine runs them: thresholds resolved, the engine's input size policy."""
         options = (options or StreamOptions()).resolve(self.tracker_defaults)
         if options.input_size is None and self.auto_input_size:
             options = replace(options, input_size=AUTO_SIZE)
         if options.layer is not None and not 0 <= options.layer <= self.model.num_layers:
             raise ValueError(f"layer must be in 0..{self.model.num_layers}, got {options.layer}")
+        return options
+
+    def reconfigure(self, state: StreamState, options: StreamOptions) -> None:
+        """Run ``state``'s stream with ``options`` from its next frame on, as :meth:`new_stream` takes them
+        (unset thresholds: the model's): the tracker's thresholds and lost-track time, and the counters (one
+        given again unchanged keeps its totals); the tracks, their ids and the frame count go on.
+
+        Raises:
+            ValueError: options out of order, or a change of what a stream keeps for its life (``fps``,
+                ``layer``, ``input_size``, ``top_k``); ``state`` is then unchanged.
+        """
+        resolved = self._resolved(options)
+        fixed = [k for k in FIXED_OPTIONS if getattr(resolved, k) != getattr(state.options, k)]
+        if fixed:
+            raise ValueError(f"{', '.join(fixed)} cannot change during a stream (from "
+                             f"{', '.join(f'{k}={getattr(state.options, k)!r}' for k in fixed)} to "
+                             f"{', '.join(f'{k}={getattr(resolved, k)!r}' for k in fixed)})")
+        config = resolved.tracker_config()
+        state.counters.reconfigure(resolved.counters)
+        state.tracker.reconfigure(config)
+        state.options = resolved
+
+    def new_stream(self, options: StreamOptions | None = None) -> StreamState:
+        options = self._resolved(options)
         tracker = Tracker(options.tracker_config(), frame_rate=options.fps)
         sizer = InputSizer(self.config.input_size, self.max_person_height) if options.input_size == AUTO_SIZE \
             else None

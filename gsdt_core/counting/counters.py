@@ -47,6 +47,12 @@ class StreamCounters:
         """Each counter's totals after the latest frame (zones: who is inside in that frame)."""
         return [c.totals(self._tracked) for c in self._counters]
 
+    def reconfigure(self, specs: Sequence[CounterSpec]) -> None:
+        """Count with ``specs`` from the next frame on: a counter given again unchanged (the same spec) keeps its
+        totals and what it knows of the tracks; a new or changed one starts from zero; one left out is gone."""
+        kept = {c.spec: c for c in self._counters}
+        self._counters = [kept.get(s) or Counter(s) for s in check_counters(specs)]
+
     def forget_tracks(self) -> None:
         """The stream's tracks were dropped (new ids follow): totals stay, what each counter knew of them goes."""
         self._tracked = []

@@ -236,6 +236,14 @@ class Tracker:
         no track before it had."""
         self._tracks = []
 
+    def reconfigure(self, config: TrackerConfig) -> None:
+        """Track with ``config`` from the next frame on (thresholds, how long a lost track is kept); the tracks,
+        their ids and the frame count are kept. A lost track already older than the new limit ends next frame."""
+        if not isinstance(config, TrackerConfig):
+            raise TypeError(f"Tracker.reconfigure: expected a TrackerConfig, got {type(config).__name__}")
+        self._config = config
+        self._max_lost_frames = int(self._frame_rate / 30.0 * config.track_buffer)
+
     def continue_numbering(self, other: Tracker) -> None:
         """Take over ``other``'s frame count and id counter (this tracker must be new: no frame, no track), so
         that its frames count on from ``other``'s and its tracks get ids that no track of ``other`` had."""
