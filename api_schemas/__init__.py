@@ -18,7 +18,7 @@ from api_schemas.errors import ErrorBody
 from api_schemas.frames import Box, FrameEnvelope, FrameResponse, FrameSizeChange, ModelChange, TrackOut
 from api_schemas.health import Health, Readiness, StoreStatus
 from api_schemas.model import ModelInfo
-from api_schemas.sessions import SessionInfo, SessionList, SessionOptions
+from api_schemas.sessions import SessionInfo, SessionList, SessionOptions, SessionUpdate
 from api_schemas.stream import EndControl, StreamEnd, StreamError
 
 __all__ = [
@@ -49,6 +49,7 @@ __all__ = [
     "SessionInfo",
     "SessionList",
     "SessionOptions",
+    "SessionUpdate",
     "StreamEnd",
     "StreamError",
     "StreamMessageType",

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 from datetime import datetime
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -165,3 +166,31 @@ class SessionList(BaseModel):
     max_sessions_per_key: int | None = Field(
         default=None, description="live sessions one API key may hold; null: only max_sessions"
     )
+
+
+def _option(name: str) -> Any:
+    """A copy of ``SessionOptions``' field ``name`` (default, bounds, description) for another model."""
+    return copy.copy(SessionOptions.model_fields[name])
+
+
+class SessionUpdate(BaseModel):
+    """Body of ``PATCH /v1/sessions/{id}``: options of a live session changed from its next frame on, its tracks,
+    ids and frame count going on. A field left out keeps its value; ``null`` for a threshold is the model's own
+    (as at creation). The session then has the options it would have had if created with them: thresholds are
+    resolved again and must keep ``det_thresh <= high_thresh <= new_track_thresh``. ``counters`` replaces the
+    list: a counter given again unchanged keeps its totals, a new or changed one starts from zero. ``fps``,
+    ``layer`` and ``input_size`` are the stream's for its life (open a new session to change them)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # the fields of SessionOptions, with their bounds and descriptions
+    det_thresh: float | None = _option("det_thresh")
+    high_thresh: float | None = _option("high_thresh")
+    new_track_thresh: float | None = _option("new_track_thresh")
+    part_height_ratio: float | None = _option("part_height_ratio")
+    part_containment: float | None = _option("part_containment")
+    part_similarity: float | None = _option("part_similarity")
+    embedding_thresh: float = _option("embedding_thresh")
+    iou_thresh: float = _option("iou_thresh")
+    max_lost_seconds: float | None = _option("max_lost_seconds")
+    counters: list[CounterIn] = _option("counters")

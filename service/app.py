@@ -15,7 +15,7 @@ from starlette.types import ASGIApp
 from service.cors import ServiceCorsMiddleware
 from service.decoding import ImageLimits
 from service.deps import Runtime
-from service.engine import decode_threads, frame_preparer, load_engine, state_factory, state_loader
+from service.engine import decode_threads, frame_preparer, load_engine, state_factory, state_loader, state_updater
 from service.errors import install_error_handlers
 from service.memory import keep_freed_memory
 from service.metrics import ServiceMetrics
@@ -115,6 +115,7 @@ def create_app(
             store=store,
             load_state=state_loader(model),
             on_load=lambda _s: service_metrics.store_loads.inc(),
+            update_state=state_updater(model),
         )
 
         def on_batch(size: int, batch_ms: float) -> None:

@@ -9,14 +9,14 @@ from typing import TYPE_CHECKING
 from api_schemas import ErrorKind, SessionOptions
 from service.counts import counter_specs
 from service.errors import ApiError
-from service.sessions import StateFactory
+from service.sessions import StateFactory, StateUpdater
 from service.settings import Settings
 
 if TYPE_CHECKING:
     import numpy as np
 
     from gsdt_core.letterbox import PreparedFrame
-    from gsdt_core.pipeline import Engine, StreamState
+    from gsdt_core.pipeline import Engine, StreamOptions, StreamState
 
 
 
@@ -33,12 +33,44 @@ def load_engine(settings: Settings) -> Engine:
                 warmup_batches=sorted({1, settings.max_batch}) if settings.warmup else (), warmup_frames=2)
 
 
+def _stream_options(options: SessionOptions) -> StreamOptions:
+    """A session's options as its stream takes them (``StreamOptions``; counters refused 422 where they do not
+    hold)."""
+    from gsdt_core.pipeline import StreamOptions
+
+    counters = counter_specs(options.counters)
+    return StreamOptions(
+        fps=options.fps,
+        layer=options.layer,
+        det_thresh=options.det_thresh,
+        high_thresh=options.high_thresh,
+        new_track_thresh=options.new_track_thresh,
+        part_height_ratio=options.part_height_ratio,
+        part_containment=options.part_containment,
+        part_similarity=options.part_similarity,
+        embedding_thresh=options.embedding_thresh,
+        iou_thresh=options.iou_thresh,
+        max_lost_seconds=options.max_lost_seconds,
+        input_size=options.input_size,
+        counters=counters,
+    )
+
+
+def _options_refused(options: SessionOptions, exc: ValueError) -> ApiError:
+    return ApiError(
+        422,
+        ErrorKind.INVALID_REQUEST,
+        f"the stream's options do not fit together: {exc}",
+        expected="det_thresh <= high_thresh <= new_track_thresh",
+        received=", ".join(f"{k}={v}" for k, v in options.model_dump(exclude_defaults=True).items()
+                           if k != "counters"),
+    )
+
+
 def state_factory(engine: Engine) -> StateFactory:
     """Opens a tracker stream for a session, refusing a model layer the network does not have; with
     ``previous`` (a stream another model made), one continuing it (``Engine.carry_on``: new tracks, ids going
     on)."""
-    from gsdt_core.pipeline import StreamOptions
-
     layers = int(engine.config.num_gnn_layers)
 
     def new_state(options: SessionOptions, previous: StreamState | None = None) -> StreamState:
@@ -50,34 +82,26 @@ def state_factory(engine: Engine) -> StateFactory:
                 expected=f"0..{layers} or null (the last layer)",
                 received=options.layer,
             )
-        counters = counter_specs(options.counters)
         try:
-            stream_options = StreamOptions(
-                fps=options.fps,
-                layer=options.layer,
-                det_thresh=options.det_thresh,
-                high_thresh=options.high_thresh,
-                new_track_thresh=options.new_track_thresh,
-                part_height_ratio=options.part_height_ratio,
-                part_containment=options.part_containment,
-                part_similarity=options.part_similarity,
-                embedding_thresh=options.embedding_thresh,
-                iou_thresh=options.iou_thresh,
-                max_lost_seconds=options.max_lost_seconds,
-                input_size=options.input_size,
-                counters=counters,
-            )
+            stream_options = _stream_options(options)
             return engine.new_stream(stream_options) if previous is None else engine.carry_on(previous, stream_options)
         except ValueError as exc:  # thresholds that do not fit together (SessionOptions checks the usual cases)
-            raise ApiError(
-                422,
-                ErrorKind.INVALID_REQUEST,
-                f"the stream's options do not fit together: {exc}",
-                expected="det_thresh <= high_thresh <= new_track_thresh",
-                received=", ".join(f"{k}={v}" for k, v in options.model_dump(exclude_defaults=True).items()),
-            ) from exc
+            raise _options_refused(options, exc) from exc
 
     return new_state
+
+
+def state_updater(engine: Engine) -> StateUpdater:
+    """Gives a session's stream new options between frames (``Engine.reconfigure``): 422 where they do not fit
+    together, the stream then unchanged."""
+
+    def update(options: SessionOptions, state: StreamState) -> None:
+        try:
+            engine.reconfigure(state, _stream_options(options))
+        except ValueError as exc:
+            raise _options_refused(options, exc) from exc
+
+    return update
 
 
 def state_loader(engine: Engine) -> Callable[[bytes], StreamState]:

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from pydantic import TypeAdapter, ValidationError
 
-from api_schemas import ErrorKind, FrameResponse, SessionInfo, SessionOptions
+from api_schemas import ErrorKind, FrameResponse, SessionInfo, SessionOptions, SessionUpdate
 from service.auth import ANONYMOUS_TENANT
 from service.counts import counts_out
 from service.errors import ApiError, session_not_found
@@ -47,6 +47,13 @@ class StateFactory(Protocol):
     stream continuing that one, which another model made (new tracks, the frame count and ids going on)."""
 
     def __call__(self, options: SessionOptions, previous: StreamState | None = None) -> StreamState: ...
+
+
+class StateUpdater(Protocol):
+    """Gives a session's stream its new options between frames (``service.engine.state_updater``); raises
+    ApiError (422) and leaves the stream unchanged where they do not fit."""
+
+    def __call__(self, options: SessionOptions, state: StreamState) -> None: ...
 
 
 def transient(**kwargs: Any) -> Any:
@@ -240,8 +247,10 @@ class SessionManager:
         store: RedisStore | None = None,
         load_state: Callable[[bytes], StreamState] | None = None,
         on_load: Callable[[Session], None] | None = None,
+        update_state: StateUpdater | None = None,
     ) -> None:
         self.max_sessions = max_sessions
+        self._update_state = update_state
         self.max_per_tenant = max_per_tenant
         self.ttl_s = ttl_s
         self._new_state = new_state
@@ -422,6 +431,30 @@ class SessionManager:
                         session.session_id, result.version, ours)
             raise session_conflict(session.session_id, ours, result.version)
         raise session_not_found(session.session_id)
+
+    async def update(self, session: Session, update: SessionUpdate) -> None:
+        """Give ``session`` the options of ``update`` from its next frame on (a frame in flight finishes first:
+        this waits for the session's lock), and write its snapshot. 422 where the merged options do not fit
+        together, the session then unchanged."""
+        if self._update_state is None:
+            raise ApiError(501, ErrorKind.INVALID_REQUEST, "this server cannot change a session's options")
+        changes = update.model_dump(exclude_unset=True)
+        async with session.lock:
+            try:
+                merged = SessionOptions.model_validate({**session.options.model_dump(), **changes})
+            except ValidationError as exc:
+                first = exc.errors()[0]
+                raise ApiError(
+                    422,
+                    ErrorKind.INVALID_REQUEST,
+                    f"the session's options with this update do not fit together: {first['msg']}",
+                    expected="det_thresh <= high_thresh <= new_track_thresh, counter names unique",
+                    received=", ".join(sorted(changes)),
+                ) from exc
+            self._update_state(merged, session.state)
+            session.options = merged
+            self.touch(session)
+            await self.save(session)
 
     async def fetch(self, session_id: str, tenant: str) -> Session:
         """The tenant's session, from this replica's memory or, with a store, from Redis: 404 when neither has it

@@ -36,6 +36,7 @@ from api_schemas import (
     SessionInfo,
     SessionList,
     SessionOptions,
+    SessionUpdate,
 )
 from service.client.common import (
     END_MESSAGE,
@@ -115,6 +116,11 @@ class AsyncTrackingClient:
 
     async def get_session(self, session_id: str) -> SessionInfo:
         return await self._call(Calls.get_session(session_id))
+
+    async def update_session(self, session_id: str, update: SessionUpdate) -> SessionInfo:
+        """Change a live session's thresholds or counters from its next frame on (``PATCH``): only the fields
+        ``update`` sets; its tracks and ids go on."""
+        return await self._call(Calls.update_session(session_id, update))
 
     async def delete_session(self, session_id: str) -> None:
         await self._call(Calls.delete_session(session_id))

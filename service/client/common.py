@@ -25,6 +25,7 @@ from api_schemas import (
     SessionInfo,
     SessionList,
     SessionOptions,
+    SessionUpdate,
     StreamEnd,
     StreamError,
     StreamMessageType,
@@ -155,6 +156,11 @@ class Calls:
     @staticmethod
     def get_session(session_id: str) -> Call:
         return Call("GET", f"/v1/sessions/{session_id}", SessionInfo)
+
+    @staticmethod
+    def update_session(session_id: str, update: SessionUpdate) -> Call:
+        body = update.model_dump(mode="json", exclude_unset=True)  # what is left out stays as it is
+        return Call("PATCH", f"/v1/sessions/{session_id}", SessionInfo, {"json": body})
 
     @staticmethod
     def delete_session(session_id: str) -> Call:

@@ -22,6 +22,7 @@ from api_schemas import (
     SessionInfo,
     SessionList,
     SessionOptions,
+    SessionUpdate,
 )
 from service.client.common import (
     END_MESSAGE,
@@ -101,6 +102,11 @@ class TrackingClient:
 
     def get_session(self, session_id: str) -> SessionInfo:
         return self._call(Calls.get_session(session_id))
+
+    def update_session(self, session_id: str, update: SessionUpdate) -> SessionInfo:
+        """Change a live session's thresholds or counters from its next frame on (``PATCH``): only the fields
+        ``update`` sets; its tracks and ids go on."""
+        return self._call(Calls.update_session(session_id, update))
 
     def delete_session(self, session_id: str) -> None:
         self._call(Calls.delete_session(session_id))

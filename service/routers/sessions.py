@@ -1,4 +1,4 @@
-"""``/v1/sessions``: create, list, describe, delete."""
+"""``/v1/sessions``: create, list, describe, change, delete."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Body, Response
 
-from api_schemas import SessionInfo, SessionList, SessionOptions
+from api_schemas import SessionInfo, SessionList, SessionOptions, SessionUpdate
 from service.deps import Authorized, MetricsDep, ResultFormatDep, RuntimeDep, SessionDep, SessionsDep, TenantDep
 from service.responses import (
     SESSION_NOT_FOUND_DOC,
@@ -76,6 +76,29 @@ async def list_sessions(sessions: SessionsDep, fmt: ResultFormatDep, tenant: Ten
     },
 )
 async def get_session(session: SessionDep, sessions: SessionsDep, fmt: ResultFormatDep) -> Response:
+    return encode(session.info(sessions.ttl_s), fmt)
+
+
+@router.patch(
+    "/{session_id}",
+    response_model=SessionInfo,
+    summary="Change a live session's thresholds or counters",
+    responses={
+        200: negotiated_doc(SessionInfo, "the session with its new options, in force from its next frame"),
+        401: UNAUTHORIZED_DOC,
+        404: SESSION_NOT_FOUND_DOC,
+        409: error_doc("another replica wrote the session since this one read it (session_conflict): nothing was "
+                       "changed here; send the update again"),
+        422: error_doc("an option breaks a bound, is not one a session may change (fps, layer, input_size), or "
+                       "the session's options with it do not fit together; nothing is changed"),
+        503: STORE_UNAVAILABLE_DOC,
+    },
+)
+async def update_session(session: SessionDep, sessions: SessionsDep, fmt: ResultFormatDep,
+                         update: Annotated[SessionUpdate, Body()]) -> Response:
+    """Thresholds and counters of a live session, from its next frame on: the tracks, their ids and the frame
+    count go on (a frame in flight finishes with the options it started with)."""
+    await sessions.update(session, update)
     return encode(session.info(sessions.ttl_s), fmt)
 
 

@@ -70,6 +70,7 @@ def test_openapi_documents_the_status_codes_each_route_answers(server: LiveServe
         ("post", "/v1/sessions"): ["201", "401", "422", "429"],
         ("get", "/v1/sessions"): ["200", "401"],
         ("get", "/v1/sessions/{session_id}"): ["200", "401", "404", "503"],
+        ("patch", "/v1/sessions/{session_id}"): ["200", "401", "404", "409", "422", "503"],
         ("delete", "/v1/sessions/{session_id}"): ["204", "401", "404", "503"],
         ("post", "/v1/sessions/{session_id}/frames"): [
             "200", "400", "401", "404", "409", "413", "415", "422", "500", "503"
