@@ -19,7 +19,7 @@ from starlette.types import ASGIApp
 from api_schemas import ErrorKind
 from service.errors import ApiError
 
-ALLOWED_METHODS = ("GET", "POST", "DELETE")
+ALLOWED_METHODS = ("GET", "POST", "PATCH", "DELETE")
 ALLOWED_HEADERS = ("Authorization", "X-API-Key", "Content-Type", "X-Request-ID")
 # the headers a page may read besides the CORS-safelisted ones: how long to wait before retrying, the auth scheme,
 # the request's id (service.request_id)

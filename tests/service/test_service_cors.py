@@ -43,7 +43,7 @@ def test_a_named_origin_is_allowed_and_the_key_still_needed(make_server: object,
         assert ok.status_code == 200, ok.text
         assert ok.headers["access-control-allow-origin"] == APP
         assert set(ok.headers["access-control-allow-methods"].replace(" ", "").split(",")) >= {"GET", "POST",
-                                                                                              "DELETE"}
+                                                                                              "PATCH", "DELETE"}
         assert "authorization" in ok.headers["access-control-allow-headers"].lower()
         assert "x-api-key" in ok.headers["access-control-allow-headers"].lower()
 
