@@ -229,7 +229,7 @@ def test_webcam_mode_tracks_and_draws_live(viewer_server: LiveServer, camera_cli
         assert driver.find_element(By.TAG_NAME, "body").get_attribute("data-state") == "error"
 
 
-def test_threshold_opens_a_session_with_it_and_pause_stops_frames(
+def test_threshold_changes_the_live_session_and_pause_stops_frames(
     viewer_server: LiveServer, camera_clip: Path
 ) -> None:
     with chromium(camera_clip) as driver:
@@ -242,14 +242,17 @@ def test_threshold_opens_a_session_with_it_and_pause_stops_frames(
         set_threshold(driver, 0.85)
         assert driver.find_element(By.ID, "threshold-value").text == "0.85"
 
-        def switched() -> bool:
+        def changed() -> bool:  # the same session (PATCH), with the threshold, still taking frames
             sessions = live_sessions(viewer_server)
-            return (len(sessions) == 1 and sessions[0]["session_id"] != first["session_id"]
-                    and sessions[0]["frames_processed"] >= 3)
+            return (len(sessions) == 1 and sessions[0]["session_id"] == first["session_id"]
+                    and sessions[0]["options"]["det_thresh"] == pytest.approx(0.85))
 
-        wait_until(driver, switched, "the new session (the old one deleted) to take frames")
+        wait_until(driver, changed, "the live session to take the threshold")
+        patched_at = live_sessions(viewer_server)[0]["frames_processed"]
+        wait_until(driver, lambda: live_sessions(viewer_server)[0]["frames_processed"] >= patched_at + 3,
+                   "frames after the change")
         (second,) = live_sessions(viewer_server)
-        assert second["options"]["det_thresh"] == pytest.approx(0.85) and second["streaming"]
+        assert second["streaming"] and "ids go on" in driver.find_element(By.ID, "note").text
         # the tracker applies it: no drawn track scores at or below the threshold
         scores = driver.execute_script(
             "const r = window.gsdtViewer.viewer.lastResult; return r ? r.tracks.map((t) => t.score) : [];")
@@ -270,9 +273,9 @@ def test_threshold_opens_a_session_with_it_and_pause_stops_frames(
 
         driver.find_element(By.ID, "threshold-reset").click()  # back to the model's own threshold
         assert driver.find_element(By.ID, "threshold-value").text == "model default"
-        wait_until(driver, lambda: [s["options"]["det_thresh"] for s in live_sessions(viewer_server)
-                                    if s["session_id"] != second["session_id"] and s["frames_processed"]] == [None],
-                   "a session with the model's threshold")
+        wait_until(driver, lambda: [(s["session_id"], s["options"]["det_thresh"])
+                                    for s in live_sessions(viewer_server)] == [(first["session_id"], None)],
+                   "the session back at the model's threshold")
 
         driver.find_element(By.ID, "stop").click()
         wait_until(driver, lambda: not live_sessions(viewer_server), "stop to delete the session", 30)

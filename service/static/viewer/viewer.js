@@ -554,15 +554,26 @@
     ui.thresholdValue.textContent = viewer.threshold === null ? "model default" : viewer.threshold.toFixed(2);
   }
 
-  function applyThreshold(value) {
-    // The threshold is the tracker's (det_thresh: detections at or below it neither start nor continue tracks),
-    // fixed per session: a change opens a new session, so ids start again.
+  async function applyThreshold(value) {
+    // The threshold is the tracker's (det_thresh: detections at or below it neither start nor continue tracks).
+    // A live session takes it from its next frame on (PATCH), its tracks and ids going on; without one (or where
+    // the session is gone) the next session is opened with it.
     viewer.threshold = value;
     showThreshold();
-    if (viewer.source !== null) {
-      openStream();
-      ui.note.textContent = `threshold ${value === null ? "model default" : value.toFixed(2)}: new session, ids restart`;
+    if (viewer.source === null) return;
+    const label = value === null ? "model default" : value.toFixed(2);
+    const sessionId = viewer.sessionId;
+    if (sessionId !== null) {
+      try {
+        await api("PATCH", `v1/sessions/${encodeURIComponent(sessionId)}`, { det_thresh: value });
+        if (viewer.sessionId === sessionId) ui.note.textContent = `threshold ${label}: from the next frame, ids go on`;
+        return;
+      } catch (err) {
+        if (viewer.sessionId !== sessionId) return; // stopped or restarted meanwhile: that session has it
+      }
     }
+    openStream();
+    ui.note.textContent = `threshold ${label}: new session, ids restart`;
   }
 
   ui.camera.addEventListener("click", () => { startCamera(); });
