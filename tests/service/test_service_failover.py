@@ -4,7 +4,8 @@ docker/haproxy.cfg, all on 127.0.0.1 and started here.
 A client streams the bundled TUD-Stadtmitte clip (39 frames, the bundled light model) through the proxy; the
 replica holding its session is killed with SIGKILL while a frame is in flight; the client retries that frame_index
 and another replica answers it from the session's snapshot in Redis. The run's tracks must equal a run without the
-kill, frame for frame (ids included), and the tracker must have applied each frame once. The same over a
+kill, frame for frame (ids included, and the session's line and zone counts), and the tracker must have applied
+each frame once. The same over a
 WebSocket that reconnects and resumes after its last acknowledged frame; and with Redis killed and restarted
 mid-stream (frames keep coming, /readyz says degraded, snapshots resume).
 """
@@ -35,6 +36,10 @@ SEQUENCE = Path(__file__).resolve().parents[2] / "gsdt_core" / "samples" / "TUD-
 KILL_AT = 16  # the frame in flight when the holder is killed
 JPEG = {"Content-Type": "image/jpeg"}
 RETRY_S = 60.0  # how long a client keeps retrying one frame (failover takes ~1-3 s)
+# every session counts on lines and a zone where the clip's people cross: the counts live in the snapshot too
+COUNTERS = [{"name": f"x{x}", "kind": "line", "points": [[x, 0], [x, 480]]} for x in (160, 400, 460)] + [
+    {"name": "lower-left", "kind": "zone", "points": [[0, 200], [300, 200], [300, 480], [0, 480]]}]
+SESSION = {"fps": 25, "counters": COUNTERS}
 
 
 @dataclass
@@ -142,7 +147,9 @@ def assert_same_as_reference(cluster: Cluster, got: list[FrameResponse]) -> None
     assert [r.frame_index for r in got] == list(range(1, 40))
     for result, expected in zip(got, cluster.reference, strict=True):
         assert_same_tracks(result.tracks, expected.tracks, atol=1e-3)
+        assert (result.counts, result.count_events) == (expected.counts, expected.count_events), result.frame_index
     assert sum(len(r.tracks) for r in cluster.reference) > 0, "the reference tracked nothing: the test would be void"
+    assert sum(len(r.count_events) for r in cluster.reference) >= 2, "the reference counted nothing"
 
 
 def _report(request: pytest.FixtureRequest, line: str) -> None:
@@ -159,7 +166,7 @@ def _report(request: pytest.FixtureRequest, line: str) -> None:
 def reference(cluster: Cluster, request: pytest.FixtureRequest) -> list[FrameResponse]:
     """The clip through the proxy without a kill; prints what the snapshots cost."""
     with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
-        session_id = http.post("/v1/sessions", json={"fps": 25}).json()["session_id"]
+        session_id = http.post("/v1/sessions", json=SESSION).json()["session_id"]
         answered = [post_frame(http, session_id, i, jpeg) for i, jpeg in enumerate(cluster.frames, start=1)]
         assert {replica for _, replica, _ in answered} == {answered[0][1]}, "one session, one replica"
         assert all(not failures for _, _, failures in answered)
@@ -188,7 +195,7 @@ def test_rest_stream_survives_the_replica_holding_it_killed(
     cluster: Cluster, reference: list[FrameResponse], request: pytest.FixtureRequest
 ) -> None:
     with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
-        created = http.post("/v1/sessions", json={"fps": 25})
+        created = http.post("/v1/sessions", json=SESSION)
         assert created.status_code == 201
         session_id = created.json()["session_id"]
         got: list[FrameResponse] = []
@@ -244,7 +251,7 @@ def test_websocket_stream_resumes_on_another_replica(
     cluster: Cluster, reference: list[FrameResponse], request: pytest.FixtureRequest
 ) -> None:
     with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
-        session_id = http.post("/v1/sessions", json={"fps": 25}).json()["session_id"]
+        session_id = http.post("/v1/sessions", json=SESSION).json()["session_id"]
     got: dict[int, FrameResponse] = {}
     replayed: list[int] = []
     reconnects = 0
@@ -298,7 +305,7 @@ def test_websocket_stream_carries_on_through_a_rolling_restart(
     and closes 1012 with the frame to resume after; the client reconnects through the proxy and goes on. Nothing
     is lost and nothing is answered twice: no frame comes back replayed."""
     with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
-        session_id = http.post("/v1/sessions", json={"fps": 25}).json()["session_id"]
+        session_id = http.post("/v1/sessions", json=SESSION).json()["session_id"]
     got: dict[int, FrameResponse] = {}
     closes: list[tuple[int | None, dict[str, Any]]] = []
     stopped: Replica | None = None
@@ -389,7 +396,7 @@ def test_gsdt_stream_carries_on_when_its_replica_goes(cluster: Cluster, tmp_path
 
 def test_redis_killed_and_restarted_mid_stream(cluster: Cluster, reference: list[FrameResponse]) -> None:
     with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
-        session_id = http.post("/v1/sessions", json={"fps": 25}).json()["session_id"]
+        session_id = http.post("/v1/sessions", json=SESSION).json()["session_id"]
         got: list[FrameResponse] = []
         for index in range(1, 11):
             body, holder, _ = post_frame(http, session_id, index, cluster.frames[index - 1])
