@@ -38,22 +38,9 @@ def _stream_options(options: SessionOptions) -> StreamOptions:
     hold)."""
     from gsdt_core.pipeline import StreamOptions
 
-    counters = counter_specs(options.counters)
-    return StreamOptions(
-        fps=options.fps,
-        layer=options.layer,
-        det_thresh=options.det_thresh,
-        high_thresh=options.high_thresh,
-        new_track_thresh=options.new_track_thresh,
-        part_height_ratio=options.part_height_ratio,
-        part_containment=options.part_containment,
-        part_similarity=options.part_similarity,
-        embedding_thresh=options.embedding_thresh,
-        iou_thresh=options.iou_thresh,
-        max_lost_seconds=options.max_lost_seconds,
-        input_size=options.input_size,
-        counters=counters,
-    )
+    # SessionOptions' fields are StreamOptions' (by name); counters become gsdt_core's specs
+    fields = {name: getattr(options, name) for name in SessionOptions.model_fields if name != "counters"}
+    return StreamOptions(**fields, counters=counter_specs(options.counters))
 
 
 def _options_refused(options: SessionOptions, exc: ValueError) -> ApiError:

@@ -49,3 +49,11 @@ def test_warmup_leaves_no_trace_in_a_new_stream(weights: Path) -> None:
     warm_tracks, cold_tracks = _tracks(warm, images), _tracks(cold, images)
     assert any(warm_tracks) and warm_tracks == cold_tracks
     assert warm_tracks[0][0][0] == 1  # ids of the new stream start at 1: no track counter was shared
+
+
+def test_every_session_option_is_a_stream_option() -> None:
+    """service.engine hands a session's options to its stream by name: each must be a StreamOptions field."""
+    from api_schemas import SessionOptions
+    from gsdt_core.pipeline import StreamOptions
+
+    assert set(SessionOptions.model_fields) <= set(StreamOptions.__dataclass_fields__)
