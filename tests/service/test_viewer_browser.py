@@ -282,6 +282,60 @@ def test_threshold_changes_the_live_session_and_pause_stops_frames(
         assert driver.find_element(By.TAG_NAME, "body").get_attribute("data-state") == "idle"
 
 
+def test_a_counting_line_drawn_on_the_video_counts_on_the_live_session(
+    viewer_server: LiveServer, camera_clip: Path
+) -> None:
+    """*Draw counting line*, two clicks on the video: the live session counts on that line (PATCH, in the sent
+    frames' pixels), every result shows its totals; *Clear line* removes it; a session opened after (Stop, then
+    Start) is opened with the line the page holds."""
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    with chromium(camera_clip) as driver:
+        driver.get(f"{viewer_server.url}/viewer")
+        driver.find_element(By.ID, "camera").click()
+        wait_until(driver, lambda: counter(driver, "results") >= 3, "3 results")
+        (first,) = live_sessions(viewer_server)
+        video = driver.find_element(By.ID, "video")
+        width, height = driver.execute_script(
+            "const v = document.getElementById('video'); return [v.videoWidth, v.videoHeight];")
+        rect = video.rect  # CSS pixels; clicks are offsets from the element's centre
+        driver.find_element(By.ID, "line").click()
+        ActionChains(driver).move_to_element_with_offset(video, 0, -int(rect["height"] * 0.4)).click() \
+            .move_to_element_with_offset(video, 0, int(rect["height"] * 0.4)).click().perform()
+
+        def counting() -> bool:
+            (session,) = live_sessions(viewer_server)
+            return session["session_id"] == first["session_id"] and len(session["options"]["counters"]) == 1
+
+        wait_until(driver, counting, "the session to take the line")
+        (line,) = live_sessions(viewer_server)[0]["options"]["counters"]
+        (x1, y1), (x2, y2) = line["points"]
+        # a vertical line down the middle of the frame, in the pixels of the frames sent (at most 960 a side)
+        scale = min(1.0, 960 / max(width, height))
+        assert abs(x1 - width * scale / 2) < 3 and abs(x2 - width * scale / 2) < 3, line
+        assert abs(y1 - height * scale * 0.1) < 3 and abs(y2 - height * scale * 0.9) < 3, line
+        wait_until(driver, lambda: driver.execute_script(
+            "const r = window.gsdtViewer.viewer.lastResult; return r !== null && r.counts.length === 1;"),
+            "a result with the line's counts")
+        assert " / " in driver.find_element(By.ID, "count").text
+
+        driver.find_element(By.ID, "line-clear").click()
+        wait_until(driver, lambda: live_sessions(viewer_server)[0]["options"]["counters"] == [], "the line cleared")
+        assert driver.find_element(By.ID, "line-clear").get_attribute("disabled") is not None
+
+        driver.find_element(By.ID, "line").click()  # a line again, then a new session: opened with it
+        ActionChains(driver).move_to_element_with_offset(video, -20, 0).click() \
+            .move_to_element_with_offset(video, 20, 0).click().perform()
+        wait_until(driver, lambda: len(live_sessions(viewer_server)[0]["options"]["counters"]) == 1, "a new line")
+        driver.find_element(By.ID, "stop").click()
+        wait_until(driver, lambda: not live_sessions(viewer_server), "stop to delete the session", 30)
+        driver.find_element(By.ID, "camera").click()
+        wait_until(driver, lambda: [len(s["options"]["counters"]) for s in live_sessions(viewer_server)] == [1],
+                   "the new session opened with the line")
+        driver.find_element(By.ID, "stop").click()
+        wait_until(driver, lambda: not live_sessions(viewer_server), "stop to delete the session", 30)
+
+
 def test_video_file_mode_runs_to_the_end(viewer_server: LiveServer, webm_clip: Path) -> None:
     with chromium() as driver:
         driver.get(f"{viewer_server.url}/viewer")

@@ -37,6 +37,7 @@
     threshold: $("threshold"), thresholdValue: $("threshold-value"), thresholdReset: $("threshold-reset"),
     key: $("key"), error: $("error"), video: $("video"), overlay: $("overlay"), state: $("state"),
     fps: $("fps"), rtt: $("rtt"), serverMs: $("server-ms"), tracks: $("tracks"), frameIndex: $("frame-index"),
+    line: $("line"), lineClear: $("line-clear"), count: $("count"), frame: $("frame"),
     session: $("session"), note: $("note"),
   };
   const overlay = ui.overlay.getContext("2d");
@@ -58,6 +59,8 @@
     retry: null, // the timer of pump() waiting for the video's first picture
     inFlight: [], // {sentAt, width, height} of each frame sent and not answered, oldest first
     threshold: null, // null: the model's own threshold
+    counters: [], // the session's counting lines (SessionOptions.counters), in the sent frames' pixels
+    drawing: null, // while a line is being drawn: {start: [x, y] | null}
     results: 0, boxesDrawn: 0, frameErrors: 0, tracksDrawn: 0, dropped: 0,
     lastResult: null, // the result drawn now
     idsSeen: new Set(),
@@ -132,6 +135,8 @@
     ui.serverMs.textContent = viewer.serverMs.length ? `${mean(viewer.serverMs).toFixed(0)} ms` : "–";
     ui.tracks.textContent = String(result.tracks.length);
     ui.frameIndex.textContent = String(result.frame_index);
+    const counts = result.counts || [];
+    ui.count.textContent = counts.length ? `${counts[0].entered} / ${counts[0].exited}` : "–";
   }
 
   function resetStats() {
@@ -140,7 +145,7 @@
     viewer.serverMs = [];
     viewer.trails.clear();
     viewer.lastResult = null;
-    for (const el of [ui.fps, ui.rtt, ui.serverMs, ui.tracks, ui.frameIndex]) el.textContent = "–";
+    for (const el of [ui.fps, ui.rtt, ui.serverMs, ui.tracks, ui.frameIndex, ui.count]) el.textContent = "–";
     overlay.clearRect(0, 0, ui.overlay.width, ui.overlay.height);
   }
 
@@ -190,6 +195,7 @@
     }
     overlay.font = `600 ${font}px system-ui, sans-serif`;
     overlay.textBaseline = "top";
+    drawCounters(result.counts || [], sx, sy, line, font);
     for (const t of result.tracks) {
       const rgb = colourFor(t.track_id);
       const x = t.box[0] * sx, y = t.box[1] * sy, w = (t.box[2] - t.box[0]) * sx, h = (t.box[3] - t.box[1]) * sy;
@@ -210,6 +216,59 @@
     viewer.tracksDrawn = result.tracks.length;
     viewer.boxesDrawn += result.tracks.length;
     viewer.lastResult = result;
+  }
+
+  function drawCounters(counts, sx, sy, line, font) {
+    // The session's counting lines, with their totals (this frame's result) beside their first point.
+    const totals = new Map(counts.map((c) => [c.name, c]));
+    for (const c of viewer.counters) {
+      const [[x1, y1], [x2, y2]] = c.points;
+      overlay.strokeStyle = "rgba(255, 221, 0, 0.95)";
+      overlay.lineWidth = line + 1;
+      overlay.setLineDash([line * 4, line * 2]);
+      overlay.beginPath();
+      overlay.moveTo(x1 * sx, y1 * sy);
+      overlay.lineTo(x2 * sx, y2 * sy);
+      overlay.stroke();
+      overlay.setLineDash([]);
+      const t = totals.get(c.name);
+      if (t !== undefined) {
+        const label = `in ${t.entered}  out ${t.exited}`;
+        const tw = overlay.measureText(label).width + 8, th = font + 6;
+        overlay.fillStyle = "rgba(20, 20, 20, 0.75)";
+        overlay.fillRect(x1 * sx + 4, y1 * sy + 4, tw, th);
+        overlay.fillStyle = "rgba(255, 221, 0, 0.95)";
+        overlay.fillText(label, x1 * sx + 8, y1 * sy + 7);
+      }
+    }
+  }
+
+  function framePoint(event) {
+    // Where a click on the video lands in the pixels of the frames sent (scaled as pump() scales them).
+    const rect = ui.video.getBoundingClientRect();
+    const video = ui.video;
+    const scale = Math.min(1, MAX_SIDE / Math.max(video.videoWidth, video.videoHeight));
+    const width = Math.round(video.videoWidth * scale), height = Math.round(video.videoHeight * scale);
+    const x = ((event.clientX - rect.left) / rect.width) * width;
+    const y = ((event.clientY - rect.top) / rect.height) * height;
+    return [Math.round(Math.min(Math.max(x, 0), width) * 10) / 10, Math.round(Math.min(Math.max(y, 0), height) * 10) / 10];
+  }
+
+  async function applyCounters(counters) {
+    // The session counts on them from its next frame on (PATCH); a session opened later is opened with them.
+    viewer.counters = counters;
+    ui.lineClear.disabled = counters.length === 0;
+    const sessionId = viewer.sessionId;
+    if (sessionId === null) return;
+    try {
+      await api("PATCH", `v1/sessions/${encodeURIComponent(sessionId)}`, { counters });
+      if (viewer.sessionId === sessionId) {
+        ui.note.textContent = counters.length ? "counting line set: tracks crossing it are counted, both ways"
+          : "counting line cleared";
+      }
+    } catch (err) {
+      if (viewer.sessionId === sessionId) showError(err.message);
+    }
   }
 
   // -- the service -----------------------------------------------------------------------------------------------
@@ -278,6 +337,7 @@
     clearError();
     setState("connecting");
     const options = viewer.threshold === null ? {} : { det_thresh: viewer.threshold };
+    if (viewer.counters.length) options.counters = viewer.counters;
     let info;
     try {
       info = await api("POST", "v1/sessions", options);
@@ -580,6 +640,26 @@
   ui.file.addEventListener("change", () => {
     const file = ui.file.files && ui.file.files[0];
     if (file) startFile(file);
+  });
+  ui.line.addEventListener("click", () => {
+    viewer.drawing = { start: null };
+    ui.frame.classList.add("drawing");
+    ui.note.textContent = "click the line's two ends on the video (its right-hand side, walking from the first " +
+      "point to the second, is 'in')";
+  });
+  ui.lineClear.addEventListener("click", () => applyCounters([]));
+  ui.frame.addEventListener("click", (event) => {
+    if (viewer.drawing === null || !ui.video.videoWidth) return;
+    const point = framePoint(event);
+    if (viewer.drawing.start === null) {
+      viewer.drawing.start = point;
+      return;
+    }
+    const start = viewer.drawing.start;
+    viewer.drawing = null;
+    ui.frame.classList.remove("drawing");
+    if (start[0] === point[0] && start[1] === point[1]) return; // one point twice: no line
+    applyCounters([{ name: "line", kind: "line", points: [start, point] }]);
   });
   ui.pause.addEventListener("click", togglePause);
   ui.stop.addEventListener("click", stop);
