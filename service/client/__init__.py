@@ -21,6 +21,7 @@ A whole sequence, carrying on through a replica that stops or fails (:mod:`servi
 """
 
 from service.client.aio import AsyncStreamClient, AsyncTrackingClient
+from service.client.aio_resume import track_frames_async, track_with_retries_async
 from service.client.common import (
     Frame,
     ServiceError,
@@ -49,6 +50,8 @@ __all__ = [
     "retryable",
     "stream_frames",
     "track_frames",
+    "track_frames_async",
     "track_with_retries",
+    "track_with_retries_async",
     "websocket_url",
 ]

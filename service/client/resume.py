@@ -33,8 +33,13 @@ RETRY_STATUSES = frozenset({502, 503, 504})
 REST_ATTEMPTS = 20
 
 
+def backoff_s(attempt: int, step_s: float, cap_s: float) -> float:
+    """The wait before try ``attempt + 1``: ``step_s`` more each time, at most ``cap_s``."""
+    return min(step_s * attempt, cap_s)
+
+
 def _backoff(attempt: int, step_s: float, cap_s: float) -> None:
-    time.sleep(min(step_s * attempt, cap_s))
+    time.sleep(backoff_s(attempt, step_s, cap_s))
 
 
 def stream_frames(
@@ -133,7 +138,7 @@ def track_with_retries(client: TrackingClient, session_id: str, frame: Frame, fr
     raise AssertionError("unreachable")  # attempts >= 1
 
 
-def _out_of_turn(exc: ServiceError, frame_index: int) -> bool:
+def out_of_turn(exc: ServiceError, frame_index: int) -> bool:
     """A 409 ``frame_order`` that wants a frame before ``frame_index``: one still on its way (e.g. being retried)."""
     body = exc.body
     return (exc.status == 409 and body is not None and body.error is ErrorKind.FRAME_ORDER
@@ -148,7 +153,7 @@ def _in_turn(client: TrackingClient, session_id: str, frame: Frame, frame_index:
     try:
         return track_with_retries(client, session_id, frame, frame_index)
     except ServiceError as exc:
-        if before is None or not _out_of_turn(exc, frame_index):
+        if before is None or not out_of_turn(exc, frame_index):
             raise
         before.result()  # answered (or its error is this frame's too)
         return track_with_retries(client, session_id, frame, frame_index)

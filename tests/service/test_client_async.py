@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import AsyncIterator
 
 import numpy as np
 import pytest
@@ -17,7 +18,9 @@ from service.client import (
     ServiceUnavailable,
     StreamClosed,
     TrackingClient,
+    track_frames_async,
 )
+from service.client.aio_resume import _in_turn
 
 from service_helpers import LiveServer, assert_same_run, run_in_process
 
@@ -80,3 +83,54 @@ def test_errors_are_the_sync_clients(server: LiveServer, tud_jpegs: list[bytes])
                 await nowhere.health()
 
     asyncio.run(run())
+
+
+@pytest.mark.parametrize("window", [1, 3])
+def test_track_frames_async_gives_the_in_process_run(server: LiveServer, engine: Engine, tud_jpegs: list[bytes],
+                                                     tud_images: list[np.ndarray], window: int) -> None:
+    expected = run_in_process(engine, tud_images)
+
+    async def frames() -> AsyncIterator[tuple[int, bytes]]:  # an async source, as a camera reader would be
+        for i, jpeg in enumerate(tud_jpegs, start=1):
+            await asyncio.sleep(0)
+            yield i, jpeg
+
+    async def run() -> list[FrameResponse]:
+        async with AsyncTrackingClient(server.url) as client:
+            sid = (await client.create_session()).session_id
+            got = [r async for r in track_frames_async(client, sid, frames(), window=window)]
+            with pytest.raises(ValueError, match="window must be at least 1"):
+                await anext(track_frames_async(client, sid, [], window=0))
+            await client.delete_session(sid)
+            return got
+
+    got = asyncio.run(run())
+    assert [g.frame_index for g in got] == list(range(1, len(tud_jpegs) + 1))
+    assert_same_run(got, expected)
+
+
+def test_an_async_frame_out_of_turn_is_sent_again_after_the_one_before(
+    server: LiveServer, engine: Engine, tud_jpegs: list[bytes], tud_images: list[np.ndarray]
+) -> None:
+    """Frame 2 goes out 1.5 s before frame 1 (say, frame 1 in a retry's backoff): refused 409 after 0.5 s, it is
+    sent again once frame 1 is answered; without a frame before it to wait for, the refusal is the answer."""
+    expected = run_in_process(engine, tud_images[:2])
+
+    async def run() -> tuple[FrameResponse, FrameResponse, ServiceError]:
+        async with AsyncTrackingClient(server.url) as client:
+            sid = (await client.create_session()).session_id
+
+            async def first_late() -> FrameResponse:
+                await asyncio.sleep(1.5)
+                return await client.track(sid, tud_jpegs[0], frame_index=1)
+
+            first = asyncio.create_task(first_late())
+            second = await _in_turn(client, sid, tud_jpegs[1], 2, first)
+            with pytest.raises(ServiceError) as refused:
+                await _in_turn(client, sid, tud_jpegs[3], 4, None)
+            await client.delete_session(sid)
+            return await first, second, refused.value
+
+    first, second, refused = asyncio.run(run())
+    assert_same_run([first, second], expected)
+    assert refused.status == 409 and refused.body is not None and refused.body.expected_frame_index == 3
