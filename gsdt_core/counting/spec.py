@@ -114,7 +114,8 @@ def _point(name: str, p: Any) -> Point:
         raise ValueError(f"counter {name!r}: a point must be two numbers, got {p!r}")
     x, y = float(p[0]), float(p[1])
     if not all(math.isfinite(v) and abs(v) <= MAX_COORDINATE for v in (x, y)):
-        raise ValueError(f"counter {name!r}: point {[x, y]} is not within +-{MAX_COORDINATE:g} pixels")
+        raise ValueError(f"counter {name!r}: point {[x, y]}: expected finite numbers within +-{MAX_COORDINATE:g} "
+                         "pixels")
     return x, y
 
 

@@ -142,7 +142,8 @@ BAD = {
                          "body.counters.0.colour: Extra inputs are not permitted"),
     "a negative margin": ({"name": "a", "kind": "line", "points": [[0, 0], [1, 1]], "margin": -1},
                           "body.counters.0.margin"),
-    "a far point": ({"name": "a", "kind": "line", "points": [[0, 0], [1e7, 1]]}, "is not within +-100000 pixels"),
+    "a far point": ({"name": "a", "kind": "line", "points": [[0, 0], [1e7, 1]]},
+                    "expected finite numbers within +-100000 pixels"),
 }
 
 

@@ -3,6 +3,8 @@ a live server; its tracks, ids and frame count go on; a bad change is refused 42
 
 from __future__ import annotations
 
+import random
+
 import httpx
 import msgpack
 
@@ -96,3 +98,48 @@ def test_the_client_sends_only_what_it_sets(server: LiveServer) -> None:
         assert (updated.options.det_thresh, updated.options.high_thresh, updated.options.iou_thresh) == \
             (0.2, 0.6, 0.3)  # the others as they were
         client.delete_session(info.session_id)
+
+
+def _mutations(rng: random.Random, n: int) -> list[object]:
+    """Bodies near a valid update: fields of the wrong type or out of bounds, counters of odd shapes."""
+    values: list[object] = [None, 0, -1, 0.5, 1, 1.5, 1e308, "0.5", "", [], {}, [0.1], True, "nan", 10**20]
+    points: list[object] = [[], [[0, 0]], [[0, 0], [1, 1]], [[0, 0], [1, 1], [2, 0]], [[0, 0], [0, 0]],
+                            [[0, 0], [5, 5], [10, 10]], [["a", 1], [2, 3]], [[0, 0, 0], [1, 1]], "0,0,1,1",
+                            [[1e7, 0], [0, 1]], [[0, 0]] * 65, None]
+    fields = ["det_thresh", "high_thresh", "new_track_thresh", "part_height_ratio", "part_containment",
+              "part_similarity", "embedding_thresh", "iou_thresh", "max_lost_seconds", "fps", "layer", "unknown"]
+    bodies: list[object] = []
+    for _ in range(n):
+        body: dict[str, object] = {f: rng.choice(values) for f in rng.sample(fields, rng.randint(0, 3))}
+        if rng.random() < 0.6:
+            body["counters"] = [
+                {k: v for k, v in {"name": rng.choice(["a", "b", "a b", "", "x" * 70, 3]),
+                                   "kind": rng.choice(["line", "zone", "circle", None]),
+                                   "points": rng.choice(points), "anchor": rng.choice(["bottom", "center", "top"]),
+                                   "margin": rng.choice([0, 2, -1, 5000, "2"])}.items() if rng.random() < 0.9}
+                for _ in range(rng.choice([0, 1, 2, 17]))]
+        bodies.append(body if rng.random() < 0.95 else rng.choice([[], "x", 3, None]))
+    return bodies
+
+
+def test_patch_bodies_near_valid_ones_are_answered_200_or_422_and_the_session_goes_on(
+    server: LiveServer, tud_jpegs: list[bytes]
+) -> None:
+    rng = random.Random(7)
+    with httpx.Client(base_url=server.url, timeout=60) as http:
+        sid = http.post("/v1/sessions", json={}).json()["session_id"]
+        frame_index = 0
+        statuses: dict[int, int] = {}
+        for i, body in enumerate(_mutations(rng, 400)):
+            answered = http.patch(f"/v1/sessions/{sid}", json=body)
+            statuses[answered.status_code] = statuses.get(answered.status_code, 0) + 1
+            assert answered.status_code in (200, 422), (body, answered.text)
+            if answered.status_code == 422:
+                assert answered.json()["error"] == "invalid_request" and answered.json()["detail"]
+            if i % 40 == 0:  # the session still tracks, with whatever options it holds now
+                frame_index += 1
+                tracked = http.post(f"/v1/sessions/{sid}/frames", content=tud_jpegs[frame_index % len(tud_jpegs)],
+                                    headers=JPEG)
+                assert tracked.status_code == 200 and tracked.json()["frame_index"] == frame_index, tracked.text
+        assert statuses.get(200, 0) >= 20 and statuses.get(422, 0) >= 100, statuses
+        http.delete(f"/v1/sessions/{sid}")
