@@ -212,15 +212,12 @@ class TrackedFrame:
     def to_dict(self) -> dict[str, Any]:
         """The frame as ``gsdt track --save-json`` writes its line (:func:`gsdt_core.io.jsonl.frame_record`):
         ``{"frame_index": ..., "tracks": [{"track_id", "box": [x1, y1, x2, y2], "score", "state"}]}``."""
-        tracks = self.result.tracks
-        record = frame_record(self.frame_index, [t.track_id for t in tracks], [t.box for t in tracks],
-                              [t.score for t in tracks], [t.state for t in tracks])
-        if self.result.counts:  # the fields of the service's result (api_schemas.FrameResponse)
-            record["counts"] = [{"name": t.name, "kind": t.kind.value, "entered": t.entered, "exited": t.exited,
-                                 "inside": t.inside} for t in self.result.counts]
-            record["count_events"] = [{"counter": c.counter, "track_id": c.track_id, "event": c.event.value}
-                                      for c in self.result.crossings]
-        return record
+        tracks, result = self.result.tracks, self.result
+        counts = [{"name": t.name, "kind": t.kind.value, "entered": t.entered, "exited": t.exited, "inside": t.inside}
+                  for t in result.counts]
+        events = [{"counter": c.counter, "track_id": c.track_id, "event": c.event.value} for c in result.crossings]
+        return frame_record(self.frame_index, [t.track_id for t in tracks], [t.box for t in tracks],
+                            [t.score for t in tracks], [t.state for t in tracks], counts, events)
 
 
 def track_frames(engine: Engine, source: FrameSource, state: StreamState) -> Generator[TrackedFrame, None, None]:

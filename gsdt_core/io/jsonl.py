@@ -19,9 +19,12 @@ from gsdt_core.io.result_file import ResultFile
 
 
 def frame_record(frame_index: int, ids: Sequence[int], boxes_xyxy: Sequence[Sequence[float]],
-                 scores: Sequence[float], states: Sequence[str]) -> dict[str, Any]:
+                 scores: Sequence[float], states: Sequence[str], counts: Sequence[dict[str, Any]] = (),
+                 count_events: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     """One frame's line as a dict: ``{"frame_index": ..., "tracks": [{"track_id", "box", "score", "state"}]}``
-    (boxes ``[K, 4]`` x1, y1, x2, y2 rounded to 2 decimals, scores to 4).
+    (boxes ``[K, 4]`` x1, y1, x2, y2 rounded to 2 decimals, scores to 4); a stream with counters also has
+    ``"counts"`` (``{"name", "kind", "entered", "exited", "inside"}`` each) and ``"count_events"``
+    (``{"counter", "track_id", "event"}``), the fields of the service's result.
 
     Raises ValueError when the sequences differ in length."""
     if not len(ids) == len(boxes_xyxy) == len(scores) == len(states):
@@ -30,7 +33,11 @@ def frame_record(frame_index: int, ids: Sequence[int], boxes_xyxy: Sequence[Sequ
     tracks = [{"track_id": int(i), "box": [round(float(v), 2) for v in box], "score": round(float(s), 4),
                "state": str(state)}
               for i, box, s, state in zip(ids, boxes_xyxy, scores, states, strict=True)]
-    return {"frame_index": int(frame_index), "tracks": tracks}
+    record: dict[str, Any] = {"frame_index": int(frame_index), "tracks": tracks}
+    if counts:
+        record["counts"] = [dict(c) for c in counts]
+        record["count_events"] = [dict(e) for e in count_events]
+    return record
 
 
 class JsonlResultWriter(ResultFile):

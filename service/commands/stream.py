@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -17,7 +19,6 @@ if TYPE_CHECKING:
     from tqdm import tqdm
 
     from api_schemas import FrameResponse
-    from gsdt_core.io.mot import MotResultWriter
     from service.client import TrackingClient
 
 Frames = Iterator[tuple[int, "bytes | np.ndarray"]]
@@ -37,6 +38,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("source", help="a video file, a folder of images or a MOTChallenge sequence folder")
     p.add_argument("--url", required=True, help="the server, e.g. http://127.0.0.1:8000")
     p.add_argument("-o", "--output", required=True, help="MOT result file to write")
+    p.add_argument("--save-json", nargs="?", const="", default=None, metavar="OUT.jsonl",
+                   help="also write a JSON line per frame, as `gsdt track --save-json` writes it (tracks, and the "
+                   "counts with --line / --zone; default: next to -o, .jsonl)")
     p.add_argument("--ws", action="store_true", help="stream over a WebSocket instead of one POST per frame")
     p.add_argument("--api-key", default=None, help="API key (default: the GSDT_API_KEY environment variable)")
     p.add_argument("--fps", type=float, default=None, help="frame rate (default: the source's, else 30)")
@@ -82,6 +86,17 @@ def encode_frame(image: np.ndarray, encoding: str, jpeg_quality: int) -> bytes |
     return buf.tobytes()
 
 
+def json_record(response: FrameResponse) -> dict[str, Any]:
+    """The JSON line of one result, as ``gsdt track --save-json`` writes it (``gsdt_core.io.jsonl.frame_record``)."""
+    from gsdt_core.io.jsonl import frame_record
+
+    tracks = response.tracks
+    return frame_record(response.frame_index, [t.track_id for t in tracks], [t.box for t in tracks],
+                        [t.score for t in tracks], [t.state.value for t in tracks],
+                        [c.model_dump(mode="json") for c in response.counts],
+                        [e.model_dump(mode="json") for e in response.count_events])
+
+
 def tracks_to_mot(response: FrameResponse) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """ids, left-top-width-height boxes and scores of one result (as ``gsdt track`` writes them)."""
     tracks = response.tracks
@@ -111,6 +126,7 @@ class Progress:
 
 def run(args: argparse.Namespace) -> int:
     from api_schemas import SessionOptions
+    from gsdt_core.io.jsonl import JsonlResultWriter
     from gsdt_core.io.mot import MotResultWriter
     from gsdt_core.io.sources import open_source
     from service.client import ServiceError, ServiceUnavailable, TrackingClient
@@ -140,12 +156,22 @@ def run(args: argparse.Namespace) -> int:
             (index, encode_frame(image, args.encoding, args.jpeg_quality)) for index, image in source
         )
         progress = Progress(source.num_frames, not args.no_progress, source.name)
+        json_path = None if args.save_json is None else Path(args.save_json or Path(args.output).with_suffix(".jsonl"))
         try:
-            with MotResultWriter(args.output) as writer:
+            with MotResultWriter(args.output) as writer, \
+                    (JsonlResultWriter(json_path) if json_path is not None else contextlib.nullcontext()) as lines:
+
+                def record(result: FrameResponse) -> None:
+                    ids, boxes, scores = tracks_to_mot(result)
+                    writer.write_frame(result.frame_index, ids, boxes, scores)
+                    if lines is not None:
+                        lines.write_record(json_record(result))
+                    progress.advance()
+
                 if args.ws:
-                    _stream_ws(args, session.session_id, api_key, frames, writer, progress)
+                    _stream_ws(args, session.session_id, api_key, frames, record)
                 else:
-                    _stream_rest(client, session.session_id, frames, writer, progress, args.window)
+                    _stream_rest(client, session.session_id, frames, record, args.window)
         except ServiceUnavailable as exc:
             print(
                 f"gsdt stream: error: the server went away after {progress.frames} frames: {exc}; "
@@ -166,22 +192,20 @@ def run(args: argparse.Namespace) -> int:
                 client.delete_session(session.session_id)
             except ServiceError:
                 pass
-    print(f"{progress.frames} frames tracked, rows written to {args.output}", file=sys.stderr)
+    print(f"{progress.frames} frames tracked, rows written to {args.output}"
+          + (f", JSON lines to {json_path}" if json_path is not None else ""), file=sys.stderr)
     return 0
 
 
 def _stream_rest(
-    client: TrackingClient, session_id: str, frames: Frames, writer: MotResultWriter, progress: Progress,
-    window: int,
+    client: TrackingClient, session_id: str, frames: Frames, record: Callable[[FrameResponse], None], window: int,
 ) -> None:
     """One POST per frame, ``window`` of them in flight, each retried while the answer says to
-    (``service.client.track_frames``)."""
+    (``service.client.track_frames``); ``record`` each result, in order."""
     from service.client import track_frames
 
     for result in track_frames(client, session_id, frames, window=window):
-        ids, boxes, scores = tracks_to_mot(result)
-        writer.write_frame(result.frame_index, ids, boxes, scores)
-        progress.advance()
+        record(result)
 
 
 def _stream_ws(
@@ -189,11 +213,10 @@ def _stream_ws(
     session_id: str,
     api_key: str | None,
     frames: Frames,
-    writer: MotResultWriter,
-    progress: Progress,
+    record: Callable[[FrameResponse], None],
 ) -> None:
     """Over a WebSocket, at most ``--window`` unanswered, carrying on through a replica that stops
-    (``service.client.stream_frames``: reconnects and resends what was not answered)."""
+    (``service.client.stream_frames``: reconnects and resends what was not answered); ``record`` each result."""
     from api_schemas import FrameResponse, StreamEnd, StreamError
     from service.client import ServiceError, StreamClosed, stream_frames
 
@@ -211,6 +234,4 @@ def _stream_ws(
         assert isinstance(message, FrameResponse)
         if message.dropped_frames:
             print(f"gsdt stream: warning: the server dropped frames {message.dropped_frames}", file=sys.stderr)
-        ids, boxes, scores = tracks_to_mot(message)
-        writer.write_frame(message.frame_index, ids, boxes, scores)
-        progress.advance()
+        record(message)

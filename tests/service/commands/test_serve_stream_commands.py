@@ -92,10 +92,11 @@ def test_track_and_stream_count_the_same(tmp_path: Path, capsys: pytest.CaptureF
     assert len(events) == sum(c["entered"] + c["exited"] for c in last["counts"]) >= 2, last["counts"]
     with LiveServer(Settings(), load_engine(Settings())) as bundled:
         assert main(["stream", str(SAMPLE), "--url", bundled.url, "-o", str(tmp_path / "stream.txt"),
-                     "--no-progress", *COUNTERS]) == 0
+                     "--no-progress", "--save-json", *COUNTERS]) == 0
     streamed = _totals(capsys.readouterr().err, "stream")
     assert [t.replace("gsdt stream:", "gsdt track:") for t in streamed] == tracked
     assert (tmp_path / "stream.txt").read_bytes() == (tmp_path / "track.txt").read_bytes()
+    assert (tmp_path / "stream.jsonl").read_bytes() == jsonl.read_bytes()  # the same lines, counts included
 
 
 def test_bad_counters_are_refused_before_the_source_is_opened(tmp_path: Path,
