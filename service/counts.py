@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 from api_schemas import ErrorKind
 from api_schemas.counters import CounterCounts, CounterIn, CounterKind, CountEvent, CountEventOut
 from gsdt_core.counting import Anchor as GsdtAnchor
 from gsdt_core.counting import CounterKind as GsdtKind
-from gsdt_core.counting import CounterSpec, check_counters
+from gsdt_core.counting import CounterSpec, CounterTotals, Crossing, check_counters
 from service.errors import ApiError
 
 
@@ -33,13 +32,13 @@ def counter_specs(counters: Sequence[CounterIn]) -> tuple[CounterSpec, ...]:
         ) from exc
 
 
-def counts_out(totals: Sequence[Any]) -> list[CounterCounts]:
+def counts_out(totals: Sequence[CounterTotals]) -> list[CounterCounts]:
     """``CounterTotals`` of a stream (``FrameResult.counts``, ``StreamCounters.totals()``) for the wire."""
     return [CounterCounts(name=t.name, kind=CounterKind(t.kind.value), entered=t.entered, exited=t.exited,
                           inside=t.inside) for t in totals]
 
 
-def events_out(crossings: Sequence[Any]) -> list[CountEventOut]:
+def events_out(crossings: Sequence[Crossing]) -> list[CountEventOut]:
     """``Crossing`` records of a frame (``FrameResult.crossings``) for the wire."""
     return [CountEventOut(counter=c.counter, track_id=int(c.track_id), event=CountEvent(c.event.value))
             for c in crossings]
