@@ -78,4 +78,4 @@ def make_server(engine: Engine) -> Iterator[ServerFactory]:
 
     yield start
     for live in reversed(started):
-        live.__exit__(None, None, None)
+        live.stop()

@@ -398,7 +398,7 @@ def test_webcam_stream_carries_on_through_a_server_restart(
         first.server.handle_exit(signal.SIGTERM, None)  # as `docker stop`: drain, then stop
         wait_until(driver, lambda: body_state(driver) == "reconnecting", "the page reconnecting", 60)
         wait_for(lambda: not first.running, "the first server to stop")
-        first.__exit__(None, None, None)
+        first.stop()
         answered = counter(driver, "results")
         with LiveServer(settings, bundled_engine, port=first.port) as second:
             wait_until(driver, lambda: counter(driver, "results") >= answered + 6 and body_state(driver) == "streaming",
