@@ -16,6 +16,7 @@ from pydantic import ValidationError
 
 from api_schemas import ChannelOrder, ErrorKind, FrameEnvelope, MsgpackDecodeError, unpack
 from api_schemas.codec import MSGPACK_MEDIA_TYPES, media_type
+from api_schemas.images import ImageFormat, sniff
 from service.errors import ApiError
 from service.forms import FORM_MEDIA_TYPE, FormFrame, form_boundary, parse_form
 from service.settings import ENVELOPE_OVERHEAD
@@ -23,19 +24,10 @@ from service.settings import ENVELOPE_OVERHEAD
 if TYPE_CHECKING:
     from gsdt_core.letterbox import PreparedFrame
 
-JPEG_MAGIC = b"\xff\xd8\xff"
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-RIFF_MAGIC, WEBP_FOURCC = b"RIFF", b"WEBP"  # a WebP file: RIFF, its size (4 bytes), WEBP, then its chunks
 PNG_IEND = b"IEND\xaeB`\x82"
 JPEG_EOI = b"\xff\xd9"
 # SOFn markers carry the frame size; C4 (DHT), C8 (JPG) and CC (DAC) share the range but are not SOFs.
 _JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-
-
-class ImageFormat(str, Enum):
-    JPEG = "image/jpeg"
-    PNG = "image/png"
-    WEBP = "image/webp"
 
 
 class BodyKind(str, Enum):
@@ -106,16 +98,6 @@ def classify_content_type(content_type: str | None) -> BodyType:
         expected=[*ACCEPTED_CONTENT_TYPES],  # copied as list[JsonScalar] (list is invariant in its items)
         received=mtype or "(no Content-Type)",
     )
-
-
-def sniff(data: bytes) -> ImageFormat | None:
-    if data.startswith(JPEG_MAGIC):
-        return ImageFormat.JPEG
-    if data.startswith(PNG_MAGIC):
-        return ImageFormat.PNG
-    if data.startswith(RIFF_MAGIC) and data[8:12] == WEBP_FOURCC:
-        return ImageFormat.WEBP
-    return None
 
 
 def _png_size(data: bytes) -> tuple[int, int]:

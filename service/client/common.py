@@ -32,6 +32,7 @@ from api_schemas import (
     pack,
     unpack,
 )
+from api_schemas.images import ImageFormat, sniff
 
 Frame = bytes | np.ndarray
 StreamMessage = FrameResponse | StreamError | StreamEnd
@@ -79,12 +80,8 @@ def frame_payload(
             raise ValueError(f"expected a uint8 image array, got {frame.dtype}")
         envelope: dict[str, Any] = {"array": np.ascontiguousarray(frame).tobytes(), "shape": list(frame.shape)}
     else:
-        if frame_index is None and timestamp is None:
-            if frame.startswith(b"\x89PNG"):
-                return frame, "image/png"
-            if frame.startswith(b"RIFF") and frame[8:12] == b"WEBP":
-                return frame, "image/webp"
-            return frame, "image/jpeg"
+        if frame_index is None and timestamp is None:  # unknown bytes go as JPEG: the server says what is wrong
+            return frame, (sniff(frame) or ImageFormat.JPEG).value
         envelope = {"image": bytes(frame)}
     if frame_index is not None:
         envelope["frame_index"] = int(frame_index)
