@@ -77,3 +77,8 @@ class CountEventOut(BaseModel):
     counter: str = Field(description="the counter's name")
     track_id: int
     event: CountEvent
+    dwell_s: float | None = Field(
+        default=None,
+        description="a zone's exit: seconds the track was inside, from the frame it entered (or was first seen "
+        "inside) to this one, at the session's fps; null otherwise",
+    )

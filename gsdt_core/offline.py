@@ -215,7 +215,8 @@ class TrackedFrame:
         tracks, result = self.result.tracks, self.result
         counts = [{"name": t.name, "kind": t.kind.value, "entered": t.entered, "exited": t.exited, "inside": t.inside}
                   for t in result.counts]
-        events = [{"counter": c.counter, "track_id": c.track_id, "event": c.event.value} for c in result.crossings]
+        events = [{"counter": c.counter, "track_id": c.track_id, "event": c.event.value, "dwell_s": c.dwell_s}
+                  for c in result.crossings]
         return frame_record(self.frame_index, [t.track_id for t in tracks], [t.box for t in tracks],
                             [t.score for t in tracks], [t.state for t in tracks], counts, events)
 

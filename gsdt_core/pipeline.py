@@ -237,7 +237,7 @@ class StreamState:
         self.tracker = tracker
         self.model = model
         self.sizer = sizer
-        self.counters = StreamCounters(options.counters)
+        self.counters = StreamCounters(options.counters, options.fps)
         self.node_ids = np.zeros((0,), dtype=np.int64)
         self.node_boxes = np.zeros((0, 4), dtype=np.float32)
         self.node_features = torch.zeros((0, channels), dtype=torch.float32)
@@ -314,7 +314,7 @@ class StreamState:
         state.node_ids = arr(blob["node_ids"])
         state.node_boxes = arr(blob["node_boxes"])
         state.node_features = torch.from_numpy(features.astype(np.float32, copy=False))
-        state.counters = StreamCounters.from_dict(options.counters, blob.get("counters"))
+        state.counters = StreamCounters.from_dict(options.counters, blob.get("counters"), options.fps)
         return state
 
 

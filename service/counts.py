@@ -40,5 +40,5 @@ def counts_out(totals: Sequence[CounterTotals]) -> list[CounterCounts]:
 
 def events_out(crossings: Sequence[Crossing]) -> list[CountEventOut]:
     """``Crossing`` records of a frame (``FrameResult.crossings``) for the wire."""
-    return [CountEventOut(counter=c.counter, track_id=int(c.track_id), event=CountEvent(c.event.value))
-            for c in crossings]
+    return [CountEventOut(counter=c.counter, track_id=int(c.track_id), event=CountEvent(c.event.value),
+                          dwell_s=c.dwell_s) for c in crossings]

@@ -30,11 +30,14 @@ class CountEvent(str, Enum):
 
 @dataclass(frozen=True)
 class Crossing:
-    """A track counted in one frame: ``counter`` (its name), the track's id, and which way."""
+    """A track counted in one frame: ``counter`` (its name), the track's id, and which way; a zone's exit also
+    says how long the track was inside (``dwell_s``: from the frame it entered, or was first seen inside, to this
+    one, at the stream's frame rate; None otherwise)."""
 
     counter: str
     track_id: int
     event: CountEvent
+    dwell_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -61,28 +64,35 @@ class Counter:
         self.entered = 0
         self.exited = 0
         self._sides: dict[int, tuple[int, Point]] = {}
+        self._frames = 0  # frames this counter has seen
+        self._since: dict[int, int] = {}  # zone: the frame each track inside it entered (or was first seen inside)
 
-    def observe(self, track_ids: Sequence[int], boxes: np.ndarray) -> list[tuple[int, CountEvent]]:
+    def observe(self, track_ids: Sequence[int], boxes: np.ndarray) -> list[tuple[int, CountEvent, int | None]]:
         """A frame's tracked boxes (``[N, 4]`` x1, y1, x2, y2 pixels) of ``track_ids`` ``[N]``: the events they
-        make, in that order."""
+        make, in that order, each with the frames a zone's leaving track was inside (None otherwise)."""
+        self._frames += 1
+        zone = self.spec.kind is CounterKind.ZONE
         points = anchor_points(boxes, self.spec.anchor)  # [N, 2]
-        events = []
+        events: list[tuple[int, CountEvent, int | None]] = []
         for track_id, side, p in zip(track_ids, self._sides_of(points), points.tolist(), strict=True):
             if side == 0:
                 continue  # within the margin: where it stood before still holds
             before = self._sides.get(track_id)
             self._sides[track_id] = (side, (p[0], p[1]))
+            if zone and side > 0 and (before is None or before[0] != side):
+                self._since[track_id] = self._frames  # entered, or first seen inside
             if before is None or before[0] == side:
                 continue
             a, b = self.spec.points[0], self.spec.points[1]
-            if self.spec.kind is CounterKind.LINE and not move_crosses(a, b, before[1], (p[0], p[1])):
+            if not zone and not move_crosses(a, b, before[1], (p[0], p[1])):
                 continue  # went round an end of the line
             if side > 0:
                 self.entered += 1
-                events.append((track_id, CountEvent.ENTERED))
+                events.append((track_id, CountEvent.ENTERED, None))
             else:
                 self.exited += 1
-                events.append((track_id, CountEvent.EXITED))
+                since = self._since.pop(track_id, None)
+                events.append((track_id, CountEvent.EXITED, None if since is None else self._frames - since))
         return events
 
     def inside(self, track_ids: Collection[int]) -> int:
@@ -98,9 +108,11 @@ class Counter:
         stream's live tracks."""
         for track_id in [t for t in self._sides if t not in live]:
             del self._sides[track_id]
+            self._since.pop(track_id, None)
 
     def forget_tracks(self) -> None:
         self._sides.clear()
+        self._since.clear()
 
     def _sides_of(self, points: np.ndarray) -> list[int]:
         """+1 / -1 / 0 (within the margin) for each anchor ``[N, 2]``."""
@@ -115,16 +127,20 @@ class Counter:
         return [int(v) for v in side]
 
     def to_dict(self) -> dict[str, Any]:
-        return {"entered": self.entered, "exited": self.exited,
-                "sides": [[t, s, p[0], p[1]] for t, (s, p) in self._sides.items()]}
+        return {"entered": self.entered, "exited": self.exited, "frames": self._frames,
+                "sides": [[t, s, p[0], p[1]] for t, (s, p) in self._sides.items()],
+                "since": [[t, f] for t, f in self._since.items()]}
 
     def load(self, data: Mapping[str, Any]) -> None:
         """Totals and track sides written by :meth:`to_dict`; raises ValueError on anything else."""
         try:
             entered, exited = int(data["entered"]), int(data["exited"])
             sides = {int(t): (int(s), (float(x), float(y))) for t, s, x, y in data["sides"]}
+            frames = int(data.get("frames", 0))
+            since = {int(t): int(f) for t, f in data.get("since", [])}
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"counter {self.spec.name!r}: unreadable state ({exc})") from None
-        if entered < 0 or exited < 0 or any(s not in (-1, 1) for s, _ in sides.values()):
+        if entered < 0 or exited < 0 or any(s not in (-1, 1) for s, _ in sides.values()) \
+                or any(not 0 < f <= frames for f in since.values()):
             raise ValueError(f"counter {self.spec.name!r}: state out of range")
-        self.entered, self.exited, self._sides = entered, exited, sides
+        self.entered, self.exited, self._sides, self._frames, self._since = entered, exited, sides, frames, since

@@ -20,9 +20,13 @@ class StreamCounters:
         totals = counters.totals()
     """
 
-    def __init__(self, specs: Sequence[CounterSpec]) -> None:
+    def __init__(self, specs: Sequence[CounterSpec], fps: float = 30.0) -> None:
+        """``fps``: the stream's frame rate, which a zone's dwell times (``Crossing.dwell_s``) are counted at."""
+        if not fps > 0:
+            raise ValueError(f"fps must be > 0, got {fps}")
         self._counters = [Counter(s) for s in check_counters(specs)]
         self._tracked: list[int] = []
+        self.fps = float(fps)
 
     def __len__(self) -> int:
         return len(self._counters)
@@ -39,7 +43,8 @@ class StreamCounters:
         self._tracked = [int(t) for t, _ in tracked]
         boxes = np.array([b for _, b in tracked], dtype=np.float64).reshape(-1, 4)
         for counter in self._counters:
-            crossings += [Crossing(counter.spec.name, t, e) for t, e in counter.observe(self._tracked, boxes)]
+            crossings += [Crossing(counter.spec.name, t, e, None if frames is None else frames / self.fps)
+                          for t, e, frames in counter.observe(self._tracked, boxes)]
             counter.keep(live)
         return crossings
 
@@ -63,10 +68,11 @@ class StreamCounters:
         return {"tracked": list(self._tracked), "counters": [c.to_dict() for c in self._counters]}
 
     @classmethod
-    def from_dict(cls, specs: Sequence[CounterSpec], data: Mapping[str, Any] | None) -> StreamCounters:
-        """The counters of ``specs`` with the state :meth:`to_dict` wrote (None: from zero, e.g. a snapshot from
-        before counters)."""
-        out = cls(specs)
+    def from_dict(cls, specs: Sequence[CounterSpec], data: Mapping[str, Any] | None,
+                  fps: float = 30.0) -> StreamCounters:
+        """The counters of ``specs`` (at ``fps``) with the state :meth:`to_dict` wrote (None: from zero, e.g. a
+        snapshot from before counters)."""
+        out = cls(specs, fps)
         if data is None:
             return out
         states = data.get("counters") if isinstance(data, Mapping) else None

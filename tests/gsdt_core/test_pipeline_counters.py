@@ -50,7 +50,7 @@ def test_frame_counts_are_the_counters_on_the_reported_boxes(engine: Engine, ima
     specs = _counters(engine, images)
     state = engine.new_stream(StreamOptions(fps=14.0, counters=specs))
     results = [engine.step(state, im) for im in images]
-    replay = StreamCounters(specs)
+    replay = StreamCounters(specs, fps=14.0)
     seen: set[int] = set()  # ended tracks never come back: keeping them (a superset of the live) changes no count
     for r in results:
         seen |= {t.track_id for t in r.tracks}

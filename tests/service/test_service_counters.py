@@ -50,15 +50,15 @@ def counting_server(bundled: Engine) -> Iterator[LiveServer]:
 
 
 def _counters(engine: Engine, images: list[np.ndarray]) -> list[dict]:
-    """Lines at the octiles of the tracks' feet x in a plain in-process run, and a zone over the lower half
-    of their feet: where the test network's tracks go is its own, so the counters are put where they cross."""
+    """Lines at the octiles of the tracks' feet x in a plain in-process run, and a zone over the right half
+    of them: where the model's tracks go is its own, so the counters are put where they cross."""
     plain = run_in_process(engine, images, StreamOptions(fps=25))
     xs = sorted((t.box[0] + t.box[2]) / 2 for r in plain for t in r.tracks)
-    ys = sorted(t.box[3] for r in plain for t in r.tracks)
     lines = [{"name": f"x{q}", "kind": "line", "points": [[xs[len(xs) * q // 8], -10], [xs[len(xs) * q // 8], 600]],
               "margin": 0.5} for q in range(1, 8)]
-    y = ys[len(ys) // 2]
-    zone = {"name": "lower", "kind": "zone", "points": [[-10, y], [700, y], [700, 600], [-10, 600]], "anchor": "center"}
+    x = xs[len(xs) // 2]  # most of the clip's people walk to the left: out of its right half
+    zone = {"name": "right-half", "kind": "zone", "points": [[x, -10], [700, -10], [700, 600], [x, 600]],
+            "anchor": "center"}
     return [*lines, zone]
 
 
@@ -68,14 +68,15 @@ def _expected(engine: Engine, images: list[np.ndarray], counters: list[dict]) ->
     specs = counter_specs(SessionOptions(counters=counters).counters)  # type: ignore[arg-type]  # validated here
     expected = run_in_process(engine, images, StreamOptions(fps=25, counters=specs))
     assert sum(len(r.crossings) for r in expected) >= 3, "the run counted nothing: the test would be void"
+    assert any(c.dwell_s is not None for r in expected for c in r.crossings), "no zone exit: its dwell untested"
     return expected
 
 
 def _same_counts(got: list[FrameResponse], expected: list[FrameResult]) -> None:
     assert_same_run(got, expected)
     for g, e in zip(got, expected, strict=True):
-        assert [(c.counter, c.track_id, c.event.value) for c in g.count_events] == \
-            [(c.counter, c.track_id, c.event.value) for c in e.crossings]
+        assert [(c.counter, c.track_id, c.event.value, c.dwell_s) for c in g.count_events] == \
+            [(c.counter, c.track_id, c.event.value, c.dwell_s) for c in e.crossings]
         assert [(c.name, c.kind.value, c.entered, c.exited, c.inside) for c in g.counts] == \
             [(c.name, c.kind.value, c.entered, c.exited, c.inside) for c in e.counts]
 

@@ -86,6 +86,34 @@ def test_a_zone_counts_entries_exits_and_who_is_inside() -> None:
     assert counters.totals()[0].inside == 1
 
 
+def test_a_zone_exit_says_how_long_the_track_was_inside() -> None:
+    zone = CounterSpec("queue", CounterKind.ZONE, ((0, 0), (100, 0), (100, 100), (0, 100)))
+    counters = StreamCounters([zone], fps=10.0)
+    frames: list[dict[int, tuple[float, float] | None]] = [
+        {1: (150, 50), 2: (50, 50)},  # 1 outside, 2 first seen inside
+        {1: (90, 50), 2: (50, 50)},   # 1 enters (frame 2)
+        {1: None, 2: (50, 50)},       # 1 lost inside: its time goes on
+        {1: (80, 50), 2: (150, 50)},  # 2 leaves after 3 frames since it was first seen
+        {1: (50, 50)},
+        {1: (120, 50)},               # 1 leaves: 4 frames after it entered
+    ]
+    got = []
+    for frame in frames:
+        tracked = [(t, feet(*p)) for t, p in frame.items() if p is not None]
+        got.append([(c.track_id, c.event.value, c.dwell_s) for c in counters.update(tracked, set(frame))])
+    assert got == [[], [(1, "entered", None)], [], [(2, "exited", 0.3)], [], [(1, "exited", 0.4)]]
+    # a line's crossings have no dwell; a snapshot keeps the entry frames
+    restored = StreamCounters.from_dict([zone], StreamCounters([zone], fps=10.0).to_dict(), fps=10.0)
+    assert restored.fps == 10.0
+    half = StreamCounters([zone], fps=10.0)
+    for frame in frames[:3]:
+        half.update([(t, feet(*p)) for t, p in frame.items() if p is not None], set(frame))
+    again = StreamCounters.from_dict([zone], half.to_dict(), fps=10.0)
+    rest = [[(c.track_id, c.event.value, c.dwell_s) for c in again.update(
+        [(t, feet(*p)) for t, p in frame.items() if p is not None], set(frame))] for frame in frames[3:]]
+    assert rest == got[3:]
+
+
 def test_the_center_anchor_counts_the_box_centre() -> None:
     centre = CounterSpec("mid", CounterKind.LINE, LINE.points, anchor=Anchor.CENTER)
     counters = StreamCounters([LINE, centre])
