@@ -213,12 +213,9 @@ class TrackedFrame:
         """The frame as ``gsdt track --save-json`` writes its line (:func:`gsdt_core.io.jsonl.frame_record`):
         ``{"frame_index": ..., "tracks": [{"track_id", "box": [x1, y1, x2, y2], "score", "state"}]}``."""
         tracks, result = self.result.tracks, self.result
-        counts = [{"name": t.name, "kind": t.kind.value, "entered": t.entered, "exited": t.exited, "inside": t.inside}
-                  for t in result.counts]
-        events = [{"counter": c.counter, "track_id": c.track_id, "event": c.event.value, "dwell_s": c.dwell_s}
-                  for c in result.crossings]
         return frame_record(self.frame_index, [t.track_id for t in tracks], [t.box for t in tracks],
-                            [t.score for t in tracks], [t.state for t in tracks], counts, events)
+                            [t.score for t in tracks], [t.state for t in tracks],
+                            [t.to_dict() for t in result.counts], [c.to_dict() for c in result.crossings])
 
 
 def track_frames(engine: Engine, source: FrameSource, state: StreamState) -> Generator[TrackedFrame, None, None]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from api_schemas import ErrorKind
-from api_schemas.counters import CounterCounts, CounterIn, CounterKind, CountEvent, CountEventOut
+from api_schemas.counters import CounterCounts, CounterIn, CountEventOut
 from gsdt_core.counting import Anchor as GsdtAnchor
 from gsdt_core.counting import CounterKind as GsdtKind
 from gsdt_core.counting import CounterSpec, CounterTotals, Crossing, check_counters
@@ -34,11 +34,9 @@ def counter_specs(counters: Sequence[CounterIn]) -> tuple[CounterSpec, ...]:
 
 def counts_out(totals: Sequence[CounterTotals]) -> list[CounterCounts]:
     """``CounterTotals`` of a stream (``FrameResult.counts``, ``StreamCounters.totals()``) for the wire."""
-    return [CounterCounts(name=t.name, kind=CounterKind(t.kind.value), entered=t.entered, exited=t.exited,
-                          inside=t.inside) for t in totals]
+    return [CounterCounts.model_validate(t.to_dict()) for t in totals]
 
 
 def events_out(crossings: Sequence[Crossing]) -> list[CountEventOut]:
     """``Crossing`` records of a frame (``FrameResult.crossings``) for the wire."""
-    return [CountEventOut(counter=c.counter, track_id=int(c.track_id), event=CountEvent(c.event.value),
-                          dwell_s=c.dwell_s) for c in crossings]
+    return [CountEventOut.model_validate(c.to_dict()) for c in crossings]

@@ -39,6 +39,10 @@ class Crossing:
     event: CountEvent
     dwell_s: float | None = None
 
+    def to_dict(self) -> dict[str, Any]:
+        """``{"counter", "track_id", "event", "dwell_s"}`` in plain values: a result's ``count_events`` entry."""
+        return {"counter": self.counter, "track_id": self.track_id, "event": self.event.value, "dwell_s": self.dwell_s}
+
 
 @dataclass(frozen=True)
 class CounterTotals:
@@ -50,6 +54,11 @@ class CounterTotals:
     entered: int
     exited: int
     inside: int | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"name", "kind", "entered", "exited", "inside"}`` in plain values: a result's ``counts`` entry."""
+        return {"name": self.name, "kind": self.kind.value, "entered": self.entered, "exited": self.exited,
+                "inside": self.inside}
 
 
 class Counter:
