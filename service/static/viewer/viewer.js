@@ -254,20 +254,30 @@
     return [Math.round(Math.min(Math.max(x, 0), width) * 10) / 10, Math.round(Math.min(Math.max(y, 0), height) * 10) / 10];
   }
 
+  async function patchSession(changes) {
+    // The live session takes `changes` from its next frame on (PATCH /v1/sessions/{id}). "applied"; "none" (no
+    // session); "moved" (stopped or restarted meanwhile: a session opened since has the page's options); or the
+    // error of a refused call to the session that is still the page's.
+    const sessionId = viewer.sessionId;
+    if (sessionId === null) return "none";
+    try {
+      await api("PATCH", `v1/sessions/${encodeURIComponent(sessionId)}`, changes);
+      return viewer.sessionId === sessionId ? "applied" : "moved";
+    } catch (err) {
+      return viewer.sessionId === sessionId ? err : "moved";
+    }
+  }
+
   async function applyCounters(counters) {
-    // The session counts on them from its next frame on (PATCH); a session opened later is opened with them.
+    // The session counts on them from its next frame on; a session opened later is opened with them.
     viewer.counters = counters;
     ui.lineClear.disabled = counters.length === 0;
-    const sessionId = viewer.sessionId;
-    if (sessionId === null) return;
-    try {
-      await api("PATCH", `v1/sessions/${encodeURIComponent(sessionId)}`, { counters });
-      if (viewer.sessionId === sessionId) {
-        ui.note.textContent = counters.length ? "counting line set: tracks crossing it are counted, both ways"
-          : "counting line cleared";
-      }
-    } catch (err) {
-      if (viewer.sessionId === sessionId) showError(err.message);
+    const outcome = await patchSession({ counters });
+    if (outcome === "applied") {
+      ui.note.textContent = counters.length ? "counting line set: tracks crossing it are counted, both ways"
+        : "counting line cleared";
+    } else if (outcome instanceof Error) {
+      showError(outcome.message);
     }
   }
 
@@ -622,16 +632,9 @@
     showThreshold();
     if (viewer.source === null) return;
     const label = value === null ? "model default" : value.toFixed(2);
-    const sessionId = viewer.sessionId;
-    if (sessionId !== null) {
-      try {
-        await api("PATCH", `v1/sessions/${encodeURIComponent(sessionId)}`, { det_thresh: value });
-        if (viewer.sessionId === sessionId) ui.note.textContent = `threshold ${label}: from the next frame, ids go on`;
-        return;
-      } catch (err) {
-        if (viewer.sessionId !== sessionId) return; // stopped or restarted meanwhile: that session has it
-      }
-    }
+    const outcome = await patchSession({ det_thresh: value });
+    if (outcome === "applied") ui.note.textContent = `threshold ${label}: from the next frame, ids go on`;
+    if (outcome === "applied" || outcome === "moved") return;
     openStream();
     ui.note.textContent = `threshold ${label}: new session, ids restart`;
   }
