@@ -23,6 +23,7 @@ from service.commands.counters import add_counter_flags, counters_from_args, for
 from service.commands.thresholds import add_threshold_flags, threshold_options
 
 if TYPE_CHECKING:
+    from gsdt_core.counting import CounterSpec
     from gsdt_core.io.sources import FrameSource
 
 AUTO = "auto"
@@ -148,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
 
     chosen = parse_input_size(args.input_size) if args.input_size else None
     size = chosen if isinstance(chosen, tuple) else None  # None: auto, each stream's own (the default)
-    counters_from_args(args)  # a --line / --zone that does not hold is refused before the source is opened
+    counters = counters_from_args(args)  # a --line / --zone that does not hold is refused before the source opens
     kind = source_kind(args.source)
     gt: Path | None = None
     if args.eval is not None:
@@ -183,13 +184,14 @@ def run(args: argparse.Namespace) -> int:
             output = next_run_dir(args.project, args.name) / f"{source.name}.txt"
         video = _also_written(args.save_video, output, DEFAULT_VIDEO_EXTENSION, "the video", args.exist_ok)
         json_lines = _also_written(args.save_json, output, ".jsonl", "the JSON lines file", args.exist_ok)
-        return _track(args, source, output, video, gt, size, json_lines)
+        return _track(args, source, output, video, gt, size, json_lines, counters)
 
 
 def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: Path | None, gt: Path | None,
-           size: tuple[int, int] | None, json_lines: Path | None = None) -> int:
-    """Load the model, track ``source`` into ``output`` (and ``video``, ``json_lines``), print where, score
-    against ``gt``.
+           size: tuple[int, int] | None, json_lines: Path | None = None,
+           counters: tuple[CounterSpec, ...] = ()) -> int:
+    """Load the model, track ``source`` into ``output`` (and ``video``, ``json_lines``) counting on ``counters``,
+    print where, score against ``gt``.
 
     Returns the exit code: 0, or 130 when Ctrl-C stopped a source that has an end (a live one ends so)."""
     from gsdt_core.io.sources import LiveSource, tracked_fps
@@ -211,7 +213,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
           f"{ready_s:.1f} s); source {source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
     stride = args.vid_stride
     options = StreamOptions(fps=tracked_fps(source, args.fps), layer=args.layer, **threshold_options(args),
-                            counters=counters_from_args(args))
+                            counters=counters)
     previous = signal.getsignal(signal.SIGTERM)
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _stop)  # SIGTERM (docker stop, systemd, kill) stops as Ctrl-C does
