@@ -6,8 +6,6 @@ from collections.abc import Sequence
 
 from api_schemas import ErrorKind
 from api_schemas.counters import CounterCounts, CounterIn, CountEventOut
-from gsdt_core.counting import Anchor as GsdtAnchor
-from gsdt_core.counting import CounterKind as GsdtKind
 from gsdt_core.counting import CounterSpec, CounterTotals, Crossing, check_counters
 from service.errors import ApiError
 
@@ -20,8 +18,7 @@ def counter_specs(counters: Sequence[CounterIn]) -> tuple[CounterSpec, ...]:
             points, a zone enclosing no area, two counters of one name).
     """
     try:
-        return check_counters([CounterSpec(name=c.name, kind=GsdtKind(c.kind.value), points=tuple(c.points),
-                                           anchor=GsdtAnchor(c.anchor.value), margin=c.margin) for c in counters])
+        return check_counters([CounterSpec.from_dict(c.model_dump(mode="json")) for c in counters])
     except ValueError as exc:
         raise ApiError(
             422,
