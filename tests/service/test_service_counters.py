@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
-from api_schemas import FrameResponse, SessionInfo, StreamEnd
+from api_schemas import FrameResponse, SessionInfo, SessionOptions, StreamEnd
 from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
 from gsdt_core.python_api import load_engine
 from service.client import parse_stream_message
@@ -63,9 +63,7 @@ def _counters(engine: Engine, images: list[np.ndarray]) -> list[dict]:
 
 
 def _expected(engine: Engine, images: list[np.ndarray], counters: list[dict]) -> list[FrameResult]:
-    from api_schemas import SessionOptions
-
-    specs = counter_specs(SessionOptions(counters=counters).counters)  # type: ignore[arg-type]  # validated here
+    specs = counter_specs(SessionOptions.model_validate({"counters": counters}).counters)  # as the server does
     expected = run_in_process(engine, images, StreamOptions(fps=25, counters=specs))
     assert sum(len(r.crossings) for r in expected) >= 3, "the run counted nothing: the test would be void"
     assert any(c.dwell_s is not None for r in expected for c in r.crossings), "no zone exit: its dwell untested"
