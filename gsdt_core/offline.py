@@ -8,59 +8,22 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Generator, Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Generator, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
-from gsdt_core.counting import CounterKind, CounterSpec, CounterTotals
+from gsdt_core.counting import CounterSpec, CounterTotals
+from gsdt_core.drawing import TRAIL_POINTS, TrailMap, Trails, draw_tracks
 from gsdt_core.io.jsonl import JsonlResultWriter, frame_record
 from gsdt_core.io.mot import MotResultWriter
 from gsdt_core.io.sources import FrameSource
 from gsdt_core.io.video import AnnotatedVideoWriter
 from gsdt_core.letterbox import PreparedFrame
 from gsdt_core.pipeline import Engine, FrameResult, StreamOptions, StreamState, TrackResult
-
-
-def id_colour(track_id: int) -> tuple[int, int, int]:
-    """A stable, well-spread BGR colour for a track id (golden-ratio hue steps)."""
-    hue = int((track_id * 0.618033988749895 % 1.0) * 179)
-    hsv = np.array([[[hue, 220, 255]]], dtype=np.uint8)
-    b, g, r = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0, 0]
-    return int(b), int(g), int(r)
-
-
-def draw_counters(out: np.ndarray, counters: Sequence[CounterSpec], result: FrameResult) -> None:
-    """Each counter's line or zone on ``out`` (BGR, drawn in place), its totals beside its first point."""
-    totals = {t.name: t for t in result.counts}
-    for spec in counters:
-        pts = np.array([[int(round(x)), int(round(y))] for x, y in spec.points], dtype=np.int32)
-        cv2.polylines(out, [pts], spec.kind is CounterKind.ZONE, (0, 255, 255), 2)
-        t = totals.get(spec.name)
-        label = spec.name if t is None else f"{spec.name} in {t.entered} out {t.exited}" + (
-            f" now {t.inside}" if t.inside is not None else "")
-        x, y = int(pts[0][0]), int(pts[0][1])
-        h, w = out.shape[:2]
-        cv2.putText(out, label, (min(max(4, x + 4), w - 8), min(max(16, y + 16), h - 6)), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.55, (0, 255, 255), 2)
-
-
-def draw_tracks(image: np.ndarray, result: FrameResult, counters: Sequence[CounterSpec] = ()) -> np.ndarray:
-    """A copy of ``image`` (BGR) with each track's box and id drawn in its colour, and ``counters`` (the stream's
-    ``options.counters``) with their totals."""
-    out = image.copy()
-    draw_counters(out, counters, result)
-    for t in result.tracks:
-        x1, y1, x2, y2 = (int(round(v)) for v in t.box)
-        colour = id_colour(t.track_id)
-        cv2.rectangle(out, (x1, y1), (x2, y2), colour, 2)
-        cv2.putText(out, str(t.track_id), (x1, max(12, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.6, colour, 2)
-    cv2.putText(out, f"frame {result.frame_index}", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
-    return out
 
 
 @dataclass(frozen=True)
@@ -198,16 +161,18 @@ class TrackedFrame:
     image: np.ndarray
     result: FrameResult
     counters: tuple[CounterSpec, ...] = ()  # the stream's (``StreamOptions.counters``), for ``plot``
+    trails: TrailMap = field(default_factory=dict)  # the tracks' recent paths (``Trails.update``), for ``plot``
 
     @property
     def tracks(self) -> list[TrackResult]:
         """The frame's output tracks (``result.tracks``)."""
         return self.result.tracks
 
-    def plot(self) -> np.ndarray:
-        """A copy of the image with each track's box and id drawn in its colour, and the stream's counting lines
-        and zones with their totals (:func:`draw_tracks`)."""
-        return draw_tracks(self.image, self.result, self.counters)
+    def plot(self, trails: bool = True) -> np.ndarray:
+        """A copy of the image with each track's box and id drawn in its colour, with its recent path (the feet
+        in its last 30 frames; ``trails=False``: none), and the stream's counting lines and zones with their
+        totals (:func:`gsdt_core.drawing.draw_tracks`)."""
+        return draw_tracks(self.image, self.result, self.counters, self.trails if trails else None)
 
     def to_dict(self) -> dict[str, Any]:
         """The frame as ``gsdt track --save-json`` writes its line (:func:`gsdt_core.io.jsonl.frame_record`):
@@ -218,16 +183,21 @@ class TrackedFrame:
                             [t.to_dict() for t in result.counts], [c.to_dict() for c in result.crossings])
 
 
-def track_frames(engine: Engine, source: FrameSource, state: StreamState) -> Generator[TrackedFrame, None, None]:
+def track_frames(engine: Engine, source: FrameSource, state: StreamState, trail_points: int = TRAIL_POINTS
+                 ) -> Generator[TrackedFrame, None, None]:
     """Every frame of ``source`` through ``state``'s stream, in order, as it is tracked: a file's frames read and
-    resized ahead on a reader thread (:func:`prefetched`), a live source's as they come. Closing the generator
-    (the loop ends, ``break``, Ctrl-C) stops the reader; the source stays open (its owner closes it)."""
+    resized ahead on a reader thread (:func:`prefetched`), a live source's as they come; each frame with its
+    tracks' paths over their last ``trail_points`` frames (0: none). Closing the generator (the loop ends,
+    ``break``, Ctrl-C) stops the reader; the source stays open (its owner closes it)."""
     # a live source has its own reader (and may drop stale frames): no frames are held ahead of it
     frames: Generator[tuple[int, np.ndarray, np.ndarray | PreparedFrame], None, None] = \
         ((i, im, im) for i, im in source) if source.live else prefetched(engine, source, lambda: state.input_size)
+    trails = Trails(trail_points) if trail_points > 0 else None
     try:
         for frame_index, image, prepared in frames:
-            yield TrackedFrame(frame_index, image, engine.step(state, prepared), state.options.counters)
+            result = engine.step(state, prepared)
+            yield TrackedFrame(frame_index, image, result, state.options.counters,
+                               trails.update(result) if trails is not None else {})
     finally:
         frames.close()  # stops the reader thread
 
@@ -235,12 +205,14 @@ def track_frames(engine: Engine, source: FrameSource, state: StreamState) -> Gen
 def track_source(engine: Engine, source: FrameSource, output: Path, options: StreamOptions,
                  save_video: Path | None = None, progress: bool = True,
                  on_result: Callable[[FrameResult], None] | None = None,
-                 stop_on_interrupt: bool = False, save_json: Path | None = None) -> TrackingSummary:
+                 stop_on_interrupt: bool = False, save_json: Path | None = None,
+                 trail_points: int = TRAIL_POINTS) -> TrackingSummary:
     """Track every frame of ``source`` in order, writing MOT rows ``frame,id,left,top,width,height,score,-1,-1,-1``.
 
     Frame numbers in the file are the source's own (from 1). ``save_video`` also writes each frame with its boxes
     and ids drawn, with the codec its extension names (:mod:`gsdt_core.io.video`; checked before the first
-    frame). ``save_json`` also writes a JSON line per frame (:mod:`gsdt_core.io.jsonl`). With
+    frame), each track's path over its last ``trail_points`` frames under its box (0: none). ``save_json`` also
+    writes a JSON line per frame (:mod:`gsdt_core.io.jsonl`). With
     ``stop_on_interrupt``, Ctrl-C (KeyboardInterrupt) ends the loop instead of propagating: the rows, the JSON
     lines and the video hold every frame tracked so far, whole, the summary counts those frames and says
     ``interrupted`` (SIGINT and SIGTERM are held while a frame is written, so a stop never splits one).
@@ -253,7 +225,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
     chosen_at: int | None = None
     start = time.perf_counter()
     bar = Progress(source.name, source.num_frames, progress)
-    frames = track_frames(engine, source, state)
+    frames = track_frames(engine, source, state, trail_points if video is not None else 0)
     try:
         with MotResultWriter(output) as writer:
             try:

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from gsdt_core.drawing import Trails
 from gsdt_core.io.sources import (
     ArraySource,
     FrameSource,
@@ -199,6 +200,7 @@ class StreamTracker:
 
     def __init__(self, engine: Engine, options: StreamOptions, resume: bytes | None = None) -> None:
         self.engine = engine
+        self._trails = Trails()  # the tracks' recent paths, for ``TrackedFrame.plot`` (not in a snapshot)
         if resume is None:
             self.state: StreamState = engine.new_stream(options)
             return
@@ -219,7 +221,8 @@ class StreamTracker:
         """Track the next frame: ``image`` BGR uint8 ``[H, W, 3]`` (or grey ``[H, W]``), any size."""
         checked = as_bgr_image(image, self.frame_index + 1)
         result = self.engine.step(self.state, checked)
-        return TrackedFrame(self.frame_index, checked, result)
+        return TrackedFrame(self.frame_index, checked, result, self.state.options.counters,
+                            self._trails.update(result))
 
     def snapshot(self) -> bytes:
         """The stream as it is after the last frame (its tracks, Kalman states, embeddings, graph nodes, options

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from gsdt_core.drawing import TRAIL_POINTS
 from gsdt_core.io.video import DEFAULT_VIDEO_EXTENSION
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, PRECISION_MODES
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
@@ -27,6 +28,18 @@ if TYPE_CHECKING:
     from gsdt_core.io.sources import FrameSource
 
 AUTO = "auto"
+MAX_TRAIL_POINTS = 1000  # a track's drawn path: bounded, as everything a long stream holds
+
+
+def _trail_points(text: str) -> int:
+    """``--trail N``: a whole number of frames, 0 to MAX_TRAIL_POINTS."""
+    try:
+        points = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of frames, got {text!r}") from None
+    if not 0 <= points <= MAX_TRAIL_POINTS:
+        raise argparse.ArgumentTypeError(f"expected 0 (no paths) to {MAX_TRAIL_POINTS} frames, got {points}")
+    return points
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -67,6 +80,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="also write a video with boxes and ids; the extension picks the codec: .webm VP8 (plays in "
                    "every browser; the default, next to the results), .mp4 H.264 (where this OpenCV can encode "
                    "it), .mkv VP8, .avi MJPG")
+    p.add_argument("--trail", type=_trail_points, default=TRAIL_POINTS, metavar="N",
+                   help=f"in --save-video, draw each track's path (its feet) over its last N frames (default "
+                   f"{TRAIL_POINTS}; 0: no paths)")
     p.add_argument("--save-json", nargs="?", const=AUTO, default=None, metavar="OUT.jsonl",
                    help="also write a JSON line per frame tracked, frames without tracks included: frame_index and "
                    "tracks (track_id, box x1,y1,x2,y2, score, state: the service's result fields); default path: "
@@ -219,7 +235,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
         signal.signal(signal.SIGTERM, _stop)  # SIGTERM (docker stop, systemd, kill) stops as Ctrl-C does
     try:
         summary = track_source(engine, source, output, options, video, progress=not args.quiet,
-                               stop_on_interrupt=True, save_json=json_lines)
+                               stop_on_interrupt=True, save_json=json_lines, trail_points=args.trail)
     finally:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, previous)

@@ -19,6 +19,7 @@ from media_server import MediaServer
 import gsdt_core
 import gsdt_core.offline
 from gsdt_core.counting import CounterKind, CounterSpec
+from gsdt_core.drawing import draw_tracks
 from gsdt_core.io.mot import read_mot_rows
 from gsdt_core.io.sources import MotSequenceSource
 from gsdt_core.offline import TrackedFrame
@@ -118,9 +119,29 @@ def test_counters_count_and_plot_draws_them(engine: Engine) -> None:
     record = frames[-1].to_dict()
     assert record["counts"] == [{"name": "west", "kind": "line", "entered": frames[-1].result.counts[0].entered,
                                  "exited": frames[-1].result.counts[0].exited, "inside": None}]
-    drawn, plain = frames[0].plot(), gsdt_core.offline.draw_tracks(frames[0].image, frames[0].result)
+    drawn, plain = frames[0].plot(), draw_tracks(frames[0].image, frames[0].result)
     column = drawn[:, 159:162]
     assert (column != plain[:, 159:162]).any(axis=2).mean() > 0.8  # the line, drawn down the frame
+
+
+def test_plot_draws_each_tracks_recent_path_and_stream_tracker_frames_too(engine: Engine) -> None:
+    line = CounterSpec("west", CounterKind.LINE, ((160.0, 0.0), (160.0, 479.0)))
+    with gsdt_core.track(SAMPLE, engine=engine) as stream:
+        frames = list(stream)
+    late = frames[20]
+    assert late.trails and set(late.trails) == {t.track_id for t in late.tracks}
+    long = max(late.trails.values(), key=len)
+    assert 2 <= len(long) <= 30
+    track = next(t for t in late.tracks if late.trails[t.track_id] == long)
+    assert long[-1] == ((track.box[0] + track.box[2]) / 2, track.box[3])  # the feet, newest last
+    with_paths, without = late.plot(), late.plot(trails=False)
+    np.testing.assert_array_equal(without, draw_tracks(late.image, late.result))
+    assert (with_paths != without).any()
+    tracker = gsdt_core.stream_tracker(engine=engine, fps=25, counters=[line])
+    pushed = [tracker.update(f.image) for f in frames[:21]]
+    assert pushed[-1].trails == late.trails  # the same stream, the same paths
+    assert pushed[-1].counters == (line,)  # and its counting line, which plot draws
+    assert (pushed[-1].plot()[:, 159:162] != with_paths[:, 159:162]).any()
 
 
 @pytest.mark.parametrize(("kwargs", "error", "match"), [

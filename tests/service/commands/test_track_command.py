@@ -188,6 +188,35 @@ def test_save_video_writes_browser_playable_webm_next_to_the_results(weights: Pa
     assert _read_video(named) == (len(sequence_files(TUD)), "MJPG")
 
 
+def _video_frames(path: Path) -> list[np.ndarray]:
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    while (read := capture.read())[0]:
+        frames.append(read[1])
+    capture.release()
+    return frames
+
+
+def test_save_video_draws_each_tracks_path_unless_trail_0(weights: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    videos = {}
+    for trail in ("30", "0"):
+        videos[trail] = tmp_path / f"trail{trail}.avi"  # Motion JPEG: the same frame encodes to the same bytes
+        assert main(["track", str(TUD), "-o", str(tmp_path / f"trail{trail}.txt"), "--weights", str(weights),
+                     "--quiet", "--save-video", str(videos[trail]), "--trail", trail]) == 0
+    assert (tmp_path / "trail30.txt").read_text() == (tmp_path / "trail0.txt").read_text()  # the same tracks
+    with_paths, without = _video_frames(videos["30"]), _video_frames(videos["0"])
+    assert len(with_paths) == len(without) == len(sequence_files(TUD))
+    np.testing.assert_array_equal(with_paths[0], without[0])  # one point a track: no path yet
+    assert (with_paths[-1] != without[-1]).any()
+    for bad in ("-1", "1001", "ten"):
+        with pytest.raises(SystemExit):
+            main(["track", str(TUD), "--trail", bad])
+    err = capsys.readouterr().err
+    assert "expected 0 (no paths) to 1000 frames, got -1" in err and "got 1001" in err
+    assert "expected a whole number of frames, got 'ten'" in err
+
+
 def test_a_video_codec_this_build_cannot_write_is_refused_before_the_model(tmp_path: Path) -> None:
     if probe_codec(".mp4")[0]:
         pytest.skip("this OpenCV build writes H.264 into .mp4")
