@@ -47,6 +47,9 @@ class AugmentSettings:
         scale_limits: the scale never leaves this range (guards against tiny or huge boxes in the data).
         person_crop_prob: probability that the crop is placed to contain a random person's centre.
         flip_prob: horizontal flip.
+        aspect_range: the horizontal scale is the vertical one times a factor drawn log-uniformly in this range
+            (people drawn wider or narrower, as cameras that look down on them or lenses that stretch them show
+            them); heights keep ``median_height_range``. ``(1, 1)``: the aspect ratio as recorded.
         colour_prob, brightness, contrast, saturation, hue: colour jitter; factors drawn in ``1 +- value``, hue
             shift in ``+- hue`` of a full turn.
         blur_prob, blur_sigma: Gaussian blur with sigma drawn in the range (output pixels).
@@ -67,6 +70,7 @@ class AugmentSettings:
     scale_limits: tuple[float, float] = (0.05, 4.0)
     person_crop_prob: float = 0.8
     flip_prob: float = 0.5
+    aspect_range: tuple[float, float] = (1.0, 1.0)
     colour_prob: float = 0.8
     brightness: float = 0.3
     contrast: float = 0.3
@@ -91,6 +95,8 @@ class AugmentSettings:
         lo, hi = self.median_height_range
         if not 0 < lo <= hi:
             raise ValueError(f"median_height_range must satisfy 0 < low <= high, got {self.median_height_range}")
+        if not 0 < self.aspect_range[0] <= self.aspect_range[1]:
+            raise ValueError(f"aspect_range must satisfy 0 < low <= high, got {self.aspect_range}")
         if not 0 <= self.paste_count[0] <= self.paste_count[1]:
             raise ValueError(f"paste_count must satisfy 0 <= low <= high, got {self.paste_count}")
         if not 0 < self.paste_height_range[0] <= self.paste_height_range[1]:
@@ -104,19 +110,25 @@ class AugmentSettings:
 
 @dataclass(frozen=True)
 class AffinePlan:
-    """The geometric map of one pair: ``x_out = scale * x + tx`` (then ``x_out -> W_out - x_out`` if flipped),
-    ``y_out = scale * y + ty``, from full-resolution image pixels to an output of ``out_size = (W, H)``."""
+    """The geometric map of one pair: ``x_out = scale * aspect * x + tx`` (then ``x_out -> W_out - x_out`` if
+    flipped), ``y_out = scale * y + ty``, from full-resolution image pixels to an output of ``out_size = (W, H)``."""
 
     scale: float
     tx: float
     ty: float
     flip: bool
     out_size: tuple[int, int]
+    aspect: float = 1.0
+
+    @property
+    def min_scale(self) -> float:
+        """The smaller of the two axes' scales (what the decode may reduce to)."""
+        return self.scale * min(self.aspect, 1.0)
 
     def matrix(self, pixel_scale: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
         """``[2, 3] float64`` for an image whose pixels are ``pixel_scale = (qx, qy)`` times the full-res ones."""
         qx, qy = pixel_scale
-        sx, sy = self.scale / qx, self.scale / qy
+        sx, sy = self.scale * self.aspect / qx, self.scale / qy
         if self.flip:
             return np.array([[-sx, 0.0, self.out_size[0] - self.tx], [0.0, sy, self.ty]])
         return np.array([[sx, 0.0, self.tx], [0.0, sy, self.ty]])
@@ -233,19 +245,21 @@ class PairAugmenter:
             scale = fit * rng.uniform(*s.no_people_scale_range)
         scale = float(np.clip(scale, *s.scale_limits))
         flip = bool(rng.random() < s.flip_prob)
-        sw, sh = scale * img_w, scale * img_h
+        lo_a, hi_a = s.aspect_range
+        aspect = math.exp(rng.uniform(math.log(lo_a), math.log(hi_a))) if hi_a > lo_a else lo_a
+        sw, sh = scale * aspect * img_w, scale * img_h
         # Crop origin (ox, oy) in the scaled image: inside it when it is larger than the output, otherwise the
         # whole image lies somewhere inside the output (padding around it).
         x_range = (0.0, sw - out_w) if sw >= out_w else (sw - out_w, 0.0)
         y_range = (0.0, sh - out_h) if sh >= out_h else (sh - out_h, 0.0)
         if len(cur_boxes) and rng.random() < s.person_crop_prob:
             b = cur_boxes[rng.integers(len(cur_boxes))]
-            cx, cy = scale * (b[0] + b[2]) / 2, scale * (b[1] + b[3]) / 2
+            cx, cy = scale * aspect * (b[0] + b[2]) / 2, scale * (b[1] + b[3]) / 2
             x_range = self._intersect(x_range, (cx - out_w, cx))
             y_range = self._intersect(y_range, (cy - out_h, cy))
         ox = rng.uniform(*x_range) if x_range[1] > x_range[0] else x_range[0]
         oy = rng.uniform(*y_range) if y_range[1] > y_range[0] else y_range[0]
-        return AffinePlan(scale, -ox, -oy, flip, out_size)
+        return AffinePlan(scale, -ox, -oy, flip, out_size, aspect)
 
     @staticmethod
     def _intersect(a: tuple[float, float], b: tuple[float, float]) -> tuple[float, float]:
@@ -284,7 +298,7 @@ class PairAugmenter:
             full_size = cur_rec.image_size
             cur_boxes_full = cur_rec.boxes
         plan = self.plan(cur_boxes_full, full_size, out_size, rng)
-        reduction = 1 if preloaded is not None else self._reduction(plan.scale)
+        reduction = 1 if preloaded is not None else self._reduction(plan.min_scale)
         out: dict[str, np.ndarray] = {}
         cur = preloaded if preloaded is not None else load_frame(cur_rec, source.id_offset, reduction, self.cache)
         prev = cur if prev_rec is cur_rec else load_frame(prev_rec, source.id_offset, reduction, self.cache)

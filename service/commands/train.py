@@ -41,6 +41,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--person-height", default="40-150", metavar="LOW-HIGH",
                    help="pixels: each training input is scaled so that its median person is log-uniformly this "
                    "tall (default 40-150)")
+    p.add_argument("--aspect", default="1-1", metavar="LOW-HIGH",
+                   help="each training input's horizontal scale is its vertical one times a factor drawn "
+                   "log-uniformly in this range, people drawn wider or narrower (e.g. 0.8-1.25; default 1-1: none)")
     p.add_argument("--paste", type=float, default=0.0,
                    help="probability of copy-pasting 1-4 shrunk copies (16-64 px tall) of a pair's people into "
                    "both frames (default 0)")
@@ -100,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
     crop = parse_wxh(args.crop, "--crop", "384x384")
     dataset = build_dataset(sources, crop, args.seed, AugmentSettings(
         output_size=crop, mosaic_prob=args.mosaic, paste_prob=args.paste,
-        median_height_range=_height_range(args.person_height)))
+        median_height_range=_range(args.person_height, "--person-height", "in pixels such as 40-150"),
+        aspect_range=_range(args.aspect, "--aspect", "factors such as 0.8-1.25")))
     settings = TrainSettings(
         epochs=args.epochs, lr=args.lr, lr_steps=tuple(int(v) for v in args.lr_steps.split(",") if v),
         optimizer=args.optimizer, weight_decay=args.weight_decay, batch_size=args.batch_size,
@@ -128,11 +132,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _height_range(text: str) -> tuple[float, float]:
+def _range(text: str, flag: str, example: str) -> tuple[float, float]:
+    """``LOW-HIGH`` of ``flag`` as two positive numbers, LOW <= HIGH."""
     try:
         low, high = (float(v) for v in text.split("-"))
     except ValueError:
-        raise ValueError(f"--person-height: expected LOW-HIGH in pixels such as 40-150, got {text!r}") from None
+        raise ValueError(f"{flag}: expected LOW-HIGH, {example}, got {text!r}") from None
     if not 0 < low <= high:
-        raise ValueError(f"--person-height: expected 0 < LOW <= HIGH, got {text!r}")
+        raise ValueError(f"{flag}: expected 0 < LOW <= HIGH, got {text!r}")
     return (low, high)

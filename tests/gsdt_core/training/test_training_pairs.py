@@ -65,6 +65,43 @@ def test_pair_frames_and_boxes_stay_in_sync(painted_sequence: Path) -> None:
     assert 0 < flips < 4 * len(ds)  # both orientations were drawn
 
 
+def test_aspect_jitter_draws_people_wider_or_narrower_with_boxes_in_sync(painted_sequence: Path) -> None:
+    ds = PairDataset(
+        MOTDataset([painted_sequence]),
+        PairAugmenter(AugmentSettings(output_size=(320, 288), aspect_range=(0.7, 1.4), **GEOMETRY_ONLY)),
+        NO_NOISE,
+        seed=5,
+    )
+    recorded = 60 / 160  # the painted boxes' width / height (the fixture's)
+    factors = []
+    for epoch in range(4):
+        ds.set_epoch(epoch)
+        for item in range(len(ds)):
+            pair = ds[item]
+            _assert_box_is_painted(pair.image, pair.boxes[0])
+            _assert_box_is_painted(pair.prev_image, pair.prev_boxes[0])
+            inside = [bool(b[0] > 0.5 and b[1] > 0.5 and b[2] < 319.5 and b[3] < 287.5)  # not cut by the crop
+                      for b in (pair.boxes[0], pair.prev_boxes[0])]
+            if not all(inside):
+                continue
+            (x1, y1, x2, y2), (px1, py1, px2, py2) = pair.boxes[0], pair.prev_boxes[0]
+            assert 40 - 1e-3 <= y2 - y1 <= 150 + 1e-3  # heights as without the jitter
+            factors.append(float((x2 - x1) / (y2 - y1)) / recorded)
+            assert abs(float((px2 - px1) / (py2 - py1)) / recorded - factors[-1]) < 1e-4  # both frames, one map
+    assert len(factors) >= 8
+    assert min(factors) >= 0.7 - 1e-4 and max(factors) <= 1.4 + 1e-4
+    assert min(factors) < 0.9 and max(factors) > 1.1  # drawn across the range, not fixed
+    plain = PairAugmenter(AugmentSettings(output_size=(320, 288), **GEOMETRY_ONLY))
+    box = np.array([[200.0, 100.0, 260.0, 260.0]])
+    for seed in range(5):  # the default keeps the recorded aspect ratio
+        plan = plain.plan(box, (640, 480), (320, 288), np.random.default_rng(seed))
+        out = plan.apply_boxes(box)[0]
+        assert plan.aspect == 1.0
+        assert abs(float((out[2] - out[0]) / (out[3] - out[1])) - recorded) < 1e-6
+    with pytest.raises(ValueError, match="aspect_range must satisfy 0 < low <= high"):
+        AugmentSettings(aspect_range=(1.2, 0.8))
+
+
 def test_mosaic_tiles_keep_their_own_tracklets(painted_sequence: Path) -> None:
     ds = PairDataset(
         MOTDataset([painted_sequence]),
