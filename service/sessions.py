@@ -102,6 +102,12 @@ class Session:
         done, self.progress = self.progress, asyncio.Event()
         done.set()
 
+    def close(self) -> None:
+        """The session is gone from this replica (deleted, expired, moved or shut down): its REST frames waiting
+        for their turn wake now, to be answered 404, instead of at the end of their wait."""
+        self.status = SessionStatus.CLOSED
+        self._signal()
+
     def advanced(self, frame_index: int) -> None:
         """Record that frame ``frame_index`` is the last processed, waking the frames waiting for their turn."""
         self.last_index = frame_index
@@ -278,7 +284,7 @@ class SessionManager:
         gone = [s for s in self._sessions.values() if self._expired(s, now)]
         for session in gone:
             del self._sessions[session.session_id]
-            session.status = SessionStatus.CLOSED
+            session.close()
         return gone
 
     def _report(self, evicted: list[Session]) -> None:
@@ -342,7 +348,7 @@ class SessionManager:
             session = self._sessions.get(session_id)
             if session is not None and self._expired(session, now):
                 del self._sessions[session_id]
-                session.status = SessionStatus.CLOSED
+                session.close()
                 evicted.append(session)
                 session = None
         self._report(evicted)
@@ -377,7 +383,7 @@ class SessionManager:
         with self._lock:
             if self._sessions.get(session.session_id) is session:
                 del self._sessions[session.session_id]
-        session.status = SessionStatus.CLOSED
+        session.close()
 
     # -- with the store ---------------------------------------------------------------------------------
 
@@ -535,7 +541,7 @@ class SessionManager:
         with self._lock:
             local = self._sessions.pop(session_id, None)
         if local is not None:
-            local.status = SessionStatus.CLOSED
+            local.close()
         store = self.store
         if store is None:
             if local is None:
@@ -586,4 +592,4 @@ class SessionManager:
             sessions = list(self._sessions.values())
             self._sessions.clear()
         for session in sessions:
-            session.status = SessionStatus.CLOSED
+            session.close()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections.abc import Iterator
 
 import cv2
 import httpx
@@ -172,6 +173,41 @@ def test_a_frame_that_comes_before_its_predecessor_waits_for_it(
     got = [FrameResponse.model_validate_json(answers[i].content) for i in (1, 2)]
     assert [g.frame_index for g in got] == [1, 2]
     assert_same_run(got, expected)
+
+
+def test_deleting_a_session_answers_its_frames_waiting_for_their_turn_at_once(
+    server: LiveServer, tud_jpegs: list[bytes]
+) -> None:
+    # Frame 1's upload stalls half-way (so a request of the session stays in flight) while frame 3 waits for its
+    # turn. DELETE must answer frame 3 (404) at once, not when its wait ends (10 s) or frame 1 goes on.
+    sid = _session(server.url)
+    url = f"{server.url}/v1/sessions/{sid}/frames"
+    release = threading.Event()
+    answers: dict[int, httpx.Response] = {}
+
+    def stalled_upload() -> Iterator[bytes]:
+        yield tud_jpegs[0][:1000]
+        release.wait(60)
+        yield tud_jpegs[0][1000:]
+
+    def post_first() -> None:
+        with httpx.Client(timeout=60) as http:
+            answers[1] = http.post(url, params={"frame_index": 1}, content=stalled_upload(), headers=JPEG)
+
+    first = threading.Thread(target=post_first)
+    first.start()
+    third = threading.Thread(target=_post_indexed, args=(url, tud_jpegs, 3, answers))
+    third.start()
+    time.sleep(0.5)  # frame 3 is in and waiting for frames 1 and 2
+    assert httpx.delete(f"{server.url}/v1/sessions/{sid}").status_code == 204
+    third.join(5.0)  # well before its 10 s limit: woken by the DELETE, not by frame 1, which is still stalled
+    answered_while_stalled = 3 in answers
+    release.set()
+    first.join(30)
+    third.join(30)
+    assert answered_while_stalled, "frame 3 was not answered within 5 s of the DELETE"
+    assert answers[3].status_code == 404 and answers[3].json()["error"] == "session_not_found", answers[3].text
+    assert answers[1].status_code == 404, answers[1].text
 
 
 def test_pipelined_rest_frames_with_their_index_track_as_in_process(
