@@ -9,6 +9,7 @@ second, with exit code 2. Without ``-o`` the results go to a new run folder ``ru
 from __future__ import annotations
 
 import argparse
+import shutil
 import signal
 import sys
 import tempfile
@@ -25,7 +26,9 @@ from service.commands.thresholds import add_threshold_flags, threshold_options
 
 if TYPE_CHECKING:
     from gsdt_core.counting import CounterSpec
+    from gsdt_core.evaluation.report import EvalReport
     from gsdt_core.io.sources import FrameSource
+    from gsdt_core.pipeline import Engine
 
 AUTO = "auto"
 MAX_TRAIL_POINTS = 1000  # a track's drawn path: bounded, as everything a long stream holds
@@ -49,8 +52,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Track SOURCE and write MOTChallenge rows frame,id,left,top,width,height,score,-1,-1,-1. "
         "Ctrl-C stops cleanly: the files hold every frame tracked so far.",
     )
-    p.add_argument("source", help="video file, folder of images, MOT sequence folder (seqinfo.ini + img1/), "
-                   "stream URL (rtsp://, rtsps://, rtmp://, http://, https://) or camera index (0, 1, ...)")
+    p.add_argument("source", nargs="+", help="video file, folder of images, MOT sequence folder (seqinfo.ini + "
+                   "img1/), stream URL (rtsp://, rtsps://, rtmp://, http://, https://) or camera index (0, 1, ...); "
+                   "several files, folders or sequences (recordings/*.mp4) are tracked one after another with the "
+                   "model loaded once, each into PROJECT/NAME[N]/<its name>.txt")
     p.add_argument("-o", "--output", type=Path, default=None,
                    help="MOT result file to write (default: PROJECT/NAME[N]/<source name>.txt, a new folder)")
     p.add_argument("--project", type=Path, default=Path("runs/track"),
@@ -158,29 +163,41 @@ def _also_written(flag: str | None, results: Path, suffix: str, what: str, exist
     return path
 
 
+def _ground_truth(args: argparse.Namespace, source: str) -> Path | None:
+    """What ``--eval`` scores ``source`` against (None without it), and the checks of the flags that depend on
+    the source's kind; raises ValueError / FileNotFoundError, before anything is opened."""
+    from gsdt_core.io.sources import SourceKind, source_kind
+
+    kind = source_kind(source)
+    gt: Path | None = None
+    if args.eval is not None:
+        if args.eval == AUTO and kind is not SourceKind.MOT_SEQUENCE:
+            raise ValueError(f"--eval without GT needs a MOT sequence folder (SOURCE/gt/gt.txt); {source} is a "
+                             f"{kind.value}: give the ground truth, --eval GT")
+        gt = Path(source) / "gt" / "gt.txt" if args.eval == AUTO else Path(args.eval)
+        if not gt.is_file():
+            raise FileNotFoundError(f"--eval: expected a ground-truth file at {gt}, found none")
+    if args.vid_stride > 1 and kind.live:
+        raise ValueError(f"--vid-stride is for files, folders and sequences; {source} is a {kind.value}, whose "
+                         "frames come as they are made: --realtime tracks the newest of them instead")
+    if args.realtime and not kind.live:
+        raise ValueError(f"--realtime is for streams and cameras; {source} is a {kind.value}, whose frames are "
+                         "all tracked")
+    return gt
+
+
 def run(args: argparse.Namespace) -> int:
-    from gsdt_core.io.sources import SourceKind, StridedSource, open_source, source_kind
+    from gsdt_core.io.sources import StridedSource, open_source
     from gsdt_core.io.video import check_video_output
     from service.commands.info import parse_input_size
 
     chosen = parse_input_size(args.input_size) if args.input_size else None
     size = chosen if isinstance(chosen, tuple) else None  # None: auto, each stream's own (the default)
     counters = counters_from_args(args)  # a --line / --zone that does not hold is refused before the source opens
-    kind = source_kind(args.source)
-    gt: Path | None = None
-    if args.eval is not None:
-        if args.eval == AUTO and kind is not SourceKind.MOT_SEQUENCE:
-            raise ValueError(f"--eval without GT needs a MOT sequence folder (SOURCE/gt/gt.txt); {args.source} is a "
-                             f"{kind.value}: give the ground truth, --eval GT")
-        gt = Path(args.source) / "gt" / "gt.txt" if args.eval == AUTO else Path(args.eval)
-        if not gt.is_file():
-            raise FileNotFoundError(f"--eval: expected a ground-truth file at {gt}, found none")
-    if args.vid_stride > 1 and kind.live:
-        raise ValueError(f"--vid-stride is for files, folders and sequences; {args.source} is a {kind.value}, whose "
-                         "frames come as they are made: --realtime tracks the newest of them instead")
-    if args.realtime and not kind.live:
-        raise ValueError(f"--realtime is for streams and cameras; {args.source} is a {kind.value}, whose frames are "
-                         "all tracked")
+    if len(args.source) > 1:
+        return _run_many(args, size, counters)
+    source_arg: str = args.source[0]
+    gt = _ground_truth(args, source_arg)
     if args.output is not None:
         _refuse_existing(args.output, "the result file", args.exist_ok)
     if args.save_json not in (None, AUTO):
@@ -191,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
     elif args.save_video == AUTO:
         check_video_output(f"video{DEFAULT_VIDEO_EXTENSION}")
 
-    with open_source(args.source, open_timeout_s=args.timeout, read_timeout_s=args.timeout,
+    with open_source(source_arg, open_timeout_s=args.timeout, read_timeout_s=args.timeout,
                      latest_only=args.realtime) as opened:
         source = StridedSource(opened, args.vid_stride) if args.vid_stride > 1 else opened
         if args.output is not None:
@@ -203,30 +220,108 @@ def run(args: argparse.Namespace) -> int:
         return _track(args, source, output, video, gt, size, json_lines, counters)
 
 
+def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: tuple[CounterSpec, ...]) -> int:
+    """Several files, folders or sequences, one after another into one new run folder with the model loaded
+    once: each source's rows (and video, JSON lines) under its own name, each scored where ``--eval`` is given,
+    and all of them together when there is more than one. Every source is opened and checked (and the names
+    told apart) before the model loads; Ctrl-C stops the run, the sources tracked so far kept whole."""
+    from gsdt_core.io.sources import StridedSource, open_source, source_kind
+    from gsdt_core.io.video import check_video_output
+
+    sources: list[str] = args.source
+    for flag, value in (("-o", args.output), ("--save-video PATH", args.save_video), ("--save-json PATH",
+                                                                                    args.save_json)):
+        if value is not None and value != AUTO:
+            raise ValueError(f"{flag} names one file, and {len(sources)} sources were given: leave it out, and each "
+                             "source's file goes into the run folder under its own name (--project, --name)")
+    if args.eval not in (None, AUTO):
+        raise ValueError(f"--eval GT names one ground truth, and {len(sources)} sources were given: --eval alone "
+                         "scores each MOT sequence against its own gt/gt.txt")
+    live = [s for s in sources if source_kind(s).live]
+    if live:
+        raise ValueError(f"several sources are tracked one after another, and a stream or camera has no end to "
+                         f"wait for ({live[0]} is a {source_kind(live[0]).value}): track it on its own")
+    if args.save_video == AUTO:
+        check_video_output(f"video{DEFAULT_VIDEO_EXTENSION}")
+    truths = [_ground_truth(args, s) for s in sources]
+    names: dict[str, str] = {}
+    for source in sources:  # each opened (its first frame read) and closed: a bad one fails before the model
+        with open_source(source, open_timeout_s=args.timeout, read_timeout_s=args.timeout) as opened:
+            if opened.name in names:
+                raise ValueError(f"{names[opened.name]} and {source} would both write {opened.name}.txt: track "
+                                 "them in separate runs (--name)")
+            names[opened.name] = source
+    run_dir = next_run_dir(args.project, args.name)
+    engine, model = _load(args, size)
+    print(f"gsdt track: {model}; {len(sources)} sources -> {run_dir}", file=sys.stderr)
+    for k, (source, gt) in enumerate(zip(sources, truths, strict=True), start=1):
+        with open_source(source, open_timeout_s=args.timeout, read_timeout_s=args.timeout) as opened:
+            print(f"gsdt track: [{k}/{len(sources)}] {source}", file=sys.stderr)
+            frames = StridedSource(opened, args.vid_stride) if args.vid_stride > 1 else opened
+            output = run_dir / f"{opened.name}.txt"
+            video = _also_written(args.save_video, output, DEFAULT_VIDEO_EXTENSION, "the video", args.exist_ok)
+            json_lines = _also_written(args.save_json, output, ".jsonl", "the JSON lines file", args.exist_ok)
+            code = _track(args, frames, output, video, gt, size, json_lines, counters, engine=engine)
+        if code != 0:
+            print(f"gsdt track: stopped at source {k} of {len(sources)}; the results of those before it are whole "
+                  f"in {run_dir}", file=sys.stderr)
+            return code
+    if args.eval is not None:
+        print(f"gsdt track: all {len(sources)} sequences together:")
+        print(_evaluate_together([(name, Path(source)) for name, source in names.items()], run_dir,
+                                 args.vid_stride).format_table())
+    return 0
+
+
+def _evaluate_together(sequences: list[tuple[str, Path]], run_dir: Path, stride: int) -> EvalReport:
+    """TrackEval over every ``(name, MOT sequence folder)`` of a run at once (its rows ``run_dir/<name>.txt``):
+    the per-sequence table and the combined row, each sequence scored on the frames tracked (``--vid-stride``)."""
+    from gsdt_core.evaluation import evaluate
+
+    with tempfile.TemporaryDirectory() as folder:
+        for name, sequence in sequences:
+            (Path(folder) / name / "gt").mkdir(parents=True)
+            shutil.copy(sequence / "seqinfo.ini", Path(folder) / name / "seqinfo.ini")
+            gt = sequence / "gt" / "gt.txt"
+            if stride > 1:
+                strided_ground_truth(gt, stride, Path(folder) / name / "gt")
+            else:
+                shutil.copy(gt, Path(folder) / name / "gt" / "gt.txt")
+        return evaluate(folder, run_dir)
+
+
+def _load(args: argparse.Namespace, size: tuple[int, int] | None) -> tuple[Engine, str]:
+    """The model, loaded as ``gsdt_core.track`` loads it (the fused or int8 network built and oneDNN's primitives
+    created on throwaway streams before the first frame, as the service does at start-up, so that frames/s is the
+    tracking rate and not the start-up), and the line that says what it is."""
+    from gsdt_core.python_api import load_engine
+    from gsdt_core.sizes import AUTO_SIZE
+
+    start = time.perf_counter()
+    engine = load_engine(args.weights, device=args.device, precision=args.precision, input_size=size or AUTO_SIZE,
+                         calibration=args.calibration)
+    return engine, (f"model {engine.weights_description}; input {engine.config.input_width}x"
+                    f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device} "
+                    f"(ready in {time.perf_counter() - start:.1f} s)")
+
+
 def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: Path | None, gt: Path | None,
            size: tuple[int, int] | None, json_lines: Path | None = None,
-           counters: tuple[CounterSpec, ...] = ()) -> int:
-    """Load the model, track ``source`` into ``output`` (and ``video``, ``json_lines``) counting on ``counters``,
-    print where, score against ``gt``.
+           counters: tuple[CounterSpec, ...] = (), engine: Engine | None = None) -> int:
+    """Track ``source`` into ``output`` (and ``video``, ``json_lines``) counting on ``counters``, print where,
+    score against ``gt``; with the model ``engine``, or loaded here (``size``: its fixed input, None: auto).
 
     Returns the exit code: 0, or 130 when Ctrl-C stopped a source that has an end (a live one ends so)."""
     from gsdt_core.io.sources import LiveSource, tracked_fps
     from gsdt_core.offline import track_source
     from gsdt_core.pipeline import StreamOptions
-    from gsdt_core.python_api import load_engine
-    from gsdt_core.sizes import AUTO_SIZE
 
-    start = time.perf_counter()
-    # loaded as gsdt_core.track loads it: the fused (or int8) network built and oneDNN's primitives created on
-    # throwaway streams before the first frame, as the service does at start-up, so that frames/s is the
-    # tracking rate and not the start-up
-    engine = load_engine(args.weights, device=args.device, precision=args.precision, input_size=size or AUTO_SIZE,
-                         calibration=args.calibration)
-    ready_s = time.perf_counter() - start
     live = source.live
-    print(f"gsdt track: model {engine.weights_description}; input {engine.config.input_width}x"
-          f"{engine.config.input_height}, precision {engine.precision_mode}, device {engine.device} (ready in "
-          f"{ready_s:.1f} s); source {source!r}{' (live: Ctrl-C stops)' if live else ''}", file=sys.stderr)
+    described = f"source {source!r}{' (live: Ctrl-C stops)' if live else ''}"
+    if engine is None:
+        engine, model = _load(args, size)
+        described = f"{model}; {described}"
+    print(f"gsdt track: {described}", file=sys.stderr)
     stride = args.vid_stride
     options = StreamOptions(fps=tracked_fps(source, args.fps), layer=args.layer, **threshold_options(args),
                             counters=counters)

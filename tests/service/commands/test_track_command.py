@@ -217,6 +217,47 @@ def test_save_video_draws_each_tracks_path_unless_trail_0(weights: Path, tmp_pat
     assert "expected a whole number of frames, got 'ten'" in err
 
 
+def test_several_sequences_are_tracked_in_one_run_each_as_alone_and_scored_together(
+        weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from gsdt_core.training.subsequence import make_subsequence
+
+    second = make_subsequence(SAMPLE, 5, 24, tmp_path / "data", shrink=0.5)  # a real sequence of its own, with gt
+    runs = tmp_path / "runs"
+    assert main(["track", str(SAMPLE), str(second), "--weights", str(weights), "--project", str(runs), "--eval",
+                 "--save-json", "--quiet"]) == 0
+    captured = capsys.readouterr()
+    run_dir = runs / "exp"
+    for sequence in (SAMPLE, second):  # each source's files under its own name: the rows of a run of it alone
+        alone = tmp_path / f"{sequence.name}.txt"
+        assert main(["track", str(sequence), "--weights", str(weights), "-o", str(alone), "--quiet"]) == 0
+        assert (run_dir / f"{sequence.name}.txt").read_text() == alone.read_text() != ""
+        assert (run_dir / f"{sequence.name}.jsonl").is_file()
+    assert "[1/2]" in captured.err and "[2/2]" in captured.err and "2 sources ->" in captured.err
+    assert captured.err.count("ready in") == 1  # the model loaded once
+    together = captured.out.split("all 2 sequences together:")[1]
+    assert SAMPLE.name in together and second.name in together and "COMBINED" in together
+
+
+@pytest.mark.parametrize(("extra", "expected"), [
+    (["-o", "x.txt"], "-o names one file, and 2 sources were given"),
+    (["--save-video", "x.webm"], "--save-video PATH names one file"),
+    (["--eval", "gt.txt"], "--eval GT names one ground truth"),
+    (["--second", "rtsp://127.0.0.1:9/cam"], "rtsp://127.0.0.1:9/cam is a stream): track it on its own"),
+    (["--second", str(SAMPLE)], f"{SAMPLE} and {SAMPLE} would both write {SAMPLE.name}.txt"),
+    (["--second", "/nonexistent/clip.mp4"], "/nonexistent/clip.mp4"),
+])
+def test_several_sources_are_refused_before_the_model_where_they_cannot_all_be_tracked(
+        extra: list[str], expected: str, tmp_path: Path) -> None:
+    second = str(TUD)
+    if extra[0] == "--second":
+        second, extra = extra[1], extra[2:]
+    done = _gsdt("track", str(SAMPLE), second, *extra, "--project", str(tmp_path / "runs"),
+                 "--weights", str(tmp_path / "no-such-checkpoint.pt"), cwd=tmp_path)
+    assert done.returncode == 2, done.stderr
+    assert expected in done.stderr and "no-such-checkpoint" not in done.stderr, done.stderr
+    assert not (tmp_path / "runs").exists()
+
+
 def test_a_video_codec_this_build_cannot_write_is_refused_before_the_model(tmp_path: Path) -> None:
     if probe_codec(".mp4")[0]:
         pytest.skip("this OpenCV build writes H.264 into .mp4")
