@@ -40,10 +40,27 @@ class TrackingSummary:
     input_size: tuple[int, int] | None = None
     input_size_chosen_at: int | None = None
     counts: tuple[CounterTotals, ...] = ()  # each counter's totals after the last frame
+    # milliseconds a frame, the mean over the frames tracked: the step's stages (STEP_STAGES, as the step
+    # timed them) and "step", the whole step
+    stage_ms: dict[str, float] = field(default_factory=dict)
 
     @property
     def fps(self) -> float:
         return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def other_ms(self) -> float:
+        """Milliseconds a frame outside the step: waiting for the source's frames (reading, decoding), writing
+        the rows, JSON lines and video, the progress bar."""
+        if not self.frames or "step" not in self.stage_ms:
+            return 0.0
+        return max(self.seconds * 1e3 / self.frames - self.stage_ms["step"], 0.0)
+
+
+# the stages of Engine.step's timings that track_source averages, in the order they run, and their names
+STEP_STAGES = {"letterbox": "letterbox", "backbone": "backbone", "size_probe": "size probe",
+               "graph_gnn": "graph + GNN", "heads": "heads", "decode": "copy", "association": "association",
+               "node_cache": "node cache"}
 
 
 class Progress:
@@ -221,6 +238,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
     video = AnnotatedVideoWriter(save_video, options.fps) if save_video is not None else None
     json_lines = JsonlResultWriter(save_json) if save_json is not None else None
     ids: set[int] = set()
+    stage_sums = dict.fromkeys([*STEP_STAGES, "step"], 0.0)
     interrupted = False
     chosen_at: int | None = None
     start = time.perf_counter()
@@ -232,6 +250,9 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                 decided = state.sizer is not None and state.sizer.decided
                 for frame in frames:  # each frame stepped as it comes
                     frame_index, result = frame.frame_index, frame.result
+                    for stage in STEP_STAGES:
+                        stage_sums[stage] += result.timings_ms.get(stage, 0.0)
+                    stage_sums["step"] += result.timings_ms.get("total", 0.0)
                     if state.sizer is not None and state.sizer.decided and not decided:
                         chosen_at = frame_index
                     decided = state.sizer is not None and state.sizer.decided
@@ -267,4 +288,5 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
             json_lines.close()
     return TrackingSummary(frames=bar.frames, rows=rows, seconds=time.perf_counter() - start, unique_ids=len(ids),
                            interrupted=interrupted, input_size=engine.input_size_of(state),
-                           input_size_chosen_at=chosen_at, counts=tuple(state.counters.totals()))
+                           input_size_chosen_at=chosen_at, counts=tuple(state.counters.totals()),
+                           stage_ms={k: v / bar.frames for k, v in stage_sums.items()} if bar.frames else {})

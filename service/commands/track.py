@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from gsdt_core.counting import CounterSpec
     from gsdt_core.evaluation.report import EvalReport
     from gsdt_core.io.sources import FrameSource
+    from gsdt_core.offline import TrackingSummary
     from gsdt_core.pipeline import Engine
 
 AUTO = "auto"
@@ -290,6 +291,18 @@ def _evaluate_together(sequences: list[tuple[str, Path]], run_dir: Path, stride:
         return evaluate(folder, run_dir)
 
 
+def format_stages(summary: TrackingSummary) -> str:
+    """Where a frame's time went, as the means of ``summary.stage_ms``: the step's stages that took 0.05 ms or
+    more, and the time outside the step (the source, the files)."""
+    from gsdt_core.offline import STEP_STAGES
+
+    stages = ", ".join(f"{name} {summary.stage_ms[key]:.1f}" for key, name in STEP_STAGES.items()
+                       if summary.stage_ms.get(key, 0.0) >= 0.05)
+    frame_ms = summary.seconds * 1e3 / summary.frames if summary.frames else 0.0
+    return (f"ms a frame (mean): {frame_ms:.1f} = step {summary.stage_ms['step']:.1f} ({stages}) + reading the "
+            f"source and writing the files {summary.other_ms:.1f}")
+
+
 def _load(args: argparse.Namespace, size: tuple[int, int] | None) -> tuple[Engine, str]:
     """The model, loaded as ``gsdt_core.track`` loads it (the fused or int8 network built and oneDNN's primitives
     created on throwaway streams before the first frame, as the service does at start-up, so that frames/s is the
@@ -347,6 +360,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     print(f"gsdt track: {tracked}, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
                                            else ""), file=sys.stderr)
+    if summary.stage_ms:
+        print(f"gsdt track: {format_stages(summary)}", file=sys.stderr)
     for line in format_totals(summary.counts):
         print(f"gsdt track: {line}", file=sys.stderr)
     print(f"gsdt track: results -> {output}", file=sys.stderr)

@@ -7,6 +7,7 @@ every run is the real command, in process or as a real ``gsdt`` process.
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -215,6 +216,20 @@ def test_save_video_draws_each_tracks_path_unless_trail_0(weights: Path, tmp_pat
     err = capsys.readouterr().err
     assert "expected 0 (no paths) to 1000 frames, got -1" in err and "got 1001" in err
     assert "expected a whole number of frames, got 'ten'" in err
+
+
+def test_the_summary_says_where_a_frames_time_went(weights: Path, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["track", str(SAMPLE), "--weights", str(weights), "-o", str(tmp_path / "a.txt"), "--quiet"]) == 0
+    line = next(ln for ln in capsys.readouterr().err.splitlines() if "ms a frame (mean)" in ln)
+    match = re.fullmatch(r"gsdt track: ms a frame \(mean\): ([\d.]+) = step ([\d.]+) \((.*)\) \+ reading the "
+                         r"source and writing the files ([\d.]+)", line)
+    assert match, line
+    frame, step, stages, other = float(match[1]), float(match[2]), match[3], float(match[4])
+    assert abs(frame - (step + other)) <= 0.15 and step > 0, line
+    parts = dict(part.rsplit(" ", 1) for part in stages.split(", "))
+    assert {"letterbox", "backbone", "association"} <= set(parts), line
+    assert sum(float(v) for v in parts.values()) <= step + 0.05 * len(parts), line  # the stages lie in the step
 
 
 def test_several_sequences_are_tracked_in_one_run_each_as_alone_and_scored_together(
