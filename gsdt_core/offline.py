@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from gsdt_core.counting import CounterSpec, CounterTotals
 from gsdt_core.drawing import TRAIL_POINTS, TrailMap, Trails, draw_tracks
+from gsdt_core.io.crops import BestCrops
 from gsdt_core.io.jsonl import JsonlResultWriter, frame_record
 from gsdt_core.io.mot import MotResultWriter
 from gsdt_core.io.sources import FrameSource
@@ -43,6 +44,7 @@ class TrackingSummary:
     # milliseconds a frame, the mean over the frames tracked: the step's stages (STEP_STAGES, as the step
     # timed them) and "step", the whole step
     stage_ms: dict[str, float] = field(default_factory=dict)
+    crops: int = 0  # the tracks' best views written (``save_crops``)
 
     @property
     def fps(self) -> float:
@@ -223,13 +225,14 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                  save_video: Path | None = None, progress: bool = True,
                  on_result: Callable[[FrameResult], None] | None = None,
                  stop_on_interrupt: bool = False, save_json: Path | None = None,
-                 trail_points: int = TRAIL_POINTS) -> TrackingSummary:
+                 trail_points: int = TRAIL_POINTS, save_crops: Path | None = None) -> TrackingSummary:
     """Track every frame of ``source`` in order, writing MOT rows ``frame,id,left,top,width,height,score,-1,-1,-1``.
 
     Frame numbers in the file are the source's own (from 1). ``save_video`` also writes each frame with its boxes
     and ids drawn, with the codec its extension names (:mod:`gsdt_core.io.video`; checked before the first
     frame), each track's path over its last ``trail_points`` frames under its box (0: none). ``save_json`` also
-    writes a JSON line per frame (:mod:`gsdt_core.io.jsonl`). With
+    writes a JSON line per frame (:mod:`gsdt_core.io.jsonl`), and ``save_crops`` each track's best view into
+    that folder (:class:`gsdt_core.io.crops.BestCrops`: ``<track id>.jpg``, its highest-scoring box). With
     ``stop_on_interrupt``, Ctrl-C (KeyboardInterrupt) ends the loop instead of propagating: the rows, the JSON
     lines and the video hold every frame tracked so far, whole, the summary counts those frames and says
     ``interrupted`` (SIGINT and SIGTERM are held while a frame is written, so a stop never splits one).
@@ -237,6 +240,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
     state = engine.new_stream(options)
     video = AnnotatedVideoWriter(save_video, options.fps) if save_video is not None else None
     json_lines = JsonlResultWriter(save_json) if save_json is not None else None
+    crops = BestCrops(save_crops) if save_crops is not None else None
     ids: set[int] = set()
     stage_sums = dict.fromkeys([*STEP_STAGES, "step"], 0.0)
     interrupted = False
@@ -271,6 +275,10 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                         ids.update(t.track_id for t in result.tracks)
                         if video is not None:
                             video.write(frame.plot())
+                        if crops is not None:
+                            crops.update(frame_index, frame.image,
+                                         [(t.track_id, t.box, t.score) for t in result.tracks],
+                                         state.tracker.track_ids)
                         if on_result is not None:
                             on_result(result)
                         bar.update(len(result.tracks))
@@ -286,7 +294,10 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
             video.close()
         if json_lines is not None:
             json_lines.close()
+        if crops is not None:
+            crops.close()
     return TrackingSummary(frames=bar.frames, rows=rows, seconds=time.perf_counter() - start, unique_ids=len(ids),
                            interrupted=interrupted, input_size=engine.input_size_of(state),
                            input_size_chosen_at=chosen_at, counts=tuple(state.counters.totals()),
-                           stage_ms={k: v / bar.frames for k, v in stage_sums.items()} if bar.frames else {})
+                           stage_ms={k: v / bar.frames for k, v in stage_sums.items()} if bar.frames else {},
+                           crops=crops.written if crops is not None else 0)

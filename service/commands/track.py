@@ -86,6 +86,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="also write a video with boxes and ids; the extension picks the codec: .webm VP8 (plays in "
                    "every browser; the default, next to the results), .mp4 H.264 (where this OpenCV can encode "
                    "it), .mkv VP8, .avi MJPG")
+    p.add_argument("--save-crops", nargs="?", const=AUTO, default=None, metavar="DIR",
+                   help="also write each track's best view, the crop of its highest-scoring box, as DIR/<track "
+                   "id>.jpg when the track ends (default DIR: <results>_crops next to the results)")
     p.add_argument("--trail", type=_trail_points, default=TRAIL_POINTS, metavar="N",
                    help=f"in --save-video, draw each track's path (its feet) over its last N frames (default "
                    f"{TRAIL_POINTS}; 0: no paths)")
@@ -187,6 +190,26 @@ def _ground_truth(args: argparse.Namespace, source: str) -> Path | None:
     return gt
 
 
+def _refuse_filled(folder: Path, exist_ok: bool) -> None:
+    if folder.is_dir() and any(folder.iterdir()) and not exist_ok:
+        raise ValueError(f"the crops folder {folder} holds files already (an earlier run?): pass --exist-ok to "
+                         "write into it, or name another")
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"the crops folder {folder} is a file, not a folder")
+
+
+def _crops_folder(flag: str | None, results: Path, exist_ok: bool) -> Path | None:
+    """Where ``--save-crops`` writes: None without the flag, ``<results>_crops`` beside the results when it names
+    no folder (refused if it holds files), else its folder (checked before the source was opened)."""
+    if flag is None:
+        return None
+    if flag != AUTO:
+        return Path(flag)
+    folder = results.with_name(f"{results.stem}_crops")
+    _refuse_filled(folder, exist_ok)
+    return folder
+
+
 def run(args: argparse.Namespace) -> int:
     from gsdt_core.io.sources import StridedSource, open_source
     from gsdt_core.io.video import check_video_output
@@ -203,6 +226,8 @@ def run(args: argparse.Namespace) -> int:
         _refuse_existing(args.output, "the result file", args.exist_ok)
     if args.save_json not in (None, AUTO):
         _refuse_existing(Path(args.save_json), "the JSON lines file", args.exist_ok)
+    if args.save_crops not in (None, AUTO):
+        _refuse_filled(Path(args.save_crops), args.exist_ok)
     if args.save_video not in (None, AUTO):
         _refuse_existing(Path(args.save_video), "the video", args.exist_ok)
         check_video_output(args.save_video)
@@ -218,7 +243,8 @@ def run(args: argparse.Namespace) -> int:
             output = next_run_dir(args.project, args.name) / f"{source.name}.txt"
         video = _also_written(args.save_video, output, DEFAULT_VIDEO_EXTENSION, "the video", args.exist_ok)
         json_lines = _also_written(args.save_json, output, ".jsonl", "the JSON lines file", args.exist_ok)
-        return _track(args, source, output, video, gt, size, json_lines, counters)
+        return _track(args, source, output, video, gt, size, json_lines, counters,
+                      crops=_crops_folder(args.save_crops, output, args.exist_ok))
 
 
 def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: tuple[CounterSpec, ...]) -> int:
@@ -230,11 +256,12 @@ def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: 
     from gsdt_core.io.video import check_video_output
 
     sources: list[str] = args.source
-    for flag, value in (("-o", args.output), ("--save-video PATH", args.save_video), ("--save-json PATH",
-                                                                                    args.save_json)):
+    for flag, value, what in (("-o", args.output, "file"), ("--save-video PATH", args.save_video, "file"),
+                              ("--save-json PATH", args.save_json, "file"),
+                              ("--save-crops DIR", args.save_crops, "folder")):
         if value is not None and value != AUTO:
-            raise ValueError(f"{flag} names one file, and {len(sources)} sources were given: leave it out, and each "
-                             "source's file goes into the run folder under its own name (--project, --name)")
+            raise ValueError(f"{flag} names one {what}, and {len(sources)} sources were given: leave it out, and "
+                             f"each source's {what} goes into the run folder under its own name (--project, --name)")
     if args.eval not in (None, AUTO):
         raise ValueError(f"--eval GT names one ground truth, and {len(sources)} sources were given: --eval alone "
                          "scores each MOT sequence against its own gt/gt.txt")
@@ -262,7 +289,8 @@ def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: 
             output = run_dir / f"{opened.name}.txt"
             video = _also_written(args.save_video, output, DEFAULT_VIDEO_EXTENSION, "the video", args.exist_ok)
             json_lines = _also_written(args.save_json, output, ".jsonl", "the JSON lines file", args.exist_ok)
-            code = _track(args, frames, output, video, gt, size, json_lines, counters, engine=engine)
+            code = _track(args, frames, output, video, gt, size, json_lines, counters, engine=engine,
+                          crops=_crops_folder(args.save_crops, output, args.exist_ok))
         if code != 0:
             print(f"gsdt track: stopped at source {k} of {len(sources)}; the results of those before it are whole "
                   f"in {run_dir}", file=sys.stderr)
@@ -320,9 +348,9 @@ def _load(args: argparse.Namespace, size: tuple[int, int] | None) -> tuple[Engin
 
 def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: Path | None, gt: Path | None,
            size: tuple[int, int] | None, json_lines: Path | None = None,
-           counters: tuple[CounterSpec, ...] = (), engine: Engine | None = None) -> int:
-    """Track ``source`` into ``output`` (and ``video``, ``json_lines``) counting on ``counters``, print where,
-    score against ``gt``; with the model ``engine``, or loaded here (``size``: its fixed input, None: auto).
+           counters: tuple[CounterSpec, ...] = (), engine: Engine | None = None, crops: Path | None = None) -> int:
+    """Track ``source`` into ``output`` (and ``video``, ``json_lines``, ``crops``) counting on ``counters``, print
+    where, score against ``gt``; with the model ``engine``, or loaded here (``size``: its fixed input, None: auto).
 
     Returns the exit code: 0, or 130 when Ctrl-C stopped a source that has an end (a live one ends so)."""
     from gsdt_core.io.sources import LiveSource, tracked_fps
@@ -343,7 +371,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
         signal.signal(signal.SIGTERM, _stop)  # SIGTERM (docker stop, systemd, kill) stops as Ctrl-C does
     try:
         summary = track_source(engine, source, output, options, video, progress=not args.quiet,
-                               stop_on_interrupt=True, save_json=json_lines, trail_points=args.trail)
+                               stop_on_interrupt=True, save_json=json_lines, trail_points=args.trail,
+                               save_crops=crops)
     finally:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, previous)
@@ -367,6 +396,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     print(f"gsdt track: results -> {output}", file=sys.stderr)
     if json_lines is not None:
         print(f"gsdt track: JSON lines -> {json_lines}", file=sys.stderr)
+    if crops is not None:
+        print(f"gsdt track: {summary.crops} tracks' best views -> {crops}", file=sys.stderr)
     if video is not None:
         print(f"gsdt track: video -> {video}", file=sys.stderr)
     if gt is not None and not summary.interrupted:

@@ -218,6 +218,26 @@ def test_save_video_draws_each_tracks_path_unless_trail_0(weights: Path, tmp_pat
     assert "expected a whole number of frames, got 'ten'" in err
 
 
+def test_save_crops_writes_each_tracks_best_view(weights: Path, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "sample.txt"
+    assert main(["track", str(SAMPLE), "--weights", str(weights), "-o", str(out), "--quiet", "--save-crops"]) == 0
+    rows = read_mot_results(out)
+    crops = sorted((tmp_path / "sample_crops").iterdir())
+    assert {int(p.stem) for p in crops} == set(rows.ids.tolist()) and crops  # one view for every track output
+    for path in crops:  # each the size of one of its track's boxes
+        image = cv2.imread(str(path))
+        boxes = rows.boxes[rows.ids == int(path.stem)]
+        assert image is not None and any(abs(image.shape[1] - w) <= 2 and abs(image.shape[0] - h) <= 2
+                                         for w, h in boxes[:, 2:4]), path
+    assert f"{len(crops)} tracks' best views -> {tmp_path / 'sample_crops'}" in capsys.readouterr().err
+    done = _gsdt("track", str(SAMPLE), "-o", str(tmp_path / "b.txt"), "--save-crops", str(tmp_path / "sample_crops"),
+                 "--weights", str(tmp_path / "no-such-checkpoint.pt"))
+    assert done.returncode == 2 and "holds files already" in done.stderr, done.stderr
+    many = _gsdt("track", str(SAMPLE), str(TUD), "--save-crops", str(tmp_path / "c"), "--weights", "none.pt")
+    assert many.returncode == 2 and "--save-crops DIR names one folder" in many.stderr, many.stderr
+
+
 def test_the_summary_says_where_a_frames_time_went(weights: Path, tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["track", str(SAMPLE), "--weights", str(weights), "-o", str(tmp_path / "a.txt"), "--quiet"]) == 0
