@@ -241,7 +241,10 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
     video = AnnotatedVideoWriter(save_video, options.fps) if save_video is not None else None
     json_lines = JsonlResultWriter(save_json) if save_json is not None else None
     crops = BestCrops(save_crops) if save_crops is not None else None
-    ids: set[int] = set()
+    # distinct ids output, counted with the ids of the tracks the tracker still holds only (bounded on a live
+    # source that runs for days): a track it let go never comes back, so an id not among them is a new one
+    held_seen: set[int] = set()
+    unique_ids = 0
     stage_sums = dict.fromkeys([*STEP_STAGES, "step"], 0.0)
     interrupted = False
     chosen_at: int | None = None
@@ -272,7 +275,9 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                             writer.flush()  # a live run has no end to wait for: its rows are readable as they come
                             if json_lines is not None:
                                 json_lines.flush()
-                        ids.update(t.track_id for t in result.tracks)
+                        new = {t.track_id for t in result.tracks} - held_seen
+                        unique_ids += len(new)
+                        held_seen = (held_seen | new) & state.tracker.track_ids
                         if video is not None:
                             video.write(frame.plot())
                         if crops is not None:
@@ -296,7 +301,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
             json_lines.close()
         if crops is not None:
             crops.close()
-    return TrackingSummary(frames=bar.frames, rows=rows, seconds=time.perf_counter() - start, unique_ids=len(ids),
+    return TrackingSummary(frames=bar.frames, rows=rows, seconds=time.perf_counter() - start, unique_ids=unique_ids,
                            interrupted=interrupted, input_size=engine.input_size_of(state),
                            input_size_chosen_at=chosen_at, counts=tuple(state.counters.totals()),
                            stage_ms={k: v / bar.frames for k, v in stage_sums.items()} if bar.frames else {},

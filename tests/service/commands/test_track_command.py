@@ -230,7 +230,9 @@ def test_save_crops_writes_each_tracks_best_view(weights: Path, tmp_path: Path,
         boxes = rows.boxes[rows.ids == int(path.stem)]
         assert image is not None and any(abs(image.shape[1] - w) <= 2 and abs(image.shape[0] - h) <= 2
                                          for w, h in boxes[:, 2:4]), path
-    assert f"{len(crops)} tracks' best views -> {tmp_path / 'sample_crops'}" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"{len(crops)} tracks' best views -> {tmp_path / 'sample_crops'}" in err
+    assert f"{len(rows)} rows, {len(set(rows.ids.tolist()))} ids," in err  # the distinct ids, counted bounded
     done = _gsdt("track", str(SAMPLE), "-o", str(tmp_path / "b.txt"), "--save-crops", str(tmp_path / "sample_crops"),
                  "--weights", str(tmp_path / "no-such-checkpoint.pt"))
     assert done.returncode == 2 and "holds files already" in done.stderr, done.stderr
