@@ -328,7 +328,12 @@ def test_websocket_stream_carries_on_through_a_rolling_restart(
                             stopped.terminate()
                     message = stream.recv(timeout_s=60)
                     assert isinstance(message, FrameResponse), message
-                    assert message.frame_index == max(got, default=0) + 1 and not message.replayed
+                    # (a rare failure seen here: frame 16 replayed after a reconnect; the closes and the stopped
+                    # replica's log say why, should it show again)
+                    assert message.frame_index == max(got, default=0) + 1 and not message.replayed, (
+                        f"frame {message.frame_index} (replayed: {message.replayed}) after {max(got, default=0)}; "
+                        f"closes {closes}; the stopped replica's log ends:\n"
+                        f"{stopped.output()[-4000:] if stopped is not None else ''}")
                     got[message.frame_index] = message
                 stream.end()
                 end = stream.recv(timeout_s=60)
