@@ -275,15 +275,15 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                             writer.flush()  # a live run has no end to wait for: its rows are readable as they come
                             if json_lines is not None:
                                 json_lines.flush()
+                        held = state.tracker.track_ids  # the ids the tracker holds after this frame
                         new = {t.track_id for t in result.tracks} - held_seen
                         unique_ids += len(new)
-                        held_seen = (held_seen | new) & state.tracker.track_ids
+                        held_seen = (held_seen | new) & held
                         if video is not None:
                             video.write(frame.plot())
                         if crops is not None:
                             crops.update(frame_index, frame.image,
-                                         [(t.track_id, t.box, t.score) for t in result.tracks],
-                                         state.tracker.track_ids)
+                                         [(t.track_id, t.box, t.score) for t in result.tracks], held)
                         if on_result is not None:
                             on_result(result)
                         bar.update(len(result.tracks))
