@@ -210,6 +210,13 @@ def _crops_folder(flag: str | None, results: Path, exist_ok: bool) -> Path | Non
     return folder
 
 
+def _extra_outputs(args: argparse.Namespace, results: Path) -> tuple[Path | None, Path | None, Path | None]:
+    """The video, JSON lines and crops folder written beside ``results`` (each None without its flag)."""
+    return (_also_written(args.save_video, results, DEFAULT_VIDEO_EXTENSION, "the video", args.exist_ok),
+            _also_written(args.save_json, results, ".jsonl", "the JSON lines file", args.exist_ok),
+            _crops_folder(args.save_crops, results, args.exist_ok))
+
+
 def run(args: argparse.Namespace) -> int:
     from gsdt_core.io.sources import StridedSource, open_source
     from gsdt_core.io.video import check_video_output
@@ -241,10 +248,8 @@ def run(args: argparse.Namespace) -> int:
             output: Path = args.output
         else:
             output = next_run_dir(args.project, args.name) / f"{source.name}.txt"
-        video = _also_written(args.save_video, output, DEFAULT_VIDEO_EXTENSION, "the video", args.exist_ok)
-        json_lines = _also_written(args.save_json, output, ".jsonl", "the JSON lines file", args.exist_ok)
-        return _track(args, source, output, video, gt, size, json_lines, counters,
-                      crops=_crops_folder(args.save_crops, output, args.exist_ok))
+        video, json_lines, crops = _extra_outputs(args, output)
+        return _track(args, source, output, video, gt, size, json_lines, counters, crops=crops)
 
 
 def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: tuple[CounterSpec, ...]) -> int:
@@ -287,10 +292,8 @@ def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: 
             print(f"gsdt track: [{k}/{len(sources)}] {source}", file=sys.stderr)
             frames = StridedSource(opened, args.vid_stride) if args.vid_stride > 1 else opened
             output = run_dir / f"{opened.name}.txt"
-            video = _also_written(args.save_video, output, DEFAULT_VIDEO_EXTENSION, "the video", args.exist_ok)
-            json_lines = _also_written(args.save_json, output, ".jsonl", "the JSON lines file", args.exist_ok)
-            code = _track(args, frames, output, video, gt, size, json_lines, counters, engine=engine,
-                          crops=_crops_folder(args.save_crops, output, args.exist_ok))
+            video, json_lines, crops = _extra_outputs(args, output)
+            code = _track(args, frames, output, video, gt, size, json_lines, counters, engine=engine, crops=crops)
         if code != 0:
             print(f"gsdt track: stopped at source {k} of {len(sources)}; the results of those before it are whole "
                   f"in {run_dir}", file=sys.stderr)
