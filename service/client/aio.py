@@ -206,6 +206,16 @@ class AsyncStreamClient:
                 self._credits.release()
         return message
 
+    async def remaining(self, timeout_s: float = 5.0) -> list[StreamMessage]:
+        """After a :class:`StreamClosed`: the messages the server sent before its close and not read yet, in order
+        (see :meth:`StreamClient.remaining <service.client.sync.StreamClient.remaining>`)."""
+        messages: list[StreamMessage] = []
+        try:
+            while True:
+                messages.append(await self.recv(timeout_s=timeout_s))
+        except (StreamClosed, TimeoutError):
+            return messages
+
     async def end(self) -> None:
         """Ask the server to finish the queued frames, send the end message and close."""
         try:

@@ -87,28 +87,37 @@ def stream_frames(
             continue
         try:
             with stream:
-                for index, frame in list(pending):  # what the last connection left unanswered
-                    stream.send(frame, frame_index=index)
-                for index, frame in source:
-                    pending.append((index, frame))  # before the wait: a close during it leaves it to resend
-                    while len(pending) > window:
+                try:
+                    for index, frame in list(pending):  # what the last connection left unanswered
+                        stream.send(frame, frame_index=index)
+                    for index, frame in source:
+                        pending.append((index, frame))  # before the wait: a close during it leaves it to resend
+                        while len(pending) > window:
+                            message = stream.recv(timeout_s=timeout_s)
+                            answered(message)
+                            yield message
+                        stream.send(frame, frame_index=index)
+                    stream.end()
+                    while True:
                         message = stream.recv(timeout_s=timeout_s)
                         answered(message)
                         yield message
-                    stream.send(frame, frame_index=index)
-                stream.end()
-                while True:
-                    message = stream.recv(timeout_s=timeout_s)
-                    answered(message)
-                    yield message
-                    if isinstance(message, StreamEnd):
-                        return
+                        if isinstance(message, StreamEnd):
+                            return
+                except StreamClosed:
+                    # a send can meet the close before the results sent ahead of it are read: a stopping server
+                    # answers every frame it had received, then closes; those results are the run's too
+                    for message in stream.remaining():
+                        answered(message)
+                        yield message
+                        if isinstance(message, StreamEnd):
+                            return
+                    raise
         except StreamClosed as exc:
             if exc.code not in RECONNECT_CODES or reconnects >= max_reconnects:
                 raise ServiceUnavailable(str(exc)) from exc
-            resume = exc.resume_after
-            while pending and resume is not None and pending[0][0] <= resume:
-                pending.popleft()  # answered before the close (its result came first)
+            # what is still pending had no result here: sent again (a repeat of the server's last frame is
+            # answered from its cache, replayed), never skipped on the close's last_frame_index alone
             reconnects += 1
             if on_reconnect is not None:
                 on_reconnect(exc, reconnects)

@@ -195,6 +195,19 @@ class StreamClient:
                 self._credits.release()
         return message
 
+    def remaining(self, timeout_s: float = 5.0) -> list[StreamMessage]:
+        """After a :class:`StreamClosed`: the messages the server sent before its close and not read yet.
+
+        A :meth:`send` can meet the close first: a server stopping (1012) answers every frame it had received and
+        then closes, and those results wait here, in order; ``last_frame_index`` in the close counts them as
+        answered. Reads until the close (at most ``timeout_s`` for a close still under way)."""
+        messages: list[StreamMessage] = []
+        try:
+            while True:
+                messages.append(self.recv(timeout_s=timeout_s))
+        except (StreamClosed, TimeoutError):
+            return messages
+
     def end(self) -> None:
         """Ask the server to finish the queued frames, send the end message and close."""
         try:

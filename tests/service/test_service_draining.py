@@ -4,6 +4,7 @@ frame index to resume after; REST is served meanwhile."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import signal
 import threading
@@ -14,8 +15,9 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect as ws_connect
 
+from api_schemas import FrameResponse
 from gsdt_core.pipeline import Engine
-from service.client import StreamClosed
+from service.client import AsyncStreamClient, ServiceUnavailable, StreamClient, StreamClosed, stream_frames
 from service.client.common import closed_error
 from service.settings import Settings
 
@@ -114,3 +116,72 @@ def test_a_stream_still_busy_when_the_drain_times_out_is_closed_with_what_it_ans
         assert closed.value.rcvd is not None and closed.value.rcvd.code == 1012
         assert 0.5 <= waited < 2.5, f"closed {waited:.2f} s after the signal; the drain timeout set is 0.5 s"
         assert json.loads(closed.value.rcvd.reason)["last_frame_index"] == 1  # answered: frame 1; resend from 2
+
+
+def test_stream_frames_yields_the_results_sent_before_a_close_that_a_send_met_first(
+    engine: Engine, tud_jpegs: list[bytes]
+) -> None:
+    """``stream_frames`` with frame 2 unanswered and frame 3 the next to send when the server drains: frame 2 is
+    answered, the stream closes 1012 (``last_frame_index`` 2), and the send of frame 3 meets the close before the
+    result is read. That result is still yielded (it was once skipped on the close's last_frame_index alone: a
+    `gsdt stream --ws` through a rolling restart lost a frame's rows)."""
+    with LiveServer(Settings(), engine) as live, httpx.Client(base_url=live.url, timeout=60) as http:
+        sid = http.post("/v1/sessions").json()["session_id"]
+        results = stream_frames(live.url, sid, enumerate(tud_jpegs[:6], start=1), window=2, max_reconnects=1)
+        got = [next(results)]  # frame 1's result; frame 2 is sent, frame 3 waits to be sent
+        live.server.handle_exit(signal.SIGTERM, None)
+        wait_for(lambda: not live.running, "the server to drain and stop", deadline_s=30)
+        time.sleep(0.3)  # the client has read the close frame: the next send fails on it
+        with pytest.raises(ServiceUnavailable):  # the reconnect finds no server
+            for message in results:
+                got.append(message)
+    assert [m.frame_index for m in got if isinstance(m, FrameResponse)] == [1, 2]
+    assert not any(m.replayed for m in got if isinstance(m, FrameResponse))
+
+
+def test_remaining_gives_the_results_sent_before_the_close(engine: Engine, tud_jpegs: list[bytes]) -> None:
+    """Both clients: frames 1-3 received (one in the step, two queued) when the server drains; the client reads
+    nothing until its send of frame 4 meets the close; ``remaining()`` then holds the results of frames 1-3, the
+    close's ``last_frame_index``, in order."""
+
+    def drain(live: LiveServer, gated: GatedEngine) -> None:
+        assert gated.entered.wait(30)
+        with httpx.Client(base_url=live.url, timeout=60) as http:
+            wait_for(lambda: metric_values(http.get("/metrics").text)["gsdt_ws_queue_depth"] == 2,
+                     "two frames queued behind the one in the step")
+        live.server.handle_exit(signal.SIGTERM, None)
+        gated.gate.set()
+        wait_for(lambda: not live.running, "the server to drain and stop", deadline_s=30)
+        time.sleep(0.3)  # the client has read the close frame: its next send fails on it
+
+    def sync_run(live: LiveServer, gated: GatedEngine, sid: str) -> tuple[list[int], int | None]:
+        with StreamClient.connect(live.url, sid) as stream:
+            for index, jpeg in enumerate(tud_jpegs[:3], start=1):
+                stream.send(jpeg, frame_index=index)
+            drain(live, gated)
+            with pytest.raises(StreamClosed) as closed:
+                stream.send(tud_jpegs[3], frame_index=4)
+            left = stream.remaining()
+        return [m.frame_index for m in left if isinstance(m, FrameResponse)], closed.value.resume_after
+
+    async def async_run(live: LiveServer, gated: GatedEngine, sid: str) -> tuple[list[int], int | None]:
+        async with await AsyncStreamClient.connect(live.url, sid) as stream:
+            for index, jpeg in enumerate(tud_jpegs[:3], start=1):
+                await stream.send(jpeg, frame_index=index)
+            await asyncio.to_thread(drain, live, gated)
+            with pytest.raises(StreamClosed) as closed:
+                await stream.send(tud_jpegs[3], frame_index=4)
+            left = await stream.remaining()
+        return [m.frame_index for m in left if isinstance(m, FrameResponse)], closed.value.resume_after
+
+    for name in ("sync", "async"):
+        gated = GatedEngine(engine)
+        gated.gate.clear()
+        with LiveServer(Settings(ws_queue_size=4), gated) as live, \
+                httpx.Client(base_url=live.url, timeout=60) as http:
+            sid = http.post("/v1/sessions").json()["session_id"]
+            if name == "sync":
+                indices, last = sync_run(live, gated, sid)
+            else:
+                indices, last = asyncio.run(async_run(live, gated, sid))
+        assert (indices, last) == ([1, 2, 3], 3), name

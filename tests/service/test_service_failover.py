@@ -309,6 +309,15 @@ def test_websocket_stream_carries_on_through_a_rolling_restart(
     got: dict[int, FrameResponse] = {}
     closes: list[tuple[int | None, dict[str, Any]]] = []
     stopped: Replica | None = None
+
+    def accept(message: object) -> None:
+        assert isinstance(message, FrameResponse), message
+        assert message.frame_index == max(got, default=0) + 1 and not message.replayed, (
+            f"frame {message.frame_index} (replayed: {message.replayed}) after {max(got, default=0)}; "
+            f"closes {closes}; the stopped replica's log ends:\n"
+            f"{stopped.output()[-4000:] if stopped is not None else ''}")
+        got[message.frame_index] = message
+
     deadline = time.monotonic() + 120
     while len(got) < 39:
         assert time.monotonic() < deadline, f"the stream did not finish: {sorted(got)[-1:]} answered"
@@ -318,26 +327,25 @@ def test_websocket_stream_carries_on_through_a_rolling_restart(
             continue
         try:
             with stream:
-                sent = next_index - 1
-                while len(got) < 39:
-                    while sent < 39 and sent - max(got, default=0) < 4:  # up to 4 frames in flight
-                        sent += 1
-                        stream.send(cluster.frames[sent - 1], frame_index=sent)
-                        if sent == KILL_AT and stopped is None:
-                            stopped = cluster.holder(session_id)
-                            stopped.terminate()
-                    message = stream.recv(timeout_s=60)
-                    assert isinstance(message, FrameResponse), message
-                    # (a rare failure seen here: frame 16 replayed after a reconnect; the closes and the stopped
-                    # replica's log say why, should it show again)
-                    assert message.frame_index == max(got, default=0) + 1 and not message.replayed, (
-                        f"frame {message.frame_index} (replayed: {message.replayed}) after {max(got, default=0)}; "
-                        f"closes {closes}; the stopped replica's log ends:\n"
-                        f"{stopped.output()[-4000:] if stopped is not None else ''}")
-                    got[message.frame_index] = message
-                stream.end()
-                end = stream.recv(timeout_s=60)
-                assert isinstance(end, StreamEnd) and end.last_frame_index == 39
+                try:
+                    sent = next_index - 1
+                    while len(got) < 39:
+                        while sent < 39 and sent - max(got, default=0) < 4:  # up to 4 frames in flight
+                            sent += 1
+                            stream.send(cluster.frames[sent - 1], frame_index=sent)
+                            if sent == KILL_AT and stopped is None:
+                                stopped = cluster.holder(session_id)
+                                stopped.terminate()
+                        accept(stream.recv(timeout_s=60))
+                    stream.end()
+                    end = stream.recv(timeout_s=60)
+                    assert isinstance(end, StreamEnd) and end.last_frame_index == 39
+                except StreamClosed:
+                    # a send can meet the close before the results sent ahead of it are read (frame 16 once came
+                    # back replayed on the new connection when they were not): those results count
+                    for message in stream.remaining():
+                        accept(message)
+                    raise
         except StreamClosed as exc:
             closes.append((exc.code, json.loads(exc.reason) if exc.reason.startswith("{") else {}))
             time.sleep(0.1)
