@@ -65,6 +65,11 @@ def load_engine(weights: str | Path | None = None, *, device: str = "cpu",
     return engine
 
 
+def _warn_unreadable(frame_index: int, path: Path, why: str) -> None:
+    """A folder's or sequence's image file that cannot be decoded: skipped, with a warning."""
+    warnings.warn(f"frame {frame_index} ({path}) skipped: {why}", UserWarning, stacklevel=2)
+
+
 def _frame_source(source: Source, fps: float | None, timeout_s: float, realtime: bool,
                   vid_stride: int) -> tuple[FrameSource, bool]:
     """The source to read (``vid_stride``'s frames of it) and whether :func:`track` opened it (and so closes it).
@@ -84,7 +89,7 @@ def _frame_source(source: Source, fps: float | None, timeout_s: float, realtime:
         frames, owned = source, False
     elif isinstance(source, str | Path):
         frames, owned = open_source(source, open_timeout_s=timeout_s, read_timeout_s=timeout_s,
-                                    latest_only=realtime), True
+                                    latest_only=realtime, on_unreadable=_warn_unreadable), True
     elif isinstance(source, np.ndarray) and (source.ndim == 2 or (source.ndim == 3 and source.shape[2] == 3)):
         frames, owned = ArraySource([source], fps=fps, name="image"), True
     elif isinstance(source, Iterable):
@@ -173,7 +178,9 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
         options: per-stream options of :class:`StreamOptions` (``det_thresh``, ``high_thresh``, ``layer``...).
 
     A path where nothing is, a stream that does not open, weights that do not load or an unknown option fail
-    here, before the first frame; an image that is not BGR uint8 fails at its frame.
+    here, before the first frame; an image that is not BGR uint8 fails at its frame. An image file of a folder or
+    sequence that cannot be decoded (truncated, broken) is skipped with a ``UserWarning``: no frame of its number
+    comes, the frames after it keep theirs (as ``gsdt track`` skips it).
     """
     _check_options(options)
     frames, owned = _frame_source(source, fps, timeout_s, realtime, vid_stride)

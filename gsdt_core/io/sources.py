@@ -21,7 +21,7 @@ import sys
 import tempfile
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Iterator, Sized
+from collections.abc import Callable, Iterable, Iterator, Sized
 from enum import Enum
 from pathlib import Path
 from types import TracebackType
@@ -32,6 +32,11 @@ import numpy as np
 from gsdt_core.io.seqinfo import SEQINFO_FILENAME, SequenceInfo, read_seqinfo
 
 IMAGE_EXTENSIONS: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp")
+
+# Told of an image file of a folder or sequence that cannot be decoded (empty, cut off in its header), with its
+# frame number, its path and why: that frame is then skipped, the frames after it keep their own numbers. Without
+# one, such a file raises ValueError at its frame.
+OnUnreadable = Callable[[int, Path, str], None]
 
 _DIGITS = re.compile(r"(\d+)")
 _URL = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
@@ -141,6 +146,18 @@ def _read_image(path: Path) -> np.ndarray:
     return image
 
 
+def _read_frame(path: Path, index: int, on_unreadable: OnUnreadable | None) -> np.ndarray | None:
+    """Frame ``index``'s image from ``path``; None (``on_unreadable`` told) for a file that cannot be decoded,
+    ValueError without ``on_unreadable``."""
+    try:
+        return _read_image(path)
+    except ValueError:
+        if on_unreadable is None:
+            raise
+        on_unreadable(index, path, "OpenCV could not decode it (an empty, cut-off or broken file?)")
+        return None
+
+
 class FrameSource(ABC):
     """A finite stream of frames ``(frame_index_from_1, BGR uint8 image [H, W, 3])``.
 
@@ -189,10 +206,14 @@ class FrameSource(ABC):
 
 
 class ImageFolderSource(FrameSource):
-    """Every ``.jpg/.jpeg/.png/.bmp`` image in a folder (not recursive), in natural name order, frames from 1."""
+    """Every ``.jpg/.jpeg/.png/.bmp`` image in a folder (not recursive), in natural name order, frames from 1.
+    A file that cannot be decoded raises ValueError at its frame, or is skipped after telling ``on_unreadable``
+    (:data:`OnUnreadable`)."""
 
-    def __init__(self, folder: Path | str, fps: float | None = None) -> None:
+    def __init__(self, folder: Path | str, fps: float | None = None,
+                 on_unreadable: OnUnreadable | None = None) -> None:
         """Raises FileNotFoundError for a missing folder, ValueError for a folder without images."""
+        self.on_unreadable = on_unreadable
         self.path = Path(folder)
         if not self.path.is_dir():
             raise FileNotFoundError(f"expected a folder of images at {self.path}, found none")
@@ -213,7 +234,9 @@ class ImageFolderSource(FrameSource):
 
     def frames(self, stride: int = 1) -> Iterator[tuple[int, np.ndarray]]:
         for index in range(1, len(self.files) + 1, stride):  # the files in between are not read
-            yield index, _read_image(self.files[index - 1])
+            image = _read_frame(self.files[index - 1], index, self.on_unreadable)
+            if image is not None:
+                yield index, image
 
 
 class MotSequenceSource(FrameSource):
@@ -222,13 +245,17 @@ class MotSequenceSource(FrameSource):
     Frames ``1..seqLength`` are read from ``<imDir>/{index:06d}<imExt>``; when the file gives no ``seqLength``,
     every image in ``imDir`` is used in name order.
 
+    A file that cannot be decoded raises ValueError at its frame, or is skipped after telling ``on_unreadable``
+    (:data:`OnUnreadable`); an image of another size than ``seqinfo.ini`` says raises ValueError either way.
+
     Attributes:
         info: the parsed ``seqinfo.ini``.
     """
 
-    def __init__(self, folder: Path | str) -> None:
+    def __init__(self, folder: Path | str, on_unreadable: OnUnreadable | None = None) -> None:
         """Raises FileNotFoundError (no folder, no seqinfo.ini, no image folder, missing frames) or ValueError
         (malformed seqinfo.ini, no images)."""
+        self.on_unreadable = on_unreadable
         self.path = Path(folder)
         if not self.path.is_dir():
             raise FileNotFoundError(f"expected a MOTChallenge sequence folder at {self.path}, found none")
@@ -266,7 +293,9 @@ class MotSequenceSource(FrameSource):
         expected = (self.info.im_height, self.info.im_width)
         for index in range(1, len(self.files) + 1, stride):  # the files in between are not read
             file = self.files[index - 1]
-            image = _read_image(file)
+            image = _read_frame(file, index, self.on_unreadable)
+            if image is None:
+                continue
             if None not in expected and image.shape[:2] != expected:
                 raise ValueError(
                     f"expected {self.info.im_width}x{self.info.im_height} images (imWidth x imHeight in "
@@ -586,7 +615,7 @@ class LiveSource(FrameSource):
 
 
 def open_source(source: Path | str, open_timeout_s: float = 10.0, read_timeout_s: float = 10.0,
-                latest_only: bool = False) -> FrameSource:
+                latest_only: bool = False, on_unreadable: OnUnreadable | None = None) -> FrameSource:
     """Open a frame source of the kind :func:`source_kind` gives.
 
     * a folder with a ``seqinfo.ini``: :class:`MotSequenceSource`;
@@ -594,6 +623,9 @@ def open_source(source: Path | str, open_timeout_s: float = 10.0, read_timeout_s
     * a file: :class:`VideoFileSource`;
     * a stream URL or a camera index (a ``str``): :class:`LiveSource` (the timeouts and ``latest_only`` apply to
       it).
+
+    ``on_unreadable``: a folder's or sequence's image file that cannot be decoded is skipped after telling it
+    (:data:`OnUnreadable`), instead of raising ValueError at its frame.
 
     Raises:
         FileNotFoundError: ``source`` is a path where nothing exists (or a MOT sequence misses its image folder or
@@ -607,7 +639,7 @@ def open_source(source: Path | str, open_timeout_s: float = 10.0, read_timeout_s
                           latest_only=latest_only)
     path = Path(source)
     if kind is SourceKind.MOT_SEQUENCE:
-        return MotSequenceSource(path)
+        return MotSequenceSource(path, on_unreadable=on_unreadable)
     if kind is SourceKind.IMAGE_FOLDER:
-        return ImageFolderSource(path)
+        return ImageFolderSource(path, on_unreadable=on_unreadable)
     return VideoFileSource(path)

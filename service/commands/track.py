@@ -35,6 +35,28 @@ AUTO = "auto"
 MAX_TRAIL_POINTS = 1000  # a track's drawn path: bounded, as everything a long stream holds
 
 
+class UnreadableFrames:
+    """The image files of a folder or sequence that could not be decoded, skipped (as Ultralytics' loaders skip
+    them: an empty or broken file among a night's frames costs that frame, not the run): the first :attr:`SHOWN`
+    named on stderr as they are met, the rest only counted (a folder of broken files prints a few lines, not
+    thousands)."""
+
+    SHOWN = 5
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def __call__(self, frame_index: int, path: Path, why: str) -> None:
+        from tqdm import tqdm
+
+        self.count += 1
+        if self.count <= self.SHOWN:
+            tqdm.write(f"gsdt track: warning: frame {frame_index} ({path.name}) skipped: {why}", file=sys.stderr)
+        elif self.count == self.SHOWN + 1:
+            tqdm.write("gsdt track: warning: more frames that cannot be decoded: skipped and counted, not named",
+                       file=sys.stderr)
+
+
 def _trail_points(text: str) -> int:
     """``--trail N``: a whole number of frames, 0 to MAX_TRAIL_POINTS."""
     try:
@@ -241,15 +263,17 @@ def run(args: argparse.Namespace) -> int:
     elif args.save_video == AUTO:
         check_video_output(f"video{DEFAULT_VIDEO_EXTENSION}")
 
+    unreadable = UnreadableFrames()
     with open_source(source_arg, open_timeout_s=args.timeout, read_timeout_s=args.timeout,
-                     latest_only=args.realtime) as opened:
+                     latest_only=args.realtime, on_unreadable=unreadable) as opened:
         source = StridedSource(opened, args.vid_stride) if args.vid_stride > 1 else opened
         if args.output is not None:
             output: Path = args.output
         else:
             output = next_run_dir(args.project, args.name) / f"{source.name}.txt"
         video, json_lines, crops = _extra_outputs(args, output)
-        return _track(args, source, output, video, gt, size, json_lines, counters, crops=crops)
+        return _track(args, source, output, video, gt, size, json_lines, counters, crops=crops,
+                      unreadable=unreadable)
 
 
 def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: tuple[CounterSpec, ...]) -> int:
@@ -288,12 +312,15 @@ def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: 
     engine, model = _load(args, size)
     print(f"gsdt track: {model}; {len(sources)} sources -> {run_dir}", file=sys.stderr)
     for k, (source, gt) in enumerate(zip(sources, truths, strict=True), start=1):
-        with open_source(source, open_timeout_s=args.timeout, read_timeout_s=args.timeout) as opened:
+        unreadable = UnreadableFrames()
+        with open_source(source, open_timeout_s=args.timeout, read_timeout_s=args.timeout,
+                         on_unreadable=unreadable) as opened:
             print(f"gsdt track: [{k}/{len(sources)}] {source}", file=sys.stderr)
             frames = StridedSource(opened, args.vid_stride) if args.vid_stride > 1 else opened
             output = run_dir / f"{opened.name}.txt"
             video, json_lines, crops = _extra_outputs(args, output)
-            code = _track(args, frames, output, video, gt, size, json_lines, counters, engine=engine, crops=crops)
+            code = _track(args, frames, output, video, gt, size, json_lines, counters, engine=engine, crops=crops,
+                          unreadable=unreadable)
         if code != 0:
             print(f"gsdt track: stopped at source {k} of {len(sources)}; the results of those before it are whole "
                   f"in {run_dir}", file=sys.stderr)
@@ -351,9 +378,11 @@ def _load(args: argparse.Namespace, size: tuple[int, int] | None) -> tuple[Engin
 
 def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: Path | None, gt: Path | None,
            size: tuple[int, int] | None, json_lines: Path | None = None,
-           counters: tuple[CounterSpec, ...] = (), engine: Engine | None = None, crops: Path | None = None) -> int:
+           counters: tuple[CounterSpec, ...] = (), engine: Engine | None = None, crops: Path | None = None,
+           unreadable: UnreadableFrames | None = None) -> int:
     """Track ``source`` into ``output`` (and ``video``, ``json_lines``, ``crops``) counting on ``counters``, print
-    where, score against ``gt``; with the model ``engine``, or loaded here (``size``: its fixed input, None: auto).
+    where, score against ``gt``; with the model ``engine``, or loaded here (``size``: its fixed input, None: auto);
+    ``unreadable``: the frames the source skipped, said in the summary.
 
     Returns the exit code: 0, or 130 when Ctrl-C stopped a source that has an end (a live one ends so)."""
     from gsdt_core.io.sources import LiveSource, tracked_fps
@@ -389,9 +418,12 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
               "height of the first people: tracked, or seen whole at the smallest size)", file=sys.stderr)
     tracked = f"{summary.frames} frames" + (f" (1 in {stride}: {summary.fps * stride:.1f} source frames/s)"
                                             if stride > 1 else "")
+    broken = unreadable.count if unreadable is not None else 0
     print(f"gsdt track: {tracked}, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
-                                           else ""), file=sys.stderr)
+                                           else "")
+          + (f"; {broken} frame{'s' if broken != 1 else ''} that could not be decoded skipped" if broken else ""),
+          file=sys.stderr)
     if summary.stage_ms:
         print(f"gsdt track: {format_stages(summary)}", file=sys.stderr)
     for line in format_totals(summary.counts):

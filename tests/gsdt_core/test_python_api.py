@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -96,6 +97,19 @@ def test_a_frame_that_is_not_an_image_fails_at_that_frame(engine: Engine) -> Non
         next(stream)
     with pytest.raises(StopIteration):  # closed: nothing more comes
         next(stream)
+
+
+def test_an_image_file_that_cannot_be_decoded_is_skipped_with_a_warning(engine: Engine, tmp_path: Path) -> None:
+    """Frame 3 of a folder is an empty file: a UserWarning names it, no frame 3 comes, the frames before it are
+    the whole folder's run's, those after it keep their own numbers."""
+    folder = tmp_path / "frames"
+    shutil.copytree(SAMPLE / "img1", folder)
+    (folder / "000003.jpg").write_bytes(b"")
+    with pytest.warns(UserWarning, match=r"frame 3 \(.*000003\.jpg\) skipped: OpenCV could not decode it"):
+        frames = list(gsdt_core.track(folder, engine=engine, fps=25))
+    assert [f.frame_index for f in frames] == [i for i in range(1, 40) if i != 3]
+    whole = list(gsdt_core.track(SAMPLE / "img1", engine=engine, fps=25))
+    np.testing.assert_array_equal(_rows(iter(frames[:2])), _rows(iter(whole[:2])))
 
 
 def test_plot_draws_the_tracks_on_a_copy(engine: Engine) -> None:

@@ -145,6 +145,28 @@ def test_unreadable_image_is_named(tmp_path: Path) -> None:
         list(source)
 
 
+@pytest.mark.parametrize("kind", ["sequence", "folder"])
+def test_an_image_that_cannot_be_decoded_is_skipped_where_the_caller_says(tmp_path: Path, kind: str) -> None:
+    """A frame cut off in its header (what a recorder stopped mid-write leaves; one cut later decodes, the rest of
+    it grey) of a sequence or a folder: the caller told of it (its number, its path, why), the frames after it
+    with their own numbers; with a stride too. Without the callback it still raises at its frame."""
+    sequence = _copy_sequence(tmp_path)
+    folder = sequence / "img1"
+    broken = folder / "000003.jpg"
+    broken.write_bytes(broken.read_bytes()[:300])
+    told: list[tuple[int, Path, str]] = []
+    source = open_source(sequence if kind == "sequence" else folder,
+                         on_unreadable=lambda index, path, why: told.append((index, path, why)))
+    assert isinstance(source, MotSequenceSource if kind == "sequence" else ImageFolderSource)
+    total = source.num_frames
+    assert total is not None and total > 5
+    assert [index for index, _ in source] == [i for i in range(1, total + 1) if i != 3]
+    assert [(index, path) for index, path, _ in told] == [(3, broken)] and "decode" in told[0][2]
+    assert [index for index, _ in StridedSource(source, 2)] == [i for i in range(1, total + 1, 2) if i != 3]
+    with pytest.raises(ValueError, match="000003.jpg"):
+        list(open_source(sequence if kind == "sequence" else folder))
+
+
 def _write_video(path: Path, num_frames: int, fps: float) -> list[np.ndarray]:
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (64, 48))
     assert writer.isOpened()

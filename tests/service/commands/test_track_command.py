@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -252,6 +253,33 @@ def test_the_summary_says_where_a_frames_time_went(weights: Path, tmp_path: Path
     parts = dict(part.rsplit(" ", 1) for part in stages.split(", "))
     assert {"letterbox", "backbone", "association"} <= set(parts), line
     assert sum(float(v) for v in parts.values()) <= step + 0.05 * len(parts), line  # the stages lie in the step
+
+
+def test_frames_that_cannot_be_decoded_are_skipped_named_and_counted(weights: Path, tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """Seven frames of a sequence broken (empty, or cut off in the header): the run goes on and exits 0; the first
+    five are named on stderr as they come, the rest counted, the summary says seven; no rows carry their
+    numbers, and the rows before the first are those of a run over the whole sequence."""
+    sequence = tmp_path / "seq"
+    shutil.copytree(SAMPLE, sequence)
+    broken = [5, 9, 11, 13, 15, 17, 19]
+    for index in broken:
+        path = sequence / "img1" / f"{index:06d}.jpg"
+        path.write_bytes(path.read_bytes()[:300] if index % 2 else b"")
+    whole, cut = tmp_path / "whole.txt", tmp_path / "cut.txt"
+    assert main(["track", str(SAMPLE), "--weights", str(weights), "-o", str(whole), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["track", str(sequence), "--weights", str(weights), "-o", str(cut), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    named = re.findall(r"warning: frame (\d+) \((\d+\.jpg)\) skipped: OpenCV could not decode it", err)
+    assert named == [(str(i), f"{i:06d}.jpg") for i in broken[:5]], err
+    assert err.count("more frames that cannot be decoded") == 1, err
+    assert "32 frames, " in err and "; 7 frames that could not be decoded skipped" in err, err
+    rows = read_mot_results(cut)
+    assert rows.frames.size and not set(rows.frames.tolist()) & set(broken)
+    whole_rows = (REPO / whole).read_text().splitlines()
+    assert [r for r in cut.read_text().splitlines() if int(r.split(",")[0]) < 5] == \
+        [r for r in whole_rows if int(r.split(",")[0]) < 5]
 
 
 def test_several_sequences_are_tracked_in_one_run_each_as_alone_and_scored_together(
