@@ -18,10 +18,12 @@ A whole sequence, carrying on through a replica that stops or fails (:mod:`servi
 
     for message in stream_frames("http://127.0.0.1:8000", session.session_id, enumerate(jpegs, start=1)):
         ...
+
+and on asyncio ``async for message in stream_frames_async(...)``.
 """
 
 from service.client.aio import AsyncStreamClient, AsyncTrackingClient
-from service.client.aio_resume import track_frames_async, track_with_retries_async
+from service.client.aio_resume import stream_frames_async, track_frames_async, track_with_retries_async
 from service.client.common import (
     Frame,
     ServiceError,
@@ -49,6 +51,7 @@ __all__ = [
     "parse_stream_message",
     "retryable",
     "stream_frames",
+    "stream_frames_async",
     "track_frames",
     "track_frames_async",
     "track_with_retries",

@@ -42,6 +42,35 @@ def _backoff(attempt: int, step_s: float, cap_s: float) -> None:
     time.sleep(backoff_s(attempt, step_s, cap_s))
 
 
+class Unanswered:
+    """The frames of a resuming stream read from the source and not answered yet (sent, or the next to send):
+    sent again, in order, on a new connection. At most ``window`` + 1 of them."""
+
+    def __init__(self) -> None:
+        self.frames: deque[tuple[int, Frame]] = deque()
+
+    def answered(self, message: FrameResponse | StreamError | StreamEnd) -> None:
+        """A result answers its frame and those before it (dropped ones); a refused frame is answered too."""
+        if isinstance(message, FrameResponse):
+            while self.frames and self.frames[0][0] <= message.frame_index:
+                self.frames.popleft()
+        elif isinstance(message, StreamError) and message.error is not ErrorKind.BAD_CONTROL_MESSAGE and self.frames:
+            self.frames.popleft()
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+
+def check_window(window: int) -> None:
+    if window < 1:
+        raise ValueError(f"window must be at least 1, got {window}")
+
+
+def may_reconnect(closed: StreamClosed, reconnects: int, max_reconnects: int) -> bool:
+    """Whether a stream closed so is opened again (:data:`RECONNECT_CODES`, ``max_reconnects`` not used up)."""
+    return closed.code in RECONNECT_CODES and reconnects < max_reconnects
+
+
 def stream_frames(
     base_url: str,
     session_id: str,
@@ -58,23 +87,14 @@ def stream_frames(
 
     Reconnects after a close in :data:`RECONNECT_CODES` (and when the first connection attempts after one fail: a
     balancer between replicas), at most ``max_reconnects`` times, calling ``on_reconnect(closed, count)`` before
-    each; resends the frames not answered. Raises :class:`ServiceUnavailable` when the stream cannot go on (another
+    each; yields the results that came before the close (a send can meet the close before they are read), then
+    resends the frames not answered. Raises :class:`ServiceUnavailable` when the stream cannot go on (another
     close, no result within ``timeout_s``, no server), :class:`ServiceError` as the client does.
     """
-    if window < 1:
-        raise ValueError(f"window must be at least 1, got {window}")
+    check_window(window)
     source = iter(frames)
-    # read from the source and not answered (sent, or the next to send): sent again on a new connection
-    pending: deque[tuple[int, Frame]] = deque()
+    pending = Unanswered()
     reconnects = 0
-
-    def answered(message: FrameResponse | StreamError | StreamEnd) -> None:
-        if isinstance(message, FrameResponse):
-            while pending and pending[0][0] <= message.frame_index:
-                pending.popleft()
-        elif isinstance(message, StreamError) and message.error is not ErrorKind.BAD_CONTROL_MESSAGE and pending:
-            pending.popleft()  # a refused frame is answered too
-
     while True:
         try:
             stream = StreamClient.connect(base_url, session_id, api_key=api_key, on_full=OnFull.WAIT,
@@ -88,19 +108,19 @@ def stream_frames(
         try:
             with stream:
                 try:
-                    for index, frame in list(pending):  # what the last connection left unanswered
+                    for index, frame in list(pending.frames):  # what the last connection left unanswered
                         stream.send(frame, frame_index=index)
                     for index, frame in source:
-                        pending.append((index, frame))  # before the wait: a close during it leaves it to resend
+                        pending.frames.append((index, frame))  # before the wait: a close during it resends it
                         while len(pending) > window:
                             message = stream.recv(timeout_s=timeout_s)
-                            answered(message)
+                            pending.answered(message)
                             yield message
                         stream.send(frame, frame_index=index)
                     stream.end()
                     while True:
                         message = stream.recv(timeout_s=timeout_s)
-                        answered(message)
+                        pending.answered(message)
                         yield message
                         if isinstance(message, StreamEnd):
                             return
@@ -108,13 +128,13 @@ def stream_frames(
                     # a send can meet the close before the results sent ahead of it are read: a stopping server
                     # answers every frame it had received, then closes; those results are the run's too
                     for message in stream.remaining():
-                        answered(message)
+                        pending.answered(message)
                         yield message
                         if isinstance(message, StreamEnd):
                             return
                     raise
         except StreamClosed as exc:
-            if exc.code not in RECONNECT_CODES or reconnects >= max_reconnects:
+            if not may_reconnect(exc, reconnects, max_reconnects):
                 raise ServiceUnavailable(str(exc)) from exc
             # what is still pending had no result here: sent again (a repeat of the server's last frame is
             # answered from its cache, replayed), never skipped on the close's last_frame_index alone
@@ -173,8 +193,7 @@ def track_frames(client: TrackingClient, session_id: str, frames: Iterable[tuple
     """Send ``(frame_index, frame)`` pairs (in order) over REST with at most ``window`` requests in flight, each
     retried as :func:`track_with_retries`; yield the results in order. With 2 in flight each frame's upload and
     decode overlap the step of the one before (README, Performance: "REST with requests in flight")."""
-    if window < 1:
-        raise ValueError(f"window must be at least 1, got {window}")
+    check_window(window)
     with ThreadPoolExecutor(window, thread_name_prefix="gsdt-rest") as pool:
         pending: deque[Future[FrameResponse]] = deque()
         before: Future[FrameResponse] | None = None

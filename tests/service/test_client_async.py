@@ -18,6 +18,7 @@ from service.client import (
     ServiceUnavailable,
     StreamClosed,
     TrackingClient,
+    stream_frames_async,
     track_frames_async,
 )
 from service.client.aio_resume import _in_turn
@@ -107,6 +108,33 @@ def test_track_frames_async_gives_the_in_process_run(server: LiveServer, engine:
     got = asyncio.run(run())
     assert [g.frame_index for g in got] == list(range(1, len(tud_jpegs) + 1))
     assert_same_run(got, expected)
+
+
+def test_stream_frames_async_gives_the_in_process_run(server: LiveServer, engine: Engine, tud_jpegs: list[bytes],
+                                                       tud_images: list[np.ndarray]) -> None:
+    """The frames an async generator makes, 3 unanswered at a time: every result in order, the in-process run's
+    tracks, the end message last; a window below 1 is refused before anything is sent."""
+    expected = run_in_process(engine, tud_images, StreamOptions(fps=25))
+
+    async def frames() -> AsyncIterator[tuple[int, bytes]]:
+        for index, jpeg in enumerate(tud_jpegs, start=1):
+            yield index, jpeg
+
+    async def run() -> list[object]:
+        async with AsyncTrackingClient(server.url) as client:
+            sid = (await client.create_session(SessionOptions(fps=25))).session_id
+            with pytest.raises(ValueError, match="window must be at least 1"):
+                await anext(stream_frames_async(server.url, sid, frames(), window=0))
+            messages = [m async for m in stream_frames_async(server.url, sid, frames(), window=3)]
+            assert (await client.get_session(sid)).frames_processed == len(tud_jpegs)
+            return messages
+
+    messages = asyncio.run(run())
+    assert isinstance(messages[-1], StreamEnd) and messages[-1].last_frame_index == len(tud_jpegs)
+    results = messages[:-1]
+    assert all(isinstance(m, FrameResponse) for m in results)
+    assert [m.frame_index for m in results] == list(range(1, len(tud_jpegs) + 1))  # type: ignore[union-attr]
+    assert_same_run(results, expected)  # type: ignore[arg-type]
 
 
 def test_an_async_frame_out_of_turn_is_sent_again_after_the_one_before(

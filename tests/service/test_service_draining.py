@@ -17,7 +17,14 @@ from websockets.sync.client import connect as ws_connect
 
 from api_schemas import FrameResponse
 from gsdt_core.pipeline import Engine
-from service.client import AsyncStreamClient, ServiceUnavailable, StreamClient, StreamClosed, stream_frames
+from service.client import (
+    AsyncStreamClient,
+    ServiceUnavailable,
+    StreamClient,
+    StreamClosed,
+    stream_frames,
+    stream_frames_async,
+)
 from service.client.common import closed_error
 from service.settings import Settings
 
@@ -118,23 +125,39 @@ def test_a_stream_still_busy_when_the_drain_times_out_is_closed_with_what_it_ans
         assert json.loads(closed.value.rcvd.reason)["last_frame_index"] == 1  # answered: frame 1; resend from 2
 
 
+@pytest.mark.parametrize("client", ["sync", "async"])
 def test_stream_frames_yields_the_results_sent_before_a_close_that_a_send_met_first(
-    engine: Engine, tud_jpegs: list[bytes]
+    engine: Engine, tud_jpegs: list[bytes], client: str
 ) -> None:
     """``stream_frames`` with frame 2 unanswered and frame 3 the next to send when the server drains: frame 2 is
     answered, the stream closes 1012 (``last_frame_index`` 2), and the send of frame 3 meets the close before the
     result is read. That result is still yielded (it was once skipped on the close's last_frame_index alone: a
     `gsdt stream --ws` through a rolling restart lost a frame's rows)."""
-    with LiveServer(Settings(), engine) as live, httpx.Client(base_url=live.url, timeout=60) as http:
-        sid = http.post("/v1/sessions").json()["session_id"]
-        results = stream_frames(live.url, sid, enumerate(tud_jpegs[:6], start=1), window=2, max_reconnects=1)
-        got = [next(results)]  # frame 1's result; frame 2 is sent, frame 3 waits to be sent
+    def drain(live: LiveServer) -> None:
         live.server.handle_exit(signal.SIGTERM, None)
         wait_for(lambda: not live.running, "the server to drain and stop", deadline_s=30)
         time.sleep(0.3)  # the client has read the close frame: the next send fails on it
-        with pytest.raises(ServiceUnavailable):  # the reconnect finds no server
-            for message in results:
+
+    async def run_async(live: LiveServer, sid: str) -> list[object]:
+        results = stream_frames_async(live.url, sid, enumerate(tud_jpegs[:6], start=1), window=2, max_reconnects=1)
+        got: list[object] = [await anext(results)]
+        await asyncio.to_thread(drain, live)
+        with pytest.raises(ServiceUnavailable):
+            async for message in results:
                 got.append(message)
+        return got
+
+    with LiveServer(Settings(), engine) as live, httpx.Client(base_url=live.url, timeout=60) as http:
+        sid = http.post("/v1/sessions").json()["session_id"]
+        if client == "async":
+            got = asyncio.run(run_async(live, sid))
+        else:
+            results = stream_frames(live.url, sid, enumerate(tud_jpegs[:6], start=1), window=2, max_reconnects=1)
+            got = [next(results)]  # frame 1's result; frame 2 is sent, frame 3 waits to be sent
+            drain(live)
+            with pytest.raises(ServiceUnavailable):  # the reconnect finds no server
+                for message in results:
+                    got.append(message)
     assert [m.frame_index for m in got if isinstance(m, FrameResponse)] == [1, 2]
     assert not any(m.replayed for m in got if isinstance(m, FrameResponse))
 

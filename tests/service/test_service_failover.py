@@ -12,6 +12,7 @@ mid-stream (frames keep coming, /readyz says degraded, snapshots resume).
 
 from __future__ import annotations
 
+import asyncio
 import json
 import statistics
 import subprocess
@@ -27,7 +28,7 @@ import httpx
 import pytest
 
 from api_schemas import FrameResponse, OnFull, StreamEnd
-from service.client import StreamClient, StreamClosed
+from service.client import StreamClient, StreamClosed, stream_frames_async
 
 from cluster_helpers import HAProxy, RedisServer, Replica
 from service_helpers import assert_same_tracks, metrics
@@ -404,6 +405,39 @@ def test_gsdt_stream_carries_on_when_its_replica_goes(cluster: Cluster, tmp_path
         assert stopped.wait_exit(30) == 0
     assert (tmp_path / "restarted.txt").read_bytes() == (tmp_path / "plain.txt").read_bytes()
     assert len((tmp_path / "plain.txt").read_text().splitlines()) > 39  # people in most of the 39 frames
+    cluster.revive()
+
+
+def test_stream_frames_async_carries_on_through_a_rolling_restart(cluster: Cluster,
+                                                                   reference: list[FrameResponse]) -> None:
+    """``stream_frames_async`` through the proxy, 4 frames unanswered at a time, the replica holding the stream sent
+    SIGTERM after 5 results: it reconnects after the 1012 and every frame comes once, in order, as in the run
+    without the restart, the tracker having applied each once."""
+    with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
+        session_id = http.post("/v1/sessions", json=SESSION).json()["session_id"]
+    closes: list[int | None] = []
+    stopped: list[Replica] = []
+
+    async def run() -> list[FrameResponse]:
+        got: list[FrameResponse] = []
+        frames = enumerate(cluster.frames, start=1)
+        async for message in stream_frames_async(cluster.proxy.url, session_id, frames, window=4,
+                                                 on_reconnect=lambda closed, _: closes.append(closed.code)):
+            if isinstance(message, StreamEnd):
+                break
+            assert isinstance(message, FrameResponse), message
+            got.append(message)
+            if len(got) == 5 and not stopped:
+                stopped.append(await asyncio.to_thread(cluster.holder, session_id))
+                stopped[0].terminate()
+        return got
+
+    got = asyncio.run(run())
+    assert stopped and 1012 in closes, closes
+    assert not any(r.replayed for r in got), [r.frame_index for r in got if r.replayed]
+    assert_same_as_reference(cluster, got)
+    assert frames_processed(cluster, session_id) == 39
+    assert stopped[0].wait_exit(30) == 0
     cluster.revive()
 
 
