@@ -14,6 +14,7 @@ import numpy as np
 
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
 from service.commands.thresholds import add_threshold_flags, threshold_options
+from service.commands.unreadable import UnreadableFrames
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -136,7 +137,8 @@ def run(args: argparse.Namespace) -> int:
         print("gsdt stream: error: --window must be at least 1", file=sys.stderr)
         return 2
     counters = [c.to_dict() for c in counters_from_args(args)]  # refused before the source is opened
-    source = open_source(args.source)
+    unreadable = UnreadableFrames("gsdt stream")
+    source = open_source(args.source, on_unreadable=unreadable)
     fps = args.fps or source.fps or 30.0
     options: dict[str, Any] = {"fps": fps, "layer": args.layer, **threshold_options(args), "counters": counters}
     if args.input_size:
@@ -152,9 +154,16 @@ def run(args: argparse.Namespace) -> int:
         except ServiceError as exc:
             print(f"gsdt stream: error: the server refused the session: {exc}", file=sys.stderr)
             return 4
-        frames: Frames = (
-            (index, encode_frame(image, args.encoding, args.jpeg_quality)) for index, image in source
-        )
+        # the session takes its frames in order without gaps: a source frame skipped (a file that cannot be
+        # decoded, as gsdt track skips it) leaves none; each result's rows carry its source frame's own number
+        numbers: dict[int, int] = {}  # the session's frame_index -> the source's, while unanswered
+
+        def session_frames() -> Frames:
+            for sent, (index, image) in enumerate(source, start=1):
+                numbers[sent] = index
+                yield sent, encode_frame(image, args.encoding, args.jpeg_quality)
+
+        frames = session_frames()
         progress = Progress(source.num_frames, not args.no_progress, source.name)
         json_path = None if args.save_json is None else Path(args.save_json or Path(args.output).with_suffix(".jsonl"))
         try:
@@ -162,6 +171,9 @@ def run(args: argparse.Namespace) -> int:
                     (JsonlResultWriter(json_path) if json_path is not None else contextlib.nullcontext()) as lines:
 
                 def record(result: FrameResponse) -> None:
+                    number = numbers.pop(result.frame_index, result.frame_index)
+                    if number != result.frame_index:
+                        result = result.model_copy(update={"frame_index": number})
                     ids, boxes, scores = tracks_to_mot(result)
                     writer.write_frame(result.frame_index, ids, boxes, scores)
                     if lines is not None:
@@ -193,7 +205,8 @@ def run(args: argparse.Namespace) -> int:
             except ServiceError:
                 pass
     print(f"{progress.frames} frames tracked, rows written to {args.output}"
-          + (f", JSON lines to {json_path}" if json_path is not None else ""), file=sys.stderr)
+          + (f", JSON lines to {json_path}" if json_path is not None else "") + unreadable.summary(),
+          file=sys.stderr)
     return 0
 
 

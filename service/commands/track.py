@@ -23,6 +23,7 @@ from gsdt_core.io.video import DEFAULT_VIDEO_EXTENSION
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, PRECISION_MODES
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
 from service.commands.thresholds import add_threshold_flags, threshold_options
+from service.commands.unreadable import UnreadableFrames
 
 if TYPE_CHECKING:
     from gsdt_core.counting import CounterSpec
@@ -33,28 +34,6 @@ if TYPE_CHECKING:
 
 AUTO = "auto"
 MAX_TRAIL_POINTS = 1000  # a track's drawn path: bounded, as everything a long stream holds
-
-
-class UnreadableFrames:
-    """The image files of a folder or sequence that could not be decoded, skipped (as Ultralytics' loaders skip
-    them: an empty or broken file among a night's frames costs that frame, not the run): the first :attr:`SHOWN`
-    named on stderr as they are met, the rest only counted (a folder of broken files prints a few lines, not
-    thousands)."""
-
-    SHOWN = 5
-
-    def __init__(self) -> None:
-        self.count = 0
-
-    def __call__(self, frame_index: int, path: Path, why: str) -> None:
-        from tqdm import tqdm
-
-        self.count += 1
-        if self.count <= self.SHOWN:
-            tqdm.write(f"gsdt track: warning: frame {frame_index} ({path.name}) skipped: {why}", file=sys.stderr)
-        elif self.count == self.SHOWN + 1:
-            tqdm.write("gsdt track: warning: more frames that cannot be decoded: skipped and counted, not named",
-                       file=sys.stderr)
 
 
 def _trail_points(text: str) -> int:
@@ -263,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
     elif args.save_video == AUTO:
         check_video_output(f"video{DEFAULT_VIDEO_EXTENSION}")
 
-    unreadable = UnreadableFrames()
+    unreadable = UnreadableFrames("gsdt track")
     with open_source(source_arg, open_timeout_s=args.timeout, read_timeout_s=args.timeout,
                      latest_only=args.realtime, on_unreadable=unreadable) as opened:
         source = StridedSource(opened, args.vid_stride) if args.vid_stride > 1 else opened
@@ -312,7 +291,7 @@ def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: 
     engine, model = _load(args, size)
     print(f"gsdt track: {model}; {len(sources)} sources -> {run_dir}", file=sys.stderr)
     for k, (source, gt) in enumerate(zip(sources, truths, strict=True), start=1):
-        unreadable = UnreadableFrames()
+        unreadable = UnreadableFrames("gsdt track")
         with open_source(source, open_timeout_s=args.timeout, read_timeout_s=args.timeout,
                          on_unreadable=unreadable) as opened:
             print(f"gsdt track: [{k}/{len(sources)}] {source}", file=sys.stderr)
@@ -418,11 +397,9 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
               "height of the first people: tracked, or seen whole at the smallest size)", file=sys.stderr)
     tracked = f"{summary.frames} frames" + (f" (1 in {stride}: {summary.fps * stride:.1f} source frames/s)"
                                             if stride > 1 else "")
-    broken = unreadable.count if unreadable is not None else 0
     print(f"gsdt track: {tracked}, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
-                                           else "")
-          + (f"; {broken} frame{'s' if broken != 1 else ''} that could not be decoded skipped" if broken else ""),
+                                           else "") + (unreadable.summary() if unreadable is not None else ""),
           file=sys.stderr)
     if summary.stage_ms:
         print(f"gsdt track: {format_stages(summary)}", file=sys.stderr)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -120,6 +121,34 @@ def test_stream_of_the_sample_clip_is_byte_identical_to_track(
     code = main(["stream", str(SAMPLE), "--url", loaded_server.url, "-o", str(out), "--no-progress", *extra])
     assert code == 0, capsys.readouterr().err
     assert out.read_bytes() == sample_tracked.encode()
+
+
+@pytest.mark.parametrize("extra", [[], ["--ws"]], ids=["rest", "ws"])
+def test_frames_that_cannot_be_decoded_are_skipped_as_track_skips_them(
+    loaded_server: LiveServer, weights: Path, tmp_path: Path, extra: list[str],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Frames 5 and 9 of the clip broken (empty; cut off in the header): gsdt stream skips them as gsdt track does,
+    says so, and writes gsdt track's rows to the byte, the frames after them under their own numbers (the session
+    itself takes its frames without gaps)."""
+    sequence = tmp_path / "seq"
+    shutil.copytree(SAMPLE, sequence)
+    (sequence / "img1" / "000005.jpg").write_bytes(b"")
+    ninth = sequence / "img1" / "000009.jpg"
+    ninth.write_bytes(ninth.read_bytes()[:300])
+    tracked, streamed = tmp_path / "track.txt", tmp_path / "stream.txt"
+    assert main(["track", str(sequence), "-o", str(tracked), "--weights", str(weights), "--quiet"]) == 0
+    capsys.readouterr()
+    code = main(["stream", str(sequence), "--url", loaded_server.url, "-o", str(streamed), "--no-progress",
+                 "--save-json", *extra])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "gsdt stream: warning: frame 5 (000005.jpg) skipped" in err and "frame 9 (000009.jpg) skipped" in err
+    assert "37 frames tracked" in err and "; 2 frames that could not be decoded skipped" in err, err
+    assert streamed.read_bytes() == tracked.read_bytes()
+    assert {int(r.split(",")[0]) for r in tracked.read_text().splitlines()} & {5, 9} == set()
+    lines = [json.loads(line) for line in streamed.with_suffix(".jsonl").read_text().splitlines()]
+    assert [line["frame_index"] for line in lines] == [i for i in range(1, 40) if i not in (5, 9)]
 
 
 def test_stream_at_its_own_input_size_is_byte_identical_to_track_at_it(

@@ -1,0 +1,35 @@
+"""The image files of a folder or sequence that ``gsdt track`` or ``gsdt stream`` could not decode: skipped, said."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+class UnreadableFrames:
+    """Told of each image file that could not be decoded (``gsdt_core.io.sources.OnUnreadable``), which the source
+    then skips, as Ultralytics' loaders skip one: an empty or broken file among a night's frames costs that frame,
+    not the run. The first :attr:`SHOWN` are named on stderr as they are met, the rest only counted (a folder of
+    broken files prints a few lines, not thousands); :meth:`summary` says how many."""
+
+    SHOWN = 5
+
+    def __init__(self, command: str) -> None:
+        self.command = command  # the prefix of the lines: "gsdt track"
+        self.count = 0
+
+    def __call__(self, frame_index: int, path: Path, why: str) -> None:
+        from tqdm import tqdm
+
+        self.count += 1
+        if self.count <= self.SHOWN:
+            tqdm.write(f"{self.command}: warning: frame {frame_index} ({path.name}) skipped: {why}", file=sys.stderr)
+        elif self.count == self.SHOWN + 1:
+            tqdm.write(f"{self.command}: warning: more frames that cannot be decoded: skipped and counted, not "
+                       "named", file=sys.stderr)
+
+    def summary(self) -> str:
+        """``"; 7 frames that could not be decoded skipped"`` for the end-of-run line, "" when there were none."""
+        if not self.count:
+            return ""
+        return f"; {self.count} frame{'s' if self.count != 1 else ''} that could not be decoded skipped"
