@@ -18,7 +18,7 @@ import warnings
 from collections.abc import Generator, Iterable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -38,9 +38,10 @@ from gsdt_core.pipeline import Engine, StreamOptions, StreamState
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, parse_precision_mode
 from gsdt_core.sizes import AUTO_SIZE, parse_input_size
 
-Source = str | Path | int | FrameSource | Iterable[np.ndarray]
-"""What :func:`track` takes: a path or URL (as ``gsdt track``), a camera index, an open :class:`FrameSource`, or
-BGR uint8 images ``[H, W, 3]`` (a list, a generator, an array ``[N, H, W, 3]``, or one image)."""
+Source = str | Path | int | FrameSource | Sequence[str | Path] | Iterable[np.ndarray]
+"""What :func:`track` takes: a path, glob pattern (``"frames/*.jpg"``) or URL (as ``gsdt track``), a camera index,
+a list of image file paths (the frames of one sequence, in order), an open :class:`FrameSource`, or BGR uint8 images
+``[H, W, 3]`` (a list, a generator, an array ``[N, H, W, 3]``, or one image)."""
 
 
 def load_engine(weights: str | Path | None = None, *, device: str = "cpu",
@@ -87,13 +88,14 @@ def _frame_source(source: Source, fps: float | None, timeout_s: float, realtime:
     frames: FrameSource
     if isinstance(source, FrameSource):
         frames, owned = source, False
-    elif isinstance(source, str | Path):
+    elif isinstance(source, str | Path) or (isinstance(source, list | tuple) and source
+                                            and all(isinstance(s, str | Path) for s in source)):
         frames, owned = open_source(source, open_timeout_s=timeout_s, read_timeout_s=timeout_s,
                                     latest_only=realtime, on_unreadable=_warn_unreadable), True
     elif isinstance(source, np.ndarray) and (source.ndim == 2 or (source.ndim == 3 and source.shape[2] == 3)):
         frames, owned = ArraySource([source], fps=fps, name="image"), True
     elif isinstance(source, Iterable):
-        frames, owned = ArraySource(source, fps=fps), True
+        frames, owned = ArraySource(cast(Iterable[np.ndarray], source), fps=fps), True
     else:
         raise TypeError(f"source: expected a path, URL, camera index, FrameSource or images, got a "
                         f"{type(source).__name__}")
@@ -163,9 +165,10 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
     ``box`` x1, y1, x2, y2 in the image's pixels, ``score``, ``state``; ``frame.plot()``).
 
     Args:
-        source: a video file, image folder, MOT sequence folder, stream URL or camera index (as ``gsdt track``),
-            an open :class:`FrameSource` (left open), or BGR uint8 images: a list, a generator, an array
-            ``[N, H, W, 3]``, or one image ``[H, W, 3]``.
+        source: a video file, image folder, MOT sequence folder, glob pattern of images (``"frames/*.jpg"``,
+            natural order), stream URL or camera index (as ``gsdt track``), a list of image file paths (frames
+            in the order given), an open :class:`FrameSource` (left open), or BGR uint8 images: a list, a
+            generator, an array ``[N, H, W, 3]``, or one image ``[H, W, 3]``.
         weights, device, precision, input_size, calibration: the model, as :func:`load_engine` loads it; or
         engine: one already loaded (then only ``input_size`` is used: a fixed ``"WxH"`` is this stream's own,
             ``"auto"`` the engine's policy).

@@ -1,8 +1,10 @@
-"""Frame sources: a video file, a folder of images, a MOTChallenge sequence folder, a network stream or a camera.
+"""Frame sources: a video file, a folder of images, a MOTChallenge sequence folder, image files (a glob pattern or a
+list), a network stream or a camera.
 
 :func:`source_kind` tells them apart from what the user typed (:class:`SourceKind`): ``rtsp://``, ``rtsps://``,
 ``rtmp://``, ``http://`` and ``https://`` URLs are network streams (opened with OpenCV's FFmpeg backend), a plain
-number is a camera index (``0``: the first camera), anything else is a path.
+number is a camera index (``0``: the first camera), a pattern such as ``frames/*.jpg`` where no such path exists
+the image files it matches, a list or tuple of paths those image files; anything else is a path.
 
 Every source is iterable over ``(frame_index, image)`` with ``frame_index`` counting from 1 and ``image`` a BGR
 uint8 array ``[H, W, 3]``, and is a context manager that releases what it holds::
@@ -15,13 +17,14 @@ uint8 array ``[H, W, 3]``, and is a context manager that releases what it holds:
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
 import re
 import sys
 import tempfile
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable, Iterator, Sized
+from collections.abc import Callable, Iterable, Iterator, Sequence, Sized
 from enum import Enum
 from pathlib import Path
 from types import TracebackType
@@ -40,6 +43,7 @@ OnUnreadable = Callable[[int, Path, str], None]
 
 _DIGITS = re.compile(r"(\d+)")
 _URL = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
+_GLOB_MAGIC = re.compile(r"[*?[]")
 STREAM_SCHEMES: tuple[str, ...] = ("rtsp", "rtsps", "rtmp", "http", "https")
 
 
@@ -48,6 +52,7 @@ class SourceKind(str, Enum):
 
     MOT_SEQUENCE = "mot-sequence"  # a folder with seqinfo.ini and its image folder
     IMAGE_FOLDER = "image-folder"  # a folder of .jpg/.png/.bmp images
+    IMAGE_FILES = "image-files"  # image files as one sequence: a glob pattern (frames/*.jpg) or a list of them
     VIDEO_FILE = "video-file"  # a file OpenCV decodes
     STREAM = "stream"  # rtsp://, rtsps://, rtmp://, http://, https:// (OpenCV's FFmpeg backend)
     CAMERA = "camera"  # a camera index: 0, 1, ... (OpenCV's camera backends, V4L2 on Linux)
@@ -58,16 +63,20 @@ class SourceKind(str, Enum):
         return self in (SourceKind.STREAM, SourceKind.CAMERA)
 
 
-def source_kind(source: str | Path) -> SourceKind:
+def source_kind(source: str | Path | Sequence[str | Path]) -> SourceKind:
     """The kind of source ``source`` names, from its text and, for a path, what is there.
 
     A ``str`` of digits only is a camera index (a file or folder named ``0`` is ``./0``); a ``scheme://`` prefix is
-    a network stream. A :class:`~pathlib.Path` is always a path.
+    a network stream; a ``str`` with ``*``, ``?`` or ``[`` where no such path exists is a glob pattern of image
+    files; a list or tuple is image files. A :class:`~pathlib.Path` is always a path.
 
     Raises:
         ValueError: a URL whose scheme is not one of :data:`STREAM_SCHEMES`.
-        FileNotFoundError: a path where nothing exists.
+        FileNotFoundError: a path where nothing exists, a pattern that matches no image file.
     """
+    if isinstance(source, list | tuple):
+        return SourceKind.IMAGE_FILES
+    assert isinstance(source, str | Path)
     if isinstance(source, str):
         text = source.strip()
         if text.isdigit():
@@ -81,6 +90,11 @@ def source_kind(source: str | Path) -> SourceKind:
                 f"got {text!r}"
             )
     path = Path(source)
+    if not path.exists() and isinstance(source, str) and _GLOB_MAGIC.search(source):
+        if not glob_images(source):
+            raise FileNotFoundError(f"expected image files ({', '.join(IMAGE_EXTENSIONS)}) matching the pattern "
+                                    f"{source}, found none")
+        return SourceKind.IMAGE_FILES
     if not path.exists():
         raise FileNotFoundError(
             f"expected a video file, an image folder, a MOTChallenge sequence folder, a stream URL "
@@ -136,6 +150,18 @@ def backend_messages(lines: list[str], limit: int = 3) -> str:
 def _natural_key(path: Path) -> tuple[tuple[int, int | str], ...]:
     """Sort key that orders ``frame2`` before ``frame10`` (zero-padded names sort as plain text would)."""
     return tuple((0, int(part)) if part.isdigit() else (1, part.lower()) for part in _DIGITS.split(path.name) if part)
+
+
+def is_image_file(path: str | Path) -> bool:
+    """A file with one of :data:`IMAGE_EXTENSIONS` (what a folder's frames are)."""
+    return Path(path).suffix.lower() in IMAGE_EXTENSIONS and Path(path).is_file()
+
+
+def glob_images(pattern: str) -> list[Path]:
+    """The image files a glob pattern matches (``frames/*.jpg``; ``**`` spans folders), in natural order: folder by
+    folder, ``frame2`` before ``frame10``."""
+    files = [Path(m) for m in glob.glob(pattern, recursive=True) if is_image_file(m)]
+    return sorted(files, key=lambda p: (str(p.parent), _natural_key(p)))
 
 
 def _read_image(path: Path) -> np.ndarray:
@@ -205,27 +231,28 @@ class FrameSource(ABC):
         )
 
 
-class ImageFolderSource(FrameSource):
-    """Every ``.jpg/.jpeg/.png/.bmp`` image in a folder (not recursive), in natural name order, frames from 1.
-    A file that cannot be decoded raises ValueError at its frame, or is skipped after telling ``on_unreadable``
-    (:data:`OnUnreadable`)."""
+class ImageFilesSource(FrameSource):
+    """Image files as the frames of one sequence, in the order given, frames from 1: the files a glob pattern
+    matches (``open_source("frames/*.jpg")``, in natural order) or a list of them (``gsdt track frames/*.jpg``, as
+    the shell expands it). ``name``: by default the folder of the first file. A file that cannot be decoded raises
+    ValueError at its frame, or is skipped after telling ``on_unreadable`` (:data:`OnUnreadable`)."""
 
-    def __init__(self, folder: Path | str, fps: float | None = None,
+    def __init__(self, files: Sequence[str | Path], name: str | None = None, fps: float | None = None,
                  on_unreadable: OnUnreadable | None = None) -> None:
-        """Raises FileNotFoundError for a missing folder, ValueError for a folder without images."""
-        self.on_unreadable = on_unreadable
-        self.path = Path(folder)
-        if not self.path.is_dir():
-            raise FileNotFoundError(f"expected a folder of images at {self.path}, found none")
-        self.files: list[Path] = sorted(
-            (p for p in self.path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
-            key=_natural_key,
-        )
+        """Raises ValueError for no files or a file that is not a .jpg/.jpeg/.png/.bmp image, FileNotFoundError
+        for one that is not there."""
+        self.files: list[Path] = [Path(f) for f in files]
         if not self.files:
-            raise ValueError(
-                f"expected image files with extensions {', '.join(IMAGE_EXTENSIONS)} in {self.path}, found none"
-            )
-        self.name = self.path.name
+            raise ValueError(f"expected image files ({', '.join(IMAGE_EXTENSIONS)}), got none")
+        for file in self.files:
+            if not file.is_file():
+                raise FileNotFoundError(f"expected an image file at {file}, found none")
+            if file.suffix.lower() not in IMAGE_EXTENSIONS:
+                raise ValueError(f"expected image files ({', '.join(IMAGE_EXTENSIONS)}) as the frames of one "
+                                 f"sequence, got {file}")
+        self.on_unreadable = on_unreadable
+        self.path = self.files[0].parent
+        self.name = name or self.path.resolve().name or "images"
         self.fps = fps
         self.num_frames = len(self.files)
 
@@ -237,6 +264,26 @@ class ImageFolderSource(FrameSource):
             image = _read_frame(self.files[index - 1], index, self.on_unreadable)
             if image is not None:
                 yield index, image
+
+
+class ImageFolderSource(ImageFilesSource):
+    """Every ``.jpg/.jpeg/.png/.bmp`` image in a folder (not recursive), in natural name order, frames from 1.
+    A file that cannot be decoded raises ValueError at its frame, or is skipped after telling ``on_unreadable``
+    (:data:`OnUnreadable`)."""
+
+    def __init__(self, folder: Path | str, fps: float | None = None,
+                 on_unreadable: OnUnreadable | None = None) -> None:
+        """Raises FileNotFoundError for a missing folder, ValueError for a folder without images."""
+        path = Path(folder)
+        if not path.is_dir():
+            raise FileNotFoundError(f"expected a folder of images at {path}, found none")
+        files = sorted((p for p in path.iterdir() if is_image_file(p)), key=_natural_key)
+        if not files:
+            raise ValueError(
+                f"expected image files with extensions {', '.join(IMAGE_EXTENSIONS)} in {path}, found none"
+            )
+        super().__init__(files, name=path.name, fps=fps, on_unreadable=on_unreadable)
+        self.path = path
 
 
 class MotSequenceSource(FrameSource):
@@ -614,12 +661,14 @@ class LiveSource(FrameSource):
         return f"LiveSource(location={self.location!r}, name={self.name!r}, fps={self.fps!r})"
 
 
-def open_source(source: Path | str, open_timeout_s: float = 10.0, read_timeout_s: float = 10.0,
-                latest_only: bool = False, on_unreadable: OnUnreadable | None = None) -> FrameSource:
+def open_source(source: Path | str | Sequence[str | Path], open_timeout_s: float = 10.0,
+                read_timeout_s: float = 10.0, latest_only: bool = False,
+                on_unreadable: OnUnreadable | None = None) -> FrameSource:
     """Open a frame source of the kind :func:`source_kind` gives.
 
     * a folder with a ``seqinfo.ini``: :class:`MotSequenceSource`;
     * any other folder: :class:`ImageFolderSource`;
+    * a glob pattern (``frames/*.jpg``) or a list or tuple of image files: :class:`ImageFilesSource`;
     * a file: :class:`VideoFileSource`;
     * a stream URL or a camera index (a ``str``): :class:`LiveSource` (the timeouts and ``latest_only`` apply to
       it).
@@ -634,6 +683,10 @@ def open_source(source: Path | str, open_timeout_s: float = 10.0, read_timeout_s
         ValueError: the input exists but holds no readable frames, or a URL of another scheme.
     """
     kind = source_kind(source)
+    if kind is SourceKind.IMAGE_FILES:
+        files = list(source) if isinstance(source, list | tuple) else glob_images(str(source))
+        return ImageFilesSource(files, on_unreadable=on_unreadable)
+    assert isinstance(source, str | Path)
     if kind.live:
         return LiveSource(str(source), open_timeout_s=open_timeout_s, read_timeout_s=read_timeout_s,
                           latest_only=latest_only)

@@ -55,9 +55,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "Ctrl-C stops cleanly: the files hold every frame tracked so far.",
     )
     p.add_argument("source", nargs="+", help="video file, folder of images, MOT sequence folder (seqinfo.ini + "
-                   "img1/), stream URL (rtsp://, rtsps://, rtmp://, http://, https://) or camera index (0, 1, ...); "
-                   "several files, folders or sequences (recordings/*.mp4) are tracked one after another with the "
-                   "model loaded once, each into PROJECT/NAME[N]/<its name>.txt")
+                   "img1/), image files (frames/*.jpg: the frames of one sequence, in the order given; or the "
+                   "pattern in quotes, natural order), stream URL (rtsp://, rtsps://, rtmp://, http://, https://) "
+                   "or camera index (0, 1, ...); several files, folders or sequences (recordings/*.mp4) are "
+                   "tracked one after another with the model loaded once, each into PROJECT/NAME[N]/<its name>.txt")
     p.add_argument("-o", "--output", type=Path, default=None,
                    help="MOT result file to write (default: PROJECT/NAME[N]/<source name>.txt, a new folder)")
     p.add_argument("--project", type=Path, default=Path("runs/track"),
@@ -168,18 +169,20 @@ def _also_written(flag: str | None, results: Path, suffix: str, what: str, exist
     return path
 
 
-def _ground_truth(args: argparse.Namespace, source: str) -> Path | None:
+def _ground_truth(args: argparse.Namespace, source: str | list[str]) -> Path | None:
     """What ``--eval`` scores ``source`` against (None without it), and the checks of the flags that depend on
     the source's kind; raises ValueError / FileNotFoundError, before anything is opened."""
     from gsdt_core.io.sources import SourceKind, source_kind
 
     kind = source_kind(source)
+    if isinstance(source, list):
+        source = f"{source[0]} and {len(source) - 1} more image files"  # what the messages below name
     gt: Path | None = None
     if args.eval is not None:
         if args.eval == AUTO and kind is not SourceKind.MOT_SEQUENCE:
             raise ValueError(f"--eval without GT needs a MOT sequence folder (SOURCE/gt/gt.txt); {source} is a "
                              f"{kind.value}: give the ground truth, --eval GT")
-        gt = Path(source) / "gt" / "gt.txt" if args.eval == AUTO else Path(args.eval)
+        gt = Path(str(source)) / "gt" / "gt.txt" if args.eval == AUTO else Path(args.eval)
         if not gt.is_file():
             raise FileNotFoundError(f"--eval: expected a ground-truth file at {gt}, found none")
     if args.vid_stride > 1 and kind.live:
@@ -226,9 +229,9 @@ def run(args: argparse.Namespace) -> int:
     chosen = parse_input_size(args.input_size) if args.input_size else None
     size = chosen if isinstance(chosen, tuple) else None  # None: auto, each stream's own (the default)
     counters = counters_from_args(args)  # a --line / --zone that does not hold is refused before the source opens
-    if len(args.source) > 1:
+    source_arg = _image_files_together(args.source)
+    if source_arg is None:
         return _run_many(args, size, counters)
-    source_arg: str = args.source[0]
     gt = _ground_truth(args, source_arg)
     if args.output is not None:
         _refuse_existing(args.output, "the result file", args.exist_ok)
@@ -253,6 +256,25 @@ def run(args: argparse.Namespace) -> int:
         video, json_lines, crops = _extra_outputs(args, output)
         return _track(args, source, output, video, gt, size, json_lines, counters, crops=crops,
                       unreadable=unreadable)
+
+
+def _image_files_together(sources: list[str]) -> str | list[str] | None:
+    """What ``gsdt track SOURCE ...`` tracks as one stream: the one source, or image files (``frames/*.jpg`` as the
+    shell expands it), which are the frames of one sequence in the order given; None for several sources, each a
+    stream of its own. Image files among other sources are refused."""
+    from gsdt_core.io.sources import is_image_file
+
+    if len(sources) == 1:
+        return sources[0]
+    images = [s for s in sources if is_image_file(s)]
+    if not images:
+        return None
+    if len(images) < len(sources):
+        other = next(s for s in sources if not is_image_file(s))
+        raise ValueError(f"image files are the frames of one sequence, and {other} was given with them: track it "
+                         "in a run of its own, or give each sequence as its folder or a pattern in quotes "
+                         "('frames/*.jpg')")
+    return list(sources)
 
 
 def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: tuple[CounterSpec, ...]) -> int:

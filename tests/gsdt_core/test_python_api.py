@@ -99,6 +99,13 @@ def test_a_frame_that_is_not_an_image_fails_at_that_frame(engine: Engine) -> Non
         next(stream)
 
 
+def test_image_file_paths_and_a_pattern_are_tracked_as_their_folder(engine: Engine) -> None:
+    folder = _rows(gsdt_core.track(SAMPLE / "img1", engine=engine))
+    paths = sorted((SAMPLE / "img1").glob("*.jpg"))
+    np.testing.assert_array_equal(_rows(gsdt_core.track(paths, engine=engine)), folder)
+    np.testing.assert_array_equal(_rows(gsdt_core.track(str(SAMPLE / "img1" / "*.jpg"), engine=engine)), folder)
+
+
 def test_an_image_file_that_cannot_be_decoded_is_skipped_with_a_warning(engine: Engine, tmp_path: Path) -> None:
     """Frame 3 of a folder is an empty file: a UserWarning names it, no frame 3 comes, the frames before it are
     the whole folder's run's, those after it keep their own numbers."""

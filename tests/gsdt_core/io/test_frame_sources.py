@@ -15,6 +15,7 @@ from rtsp_server import RtspServer
 
 from gsdt_core.io.seqinfo import SequenceInfo, read_seqinfo, write_seqinfo
 from gsdt_core.io.sources import (
+    ImageFilesSource,
     ImageFolderSource,
     LiveSource,
     MotSequenceSource,
@@ -165,6 +166,32 @@ def test_an_image_that_cannot_be_decoded_is_skipped_where_the_caller_says(tmp_pa
     assert [index for index, _ in StridedSource(source, 2)] == [i for i in range(1, total + 1, 2) if i != 3]
     with pytest.raises(ValueError, match="000003.jpg"):
         list(open_source(sequence if kind == "sequence" else folder))
+
+
+def test_image_files_by_pattern_or_list_are_one_sequence(tmp_path: Path) -> None:
+    """A glob pattern where no such path is: the images it matches, in natural order (frame2 before frame10), named
+    after their folder; a list: its files in the order given. The same pixels as the folder's."""
+    folder = tmp_path / "cam"
+    folder.mkdir()
+    for k in (1, 2, 10):
+        cv2.imwrite(str(folder / f"frame{k}.png"), np.full((8, 8, 3), k, np.uint8))
+    (folder / "notes.txt").write_text("not an image")
+    pattern = str(folder / "frame*")
+    assert source_kind(pattern) is SourceKind.IMAGE_FILES
+    source = open_source(pattern)
+    assert isinstance(source, ImageFilesSource) and source.name == "cam" and source.num_frames == 3
+    assert [int(image[0, 0, 0]) for _, image in source] == [1, 2, 10]
+    listed = open_source([folder / "frame10.png", str(folder / "frame1.png")])
+    assert source_kind([folder / "frame10.png"]) is SourceKind.IMAGE_FILES
+    assert [(i, int(image[0, 0, 0])) for i, image in listed] == [(1, 10), (2, 1)]
+    whole = [image for _, image in open_source(folder)]
+    assert all(np.array_equal(a, b) for (_, a), b in zip(open_source(pattern), whole, strict=True))
+    with pytest.raises(FileNotFoundError, match=r"matching the pattern .*nothing\*\.jpg, found none"):
+        open_source(str(folder / "nothing*.jpg"))
+    with pytest.raises(ValueError, match="notes.txt"):
+        open_source([folder / "frame1.png", folder / "notes.txt"])
+    with pytest.raises(FileNotFoundError, match="gone.png"):
+        open_source([folder / "gone.png"])
 
 
 def _write_video(path: Path, num_frames: int, fps: float) -> list[np.ndarray]:

@@ -282,6 +282,29 @@ def test_frames_that_cannot_be_decoded_are_skipped_named_and_counted(weights: Pa
         [r for r in whole_rows if int(r.split(",")[0]) < 5]
 
 
+def test_image_files_are_the_frames_of_one_sequence(weights: Path, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """``gsdt track img1/*.jpg`` as the shell expands it, and the pattern in quotes: one stream, the rows of the
+    folder to the byte, into <folder name>.txt; image files given with a video or a folder are refused (exit 2)
+    before the model."""
+    files = [str(p) for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    folder, listed, pattern = tmp_path / "folder.txt", tmp_path / "listed.txt", tmp_path / "pattern.txt"
+    assert main(["track", str(SAMPLE / "img1"), "--weights", str(weights), "-o", str(folder), "--quiet"]) == 0
+    assert main(["track", *files, "--weights", str(weights), "-o", str(listed), "--quiet"]) == 0
+    assert main(["track", str(SAMPLE / "img1" / "*.jpg"), "--weights", str(weights), "-o", str(pattern),
+                 "--quiet"]) == 0
+    assert "39 frames, " in capsys.readouterr().err
+    assert listed.read_bytes() == folder.read_bytes() == pattern.read_bytes()
+    assert len(folder.read_text().splitlines()) > 39
+    assert main(["track", *files[:3], "--weights", str(weights), "--project", str(tmp_path / "runs"),
+                 "--quiet"]) == 0
+    assert (tmp_path / "runs" / "exp" / "img1.txt").is_file()
+    capsys.readouterr()
+    assert main(["track", files[0], str(SAMPLE), "--weights", str(weights), "-o", str(tmp_path / "x.txt")]) == 2
+    err = capsys.readouterr().err
+    assert "image files are the frames of one sequence" in err and "model" not in err, err
+
+
 def test_several_sequences_are_tracked_in_one_run_each_as_alone_and_scored_together(
         weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from gsdt_core.training.subsequence import make_subsequence
