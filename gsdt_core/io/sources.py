@@ -351,16 +351,26 @@ class MotSequenceSource(FrameSource):
             yield index, image
 
 
+# consecutive failed reads of a video before it is taken as ended; a frame that comes back within them is past
+# damaged data (the frames lost there are told, as an unreadable image file is), not the end
+MAX_BAD_READS = 250
+
+
 class VideoFileSource(FrameSource):
     """A video file decoded with ``cv2.VideoCapture``; frames from 1.
 
     ``fps`` is ``CAP_PROP_FPS`` and ``num_frames`` is ``CAP_PROP_FRAME_COUNT`` (container metadata, which can be
     approximate); each is ``None`` when the container does not say. Each iteration starts again from the first
-    frame.
+    frame. Damaged data in the middle of a file does not end it: reading goes on past it (up to
+    :data:`MAX_BAD_READS` failed reads), the frames after it keep their numbers (by their timestamps, where the
+    container has them), and each frame lost there raises ValueError, or is skipped after telling
+    ``on_unreadable`` (:data:`OnUnreadable`). :attr:`last_frame` is the number of the last frame the latest
+    pass reached: short of ``num_frames``, the file was cut off (or damaged to its end).
     """
 
-    def __init__(self, file: Path | str) -> None:
+    def __init__(self, file: Path | str, on_unreadable: OnUnreadable | None = None) -> None:
         """Raises FileNotFoundError for a missing file, ValueError when OpenCV cannot open or decode it."""
+        self.on_unreadable = on_unreadable
         self.path = Path(file)
         if not self.path.is_file():
             raise FileNotFoundError(f"expected a video file at {self.path}, found none")
@@ -374,6 +384,8 @@ class VideoFileSource(FrameSource):
         self.fps = fps if np.isfinite(fps) and fps > 0 else None
         self.num_frames = count if count > 0 else None
         self.name = self.path.stem
+        self.last_frame = 0
+        self._last_stamp: float | None = None
 
     def _open(self) -> cv2.VideoCapture:
         capture = cv2.VideoCapture(str(self.path))
@@ -390,20 +402,56 @@ class VideoFileSource(FrameSource):
             raise ValueError(f"expected an open source, {self.path} is already closed")
         self._capture.release()  # rewind by reopening: seeking is unreliable for some codecs
         self._capture = self._open()
-        index = 0
+        self.last_frame = 0
+        self._last_stamp = None
         while self._capture is not None:
-            if index % stride:  # a frame in between: demuxed and decoded (its successors need it), not converted
-                if not self._capture.grab():
-                    return
-                index += 1
-                continue
-            ok, image = self._capture.read()
-            if not ok:
+            previous = self.last_frame
+            number = self._grab()  # demuxed and decoded (a frame in between too: its successors need it)
+            if number is None:
                 return
-            index += 1
+            for lost in range(previous + 1, number):
+                if (lost - 1) % stride == 0:
+                    self._lost(lost)
+            if (number - 1) % stride:
+                continue  # a frame in between: not converted
+            ok, image = self._capture.retrieve()
+            if not ok:
+                self._lost(number)
+                continue
             if image.ndim == 2:
                 image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-            yield index, image
+            yield number, image
+
+    def _grab(self) -> int | None:
+        """Grab the next frame: its number (past the frames that damaged data before it took, by the timestamps),
+        or None at the end (:data:`MAX_BAD_READS` failed reads in a row)."""
+        assert self._capture is not None
+        failures = 0
+        while not self._capture.grab():
+            failures += 1
+            if failures >= MAX_BAD_READS:
+                return None
+        stamp = self._stamp()
+        number = self.last_frame + 1
+        if failures and stamp is not None and self._last_stamp is not None:
+            number += max(round(stamp - self._last_stamp) - 1, 0)
+        self._last_stamp = stamp
+        self.last_frame = number
+        return number
+
+    def _stamp(self) -> float | None:
+        """The grabbed frame's timestamp in frames (None: the container gives no rate or time)."""
+        if self.fps is None or self._capture is None:
+            return None
+        msec = float(self._capture.get(cv2.CAP_PROP_POS_MSEC))
+        return msec * self.fps / 1000.0 if np.isfinite(msec) and msec >= 0 else None
+
+    def _lost(self, number: int) -> None:
+        """Frame ``number`` could not be decoded: told to ``on_unreadable``, or ValueError without one."""
+        why = "the video's data there could not be decoded (a damaged file?)"
+        if self.on_unreadable is None:
+            raise ValueError(f"expected decodable frames in {self.path}: frame {number} could not be decoded")
+        self.on_unreadable(number, self.path, why)
 
     def close(self) -> None:
         if self._capture is not None:
@@ -673,8 +721,8 @@ def open_source(source: Path | str | Sequence[str | Path], open_timeout_s: float
     * a stream URL or a camera index (a ``str``): :class:`LiveSource` (the timeouts and ``latest_only`` apply to
       it).
 
-    ``on_unreadable``: a folder's or sequence's image file that cannot be decoded is skipped after telling it
-    (:data:`OnUnreadable`), instead of raising ValueError at its frame.
+    ``on_unreadable``: a folder's or sequence's image file that cannot be decoded, or a video's frame lost to damaged
+    data, is skipped after telling it (:data:`OnUnreadable`), instead of raising ValueError at its frame.
 
     Raises:
         FileNotFoundError: ``source`` is a path where nothing exists (or a MOT sequence misses its image folder or
@@ -695,4 +743,4 @@ def open_source(source: Path | str | Sequence[str | Path], open_timeout_s: float
         return MotSequenceSource(path, on_unreadable=on_unreadable)
     if kind is SourceKind.IMAGE_FOLDER:
         return ImageFolderSource(path, on_unreadable=on_unreadable)
-    return VideoFileSource(path)
+    return VideoFileSource(path, on_unreadable=on_unreadable)

@@ -14,7 +14,7 @@ import numpy as np
 
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
 from service.commands.thresholds import add_threshold_flags, threshold_options
-from service.commands.unreadable import UnreadableFrames
+from service.commands.unreadable import UnreadableFrames, cut_short
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -204,6 +204,9 @@ def run(args: argparse.Namespace) -> int:
                 client.delete_session(session.session_id)
             except ServiceError:
                 pass
+    cut = cut_short(source)
+    if cut is not None:
+        print(f"gsdt stream: warning: {cut}", file=sys.stderr)
     print(f"{progress.frames} frames tracked, rows written to {args.output}"
           + (f", JSON lines to {json_path}" if json_path is not None else "") + unreadable.summary(),
           file=sys.stderr)

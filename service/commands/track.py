@@ -23,7 +23,7 @@ from gsdt_core.io.video import DEFAULT_VIDEO_EXTENSION
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, PRECISION_MODES
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
 from service.commands.thresholds import add_threshold_flags, threshold_options
-from service.commands.unreadable import UnreadableFrames
+from service.commands.unreadable import UnreadableFrames, cut_short
 
 if TYPE_CHECKING:
     from gsdt_core.counting import CounterSpec
@@ -413,6 +413,9 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
         print(f"gsdt track: stopped (Ctrl-C or SIGTERM) after {summary.frames} frames; the files hold every frame "
               "tracked", file=sys.stderr)
     skipped = source.skipped if isinstance(source, LiveSource) and source.latest_only else None
+    cut = cut_short(source) if not summary.interrupted else None
+    if cut is not None:
+        print(f"gsdt track: warning: {cut}", file=sys.stderr)
     if summary.input_size_chosen_at is not None and summary.input_size is not None:
         w, h = summary.input_size
         print(f"gsdt track: input size auto: {w}x{h} from frame {summary.input_size_chosen_at} on (the median "

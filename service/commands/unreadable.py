@@ -1,16 +1,22 @@
-"""The image files of a folder or sequence that ``gsdt track`` or ``gsdt stream`` could not decode: skipped, said."""
+"""The frames ``gsdt track`` or ``gsdt stream`` could not decode (a folder's or sequence's image file, a video's
+damaged data): skipped, said; and a video whose frames ran out early."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from gsdt_core.io.sources import FrameSource
 
 
 class UnreadableFrames:
-    """Told of each image file that could not be decoded (``gsdt_core.io.sources.OnUnreadable``), which the source
-    then skips, as Ultralytics' loaders skip one: an empty or broken file among a night's frames costs that frame,
-    not the run. The first :attr:`SHOWN` are named on stderr as they are met, the rest only counted (a folder of
-    broken files prints a few lines, not thousands); :meth:`summary` says how many."""
+    """Told of each frame that could not be decoded (``gsdt_core.io.sources.OnUnreadable``: an image file, a
+    video's damaged data), which the source then skips, as Ultralytics' loaders skip a broken image: an empty or
+    broken file among a night's frames costs that frame, not the run. The first :attr:`SHOWN` are named on stderr
+    as they are met, the rest only counted (a folder of broken files prints a few lines, not thousands);
+    :meth:`summary` says how many."""
 
     SHOWN = 5
 
@@ -33,3 +39,17 @@ class UnreadableFrames:
         if not self.count:
             return ""
         return f"; {self.count} frame{'s' if self.count != 1 else ''} that could not be decoded skipped"
+
+
+def cut_short(source: FrameSource) -> str | None:
+    """What to say of a video whose frames ran out before the count its container announces (a file cut off,
+    or damaged to its end); None for one read to its end (give or take a frame: the count is metadata)."""
+    from gsdt_core.io.sources import StridedSource, VideoFileSource
+
+    video = source.source if isinstance(source, StridedSource) else source
+    if not isinstance(video, VideoFileSource) or video.num_frames is None:
+        return None
+    if video.last_frame >= video.num_frames - 1:
+        return None
+    return (f"the video's frames ended at frame {video.last_frame} of the {video.num_frames} its container "
+            "announces: the file is cut off, or damaged from there on")

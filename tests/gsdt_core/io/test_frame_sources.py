@@ -29,6 +29,7 @@ from gsdt_core.io.sources import (
 
 DATA = Path(__file__).resolve().parents[2] / "data"
 MOT17_05 = DATA / "MOT17-05-FRCNN"
+SAMPLE = Path(__file__).resolve().parents[3] / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"
 
 
 def _copy_sequence(tmp_path: Path) -> Path:
@@ -192,6 +193,56 @@ def test_image_files_by_pattern_or_list_are_one_sequence(tmp_path: Path) -> None
         open_source([folder / "frame1.png", folder / "notes.txt"])
     with pytest.raises(FileNotFoundError, match="gone.png"):
         open_source([folder / "gone.png"])
+
+
+def _damaged_avi(tmp_path: Path, damaged: int) -> tuple[Path, Path]:
+    """A Motion-JPEG AVI of 30 real frames (the bundled TUD-Stadtmitte clip), and a copy whose frame ``damaged`` has its JPEG header
+    zeroed (what a bad sector or a broken upload leaves)."""
+    images = [cv2.imread(str(p)) for p in sorted((SAMPLE / "img1").glob("*.jpg"))[:30]]
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 14.0, images[0].shape[1::-1])
+    for image in images:
+        writer.write(image)
+    writer.release()
+    data = bytearray(path.read_bytes())
+    starts = [m.start() for m in re.finditer(rb"\xff\xd8\xff", bytes(data))]
+    assert len(starts) == 30
+    at = starts[damaged - 1]
+    data[at:at + 600] = bytes(600)
+    broken = tmp_path / "damaged.avi"
+    broken.write_bytes(bytes(data))
+    return path, broken
+
+
+def test_a_video_goes_on_past_damaged_data_its_frames_keep_their_numbers(tmp_path: Path) -> None:
+    """Frame 12's data zeroed: reading does not stop there (it once ended the video, silently, at frame 11); frame
+    12 is told as lost, every other frame comes with its own number and the undamaged file's pixels; with a stride
+    the loss is told only if it is a frame the stride reads. Without the callback, ValueError at frame 12."""
+    whole, damaged = _damaged_avi(tmp_path, 12)
+    expected = dict(VideoFileSource(whole))
+    assert sorted(expected) == list(range(1, 31))
+    told: list[int] = []
+    source = VideoFileSource(damaged, on_unreadable=lambda index, path, why: told.append(index))
+    got = dict(source)
+    assert told == [12] and sorted(got) == [i for i in range(1, 31) if i != 12]
+    assert all(np.array_equal(got[i], expected[i]) for i in got)
+    assert source.last_frame == source.num_frames == 30
+    told.clear()
+    assert [i for i, _ in source.frames(3)] == list(range(1, 31, 3)) and told == []  # 12 is not one of them
+    assert [i for i, _ in source.frames(11)] == [1, 23] and told == [12]
+    with pytest.raises(ValueError, match=r"damaged.avi: frame 12 could not be decoded"):
+        list(VideoFileSource(damaged))
+
+
+def test_a_cut_off_video_ends_where_its_data_does_and_says_how_far(tmp_path: Path) -> None:
+    whole, _ = _damaged_avi(tmp_path, 1)
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(data[: len(data) // 2])
+    source = VideoFileSource(cut)
+    frames = [i for i, _ in source]
+    assert source.num_frames == 30 and frames == list(range(1, len(frames) + 1)) and 5 < len(frames) < 25
+    assert source.last_frame == len(frames)
 
 
 def _write_video(path: Path, num_frames: int, fps: float) -> list[np.ndarray]:

@@ -282,6 +282,35 @@ def test_frames_that_cannot_be_decoded_are_skipped_named_and_counted(weights: Pa
         [r for r in whole_rows if int(r.split(",")[0]) < 5]
 
 
+def test_a_damaged_video_goes_on_and_a_cut_off_one_says_so(weights: Path, tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """The bundled clip as a Motion-JPEG AVI with frame 12's JPEG header zeroed: tracked to its end, frame 12
+    named and counted, no rows of it; the clip cut in half: its frames tracked, and a warning that it ended short
+    of its announced 39."""
+    clip = tmp_path / "clip.avi"
+    images = [cv2.imread(str(p)) for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    writer = cv2.VideoWriter(str(clip), cv2.VideoWriter.fourcc(*"MJPG"), 25.0, images[0].shape[1::-1])
+    for image in images:
+        writer.write(image)
+    writer.release()
+    data = bytearray(clip.read_bytes())
+    starts = [m.start() for m in re.finditer(rb"\xff\xd8\xff", bytes(data))]
+    data[starts[11]:starts[11] + 600] = bytes(600)
+    damaged, cut = tmp_path / "damaged.avi", tmp_path / "cut.avi"
+    damaged.write_bytes(bytes(data))
+    cut.write_bytes(clip.read_bytes()[: len(data) // 2])
+    assert main(["track", str(damaged), "--weights", str(weights), "-o", str(tmp_path / "d.txt"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: frame 12 (damaged.avi) skipped: the video's data there could not be decoded" in err, err
+    assert "38 frames, " in err and "; 1 frame that could not be decoded skipped" in err and "ended at" not in err
+    frames = set(read_mot_results(tmp_path / "d.txt").frames.tolist())
+    assert 12 not in frames and max(frames) == 39
+    assert main(["track", str(cut), "--weights", str(weights), "-o", str(tmp_path / "c.txt"), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    match = re.search(r"warning: the video's frames ended at frame (\d+) of the 39 its container announces", err)
+    assert match and 5 < int(match[1]) < 35 and f"{match[1]} frames, " in err, err
+
+
 def test_image_files_are_the_frames_of_one_sequence(weights: Path, tmp_path: Path,
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     """``gsdt track img1/*.jpg`` as the shell expands it, and the pattern in quotes: one stream, the rows of the
