@@ -196,8 +196,8 @@ def test_image_files_by_pattern_or_list_are_one_sequence(tmp_path: Path) -> None
 
 
 def _damaged_avi(tmp_path: Path, damaged: int) -> tuple[Path, Path]:
-    """A Motion-JPEG AVI of 30 real frames (the bundled TUD-Stadtmitte clip), and a copy whose frame ``damaged`` has its JPEG header
-    zeroed (what a bad sector or a broken upload leaves)."""
+    """A Motion-JPEG AVI of 30 real frames (the bundled TUD-Stadtmitte clip), and a copy whose frame ``damaged``
+    has its JPEG header zeroed (what a bad sector or a broken upload leaves)."""
     images = [cv2.imread(str(p)) for p in sorted((SAMPLE / "img1").glob("*.jpg"))[:30]]
     path = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 14.0, images[0].shape[1::-1])
