@@ -71,8 +71,13 @@ def _warn_unreadable(frame_index: int, path: Path, why: str) -> None:
     warnings.warn(f"frame {frame_index} ({path}) skipped: {why}", UserWarning, stacklevel=2)
 
 
+def _warn_reconnect(message: str) -> None:
+    """A live source that stopped delivering, being opened again (``reconnect_s``): a warning a step."""
+    warnings.warn(message, UserWarning, stacklevel=2)
+
+
 def _frame_source(source: Source, fps: float | None, timeout_s: float, realtime: bool,
-                  vid_stride: int) -> tuple[FrameSource, bool]:
+                  vid_stride: int, reconnect_s: float = 0.0) -> tuple[FrameSource, bool]:
     """The source to read (``vid_stride``'s frames of it) and whether :func:`track` opened it (and so closes it).
     A stride or ``realtime`` the source cannot take is refused before it is opened."""
     if isinstance(source, bool):  # a bool is an int: not a camera
@@ -85,13 +90,17 @@ def _frame_source(source: Source, fps: float | None, timeout_s: float, realtime:
         what = source_kind(source).value if isinstance(source, str | Path) else type(source).__name__
         raise ValueError(f"realtime is for stream URLs and cameras, whose frames come whether or not they are "
                          f"taken; {source} is a {what}, whose frames are all tracked")
+    if reconnect_s and not (isinstance(source, str | Path) and source_kind(source).live):
+        what = source_kind(source).value if isinstance(source, str | Path) else type(source).__name__
+        raise ValueError(f"reconnect_s is for stream URLs and cameras; {source} is a {what}, which has an end")
     frames: FrameSource
     if isinstance(source, FrameSource):
         frames, owned = source, False
     elif isinstance(source, str | Path) or (isinstance(source, list | tuple) and source
                                             and all(isinstance(s, str | Path) for s in source)):
         frames, owned = open_source(source, open_timeout_s=timeout_s, read_timeout_s=timeout_s,
-                                    latest_only=realtime, on_unreadable=_warn_unreadable), True
+                                    latest_only=realtime, on_unreadable=_warn_unreadable, reconnect_s=reconnect_s,
+                                    on_reconnect=_warn_reconnect), True
     elif isinstance(source, np.ndarray) and (source.ndim == 2 or (source.ndim == 3 and source.shape[2] == 3)):
         frames, owned = ArraySource([source], fps=fps, name="image"), True
     elif isinstance(source, Iterable):
@@ -159,7 +168,7 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
           device: str = "cpu", precision: str = DEFAULT_PRECISION_MODE,
           input_size: str | tuple[int, int] = AUTO_SIZE, calibration: str | Path | None = None,
           fps: float | None = None, timeout_s: float = 10.0, realtime: bool = False, vid_stride: int = 1,
-          **options: Any) -> TrackStream:
+          reconnect_s: float = 0.0, **options: Any) -> TrackStream:
     """Track ``source`` frame by frame: ``for frame in track(source)`` gives a :class:`TrackedFrame` per frame,
     in order (``frame.frame_index`` from 1, ``frame.image`` BGR ``[H, W, 3]``, ``frame.tracks``: ``track_id``,
     ``box`` x1, y1, x2, y2 in the image's pixels, ``score``, ``state``; ``frame.plot()``).
@@ -178,6 +187,9 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
             busy (as ``gsdt track --realtime``; frame numbers are the received ones, with gaps).
         vid_stride: a file, folder, sequence or images: track frames 1, 1 + N, 1 + 2N, ... only (as ``gsdt
             track --vid-stride``; their own numbers; the tracker runs at ``fps`` / N).
+        reconnect_s: a stream or camera that stops delivering (a network drop, a camera reboot): open it again,
+            for up to this many seconds (``math.inf``: as long as it takes), a ``UserWarning`` a step; frame
+            numbers go on (as ``gsdt track --reconnect``). 0: the frames end there.
         options: per-stream options of :class:`StreamOptions` (``det_thresh``, ``high_thresh``, ``layer``...).
 
     A path where nothing is, a stream that does not open, weights that do not load or an unknown option fail
@@ -186,7 +198,7 @@ def track(source: Source, weights: str | Path | None = None, *, engine: Engine |
     comes, the frames after it keep theirs (as ``gsdt track`` skips it).
     """
     _check_options(options)
-    frames, owned = _frame_source(source, fps, timeout_s, realtime, vid_stride)
+    frames, owned = _frame_source(source, fps, timeout_s, realtime, vid_stride, reconnect_s)
     try:
         stream_options = StreamOptions(fps=tracked_fps(frames, fps), input_size=parse_input_size(input_size), **options)
         if engine is None:

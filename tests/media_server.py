@@ -1,7 +1,9 @@
 """A real HTTP server on 127.0.0.1 for stream-source tests: files from a folder, and an endless MJPEG stream.
 
 ``GET /<file>`` serves the file; ``GET /live.mjpg`` serves the given JPEG frames over and over as
-``multipart/x-mixed-replace`` (what IP cameras send), ``fps`` a second, until the client goes away.
+``multipart/x-mixed-replace`` (what IP cameras send), ``fps`` a second, until the client goes away; with
+``?frames=N`` it drops the connection after N frames (a camera that reboots), and with ``?connections=M`` it answers
+503 from the (M + 1)-th connection on (a camera that does not come back).
 """
 
 from __future__ import annotations
@@ -10,8 +12,10 @@ import functools
 import http.server
 import threading
 import time
+import urllib.parse
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 LIVE_PATH = "/live.mjpg"
 
@@ -24,15 +28,25 @@ class _Handler(http.server.SimpleHTTPRequestHandler):
         pass
 
     def do_GET(self) -> None:
-        if self.path != LIVE_PATH:
+        url = urllib.parse.urlsplit(self.path)
+        if url.path != LIVE_PATH:
             super().do_GET()
+            return
+        query = {key: int(values[0]) for key, values in urllib.parse.parse_qs(url.query).items()}
+        server = self.server
+        assert isinstance(server, _Server)
+        with server.lock:
+            server.live_connections += 1
+            refused = server.live_connections > query.get("connections", server.live_connections)
+        if refused:
+            self.send_error(503, "the camera is off")
             return
         self.send_response(200)
         self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
         self.end_headers()
         k = 0
         try:
-            while True:
+            while k < query.get("frames", k + 1):
                 data = self.jpegs[k % len(self.jpegs)]
                 k += 1
                 self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n" % len(data)
@@ -42,15 +56,23 @@ class _Handler(http.server.SimpleHTTPRequestHandler):
             return
 
 
+class _Server(http.server.ThreadingHTTPServer):
+    """Counts the live connections it has taken (``?connections=M``)."""
+
+    daemon_threads = True
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.lock = threading.Lock()
+        self.live_connections = 0
+
+
 class MediaServer:
     """``with MediaServer(folder, jpegs) as server: server.url("video.avi")``; stops (and its threads) on exit."""
 
     def __init__(self, folder: Path, jpegs: list[bytes], fps: float = 25.0) -> None:
         handler = type("Handler", (_Handler,), {"jpegs": jpegs, "fps": fps})
-        self._server = http.server.ThreadingHTTPServer(
-            ("127.0.0.1", 0), functools.partial(handler, directory=str(folder))
-        )
-        self._server.daemon_threads = True
+        self._server = _Server(("127.0.0.1", 0), functools.partial(handler, directory=str(folder)))
         self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
 
     def url(self, name: str) -> str:

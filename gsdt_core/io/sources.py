@@ -23,6 +23,7 @@ import re
 import sys
 import tempfile
 import threading
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Iterator, Sequence, Sized
 from enum import Enum
@@ -553,13 +554,21 @@ def _stream_name(url: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "stream"
 
 
+# the waits between a lost live source's reopening attempts (then the last, again): a camera reboot takes 10-60 s
+RECONNECT_DELAYS_S: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0, 5.0)
+
+
 class LiveSource(FrameSource):
     """A network stream (``rtsp://``, ``http://``, ...) or a camera, read with ``cv2.VideoCapture`` as frames come.
 
     Opening reads the first frame, so a source that cannot deliver fails here, with :class:`SourceOpenError`,
     before anything else is set up. ``num_frames`` is ``None`` (a live source has no length); ``fps`` is
     ``CAP_PROP_FPS`` when the stream or camera gives one. Frames count from 1; the source is read once (a second
-    iteration raises ValueError); iteration ends when the stream ends or a read fails (a timeout included).
+    iteration raises ValueError). Iteration ends when the stream ends or a read fails (a timeout included) --
+    unless ``reconnect_s`` > 0: then a source that stops delivering (a network drop, a camera reboot) is opened
+    again, after :data:`RECONNECT_DELAYS_S`, for up to ``reconnect_s`` seconds (``math.inf``: as long as it takes),
+    and the frame numbers go on; ``on_reconnect`` is told each step (a line of text). An ``http://`` URL of a
+    file would start over on a reconnect: reconnecting is for live sources.
 
     By default every frame is yielded in order: a source faster than its consumer is read ever later. With
     ``latest_only`` a reader thread takes frames as they arrive and iteration yields the newest one, skipping
@@ -570,16 +579,26 @@ class LiveSource(FrameSource):
         location: the URL (credentials replaced by ``***``) or ``camera N``.
         latest_only: whether stale frames are skipped.
         skipped: frames received but skipped so far (``latest_only``).
+        reconnects: the times the source was opened again after it stopped delivering.
     """
 
     live = True
 
     def __init__(self, source: str | int, open_timeout_s: float = 10.0, read_timeout_s: float = 10.0,
-                 latest_only: bool = False) -> None:
-        """Raises SourceOpenError naming the source and what was tried when it gives no frame."""
+                 latest_only: bool = False, reconnect_s: float = 0.0,
+                 on_reconnect: Callable[[str], None] | None = None) -> None:
+        """Raises SourceOpenError naming the source and what was tried when it gives no frame; ValueError for a
+        negative ``reconnect_s``."""
+        if not reconnect_s >= 0:
+            raise ValueError(f"reconnect_s: expected 0 (never) or more seconds, got {reconnect_s}")
         text = str(source).strip()
         self.latest_only = latest_only
         self.skipped = 0
+        self.reconnects = 0
+        self.reconnect_s = reconnect_s
+        self.on_reconnect = on_reconnect
+        self._text = text
+        self._open_timeout_s = open_timeout_s
         self._read_timeout_s = read_timeout_s
         self._stop = threading.Event()
         self._reader: threading.Thread | None = None
@@ -611,27 +630,68 @@ class LiveSource(FrameSource):
                     f"could not open the stream {self.location}: this OpenCV build has no FFmpeg backend, which "
                     "stream URLs need"
                 )
-        with native_stderr_captured() as messages:
-            if self.kind is SourceKind.CAMERA:
-                capture = cv2.VideoCapture(index)
-            else:
-                capture = cv2.VideoCapture(
-                    text, cv2.CAP_FFMPEG,
-                    [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(open_timeout_s * 1000),
-                     cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(read_timeout_s * 1000)],
-                )
-            opened = capture.isOpened()
-            ok, first = capture.read() if opened else (False, None)
-        said = backend_messages(messages)
-        said = f"; OpenCV/FFmpeg said: {said}" if said else ""
-        if not opened or not ok or first is None:
-            capture.release()
-            what = "could not open" if not opened else "opened but got no frame from"
-            raise SourceOpenError(f"{what} {self.location}: tried {tried}{said}")
+        capture, first, (what, said) = self._open()
+        if capture is None or first is None:
+            raise SourceOpenError(f"{what} {self.location}: tried {tried}" + (f"; OpenCV/FFmpeg said: {said}"
+                                                                              if said else ""))
         self._capture: cv2.VideoCapture | None = capture
         self._first = first
         fps = float(capture.get(cv2.CAP_PROP_FPS))
         self.fps = fps if np.isfinite(fps) and 0 < fps <= 1000 else None
+
+    def _open(self) -> tuple[cv2.VideoCapture | None, np.ndarray | None, tuple[str, str]]:
+        """Open the source and read its first frame: ``(capture, first frame, ("", ""))``, or ``(None, None, (what
+        went wrong, what OpenCV / FFmpeg said))``."""
+        with native_stderr_captured() as messages:
+            if self.kind is SourceKind.CAMERA:
+                capture = cv2.VideoCapture(int(self._text))
+            else:
+                capture = cv2.VideoCapture(
+                    self._text, cv2.CAP_FFMPEG,
+                    [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(self._open_timeout_s * 1000),
+                     cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(self._read_timeout_s * 1000)],
+                )
+            opened = capture.isOpened()
+            ok, first = capture.read() if opened else (False, None)
+        if opened and ok and first is not None:
+            return capture, first, ("", "")
+        capture.release()
+        return None, None, ("could not open" if not opened else "opened but got no frame from",
+                            backend_messages(messages))
+
+    def _tell(self, message: str) -> None:
+        if self.on_reconnect is not None:
+            self.on_reconnect(f"{self.location}: {message}")
+
+    def _reopened(self, index: int) -> np.ndarray | None:
+        """After a failed read at frame ``index``: the first frame of the source opened again (``reconnect_s``),
+        or None when it is not to be, or did not come back in time, or the source is being closed."""
+        if self.reconnect_s <= 0 or self._stop.is_set():
+            return None
+        span = "for as long as it takes" if self.reconnect_s == float("inf") else f"for up to {self.reconnect_s:g} s"
+        self._tell(f"no frame after frame {index}: reconnecting, {span}")
+        if self._capture is not None:
+            self._capture.release()
+            self._capture = None
+        start = time.monotonic()
+        attempt = 0
+        while not self._stop.wait(RECONNECT_DELAYS_S[min(attempt, len(RECONNECT_DELAYS_S) - 1)]):
+            attempt += 1
+            capture, first, (what, said) = self._open()
+            if capture is not None and first is not None:
+                if self._stop.is_set():  # closed meanwhile: not this reader's to keep
+                    capture.release()
+                    return None
+                self._capture = capture
+                self.reconnects += 1
+                self._tell(f"reconnected after {time.monotonic() - start:.1f} s ({attempt} attempt"
+                           f"{'s' if attempt != 1 else ''}); frames go on from {index + 1}")
+                return first
+            if time.monotonic() - start >= self.reconnect_s:
+                self._tell(f"no frame for {time.monotonic() - start:.0f} s (the last attempt {what} it"
+                           + (f"; OpenCV/FFmpeg said: {said}" if said else "") + "): the source has ended")
+                return None
+        return None
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         if self._capture is None:
@@ -652,12 +712,11 @@ class LiveSource(FrameSource):
                 return
             ok, image = self._capture.read()
             if not ok:
-                return
+                image = self._reopened(index)
 
     def _newest(self) -> Iterator[tuple[int, np.ndarray]]:
         """``latest_only`` iteration: a reader thread keeps the newest ``(index, image)``; yield it when new."""
-        capture = self._capture
-        assert capture is not None and self._first is not None
+        assert self._capture is not None and self._first is not None
         ready = threading.Condition()
         slot: list[tuple[int, np.ndarray]] = [(1, self._first)]
         self._first = None
@@ -667,8 +726,12 @@ class LiveSource(FrameSource):
             index = 1
             try:
                 while not self._stop.is_set():
-                    ok, image = capture.read()
-                    if not ok:
+                    capture = self._capture
+                    if capture is None:
+                        return
+                    ok, read = capture.read()
+                    image = read if ok else self._reopened(index)
+                    if image is None:
                         return
                     index += 1
                     with ready:
@@ -711,15 +774,16 @@ class LiveSource(FrameSource):
 
 def open_source(source: Path | str | Sequence[str | Path], open_timeout_s: float = 10.0,
                 read_timeout_s: float = 10.0, latest_only: bool = False,
-                on_unreadable: OnUnreadable | None = None) -> FrameSource:
+                on_unreadable: OnUnreadable | None = None, reconnect_s: float = 0.0,
+                on_reconnect: Callable[[str], None] | None = None) -> FrameSource:
     """Open a frame source of the kind :func:`source_kind` gives.
 
     * a folder with a ``seqinfo.ini``: :class:`MotSequenceSource`;
     * any other folder: :class:`ImageFolderSource`;
     * a glob pattern (``frames/*.jpg``) or a list or tuple of image files: :class:`ImageFilesSource`;
     * a file: :class:`VideoFileSource`;
-    * a stream URL or a camera index (a ``str``): :class:`LiveSource` (the timeouts and ``latest_only`` apply to
-      it).
+    * a stream URL or a camera index (a ``str``): :class:`LiveSource` (the timeouts, ``latest_only``,
+      ``reconnect_s`` and ``on_reconnect`` apply to it).
 
     ``on_unreadable``: a folder's or sequence's image file that cannot be decoded, or a video's frame lost to damaged
     data, is skipped after telling it (:data:`OnUnreadable`), instead of raising ValueError at its frame.
@@ -737,7 +801,7 @@ def open_source(source: Path | str | Sequence[str | Path], open_timeout_s: float
     assert isinstance(source, str | Path)
     if kind.live:
         return LiveSource(str(source), open_timeout_s=open_timeout_s, read_timeout_s=read_timeout_s,
-                          latest_only=latest_only)
+                          latest_only=latest_only, reconnect_s=reconnect_s, on_reconnect=on_reconnect)
     path = Path(source)
     if kind is SourceKind.MOT_SEQUENCE:
         return MotSequenceSource(path, on_unreadable=on_unreadable)

@@ -9,6 +9,7 @@ second, with exit code 2. Without ``-o`` the results go to a new run folder ``ru
 from __future__ import annotations
 
 import argparse
+import math
 import shutil
 import signal
 import sys
@@ -105,11 +106,26 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime", action="store_true",
                    help="stream/camera: track the newest frame, skipping those that came while the tracker was busy "
                    "(keeps up with a source faster than the tracker; rows keep the received frame numbers, with gaps)")
+    p.add_argument("--reconnect", type=_seconds, nargs="?", const=math.inf, default=0.0, metavar="S",
+                   help="stream/camera: when it stops delivering frames (a network drop, a camera reboot), open it "
+                   "again, for up to S seconds (no S: for as long as it takes); frame numbers go on (default: the "
+                   "run ends there)")
     p.add_argument("--vid-stride", type=_stride, default=1, metavar="N",
                    help="file, folder or sequence: track every N-th frame (1, 1+N, 1+2N, ...; rows keep the "
                    "source's frame numbers; the tracker runs at the source's rate / N; --eval scores those frames)")
     p.add_argument("--quiet", action="store_true", help="no progress")
     p.set_defaults(run=run)
+
+
+def _seconds(text: str) -> float:
+    """``--reconnect S``: a number of seconds, 0 or more."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected 0 or more seconds, got {text}")
+    return value
 
 
 def _stride(text: str) -> int:
@@ -191,6 +207,9 @@ def _ground_truth(args: argparse.Namespace, source: str | list[str]) -> Path | N
     if args.realtime and not kind.live:
         raise ValueError(f"--realtime is for streams and cameras; {source} is a {kind.value}, whose frames are "
                          "all tracked")
+    if args.reconnect and not kind.live:
+        raise ValueError(f"--reconnect is for streams and cameras; {source} is a {kind.value}, which has an end "
+                         "(and would start over if opened again)")
     return gt
 
 
@@ -247,7 +266,8 @@ def run(args: argparse.Namespace) -> int:
 
     unreadable = UnreadableFrames("gsdt track")
     with open_source(source_arg, open_timeout_s=args.timeout, read_timeout_s=args.timeout,
-                     latest_only=args.realtime, on_unreadable=unreadable) as opened:
+                     latest_only=args.realtime, on_unreadable=unreadable, reconnect_s=args.reconnect,
+                     on_reconnect=_say) as opened:
         source = StridedSource(opened, args.vid_stride) if args.vid_stride > 1 else opened
         if args.output is not None:
             output: Path = args.output
@@ -256,6 +276,13 @@ def run(args: argparse.Namespace) -> int:
         video, json_lines, crops = _extra_outputs(args, output)
         return _track(args, source, output, video, gt, size, json_lines, counters, crops=crops,
                       unreadable=unreadable)
+
+
+def _say(message: str) -> None:
+    """A line on stderr while a run goes on (above a progress bar)."""
+    from tqdm import tqdm
+
+    tqdm.write(f"gsdt track: {message}", file=sys.stderr)
 
 
 def _image_files_together(sources: list[str]) -> str | list[str] | None:
@@ -413,6 +440,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
         print(f"gsdt track: stopped (Ctrl-C or SIGTERM) after {summary.frames} frames; the files hold every frame "
               "tracked", file=sys.stderr)
     skipped = source.skipped if isinstance(source, LiveSource) and source.latest_only else None
+    reconnects = source.reconnects if isinstance(source, LiveSource) else 0
     cut = cut_short(source) if not summary.interrupted else None
     if cut is not None:
         print(f"gsdt track: warning: {cut}", file=sys.stderr)
@@ -424,7 +452,8 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
                                             if stride > 1 else "")
     print(f"gsdt track: {tracked}, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
-                                           else "") + (unreadable.summary() if unreadable is not None else ""),
+                                           else "") + (unreadable.summary() if unreadable is not None else "")
+          + (f"; reconnected {reconnects} time{'s' if reconnects != 1 else ''} (--reconnect)" if reconnects else ""),
           file=sys.stderr)
     if summary.stage_ms:
         print(f"gsdt track: {format_stages(summary)}", file=sys.stderr)

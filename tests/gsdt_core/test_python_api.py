@@ -8,6 +8,7 @@ import re
 import shutil
 import subprocess
 import sys
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -97,6 +98,22 @@ def test_a_frame_that_is_not_an_image_fails_at_that_frame(engine: Engine) -> Non
         next(stream)
     with pytest.raises(StopIteration):  # closed: nothing more comes
         next(stream)
+
+
+def test_reconnect_s_carries_a_stream_across_a_drop_with_warnings(engine: Engine, tmp_path: Path) -> None:
+    jpegs = [p.read_bytes() for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    with MediaServer(tmp_path, jpegs, fps=50.0) as server:
+        url = server.live_url + "?frames=6&connections=2"
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            frames = [f.frame_index for f in gsdt_core.track(url, engine=engine, reconnect_s=1.0)]
+    assert frames == list(range(1, 13))
+    said = [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+    assert len(said) == 4 and all("live.mjpg" in line for line in said), said
+    assert "no frame after frame 6: reconnecting" in said[0] and "frames go on from 7" in said[1], said
+    assert "no frame after frame 12" in said[2] and "the source has ended" in said[3], said
+    with pytest.raises(ValueError, match="reconnect_s is for stream URLs and cameras"):
+        gsdt_core.track(SAMPLE, engine=engine, reconnect_s=5)
 
 
 def test_image_file_paths_and_a_pattern_are_tracked_as_their_folder(engine: Engine) -> None:

@@ -376,6 +376,38 @@ def test_live_mjpeg_stream_gives_frames_until_closed(tmp_path: Path) -> None:
     assert frames == list(range(1, 2 * len(jpegs) + 1))
 
 
+@pytest.mark.parametrize("latest_only", [False, True], ids=["every-frame", "latest-only"])
+def test_a_stream_that_drops_is_opened_again_and_its_frame_numbers_go_on(tmp_path: Path, latest_only: bool) -> None:
+    """An MJPEG camera that drops its connection every 8 frames, with reconnect_s: the frames go on across the
+    drops, numbered on (every frame: 1..30 in order; latest-only: rising), each drop and return told; when the camera
+    stays off (503 from the 4th connection on), the source ends after reconnect_s. Without reconnect_s the first
+    drop ends it, as before."""
+    jpegs = [f.read_bytes() for f in _tud_frames()]
+    told: list[str] = []
+    with MediaServer(tmp_path, jpegs, fps=50.0) as server:
+        url = server.live_url + "?frames=8&connections=3"
+        with open_source(url, reconnect_s=1.5, latest_only=latest_only, on_reconnect=told.append) as source:
+            assert isinstance(source, LiveSource)
+            start = time.monotonic()
+            got = [index for index, _ in source]
+            ended_after = time.monotonic() - start
+            reconnects = source.reconnects
+    assert reconnects == 2, told
+    if latest_only:
+        assert got[0] == 1 and all(b > a for a, b in zip(got, got[1:], strict=False)) and got[-1] == 24, got
+    else:
+        assert got == list(range(1, 25)), got
+    assert sum("reconnecting, for up to 1.5 s" in line for line in told) == 3, told
+    assert [line.split("reconnected after")[1].split("frames go on from ")[1] for line in told
+            if "reconnected after" in line] == ["9", "17"], told
+    assert "the source has ended" in told[-1] and "live.mjpg" in told[-1] and ended_after < 15, told
+    with MediaServer(tmp_path, jpegs, fps=50.0) as server, \
+            open_source(server.live_url + "?frames=8", on_reconnect=told.append) as plain:
+        assert [index for index, _ in plain] == list(range(1, 9))
+    with pytest.raises(ValueError, match="reconnect_s"):
+        LiveSource("http://127.0.0.1:1/x", reconnect_s=-1)
+
+
 def test_unreachable_stream_names_it_and_what_was_tried() -> None:
     start = time.perf_counter()
     with pytest.raises(SourceOpenError) as err:

@@ -78,6 +78,28 @@ def test_http_stream_is_tracked_like_the_file(weights: Path, clip: Path, jpegs: 
     assert f"results -> {remote}" in err
 
 
+def test_reconnect_carries_a_live_run_across_a_camera_that_drops(weights: Path, jpegs: list[bytes], tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """``--reconnect 1`` on an MJPEG camera that drops after 8 frames and comes back once: one run, frames 1-16 in
+    its rows, the drop and the return said, "reconnected 1 time" in the summary, exit 0 when it stays off; without
+    it the run ends at the drop; on a file the flag is refused before the model."""
+    out, plain = tmp_path / "cam.txt", tmp_path / "plain.txt"
+    with MediaServer(tmp_path, jpegs, fps=50.0) as server:
+        url = server.live_url + "?frames=8&connections=2"
+        code = main(["track", url, "-o", str(out), "--weights", str(weights), "--quiet", "--reconnect", "1"])
+        err = capsys.readouterr().err
+        assert code == 0, err
+        assert main(["track", server.live_url + "?frames=8", "-o", str(plain), "--weights", str(weights),
+                     "--quiet"]) == 0
+    assert "no frame after frame 8: reconnecting, for up to 1 s" in err and "frames go on from 9" in err, err
+    assert "the source has ended" in err and "16 frames, " in err and "; reconnected 1 time (--reconnect)" in err
+    assert set(read_mot_results(out).frames.tolist()) == set(range(1, 17))
+    assert set(read_mot_results(plain).frames.tolist()) == set(range(1, 9))
+    capsys.readouterr()
+    assert main(["track", str(SAMPLE), "--reconnect", "-o", str(tmp_path / "x.txt")]) == 2
+    assert "--reconnect is for streams and cameras" in capsys.readouterr().err
+
+
 def _sigint_default() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
