@@ -37,9 +37,9 @@ from gsdt_core.io.seqinfo import SEQINFO_FILENAME, SequenceInfo, read_seqinfo
 
 IMAGE_EXTENSIONS: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp")
 
-# Told of an image file of a folder or sequence that cannot be decoded (empty, cut off in its header), with its
-# frame number, its path and why: that frame is then skipped, the frames after it keep their own numbers. Without
-# one, such a file raises ValueError at its frame.
+# Told of a frame that cannot be decoded -- an image file of a folder or sequence (empty, cut off in its header), a
+# video's frame lost to damaged data -- with its frame number, the file's path and why: that frame is then skipped,
+# the frames after it keep their own numbers. Without one, such a frame raises ValueError.
 OnUnreadable = Callable[[int, Path, str], None]
 
 _DIGITS = re.compile(r"(\d+)")
