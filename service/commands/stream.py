@@ -36,7 +36,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Send every frame of SOURCE to a running `gsdt serve` and write the tracks as "
         "MOTChallenge rows (the same rows `gsdt track` writes).",
     )
-    p.add_argument("source", help="a video file, a folder of images or a MOTChallenge sequence folder")
+    p.add_argument("source", help="a video file, a folder of images, image files (a pattern in quotes: "
+                   "'frames/*.jpg') or a MOTChallenge sequence folder")
     p.add_argument("--url", required=True, help="the server, e.g. http://127.0.0.1:8000")
     p.add_argument("-o", "--output", required=True, help="MOT result file to write")
     p.add_argument("--save-json", nargs="?", const="", default=None, metavar="OUT.jsonl",
