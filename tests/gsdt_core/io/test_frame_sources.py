@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from clips import damage_frame, write_mjpeg_avi
 from media_server import MediaServer
 from rtsp_server import RtspServer
 
@@ -29,7 +30,6 @@ from gsdt_core.io.sources import (
 
 DATA = Path(__file__).resolve().parents[2] / "data"
 MOT17_05 = DATA / "MOT17-05-FRCNN"
-SAMPLE = Path(__file__).resolve().parents[3] / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"
 
 
 def _copy_sequence(tmp_path: Path) -> Path:
@@ -196,22 +196,9 @@ def test_image_files_by_pattern_or_list_are_one_sequence(tmp_path: Path) -> None
 
 
 def _damaged_avi(tmp_path: Path, damaged: int) -> tuple[Path, Path]:
-    """A Motion-JPEG AVI of 30 real frames (the bundled TUD-Stadtmitte clip), and a copy whose frame ``damaged``
-    has its JPEG header zeroed (what a bad sector or a broken upload leaves)."""
-    images = [cv2.imread(str(p)) for p in sorted((SAMPLE / "img1").glob("*.jpg"))[:30]]
-    path = tmp_path / "clip.avi"
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 14.0, images[0].shape[1::-1])
-    for image in images:
-        writer.write(image)
-    writer.release()
-    data = bytearray(path.read_bytes())
-    starts = [m.start() for m in re.finditer(rb"\xff\xd8\xff", bytes(data))]
-    assert len(starts) == 30
-    at = starts[damaged - 1]
-    data[at:at + 600] = bytes(600)
-    broken = tmp_path / "damaged.avi"
-    broken.write_bytes(bytes(data))
-    return path, broken
+    """A Motion-JPEG AVI of 30 real frames, and a copy whose frame ``damaged`` cannot be decoded."""
+    whole = write_mjpeg_avi(tmp_path / "clip.avi", frames=30, fps=14.0)
+    return whole, damage_frame(whole, damaged, tmp_path / "damaged.avi")
 
 
 def test_a_video_goes_on_past_damaged_data_its_frames_keep_their_numbers(tmp_path: Path) -> None:

@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from clips import damage_frame, write_mjpeg_avi
 from media_server import MediaServer
 from rtsp_server import RtspServer
 
@@ -309,18 +310,9 @@ def test_a_damaged_video_goes_on_and_a_cut_off_one_says_so(weights: Path, tmp_pa
     """The bundled clip as a Motion-JPEG AVI with frame 12's JPEG header zeroed: tracked to its end, frame 12
     named and counted, no rows of it; the clip cut in half: its frames tracked, and a warning that it ended short
     of its announced 39."""
-    clip = tmp_path / "clip.avi"
-    images = [cv2.imread(str(p)) for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
-    writer = cv2.VideoWriter(str(clip), cv2.VideoWriter.fourcc(*"MJPG"), 25.0, images[0].shape[1::-1])
-    for image in images:
-        writer.write(image)
-    writer.release()
-    data = bytearray(clip.read_bytes())
-    starts = [m.start() for m in re.finditer(rb"\xff\xd8\xff", bytes(data))]
-    data[starts[11]:starts[11] + 600] = bytes(600)
-    damaged, cut = tmp_path / "damaged.avi", tmp_path / "cut.avi"
-    damaged.write_bytes(bytes(data))
-    cut.write_bytes(clip.read_bytes()[: len(data) // 2])
+    clip = write_mjpeg_avi(tmp_path / "clip.avi")
+    damaged, cut = damage_frame(clip, 12, tmp_path / "damaged.avi"), tmp_path / "cut.avi"
+    cut.write_bytes(clip.read_bytes()[: clip.stat().st_size // 2])
     assert main(["track", str(damaged), "--weights", str(weights), "-o", str(tmp_path / "d.txt"), "--quiet"]) == 0
     err = capsys.readouterr().err
     assert "warning: frame 12 (damaged.avi) skipped: the video's data there could not be decoded" in err, err
