@@ -36,6 +36,9 @@ import numpy as np
 from gsdt_core.io.seqinfo import SEQINFO_FILENAME, SequenceInfo, read_seqinfo
 
 IMAGE_EXTENSIONS: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp")
+# what a folder of recordings holds (OpenCV's FFmpeg backend reads these and more: any file may be given by name)
+VIDEO_EXTENSIONS: tuple[str, ...] = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv",
+                                     ".flv", ".ts", ".mts")
 
 # Told of a frame that cannot be decoded -- an image file of a folder or sequence (empty, cut off in its header), a
 # video's frame lost to damaged data -- with its frame number, the file's path and why: that frame is then skipped,
@@ -156,6 +159,18 @@ def _natural_key(path: Path) -> tuple[tuple[int, int | str], ...]:
 def is_image_file(path: str | Path) -> bool:
     """A file with one of :data:`IMAGE_EXTENSIONS` (what a folder's frames are)."""
     return Path(path).suffix.lower() in IMAGE_EXTENSIONS and Path(path).is_file()
+
+
+def videos_in(folder: str | Path) -> list[Path]:
+    """The video files (:data:`VIDEO_EXTENSIONS`) directly in a folder, in natural name order; [] for a folder that
+    holds images (its frames), a MOT sequence, or no such file."""
+    path = Path(folder)
+    if not path.is_dir() or (path / SEQINFO_FILENAME).is_file():
+        return []
+    files = [p for p in path.iterdir() if p.is_file()]
+    if any(p.suffix.lower() in IMAGE_EXTENSIONS for p in files):
+        return []
+    return sorted((p for p in files if p.suffix.lower() in VIDEO_EXTENSIONS), key=_natural_key)
 
 
 def glob_images(pattern: str) -> list[Path]:
@@ -280,8 +295,12 @@ class ImageFolderSource(ImageFilesSource):
             raise FileNotFoundError(f"expected a folder of images at {path}, found none")
         files = sorted((p for p in path.iterdir() if is_image_file(p)), key=_natural_key)
         if not files:
+            videos = videos_in(path)
+            held = (f"; it holds {len(videos)} video file{'s' if len(videos) != 1 else ''} ({videos[0].name}...): "
+                    "each is a source of its own (gsdt track tracks such a folder's videos one after another)"
+                    if videos else "")
             raise ValueError(
-                f"expected image files with extensions {', '.join(IMAGE_EXTENSIONS)} in {path}, found none"
+                f"expected image files with extensions {', '.join(IMAGE_EXTENSIONS)} in {path}, found none{held}"
             )
         super().__init__(files, name=path.name, fps=fps, on_unreadable=on_unreadable)
         self.path = path

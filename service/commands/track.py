@@ -248,6 +248,7 @@ def run(args: argparse.Namespace) -> int:
     chosen = parse_input_size(args.input_size) if args.input_size else None
     size = chosen if isinstance(chosen, tuple) else None  # None: auto, each stream's own (the default)
     counters = counters_from_args(args)  # a --line / --zone that does not hold is refused before the source opens
+    args.source = _videos_of_folders(args.source)
     source_arg = _image_files_together(args.source)
     if source_arg is None:
         return _run_many(args, size, counters)
@@ -283,6 +284,21 @@ def _say(message: str) -> None:
     from tqdm import tqdm
 
     tqdm.write(f"gsdt track: {message}", file=sys.stderr)
+
+
+def _videos_of_folders(sources: list[str]) -> list[str]:
+    """``sources`` with each folder of recordings (video files, no images: ``gsdt track recordings/``) replaced by
+    its videos, in natural order, which are then tracked one after another as several sources are."""
+    from gsdt_core.io.sources import videos_in
+
+    expanded: list[str] = []
+    for source in sources:
+        videos = videos_in(source)
+        if videos:
+            print(f"gsdt track: {source} holds {len(videos)} video file{'s' if len(videos) != 1 else ''}: each "
+                  "tracked as a source of its own", file=sys.stderr)
+        expanded.extend([str(v) for v in videos] or [source])
+    return expanded
 
 
 def _image_files_together(sources: list[str]) -> str | list[str] | None:

@@ -325,6 +325,27 @@ def test_a_damaged_video_goes_on_and_a_cut_off_one_says_so(weights: Path, tmp_pa
     assert match and 5 < int(match[1]) < 35 and f"{match[1]} frames, " in err, err
 
 
+def test_a_folder_of_recordings_tracks_each_video(weights: Path, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """``gsdt track recordings/`` (video files, no images): each video a source of its own, one after another,
+    ``<stem>.txt`` each in one run folder, in natural order; the Python API says what the folder holds."""
+    folder = tmp_path / "recordings"
+    folder.mkdir()
+    write_mjpeg_avi(folder / "cam10.avi", frames=6)
+    write_mjpeg_avi(folder / "cam2.avi", frames=9)
+    (folder / "notes.txt").write_text("not a video")
+    assert main(["track", str(folder), "--weights", str(weights), "--project", str(tmp_path / "runs")]) == 0
+    err = capsys.readouterr().err
+    assert f"{folder} holds 2 video files: each tracked as a source of its own" in err, err
+    assert err.index("[1/2]") < err.index("cam2.avi") < err.index("[2/2]") < err.index("cam10.avi"), err
+    run = tmp_path / "runs" / "exp"
+    assert max(read_mot_results(run / "cam2.txt").frames) == 9 and max(read_mot_results(run / "cam10.txt").frames) == 6
+    from gsdt_core.io.sources import open_source
+
+    with pytest.raises(ValueError, match=r"holds 2 video files \(cam2.avi...\): each is a source of its own"):
+        open_source(folder)
+
+
 def test_image_files_are_the_frames_of_one_sequence(weights: Path, tmp_path: Path,
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     """``gsdt track img1/*.jpg`` as the shell expands it, and the pattern in quotes: one stream, the rows of the
