@@ -27,6 +27,7 @@ from gsdt_core.io.sources import (
     ArraySource,
     FrameSource,
     StridedSource,
+    VideoFileSource,
     as_bgr_image,
     check_stride,
     open_source,
@@ -142,7 +143,14 @@ class TrackStream(Iterator[TrackedFrame]):
     def __next__(self) -> TrackedFrame:
         try:
             return next(self._frames)
-        except BaseException:  # the end, a bad frame or Ctrl-C: nothing more comes
+        except StopIteration:
+            video = self.source.source if isinstance(self.source, StridedSource) else self.source
+            said = video.ended_early() if isinstance(video, VideoFileSource) else None
+            if said is not None:  # a video cut off: its frames end here, and the caller should know why
+                warnings.warn(said, UserWarning, stacklevel=2)
+            self.close()
+            raise
+        except BaseException:  # a bad frame or Ctrl-C: nothing more comes
             self.close()
             raise
 

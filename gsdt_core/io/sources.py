@@ -442,6 +442,15 @@ class VideoFileSource(FrameSource):
                 image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
             yield number, image
 
+    def ended_early(self) -> str | None:
+        """After a pass: what to say when its frames ran out before the count the container announces (a file
+        cut off, or damaged to its end); None when it was read to its end (give or take a frame: the count is
+        metadata) or the container gives no count."""
+        if self.num_frames is None or self.last_frame >= self.num_frames - 1:
+            return None
+        return (f"{self.path.name}: the video's frames ended at frame {self.last_frame} of the {self.num_frames} "
+                "its container announces: the file is cut off, or damaged from there on")
+
     def _grab(self) -> int | None:
         """Grab the next frame: its number (past the frames that damaged data before it took, by the timestamps),
         or None at the end (:data:`MAX_BAD_READS` failed reads in a row)."""

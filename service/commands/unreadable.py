@@ -42,14 +42,9 @@ class UnreadableFrames:
 
 
 def cut_short(source: FrameSource) -> str | None:
-    """What to say of a video whose frames ran out before the count its container announces (a file cut off,
-    or damaged to its end); None for one read to its end (give or take a frame: the count is metadata)."""
+    """What to say of a video (strided or not) whose frames ran out before the count its container announces
+    (``VideoFileSource.ended_early``); None for any other source, or one read to its end."""
     from gsdt_core.io.sources import StridedSource, VideoFileSource
 
     video = source.source if isinstance(source, StridedSource) else source
-    if not isinstance(video, VideoFileSource) or video.num_frames is None:
-        return None
-    if video.last_frame >= video.num_frames - 1:
-        return None
-    return (f"the video's frames ended at frame {video.last_frame} of the {video.num_frames} its container "
-            "announces: the file is cut off, or damaged from there on")
+    return video.ended_early() if isinstance(video, VideoFileSource) else None

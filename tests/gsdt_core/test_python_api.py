@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from clips import write_mjpeg_avi
 from media_server import MediaServer
 
 import gsdt_core
@@ -114,6 +115,18 @@ def test_reconnect_s_carries_a_stream_across_a_drop_with_warnings(engine: Engine
     assert "no frame after frame 12" in said[2] and "the source has ended" in said[3], said
     with pytest.raises(ValueError, match="reconnect_s is for stream URLs and cameras"):
         gsdt_core.track(SAMPLE, engine=engine, reconnect_s=5)
+
+
+def test_a_cut_off_video_ends_with_a_warning_that_says_where(engine: Engine, tmp_path: Path) -> None:
+    clip = write_mjpeg_avi(tmp_path / "clip.avi", frames=12)
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(clip.read_bytes()[: clip.stat().st_size // 2])
+    with pytest.warns(UserWarning, match=r"cut.avi: the video's frames ended at frame (\d+) of the 12") as said:
+        frames = [f.frame_index for f in gsdt_core.track(cut, engine=engine)]
+    assert frames == list(range(1, len(frames) + 1)) and f"frame {len(frames)} of" in str(said[0].message)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the whole clip: no warning
+        assert len(list(gsdt_core.track(clip, engine=engine))) == 12
 
 
 def test_image_file_paths_and_a_pattern_are_tracked_as_their_folder(engine: Engine) -> None:

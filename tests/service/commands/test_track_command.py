@@ -321,7 +321,7 @@ def test_a_damaged_video_goes_on_and_a_cut_off_one_says_so(weights: Path, tmp_pa
     assert 12 not in frames and max(frames) == 39
     assert main(["track", str(cut), "--weights", str(weights), "-o", str(tmp_path / "c.txt"), "--quiet"]) == 0
     err = capsys.readouterr().err
-    match = re.search(r"warning: the video's frames ended at frame (\d+) of the 39 its container announces", err)
+    match = re.search(r"warning: cut.avi: the video's frames ended at frame (\d+) of the 39 its container", err)
     assert match and 5 < int(match[1]) < 35 and f"{match[1]} frames, " in err, err
 
 
