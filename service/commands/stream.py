@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
+from service.commands.live import add_live_flags, check_live_flags, reconnected, say_on_stderr, sigterm_as_ctrl_c
 from service.commands.thresholds import add_threshold_flags, threshold_options
 from service.commands.unreadable import UnreadableFrames, cut_short
 
@@ -37,7 +38,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "MOTChallenge rows (the same rows `gsdt track` writes).",
     )
     p.add_argument("source", help="a video file, a folder of images, image files (a pattern in quotes: "
-                   "'frames/*.jpg') or a MOTChallenge sequence folder")
+                   "'frames/*.jpg'), a MOTChallenge sequence folder, or a stream URL or camera index (the camera's "
+                   "frames sent to the service as they come: Ctrl-C stops)")
     p.add_argument("--url", required=True, help="the server, e.g. http://127.0.0.1:8000")
     p.add_argument("-o", "--output", required=True, help="MOT result file to write")
     p.add_argument("--save-json", nargs="?", const="", default=None, metavar="OUT.jsonl",
@@ -68,6 +70,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "over the WebSocket the stream is opened with on_full=wait, so nothing is dropped (keep it at most the "
         "server's queue size + 1 so that keepalives get through)",
     )
+    add_live_flags(p, "send")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for one result")
     p.add_argument("--keep-session", action="store_true", help="do not delete the session at the end")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -138,8 +141,12 @@ def run(args: argparse.Namespace) -> int:
         print("gsdt stream: error: --window must be at least 1", file=sys.stderr)
         return 2
     counters = [c.to_dict() for c in counters_from_args(args)]  # refused before the source is opened
+    from gsdt_core.io.sources import LiveSource, source_kind
+
+    check_live_flags(args, args.source, source_kind(args.source))
     unreadable = UnreadableFrames("gsdt stream")
-    source = open_source(args.source, on_unreadable=unreadable)
+    source = open_source(args.source, on_unreadable=unreadable, latest_only=args.realtime,
+                         reconnect_s=args.reconnect, on_reconnect=say_on_stderr("gsdt stream"))
     fps = args.fps or source.fps or 30.0
     options: dict[str, Any] = {"fps": fps, "layer": args.layer, **threshold_options(args), "counters": counters}
     if args.input_size:
@@ -167,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
         frames = session_frames()
         progress = Progress(source.num_frames, not args.no_progress, source.name)
         json_path = None if args.save_json is None else Path(args.save_json or Path(args.output).with_suffix(".jsonl"))
+        interrupted = False
         try:
             with MotResultWriter(args.output) as writer, \
                     (JsonlResultWriter(json_path) if json_path is not None else contextlib.nullcontext()) as lines:
@@ -179,12 +187,17 @@ def run(args: argparse.Namespace) -> int:
                     writer.write_frame(result.frame_index, ids, boxes, scores)
                     if lines is not None:
                         lines.write_record(json_record(result))
+                    if source.live:  # a live run has no end to wait for: its rows are readable as they come
+                        writer.flush()
+                        if lines is not None:
+                            lines.flush()
                     progress.advance()
 
-                if args.ws:
-                    _stream_ws(args, session.session_id, api_key, frames, record)
-                else:
-                    _stream_rest(client, session.session_id, frames, record, args.window)
+                with sigterm_as_ctrl_c():
+                    if args.ws:
+                        _stream_ws(args, session.session_id, api_key, frames, record)
+                    else:
+                        _stream_rest(client, session.session_id, frames, record, args.window)
         except ServiceUnavailable as exc:
             print(
                 f"gsdt stream: error: the server went away after {progress.frames} frames: {exc}; "
@@ -195,6 +208,10 @@ def run(args: argparse.Namespace) -> int:
         except ServiceError as exc:
             print(f"gsdt stream: error: the server refused a frame: {exc}", file=sys.stderr)
             return 4
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: how a live source's run ends (a file's too, early)
+            interrupted = True
+            print(f"gsdt stream: stopped (Ctrl-C or SIGTERM) after {progress.frames} frames; the rows of those are in "
+                  f"{args.output}", file=sys.stderr)
         finally:
             progress.close()
         if counters:
@@ -205,13 +222,13 @@ def run(args: argparse.Namespace) -> int:
                 client.delete_session(session.session_id)
             except ServiceError:
                 pass
-    cut = cut_short(source)
+    cut = cut_short(source) if not interrupted else None
     if cut is not None:
         print(f"gsdt stream: warning: {cut}", file=sys.stderr)
     print(f"{progress.frames} frames tracked, rows written to {args.output}"
-          + (f", JSON lines to {json_path}" if json_path is not None else "") + unreadable.summary(),
-          file=sys.stderr)
-    return 0
+          + (f", JSON lines to {json_path}" if json_path is not None else "") + unreadable.summary()
+          + reconnected(source.reconnects if isinstance(source, LiveSource) else 0), file=sys.stderr)
+    return 130 if interrupted and not source.live else 0
 
 
 def _stream_rest(

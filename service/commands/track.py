@@ -9,12 +9,9 @@ second, with exit code 2. Without ``-o`` the results go to a new run folder ``ru
 from __future__ import annotations
 
 import argparse
-import math
 import shutil
-import signal
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -23,6 +20,7 @@ from gsdt_core.drawing import TRAIL_POINTS
 from gsdt_core.io.video import DEFAULT_VIDEO_EXTENSION
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, PRECISION_MODES
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
+from service.commands.live import add_live_flags, check_live_flags, reconnected, say_on_stderr, sigterm_as_ctrl_c
 from service.commands.thresholds import add_threshold_flags, threshold_options
 from service.commands.unreadable import UnreadableFrames, cut_short
 
@@ -103,29 +101,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="score the result against ground truth (default: SOURCE/gt/gt.txt of a MOT sequence)")
     p.add_argument("--timeout", type=float, default=10.0,
                    help="stream/camera: seconds to wait for it to open, and for each frame (default 10)")
-    p.add_argument("--realtime", action="store_true",
-                   help="stream/camera: track the newest frame, skipping those that came while the tracker was busy "
-                   "(keeps up with a source faster than the tracker; rows keep the received frame numbers, with gaps)")
-    p.add_argument("--reconnect", type=_seconds, nargs="?", const=math.inf, default=0.0, metavar="S",
-                   help="stream/camera: when it stops delivering frames (a network drop, a camera reboot), open it "
-                   "again, for up to S seconds (no S: for as long as it takes); frame numbers go on (default: the "
-                   "run ends there)")
+    add_live_flags(p, "track")
     p.add_argument("--vid-stride", type=_stride, default=1, metavar="N",
                    help="file, folder or sequence: track every N-th frame (1, 1+N, 1+2N, ...; rows keep the "
                    "source's frame numbers; the tracker runs at the source's rate / N; --eval scores those frames)")
     p.add_argument("--quiet", action="store_true", help="no progress")
     p.set_defaults(run=run)
-
-
-def _seconds(text: str) -> float:
-    """``--reconnect S``: a number of seconds, 0 or more."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected 0 or more seconds, got {text}")
-    return value
 
 
 def _stride(text: str) -> int:
@@ -159,11 +140,6 @@ def next_run_dir(project: Path, name: str) -> Path:
             return candidate
         except FileExistsError:
             k += 1
-
-
-def _stop(signum: int, frame: object) -> None:
-    """SIGTERM handler: stop the way Ctrl-C does (KeyboardInterrupt), so the files are closed whole."""
-    raise KeyboardInterrupt
 
 
 def _refuse_existing(path: Path, what: str, exist_ok: bool) -> None:
@@ -204,12 +180,7 @@ def _ground_truth(args: argparse.Namespace, source: str | list[str]) -> Path | N
     if args.vid_stride > 1 and kind.live:
         raise ValueError(f"--vid-stride is for files, folders and sequences; {source} is a {kind.value}, whose "
                          "frames come as they are made: --realtime tracks the newest of them instead")
-    if args.realtime and not kind.live:
-        raise ValueError(f"--realtime is for streams and cameras; {source} is a {kind.value}, whose frames are "
-                         "all tracked")
-    if args.reconnect and not kind.live:
-        raise ValueError(f"--reconnect is for streams and cameras; {source} is a {kind.value}, which has an end "
-                         "(and would start over if opened again)")
+    check_live_flags(args, source, kind)
     return gt
 
 
@@ -268,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
     unreadable = UnreadableFrames("gsdt track")
     with open_source(source_arg, open_timeout_s=args.timeout, read_timeout_s=args.timeout,
                      latest_only=args.realtime, on_unreadable=unreadable, reconnect_s=args.reconnect,
-                     on_reconnect=_say) as opened:
+                     on_reconnect=say_on_stderr("gsdt track")) as opened:
         source = StridedSource(opened, args.vid_stride) if args.vid_stride > 1 else opened
         if args.output is not None:
             output: Path = args.output
@@ -277,13 +248,6 @@ def run(args: argparse.Namespace) -> int:
         video, json_lines, crops = _extra_outputs(args, output)
         return _track(args, source, output, video, gt, size, json_lines, counters, crops=crops,
                       unreadable=unreadable)
-
-
-def _say(message: str) -> None:
-    """A line on stderr while a run goes on (above a progress bar)."""
-    from tqdm import tqdm
-
-    tqdm.write(f"gsdt track: {message}", file=sys.stderr)
 
 
 def _videos_of_folders(sources: list[str]) -> list[str]:
@@ -442,16 +406,10 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     stride = args.vid_stride
     options = StreamOptions(fps=tracked_fps(source, args.fps), layer=args.layer, **threshold_options(args),
                             counters=counters)
-    previous = signal.getsignal(signal.SIGTERM)
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _stop)  # SIGTERM (docker stop, systemd, kill) stops as Ctrl-C does
-    try:
+    with sigterm_as_ctrl_c():
         summary = track_source(engine, source, output, options, video, progress=not args.quiet,
                                stop_on_interrupt=True, save_json=json_lines, trail_points=args.trail,
                                save_crops=crops)
-    finally:
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, previous)
     if summary.interrupted:
         print(f"gsdt track: stopped (Ctrl-C or SIGTERM) after {summary.frames} frames; the files hold every frame "
               "tracked", file=sys.stderr)
@@ -469,7 +427,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     print(f"gsdt track: {tracked}, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
                                            else "") + (unreadable.summary() if unreadable is not None else "")
-          + (f"; reconnected {reconnects} time{'s' if reconnects != 1 else ''} (--reconnect)" if reconnects else ""),
+          + reconnected(reconnects),
           file=sys.stderr)
     if summary.stage_ms:
         print(f"gsdt track: {format_stages(summary)}", file=sys.stderr)

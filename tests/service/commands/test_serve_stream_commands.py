@@ -151,6 +151,69 @@ def test_frames_that_cannot_be_decoded_are_skipped_as_track_skips_them(
     assert [line["frame_index"] for line in lines] == [i for i in range(1, 40) if i not in (5, 9)]
 
 
+def test_stream_of_a_camera_that_drops_reconnects_and_writes_the_rows_of_track(
+    loaded_server: LiveServer, weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    """An MJPEG camera (a real HTTP server) that drops after 8 frames and comes back once, sent to the service with
+    ``--reconnect 1``: 16 frames, the drop said, the rows ``gsdt track --reconnect 1`` writes on the same camera
+    to the byte; ``--realtime`` / ``--reconnect`` on a file are refused."""
+    from media_server import MediaServer
+
+    jpegs = [p.read_bytes() for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    tracked, streamed = tmp_path / "track.txt", tmp_path / "stream.txt"
+    with MediaServer(tmp_path, jpegs, fps=50.0) as camera:
+        url = camera.live_url + "?frames=8&connections=2"
+        assert main(["track", url, "-o", str(tracked), "--weights", str(weights), "--quiet", "--reconnect", "1"]) == 0
+    capsys.readouterr()
+    with MediaServer(tmp_path, jpegs, fps=50.0) as camera:
+        url = camera.live_url + "?frames=8&connections=2"
+        code = main(["stream", url, "--url", loaded_server.url, "-o", str(streamed), "--no-progress", "--ws",
+                     "--reconnect", "1"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "gsdt stream: " in err and "no frame after frame 8: reconnecting" in err and "frames go on from 9" in err
+    assert "16 frames tracked" in err and "; reconnected 1 time (--reconnect)" in err, err
+    assert streamed.read_bytes() == tracked.read_bytes()
+    assert {int(r.split(",")[0]) for r in streamed.read_text().splitlines()} <= set(range(1, 17))
+    for flag in ("--realtime", "--reconnect"):
+        assert main(["stream", str(SAMPLE), "--url", loaded_server.url, "-o", str(tmp_path / "x.txt"), flag]) == 2
+        assert f"{flag} is for streams and cameras" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_stream_of_a_live_camera_stops_on_ctrl_c_with_whole_rows_and_no_session_left(
+    loaded_server: LiveServer, tmp_path: Path, stop: signal.Signals,
+) -> None:
+    """An endless MJPEG camera sent to the service by a real ``gsdt stream`` process: its rows readable as they
+    come; SIGINT or SIGTERM ends it with exit 0, every row whole, and the session deleted."""
+    from media_server import MediaServer
+
+    jpegs = [p.read_bytes() for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    out = tmp_path / "live.txt"
+    before = {s["session_id"] for s in httpx.get(f"{loaded_server.url}/v1/sessions").json()["sessions"]}
+    with MediaServer(tmp_path, jpegs, fps=25.0) as camera:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "stream", camera.live_url, "--url", loaded_server.url, "-o",
+             str(out), "--no-progress"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a foreground job has it
+        )
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and process.poll() is None:
+            if out.is_file() and len({line.split(",")[0] for line in out.read_text().splitlines()}) >= 8:
+                break
+            time.sleep(0.2)
+        assert process.poll() is None, process.communicate()[1]
+        process.send_signal(stop)
+        _, err = process.communicate(timeout=60)
+    assert process.returncode == 0, err
+    assert "gsdt stream: stopped (Ctrl-C or SIGTERM) after" in err, err
+    rows = [line.split(",") for line in out.read_text().splitlines()]
+    assert len(rows) >= 8 and all(len(r) == 10 for r in rows)
+    after = {s["session_id"] for s in httpx.get(f"{loaded_server.url}/v1/sessions").json()["sessions"]}
+    assert after <= before, after - before
+
+
 def test_stream_at_its_own_input_size_is_byte_identical_to_track_at_it(
     loaded_server: LiveServer, weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
 ) -> None:
