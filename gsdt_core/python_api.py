@@ -88,12 +88,12 @@ def _frame_source(source: Source, fps: float | None, timeout_s: float, realtime:
     if vid_stride != 1 and isinstance(source, str | Path):
         check_stride(vid_stride, str(source), source_kind(source).live)
     if realtime and not (isinstance(source, str | Path) and source_kind(source).live):
-        what = source_kind(source).value if isinstance(source, str | Path) else type(source).__name__
+        what = source_kind(source).described if isinstance(source, str | Path) else f"a {type(source).__name__}"
         raise ValueError(f"realtime is for stream URLs and cameras, whose frames come whether or not they are "
-                         f"taken; {source} is a {what}, whose frames are all tracked")
+                         f"taken; {source} is {what}, whose frames are all tracked")
     if reconnect_s and not (isinstance(source, str | Path) and source_kind(source).live):
-        what = source_kind(source).value if isinstance(source, str | Path) else type(source).__name__
-        raise ValueError(f"reconnect_s is for stream URLs and cameras; {source} is a {what}, which has an end")
+        what = source_kind(source).described if isinstance(source, str | Path) else f"a {type(source).__name__}"
+        raise ValueError(f"reconnect_s is for stream URLs and cameras; {source} is {what}, which has an end")
     frames: FrameSource
     if isinstance(source, FrameSource):
         frames, owned = source, False

@@ -66,6 +66,16 @@ class SourceKind(str, Enum):
         """Frames arrive as they are made: no frame count, read once, stopped by the user."""
         return self in (SourceKind.STREAM, SourceKind.CAMERA)
 
+    @property
+    def described(self) -> str:
+        """The kind in words, for a message: "a MOT sequence", "an image folder", "image files", ..."""
+        return _DESCRIBED[self]
+
+
+_DESCRIBED = {SourceKind.MOT_SEQUENCE: "a MOT sequence", SourceKind.IMAGE_FOLDER: "an image folder",
+              SourceKind.IMAGE_FILES: "image files", SourceKind.VIDEO_FILE: "a video file",
+              SourceKind.STREAM: "a stream", SourceKind.CAMERA: "a camera"}
+
 
 def source_kind(source: str | Path | Sequence[str | Path]) -> SourceKind:
     """The kind of source ``source`` names, from its text and, for a path, what is there.

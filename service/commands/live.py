@@ -42,10 +42,10 @@ def add_live_flags(p: argparse.ArgumentParser, what: str) -> None:
 def check_live_flags(args: argparse.Namespace, source: object, kind: SourceKind) -> None:
     """ValueError for ``--realtime`` or ``--reconnect`` with a source that is not a stream or a camera."""
     if args.realtime and not kind.live:
-        raise ValueError(f"--realtime is for streams and cameras; {source} is a {kind.value}, whose frames are "
+        raise ValueError(f"--realtime is for streams and cameras; {source} is {kind.described}, whose frames are "
                          "all tracked")
     if args.reconnect and not kind.live:
-        raise ValueError(f"--reconnect is for streams and cameras; {source} is a {kind.value}, which has an end "
+        raise ValueError(f"--reconnect is for streams and cameras; {source} is {kind.described}, which has an end "
                          "(and would start over if opened again)")
 
 

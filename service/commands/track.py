@@ -172,13 +172,13 @@ def _ground_truth(args: argparse.Namespace, source: str | list[str]) -> Path | N
     gt: Path | None = None
     if args.eval is not None:
         if args.eval == AUTO and kind is not SourceKind.MOT_SEQUENCE:
-            raise ValueError(f"--eval without GT needs a MOT sequence folder (SOURCE/gt/gt.txt); {source} is a "
-                             f"{kind.value}: give the ground truth, --eval GT")
+            raise ValueError(f"--eval without GT needs a MOT sequence folder (SOURCE/gt/gt.txt); {source} is "
+                             f"{kind.described}: give the ground truth, --eval GT")
         gt = Path(str(source)) / "gt" / "gt.txt" if args.eval == AUTO else Path(args.eval)
         if not gt.is_file():
             raise FileNotFoundError(f"--eval: expected a ground-truth file at {gt}, found none")
     if args.vid_stride > 1 and kind.live:
-        raise ValueError(f"--vid-stride is for files, folders and sequences; {source} is a {kind.value}, whose "
+        raise ValueError(f"--vid-stride is for files, folders and sequences; {source} is {kind.described}, whose "
                          "frames come as they are made: --realtime tracks the newest of them instead")
     check_live_flags(args, source, kind)
     return gt
@@ -305,7 +305,7 @@ def _run_many(args: argparse.Namespace, size: tuple[int, int] | None, counters: 
     live = [s for s in sources if source_kind(s).live]
     if live:
         raise ValueError(f"several sources are tracked one after another, and a stream or camera has no end to "
-                         f"wait for ({live[0]} is a {source_kind(live[0]).value}): track it on its own")
+                         f"wait for ({live[0]} is {source_kind(live[0]).described}): track it on its own")
     if args.save_video == AUTO:
         check_video_output(f"video{DEFAULT_VIDEO_EXTENSION}")
     truths = [_ground_truth(args, s) for s in sources]

@@ -264,7 +264,7 @@ def test_realtime_takes_the_newest_frame_of_a_live_stream(engine: Engine) -> Non
     indices = [f.frame_index for f in frames]
     assert indices == sorted(set(indices)) and indices[-1] > len(indices)  # received numbers, with gaps
     assert skipped >= indices[-1] - len(indices)
-    with pytest.raises(ValueError, match="realtime is for stream URLs and cameras.*is a mot-sequence"):
+    with pytest.raises(ValueError, match="realtime is for stream URLs and cameras.*is a MOT sequence"):
         gsdt_core.track(SAMPLE, engine=engine, realtime=True)
 
 
