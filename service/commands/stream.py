@@ -227,6 +227,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"gsdt stream: warning: {cut}", file=sys.stderr)
     print(f"{progress.frames} frames tracked, rows written to {args.output}"
           + (f", JSON lines to {json_path}" if json_path is not None else "") + unreadable.summary()
+          + (f"; {source.skipped} stale frames skipped (--realtime)" if isinstance(source, LiveSource)
+             and source.latest_only else "")
           + reconnected(source.reconnects if isinstance(source, LiveSource) else 0), file=sys.stderr)
     return 130 if interrupted and not source.live else 0
 

@@ -180,6 +180,29 @@ def test_stream_of_a_camera_that_drops_reconnects_and_writes_the_rows_of_track(
         assert f"{flag} is for streams and cameras" in capsys.readouterr().err
 
 
+def test_stream_of_a_fast_camera_with_realtime_sends_the_newest_frames_under_their_own_numbers(
+    loaded_server: LiveServer, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A 400 frames/s MJPEG camera that stops after 200 frames, sent with ``--realtime``: the session takes the
+    newest frames one after another, and the rows and JSON lines carry the camera's own frame numbers, rising with
+    gaps; the summary counts the frames skipped."""
+    from media_server import MediaServer
+
+    jpegs = [p.read_bytes() for p in sorted((SAMPLE / "img1").glob("*.jpg"))]
+    out = tmp_path / "fast.txt"
+    with MediaServer(tmp_path, jpegs, fps=400.0) as camera:
+        code = main(["stream", camera.live_url + "?frames=200", "--url", loaded_server.url, "-o", str(out),
+                     "--no-progress", "--realtime", "--save-json"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    numbers = [json.loads(line)["frame_index"] for line in out.with_suffix(".jsonl").read_text().splitlines()]
+    skipped = int(err.split(" stale frames skipped")[0].rsplit("; ", 1)[1])
+    assert numbers[0] == 1 and all(b > a for a, b in zip(numbers, numbers[1:], strict=False)) and numbers[-1] <= 200
+    assert skipped > 0 and len(numbers) + skipped == numbers[-1], (len(numbers), skipped, numbers[-1])
+    assert f"{len(numbers)} frames tracked" in err, err
+    assert {int(r.split(",")[0]) for r in out.read_text().splitlines()} <= set(numbers)
+
+
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
 def test_stream_of_a_live_camera_stops_on_ctrl_c_with_whole_rows_and_no_session_left(
     loaded_server: LiveServer, tmp_path: Path, stop: signal.Signals,
