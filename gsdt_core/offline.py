@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -45,6 +46,7 @@ class TrackingSummary:
     # timed them) and "step", the whole step
     stage_ms: dict[str, float] = field(default_factory=dict)
     crops: int = 0  # the tracks' best views written (``save_crops``)
+    size_changes: int = 0  # the times the frames changed size (tracks started again; the video keeps its size)
 
     @property
     def fps(self) -> float:
@@ -181,6 +183,8 @@ class TrackedFrame:
     result: FrameResult
     counters: tuple[CounterSpec, ...] = ()  # the stream's (``StreamOptions.counters``), for ``plot``
     trails: TrailMap = field(default_factory=dict)  # the tracks' recent paths (``Trails.update``), for ``plot``
+    # the frames changed size here (a camera back at another resolution): the tracks before it were let go
+    size_changed: bool = False
 
     @property
     def tracks(self) -> list[TrackResult]:
@@ -206,17 +210,24 @@ def track_frames(engine: Engine, source: FrameSource, state: StreamState, trail_
                  ) -> Generator[TrackedFrame, None, None]:
     """Every frame of ``source`` through ``state``'s stream, in order, as it is tracked: a file's frames read and
     resized ahead on a reader thread (:func:`prefetched`), a live source's as they come; each frame with its
-    tracks' paths over their last ``trail_points`` frames (0: none). Closing the generator (the loop ends,
-    ``break``, Ctrl-C) stops the reader; the source stays open (its owner closes it)."""
+    tracks' paths over their last ``trail_points`` frames (0: none). Frames of another size than those before
+    them (a camera back at another resolution) start the tracks again (ids go on), as the service does, and say so
+    (``TrackedFrame.size_changed``). Closing the generator (the loop ends, ``break``, Ctrl-C) stops the reader;
+    the source stays open (its owner closes it)."""
     # a live source has its own reader (and may drop stale frames): no frames are held ahead of it
     frames: Generator[tuple[int, np.ndarray, np.ndarray | PreparedFrame], None, None] = \
         ((i, im, im) for i, im in source) if source.live else prefetched(engine, source, lambda: state.input_size)
     trails = Trails(trail_points) if trail_points > 0 else None
+    size: tuple[int, ...] | None = None
     try:
         for frame_index, image, prepared in frames:
+            changed = size is not None and image.shape[:2] != size
+            if changed:  # the tracks' boxes and motion are in the old frames' pixels: start again, as the service
+                state.forget_tracks()
+            size = image.shape[:2]
             result = engine.step(state, prepared)
             yield TrackedFrame(frame_index, image, result, state.options.counters,
-                               trails.update(result) if trails is not None else {})
+                               trails.update(result) if trails is not None else {}, size_changed=changed)
     finally:
         frames.close()  # stops the reader thread
 
@@ -247,6 +258,7 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
     unique_ids = 0
     stage_sums = dict.fromkeys([*STEP_STAGES, "step"], 0.0)
     interrupted = False
+    size_changes = 0
     chosen_at: int | None = None
     start = time.perf_counter()
     bar = Progress(source.name, source.num_frames, progress)
@@ -279,8 +291,12 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                         new = {t.track_id for t in result.tracks} - held_seen
                         unique_ids += len(new)
                         held_seen = (held_seen | new) & held
+                        size_changes += frame.size_changed
                         if video is not None:
-                            video.write(frame.plot())
+                            plotted = frame.plot()
+                            if video.size is not None and plotted.shape[1::-1] != video.size:
+                                plotted = cv2.resize(plotted, video.size, interpolation=cv2.INTER_AREA)
+                            video.write(plotted)
                         if crops is not None:
                             crops.update(frame_index, frame.image,
                                          [(t.track_id, t.box, t.score) for t in result.tracks], held)
@@ -305,4 +321,4 @@ def track_source(engine: Engine, source: FrameSource, output: Path, options: Str
                            interrupted=interrupted, input_size=engine.input_size_of(state),
                            input_size_chosen_at=chosen_at, counts=tuple(state.counters.totals()),
                            stage_ms={k: v / bar.frames for k, v in stage_sums.items()} if bar.frames else {},
-                           crops=crops.written if crops is not None else 0)
+                           crops=crops.written if crops is not None else 0, size_changes=size_changes)

@@ -143,6 +143,11 @@ class AnnotatedVideoWriter:
                 except cv2.error as err:  # keep draining so that write() never blocks forever
                     self._error = err
 
+    @property
+    def size(self) -> tuple[int, int] | None:
+        """``(width, height)`` of the video: its first frame's; None before it."""
+        return self._size
+
     def write(self, frame: np.ndarray) -> None:
         """Queue one frame; ValueError for a frame of another size than the first, or after a writer failure."""
         if self._error is not None:

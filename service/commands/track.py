@@ -427,7 +427,9 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
     print(f"gsdt track: {tracked}, {summary.rows} rows, {summary.unique_ids} ids, "
           f"{summary.fps:.2f} frames/s" + (f"; {skipped} stale frames skipped (--realtime)" if skipped is not None
                                            else "") + (unreadable.summary() if unreadable is not None else "")
-          + reconnected(reconnects),
+          + reconnected(reconnects)
+          + (f"; the frames changed size {summary.size_changes} time{'s' if summary.size_changes != 1 else ''} "
+             "(tracks started again)" if summary.size_changes else ""),
           file=sys.stderr)
     if summary.stage_ms:
         print(f"gsdt track: {format_stages(summary)}", file=sys.stderr)

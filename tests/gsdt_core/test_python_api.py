@@ -117,6 +117,22 @@ def test_reconnect_s_carries_a_stream_across_a_drop_with_warnings(engine: Engine
         gsdt_core.track(SAMPLE, engine=engine, reconnect_s=5)
 
 
+def test_frames_that_change_size_start_the_tracks_again_as_the_service_does(engine: Engine) -> None:
+    """Eight frames at 640x480, then the next eight at 480x360 (a camera back at another resolution): from frame
+    9 on no track of before carries on (their boxes are the old frames' pixels), ids going on; the same pushed one
+    at a time through ``stream_tracker``."""
+    paths = sorted((SAMPLE / "img1").glob("*.jpg"))[:16]
+    images = [cv2.imread(str(p)) for p in paths[:8]] + [cv2.resize(cv2.imread(str(p)), (480, 360))
+                                                        for p in paths[8:]]
+    tracker = gsdt_core.stream_tracker(engine=engine, fps=25)
+    for frames in (list(gsdt_core.track(images, engine=engine, fps=25)), [tracker.update(i) for i in images]):
+        assert [f.size_changed for f in frames] == [False] * 8 + [True] + [False] * 7
+        before = {t.track_id for f in frames[:8] for t in f.tracks}
+        after = {t.track_id for f in frames[8:] for t in f.tracks}
+        assert before and after and min(after) > max(before), (before, after)
+        assert all(t.box[2] <= 480 and t.box[3] <= 360 for f in frames[8:] for t in f.tracks)
+
+
 def test_a_cut_off_video_ends_with_a_warning_that_says_where(engine: Engine, tmp_path: Path) -> None:
     clip = write_mjpeg_avi(tmp_path / "clip.avi", frames=12)
     cut = tmp_path / "cut.avi"

@@ -325,6 +325,23 @@ def test_a_damaged_video_goes_on_and_a_cut_off_one_says_so(weights: Path, tmp_pa
     assert match and 5 < int(match[1]) < 35 and f"{match[1]} frames, " in err, err
 
 
+def test_frames_that_change_size_start_the_tracks_again_and_the_video_keeps_its_size(
+        weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A folder whose images shrink from 640x480 to 320x240 at frame 9: one run, exit 0, the summary says the
+    frames changed size once; the video has every frame at the first frames' size."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, path in enumerate(sorted((SAMPLE / "img1").glob("*.jpg"))[:16], start=1):
+        image = cv2.imread(str(path))
+        cv2.imwrite(str(folder / f"{k:06d}.png"), image if k <= 8 else cv2.resize(image, (320, 240)))
+    out = tmp_path / "rows.txt"
+    assert main(["track", str(folder), "--weights", str(weights), "-o", str(out), "--save-video", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "16 frames, " in err and "; the frames changed size 1 time (tracks started again)" in err, err
+    frames = _video_frames(out.with_suffix(".webm"))
+    assert len(frames) == 16 and all(f.shape == (480, 640, 3) for f in frames)
+
+
 def test_a_folder_of_recordings_tracks_each_video(weights: Path, tmp_path: Path,
                                                   capsys: pytest.CaptureFixture[str]) -> None:
     """``gsdt track recordings/`` (video files, no images): each video a source of its own, one after another,
