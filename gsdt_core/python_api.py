@@ -27,7 +27,6 @@ from gsdt_core.io.sources import (
     ArraySource,
     FrameSource,
     StridedSource,
-    VideoFileSource,
     as_bgr_image,
     check_stride,
     open_source,
@@ -144,8 +143,7 @@ class TrackStream(Iterator[TrackedFrame]):
         try:
             return next(self._frames)
         except StopIteration:
-            video = self.source.source if isinstance(self.source, StridedSource) else self.source
-            said = video.ended_early() if isinstance(video, VideoFileSource) else None
+            said = self.source.ended_early()
             if said is not None:  # a video cut off: its frames end here, and the caller should know why
                 warnings.warn(said, UserWarning, stacklevel=2)
             self.close()

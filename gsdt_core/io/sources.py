@@ -242,6 +242,11 @@ class FrameSource(ABC):
     def close(self) -> None:  # noqa: B027 - an optional hook: sources that hold nothing inherit the no-op
         """Release held resources (a video capture); harmless to call twice."""
 
+    def ended_early(self) -> str | None:
+        """After a pass: what to say when its frames ran out before the count the source announces (a video cut
+        off); None when they did not, or the source cannot tell."""
+        return None
+
     def __enter__(self) -> FrameSource:
         return self
 
@@ -539,6 +544,9 @@ class StridedSource(FrameSource):
 
     def close(self) -> None:
         self.source.close()
+
+    def ended_early(self) -> str | None:
+        return self.source.ended_early()
 
 
 def check_stride(stride: int, name: str, live: bool) -> None:

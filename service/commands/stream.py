@@ -15,7 +15,7 @@ import numpy as np
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
 from service.commands.live import add_live_flags, check_live_flags, reconnected, say_on_stderr, sigterm_as_ctrl_c
 from service.commands.thresholds import add_threshold_flags, threshold_options
-from service.commands.unreadable import UnreadableFrames, cut_short
+from service.commands.unreadable import UnreadableFrames
 
 if TYPE_CHECKING:
     from tqdm import tqdm
@@ -222,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
                 client.delete_session(session.session_id)
             except ServiceError:
                 pass
-    cut = cut_short(source) if not interrupted else None
+    cut = source.ended_early() if not interrupted else None
     if cut is not None:
         print(f"gsdt stream: warning: {cut}", file=sys.stderr)
     print(f"{progress.frames} frames tracked, rows written to {args.output}"

@@ -22,7 +22,7 @@ from gsdt_core.precision import DEFAULT_PRECISION_MODE, PRECISION_MODES
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
 from service.commands.live import add_live_flags, check_live_flags, reconnected, say_on_stderr, sigterm_as_ctrl_c
 from service.commands.thresholds import add_threshold_flags, threshold_options
-from service.commands.unreadable import UnreadableFrames, cut_short
+from service.commands.unreadable import UnreadableFrames
 
 if TYPE_CHECKING:
     from gsdt_core.counting import CounterSpec
@@ -415,7 +415,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
               "tracked", file=sys.stderr)
     skipped = source.skipped if isinstance(source, LiveSource) and source.latest_only else None
     reconnects = source.reconnects if isinstance(source, LiveSource) else 0
-    cut = cut_short(source) if not summary.interrupted else None
+    cut = source.ended_early() if not summary.interrupted else None
     if cut is not None:
         print(f"gsdt track: warning: {cut}", file=sys.stderr)
     if summary.input_size_chosen_at is not None and summary.input_size is not None:

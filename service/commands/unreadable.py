@@ -1,14 +1,10 @@
 """The frames ``gsdt track`` or ``gsdt stream`` could not decode (a folder's or sequence's image file, a video's
-damaged data): skipped, said; and a video whose frames ran out early."""
+damaged data): skipped, said."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from gsdt_core.io.sources import FrameSource
 
 
 class UnreadableFrames:
@@ -39,12 +35,3 @@ class UnreadableFrames:
         if not self.count:
             return ""
         return f"; {self.count} frame{'s' if self.count != 1 else ''} that could not be decoded skipped"
-
-
-def cut_short(source: FrameSource) -> str | None:
-    """What to say of a video (strided or not) whose frames ran out before the count its container announces
-    (``VideoFileSource.ended_early``); None for any other source, or one read to its end."""
-    from gsdt_core.io.sources import StridedSource, VideoFileSource
-
-    video = source.source if isinstance(source, StridedSource) else source
-    return video.ended_early() if isinstance(video, VideoFileSource) else None
