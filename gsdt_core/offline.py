@@ -101,6 +101,24 @@ class Progress:
             self._bar = None
 
 
+class FrameSizeWatch:
+    """A stream's frame size, frame after frame: a frame of another size than the one before (a camera back at
+    another resolution) starts the stream's tracks again, as the service does, since their boxes and motion are
+    in the old frames' pixels (ids go on)."""
+
+    def __init__(self) -> None:
+        self.size: tuple[int, ...] | None = None  # the last frame's [H, W]
+
+    def check(self, state: StreamState, image: np.ndarray) -> bool:
+        """Before ``image`` ``[H, W, 3]`` is stepped: whether it changed size (then ``state``'s tracks are let
+        go)."""
+        changed = self.size is not None and image.shape[:2] != self.size
+        if changed:
+            state.forget_tracks()
+        self.size = image.shape[:2]
+        return changed
+
+
 PREFETCH_FRAMES = 2  # frames read and resized ahead of the step: bounded, so a long video holds no more
 
 
@@ -218,13 +236,10 @@ def track_frames(engine: Engine, source: FrameSource, state: StreamState, trail_
     frames: Generator[tuple[int, np.ndarray, np.ndarray | PreparedFrame], None, None] = \
         ((i, im, im) for i, im in source) if source.live else prefetched(engine, source, lambda: state.input_size)
     trails = Trails(trail_points) if trail_points > 0 else None
-    size: tuple[int, ...] | None = None
+    sizes = FrameSizeWatch()
     try:
         for frame_index, image, prepared in frames:
-            changed = size is not None and image.shape[:2] != size
-            if changed:  # the tracks' boxes and motion are in the old frames' pixels: start again, as the service
-                state.forget_tracks()
-            size = image.shape[:2]
+            changed = sizes.check(state, image)
             result = engine.step(state, prepared)
             yield TrackedFrame(frame_index, image, result, state.options.counters,
                                trails.update(result) if trails is not None else {}, size_changed=changed)

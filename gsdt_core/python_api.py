@@ -33,7 +33,7 @@ from gsdt_core.io.sources import (
     source_kind,
     tracked_fps,
 )
-from gsdt_core.offline import TrackedFrame, track_frames
+from gsdt_core.offline import FrameSizeWatch, TrackedFrame, track_frames
 from gsdt_core.pipeline import Engine, StreamOptions, StreamState
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, parse_precision_mode
 from gsdt_core.sizes import AUTO_SIZE, parse_input_size
@@ -229,7 +229,7 @@ class StreamTracker:
     def __init__(self, engine: Engine, options: StreamOptions, resume: bytes | None = None) -> None:
         self.engine = engine
         self._trails = Trails()  # the tracks' recent paths, for ``TrackedFrame.plot`` (not in a snapshot)
-        self._size: tuple[int, ...] | None = None  # the last frame's [H, W]: another size starts the tracks again
+        self._sizes = FrameSizeWatch()  # a frame of another size than the one before starts the tracks again
         if resume is None:
             self.state: StreamState = engine.new_stream(options)
             return
@@ -250,10 +250,7 @@ class StreamTracker:
         """Track the next frame: ``image`` BGR uint8 ``[H, W, 3]`` (or grey ``[H, W]``), any size; a frame of
         another size than the one before starts the tracks again (ids go on; ``size_changed`` says so)."""
         checked = as_bgr_image(image, self.frame_index + 1)
-        changed = self._size is not None and checked.shape[:2] != self._size
-        if changed:  # the tracks' boxes and motion are in the old frames' pixels, as the service does
-            self.state.forget_tracks()
-        self._size = checked.shape[:2]
+        changed = self._sizes.check(self.state, checked)
         result = self.engine.step(self.state, checked)
         return TrackedFrame(self.frame_index, checked, result, self.state.options.counters,
                             self._trails.update(result), size_changed=changed)
