@@ -105,7 +105,7 @@ def source_kind(source: str | Path | Sequence[str | Path]) -> SourceKind:
             )
     path = Path(source)
     if not path.exists() and isinstance(source, str) and _GLOB_MAGIC.search(source):
-        if not glob_images(source):
+        if not any(is_image_file(m) for m in glob.iglob(source, recursive=True)):  # one match will do here
             raise FileNotFoundError(f"expected image files ({', '.join(IMAGE_EXTENSIONS)}) matching the pattern "
                                     f"{source}, found none")
         return SourceKind.IMAGE_FILES
@@ -177,10 +177,15 @@ def videos_in(folder: str | Path) -> list[Path]:
     path = Path(folder)
     if not path.is_dir() or (path / SEQINFO_FILENAME).is_file():
         return []
-    files = [p for p in path.iterdir() if p.is_file()]
-    if any(p.suffix.lower() in IMAGE_EXTENSIONS for p in files):
-        return []
-    return sorted((p for p in files if p.suffix.lower() in VIDEO_EXTENSIONS), key=_natural_key)
+    videos: list[Path] = []
+    with os.scandir(path) as entries:  # a folder of frames answers at its first image, not after a listing
+        for entry in entries:
+            suffix = os.path.splitext(entry.name)[1].lower()
+            if suffix in IMAGE_EXTENSIONS and entry.is_file():
+                return []
+            if suffix in VIDEO_EXTENSIONS and entry.is_file():
+                videos.append(Path(entry.path))
+    return sorted(videos, key=_natural_key)
 
 
 def glob_images(pattern: str) -> list[Path]:
@@ -272,20 +277,34 @@ class ImageFilesSource(FrameSource):
                  on_unreadable: OnUnreadable | None = None) -> None:
         """Raises ValueError for no files or a file that is not a .jpg/.jpeg/.png/.bmp image, FileNotFoundError
         for one that is not there."""
-        self.files: list[Path] = [Path(f) for f in files]
-        if not self.files:
+        paths = [Path(f) for f in files]
+        if not paths:
             raise ValueError(f"expected image files ({', '.join(IMAGE_EXTENSIONS)}), got none")
-        for file in self.files:
+        for file in paths:
             if not file.is_file():
                 raise FileNotFoundError(f"expected an image file at {file}, found none")
             if file.suffix.lower() not in IMAGE_EXTENSIONS:
                 raise ValueError(f"expected image files ({', '.join(IMAGE_EXTENSIONS)}) as the frames of one "
                                  f"sequence, got {file}")
+        self._take(paths, name, fps, on_unreadable)
+
+    @classmethod
+    def _listed(cls, files: list[Path], name: str | None, fps: float | None,
+                on_unreadable: OnUnreadable | None) -> ImageFilesSource:
+        """One of image files already found to be there (a folder's listing, a pattern's matches): not stat-ed
+        again, which a folder of 100 000 frames on a network share would feel."""
+        source = cls.__new__(cls)
+        source._take(files, name, fps, on_unreadable)
+        return source
+
+    def _take(self, files: list[Path], name: str | None, fps: float | None,
+              on_unreadable: OnUnreadable | None) -> None:
+        self.files: list[Path] = files
         self.on_unreadable = on_unreadable
-        self.path = self.files[0].parent
+        self.path = files[0].parent
         self.name = name or self.path.resolve().name or "images"
         self.fps = fps
-        self.num_frames = len(self.files)
+        self.num_frames = len(files)
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
         return self.frames()
@@ -317,7 +336,7 @@ class ImageFolderSource(ImageFilesSource):
             raise ValueError(
                 f"expected image files with extensions {', '.join(IMAGE_EXTENSIONS)} in {path}, found none{held}"
             )
-        super().__init__(files, name=path.name, fps=fps, on_unreadable=on_unreadable)
+        self._take(files, path.name, fps, on_unreadable)  # listed just now: not checked again
         self.path = path
 
 
@@ -842,8 +861,12 @@ def open_source(source: Path | str | Sequence[str | Path], open_timeout_s: float
     """
     kind = source_kind(source)
     if kind is SourceKind.IMAGE_FILES:
-        files = list(source) if isinstance(source, list | tuple) else glob_images(str(source))
-        return ImageFilesSource(files, on_unreadable=on_unreadable)
+        if isinstance(source, list | tuple):
+            return ImageFilesSource(source, on_unreadable=on_unreadable)
+        matched = glob_images(str(source))
+        if not matched:  # gone since source_kind looked
+            raise FileNotFoundError(f"expected image files matching the pattern {source}, found none")
+        return ImageFilesSource._listed(matched, None, None, on_unreadable)
     assert isinstance(source, str | Path)
     if kind.live:
         return LiveSource(str(source), open_timeout_s=open_timeout_s, read_timeout_s=read_timeout_s,
