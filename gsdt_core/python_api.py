@@ -86,12 +86,11 @@ def _frame_source(source: Source, fps: float | None, timeout_s: float, realtime:
         source = str(source)
     if vid_stride != 1 and isinstance(source, str | Path):
         check_stride(vid_stride, str(source), source_kind(source).live)
-    if realtime and not (isinstance(source, str | Path) and source_kind(source).live):
+    if (realtime or reconnect_s) and not (isinstance(source, str | Path) and source_kind(source).live):
         what = source_kind(source).described if isinstance(source, str | Path) else f"a {type(source).__name__}"
-        raise ValueError(f"realtime is for stream URLs and cameras, whose frames come whether or not they are "
-                         f"taken; {source} is {what}, whose frames are all tracked")
-    if reconnect_s and not (isinstance(source, str | Path) and source_kind(source).live):
-        what = source_kind(source).described if isinstance(source, str | Path) else f"a {type(source).__name__}"
+        if realtime:
+            raise ValueError(f"realtime is for stream URLs and cameras, whose frames come whether or not they are "
+                             f"taken; {source} is {what}, whose frames are all tracked")
         raise ValueError(f"reconnect_s is for stream URLs and cameras; {source} is {what}, which has an end")
     frames: FrameSource
     if isinstance(source, FrameSource):

@@ -273,12 +273,11 @@ def _image_files_together(sources: list[str]) -> str | list[str] | None:
 
     if len(sources) == 1:
         return sources[0]
-    images = [s for s in sources if is_image_file(s)]
-    if not images:
+    others = [s for s in sources if not is_image_file(s)]
+    if len(others) == len(sources):
         return None
-    if len(images) < len(sources):
-        other = next(s for s in sources if not is_image_file(s))
-        raise ValueError(f"image files are the frames of one sequence, and {other} was given with them: track it "
+    if others:
+        raise ValueError(f"image files are the frames of one sequence, and {others[0]} was given with them: track it "
                          "in a run of its own, or give each sequence as its folder or a pattern in quotes "
                          "('frames/*.jpg')")
     return list(sources)

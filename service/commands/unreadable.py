@@ -3,8 +3,9 @@ damaged data): skipped, said."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
+
+from service.commands.live import say_on_stderr
 
 
 class UnreadableFrames:
@@ -17,18 +18,15 @@ class UnreadableFrames:
     SHOWN = 5
 
     def __init__(self, command: str) -> None:
-        self.command = command  # the prefix of the lines: "gsdt track"
+        self._say = say_on_stderr(command)  # the lines' prefix: "gsdt track"
         self.count = 0
 
     def __call__(self, frame_index: int, path: Path, why: str) -> None:
-        from tqdm import tqdm
-
         self.count += 1
         if self.count <= self.SHOWN:
-            tqdm.write(f"{self.command}: warning: frame {frame_index} ({path.name}) skipped: {why}", file=sys.stderr)
+            self._say(f"warning: frame {frame_index} ({path.name}) skipped: {why}")
         elif self.count == self.SHOWN + 1:
-            tqdm.write(f"{self.command}: warning: more frames that cannot be decoded: skipped and counted, not "
-                       "named", file=sys.stderr)
+            self._say("warning: more frames that cannot be decoded: skipped and counted, not named")
 
     def summary(self) -> str:
         """``"; 7 frames that could not be decoded skipped"`` for the end-of-run line, "" when there were none."""
