@@ -54,3 +54,28 @@ def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     area_b = np.maximum(b[:, 2] - b[:, 0], 0.0) * np.maximum(b[:, 3] - b[:, 1], 0.0)
     union = area_a[:, None] + area_b[None, :] - inter
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0.0)
+
+
+def warp_boxes(boxes: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """``[N, 4]`` x1, y1, x2, y2 boxes moved by ``affine [2, 3]`` (a similarity, previous frame's pixels ->
+    this frame's): each centre mapped, width and height scaled; the boxes stay upright. Same dtype out."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    rotation, shift, scale = similarity_parts(affine)
+    centres = (b[:, 0:2] + b[:, 2:4]) / 2 @ rotation.T + shift
+    half = (b[:, 2:4] - b[:, 0:2]) * (scale / 2)
+    return np.concatenate([centres - half, centres + half], axis=1).astype(np.asarray(boxes).dtype, copy=False)
+
+
+def similarity_parts(affine: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """``affine [2, 3]`` (a similarity: rotation, uniform scale, translation, ``[x', y'] = R [x, y] + t``) ->
+    ``R [2, 2]``, ``t [2]`` and the scale ``sqrt(|det R|)``.
+
+    Raises:
+        ValueError: not a finite ``[2, 3]`` matrix.
+    """
+    a = np.asarray(affine, dtype=np.float64)
+    if a.shape != (2, 3) or not np.isfinite(a).all():
+        raise ValueError(f"camera motion: expected a finite [2, 3] affine matrix, got shape {list(a.shape)}")
+    rotation = a[:, :2]
+    return rotation, a[:, 2], float(np.sqrt(abs(np.linalg.det(rotation))))
+

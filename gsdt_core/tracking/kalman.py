@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gsdt_core.tracking.boxes import similarity_parts
+
 STD_WEIGHT_POSITION = 1.0 / 20.0
 STD_WEIGHT_VELOCITY = 1.0 / 160.0
 NDIM = 4
@@ -138,3 +140,25 @@ def gating_distance(mean: np.ndarray, cov: np.ndarray, measurements: np.ndarray)
     diff = z[None, :, :] - proj_mean[:, None, :]  # [N, M, 4]
     w = np.linalg.solve(chol, np.swapaxes(diff, 1, 2))  # L^-1 d, [N, 4, M]
     return np.sum(w * w, axis=1)
+
+
+def warp(mean: np.ndarray, cov: np.ndarray, affine: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The states seen through a camera that moved: ``affine [2, 3]`` maps the previous frame's pixels to this
+    frame's (``gsdt_core.camera_motion``). Centres move with it and velocities turn with it (BoT-SORT's
+    camera-motion compensation), heights and their velocities scale, the aspect ratio stays.
+
+    Args:
+        mean: ``[N, 8]``. cov: ``[N, 8, 8]``. affine: ``[2, 3]`` a similarity (rotation, scale, translation).
+
+    Returns:
+        mean ``[N, 8]`` and covariance ``[N, 8, 8]`` (new arrays).
+    """
+    mean, cov = _as_means(mean, cov)
+    rotation, shift, scale = similarity_parts(affine)
+    m = np.eye(2 * NDIM)
+    m[0:2, 0:2] = rotation
+    m[4:6, 4:6] = rotation
+    m[3, 3] = m[7, 7] = scale
+    new_mean = mean @ m.T
+    new_mean[:, 0:2] += shift
+    return new_mean, m @ cov @ m.T

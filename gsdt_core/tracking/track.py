@@ -96,7 +96,8 @@ class Track:
         self._state = new_state
 
     def set_prediction(self, mean: np.ndarray, covariance: np.ndarray) -> None:
-        """Replace the Kalman state by its one-frame prediction (no state change)."""
+        """Replace the Kalman state by its one-frame prediction, or by itself moved with the camera (no change of
+        lifecycle state)."""
         self.mean = mean
         self.covariance = covariance
 

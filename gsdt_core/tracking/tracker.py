@@ -231,6 +231,18 @@ class Tracker:
         ids = np.array([t.track_id for t in chosen], dtype=np.int64)
         return ids, self._boxes(chosen).astype(np.float32)
 
+    def apply_camera_motion(self, affine: np.ndarray) -> None:
+        """The camera moved between the previous frame and the next one: ``affine [2, 3]`` maps the previous
+        frame's pixels to the next's (a similarity; ``gsdt_core.camera_motion``). Every track's Kalman state moves
+        with it (:func:`kalman.warp`), before the next :meth:`update` predicts and matches, so that a panning or
+        shaking camera does not carry its motion into the tracks'."""
+        if not self._tracks:
+            return
+        mean, cov = kalman.warp(np.array([t.mean for t in self._tracks]),
+                                np.array([t.covariance for t in self._tracks]), affine)
+        for i, t in enumerate(self._tracks):
+            t.set_prediction(mean[i], cov[i])
+
     def clear(self) -> None:
         """Forget every track. The frame count goes on and ids are never reused: a track after this gets an id
         no track before it had."""

@@ -164,3 +164,36 @@ def test_batched_filter_matches_filterpy_step_for_step_on_real_tracks() -> None:
     travelled = np.abs(z[-1, :, 0] - z[0, :, 0])
     assert np.count_nonzero(travelled > 20) >= n // 2, travelled
     assert np.count_nonzero(np.abs(mean[:, 4]) > 0.3) >= n // 2, mean[:, 4]
+
+
+def test_warp_moves_centres_turns_velocities_and_scales_heights():
+    mean, cov = kalman.initiate(MEAS)
+    mean[0, 4:6] = [3.0, 0.0]  # moving right 3 px a frame
+    # a quarter turn about the origin, zoom x2, then a shift of (10, 20)
+    affine = np.array([[0.0, -2.0, 10.0], [2.0, 0.0, 20.0]])
+    wm, wc = kalman.warp(mean, cov, affine)
+    np.testing.assert_allclose(wm[0], [-2 * 200 + 10, 2 * 100 + 20, 0.5, 200, 0, 6, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(wc[0], wc[0].T)
+    assert np.all(np.linalg.eigvalsh(wc[0]) > 0)
+    np.testing.assert_allclose(np.diag(wc[0])[[0, 1, 3]], 4 * np.diag(cov[0])[[1, 0, 3]])  # x2 in std
+    same_mean, same_cov = kalman.warp(mean, cov, np.array([[1.0, 0, 0], [0, 1.0, 0]]))
+    np.testing.assert_array_equal(same_mean, mean)
+    np.testing.assert_array_equal(same_cov, cov)
+
+
+@pytest.mark.parametrize("affine", [np.eye(3), np.full((2, 3), np.nan), np.zeros(6)])
+def test_warp_refuses_what_is_not_a_finite_2x3_matrix(affine):
+    mean, cov = kalman.initiate(MEAS)
+    with pytest.raises(ValueError, match=r"expected a finite \[2, 3\] affine matrix"):
+        kalman.warp(mean, cov, affine)
+
+
+def test_warp_boxes_maps_centres_and_scales_sizes():
+    from gsdt_core.tracking.boxes import warp_boxes
+
+    boxes = np.array([[10, 20, 30, 60], [0, 0, 4, 8]], dtype=np.float32)
+    out = warp_boxes(boxes, np.array([[1.0, 0.0, -5.0], [0.0, 1.0, 7.0]]))
+    assert out.dtype == np.float32
+    np.testing.assert_allclose(out, boxes + np.array([-5, 7, -5, 7], dtype=np.float32))
+    zoomed = warp_boxes(boxes[:1], np.array([[2.0, 0.0, 0.0], [0.0, 2.0, 0.0]]))
+    np.testing.assert_allclose(zoomed, [[20, 40, 60, 120]])  # centre (20, 40) -> (40, 80), 20 x 40 -> 40 x 80

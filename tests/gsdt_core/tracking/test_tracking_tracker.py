@@ -318,3 +318,27 @@ def test_clear_forgets_the_tracks_but_not_the_ids_or_the_frame_count():
     assert out[3] == []  # new tracks after a clear are tentative, as on any frame after the first
     assert [o.track_id for o in out[4]] == [3, 4]  # confirmed on their second hit, with ids never used before
     assert tracker.frame_id == 4
+
+
+def test_a_camera_jump_keeps_ids_where_the_tracks_follow_the_camera():
+    """The camera pans 90 px between frames 3 and 4: every person jumps at once, beyond the Kalman gate and any
+    box overlap. Told of the camera's motion (``apply_camera_motion``), the tracker keeps the ids; without it the
+    same detections start new tracks."""
+    rng = np.random.default_rng(7)
+    people = [Person(unit_vector(rng), (100, 100)), Person(unit_vector(rng), (300, 100))]
+    pan = np.array([[1.0, 0.0, -90.0], [0.0, 1.0, 0.0]])  # the image content moves 90 px left
+
+    def run_with(follow: bool) -> list[int]:
+        tracker = Tracker()
+        det_rng = np.random.default_rng(0)
+        for f in range(1, 4):
+            tracker.update(*frame_detections(people, f, det_rng))
+        if follow:
+            tracker.apply_camera_motion(pan)
+        for f in (4, 5):  # seen from where the camera points now
+            boxes, scores, embs = frame_detections(people, f, det_rng)
+            out = tracker.update(boxes - np.array([90, 0, 90, 0], dtype=np.float32), scores, embs)
+        return sorted(o.track_id for o in out)
+
+    assert run_with(follow=True) == [1, 2]
+    assert run_with(follow=False) == [3, 4]  # the old tracks are lost, new ones confirmed
