@@ -3,13 +3,16 @@
 Used for validation on held-out frames (e.g. TUD-Stadtmitte 141-179 when training on 1-140) and to make the
 bundled sample clip. ``shrink`` makes a small-people view of the same frames: each frame scaled down and centred
 on a canvas of the original size (filled with the frame's mean colour), boxes scaled alike -- TUD-Stadtmitte's
-100-250 px people become the 45-110 px of a distant static camera.
+100-250 px people become the 45-110 px of a distant static camera. :func:`make_camera_view` makes a moving-camera
+view: a window of each frame that pans or shakes, boxes moved with it.
 """
 
 from __future__ import annotations
 
+import math
 import shutil
 from dataclasses import replace
+from enum import Enum
 from pathlib import Path
 
 import cv2
@@ -102,3 +105,77 @@ def _write_shrunk(src: Path, dst: Path, factor: float) -> tuple[float, float]:
         raise OSError(f"cannot write {dst}")
     # the scaled image covers [x0, x0 + sw): box coordinates scale by sw / w (= factor up to rounding)
     return float(x0), float(y0)
+
+
+class CameraPath(str, Enum):
+    """How the window of a moving-camera view (:func:`make_camera_view`) moves over the frames."""
+
+    STILL = "still"  # the window where the others are centred, fixed: their baseline
+    PAN = "pan"  # a sweep to and fro: x 64 px and y 24 px about the centre, periods 20 and 13 frames
+    SHAKE = "shake"  # a hand-held camera: up to 16 px each way, drawn anew each frame (seed 0)
+
+
+def camera_offsets(path: CameraPath, count: int, margin: tuple[int, int]) -> list[tuple[int, int]]:
+    """``count`` top-left corners ``(x, y)`` of the window within ``margin`` (the frame's size minus the
+    window's), one a frame, along ``path``. A pan moves up to ~20 px a frame, a shake up to 32."""
+    mx, my = margin
+    cx, cy = mx / 2, my / 2
+    rng = np.random.default_rng(0)
+    out = []
+    for k in range(count):
+        if path is CameraPath.PAN:
+            x, y = cx + min(64, cx) * math.sin(2 * math.pi * k / 20), cy + min(24, cy) * math.sin(2 * math.pi * k / 13)
+        elif path is CameraPath.SHAKE:
+            x, y = cx + rng.uniform(-1, 1) * min(16, cx), cy + rng.uniform(-1, 1) * min(16, cy)
+        else:
+            x, y = cx, cy
+        out.append((int(round(x)), int(round(y))))
+    return out
+
+
+def make_camera_view(seq_dir: Path, first: int, last: int, out_root: Path, path: CameraPath | str,
+                     size: tuple[int, int] = (512, 384)) -> Path:
+    """A moving-camera view of frames ``first..last`` of ``seq_dir``: each frame a ``size`` (width, height)
+    window of the original, the window moving along ``path`` (:func:`camera_offsets`), as a camera that pans or
+    shakes sees the same street; ground-truth boxes moved with the window, cut to it, and dropped when less than
+    half of one is inside. Written as ``out_root/<name>-<first>-<last>-<path>/`` (``img1/`` JPEG 95, ``gt/``,
+    ``seqinfo.ini``); returns the folder. What camera-motion compensation (``StreamOptions.camera_motion``) is
+    measured on; ``still`` is its baseline, the same windows without the motion."""
+    seq_dir, path = Path(seq_dir), CameraPath(path)
+    info = read_seqinfo(seq_dir / "seqinfo.ini")
+    width, height = size
+    if info.im_width is None or info.im_height is None or width > info.im_width or height > info.im_height:
+        raise ValueError(f"{seq_dir}: a {width}x{height} window needs frames at least that large "
+                         f"(seqinfo says {info.im_width}x{info.im_height})")
+    offsets = camera_offsets(path, last - first + 1, (info.im_width - width, info.im_height - height))
+    name = f"{info.name}-{first}-{last}-{path.value}"
+    out = Path(out_root) / name
+    (out / "img1").mkdir(parents=True, exist_ok=True)
+    for k, (x, y) in enumerate(offsets):
+        src = seq_dir / info.im_dir / f"{first + k:06d}{info.im_ext}"
+        image = cv2.imread(str(src), cv2.IMREAD_COLOR)
+        if image is None:
+            raise FileNotFoundError(f"frame {first + k} of {seq_dir} is missing or unreadable: {src}")
+        if not cv2.imwrite(str(out / "img1" / f"{k + 1:06d}.jpg"), image[y:y + height, x:x + width],
+                           [cv2.IMWRITE_JPEG_QUALITY, 95]):
+            raise OSError(f"cannot write frame {k + 1} of {out}")
+    gt_src = seq_dir / "gt" / "gt.txt"
+    if gt_src.is_file():
+        rows = []
+        for line in gt_src.read_text().splitlines():
+            parts = line.strip().split(",")
+            if len(parts) < 6 or not first <= int(float(parts[0])) <= last:
+                continue
+            x, y = offsets[int(float(parts[0])) - first]
+            left, top, w, h = (float(v) for v in parts[2:6])
+            x1, y1 = max(left - x, 0.0), max(top - y, 0.0)
+            x2, y2 = min(left - x + w, width), min(top - y + h, height)
+            if x2 <= x1 or y2 <= y1 or (x2 - x1) * (y2 - y1) < 0.5 * w * h:
+                continue
+            rows.append(",".join([str(int(float(parts[0])) - first + 1), parts[1], f"{x1:.2f}", f"{y1:.2f}",
+                                  f"{x2 - x1:.2f}", f"{y2 - y1:.2f}", *parts[6:]]))
+        (out / "gt").mkdir(exist_ok=True)
+        (out / "gt" / "gt.txt").write_text("\n".join(rows) + ("\n" if rows else ""))
+    write_seqinfo(out / "seqinfo.ini", replace(info, name=name, seq_length=last - first + 1, im_width=width,
+                                                im_height=height, im_ext=".jpg"))
+    return out
