@@ -55,3 +55,33 @@ def test_range_spec_errors_say_what_is_expected() -> None:
     assert parse_range_spec("a/b:3-7") == (Path("a/b"), 3, 7)
     with pytest.raises(ValueError, match="PATH:FIRST-LAST"):
         parse_range_spec("a/b:x-7")
+
+
+SAMPLE = Path(__file__).resolve().parents[3] / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"
+
+
+def test_camera_views_are_windows_of_the_frames_with_the_boxes_moved_alike(tmp_path: Path) -> None:
+    from gsdt_core.training.subsequence import CameraPath, camera_offsets, make_camera_view
+
+    still = make_camera_view(SAMPLE, 3, 12, tmp_path, "still")
+    pan = make_camera_view(SAMPLE, 3, 12, tmp_path, "pan")
+    info = read_seqinfo(pan / "seqinfo.ini")
+    assert (pan.name, info.seq_length, info.im_width, info.im_height) == ("TUD-Stadtmitte-141-179-3-12-pan", 10,
+                                                                          512, 384)
+    offsets = camera_offsets(CameraPath.PAN, 10, (128, 96))
+    assert offsets[0] == (64, 48) and len(set(offsets)) == 10  # moving every frame
+    assert max(abs(a[0] - b[0]) for a, b in zip(offsets, offsets[1:], strict=False)) >= 15
+    for k, (x, y) in enumerate(offsets):
+        frame = cv2.imread(str(SAMPLE / "img1" / f"{k + 3:06d}.jpg"))
+        window = cv2.imread(str(pan / "img1" / f"{k + 1:06d}.jpg"))
+        assert window.shape == (384, 512, 3)
+        assert np.abs(window.astype(int) - frame[y:y + 384, x:x + 512]).mean() < 3  # JPEG 95 of that window
+    src, moved, fixed = _gt(SAMPLE), _gt(pan), _gt(still)
+    src = src[(src[:, 0] >= 3) & (src[:, 0] <= 12)]
+    whole = src[(src[:, 2] >= 64) & (src[:, 3] >= 48) & (src[:, 2] + src[:, 4] <= 576) & (src[:, 3] + src[:, 5] <= 432)]
+    for row in whole:  # a box wholly inside the still window: moved by (64, 48), nothing else changed
+        match = fixed[(fixed[:, 0] == row[0] - 2) & (fixed[:, 1] == row[1])]
+        np.testing.assert_allclose(match[0, 2:6], row[2:6] - [64, 48, 0, 0], atol=0.01)
+    assert len(whole) > 10 and np.all(moved[:, 2] >= 0) and np.all(moved[:, 2] + moved[:, 4] <= 512.01)
+    with pytest.raises(ValueError, match="a 800x600 window needs frames at least that large"):
+        make_camera_view(SAMPLE, 1, 2, tmp_path, "shake", size=(800, 600))
