@@ -50,7 +50,8 @@ def letterbox_params(width: int, height: int, target_w: int, target_h: int) -> t
     return Letterbox(ratio, float(left), float(top), width, height), new_w, new_h, left, top
 
 
-def _check_bgr(image: np.ndarray) -> None:
+def check_bgr(image: np.ndarray) -> None:
+    """Raises ValueError unless ``image`` is a BGR uint8 ``[H, W, 3]`` frame."""
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"expected a BGR uint8 image [H, W, 3], got {image.dtype} {image.shape}")
 
@@ -79,7 +80,7 @@ class PreparedFrame:
 
 def prepare_frame(image_bgr: np.ndarray, target_w: int, target_h: int) -> PreparedFrame:
     """``[H, W, 3]`` BGR uint8 -> the resized RGB frame for a ``target_w`` x ``target_h`` input (INTER_AREA)."""
-    _check_bgr(image_bgr)
+    check_bgr(image_bgr)
     h, w = image_bgr.shape[:2]
     lb, new_w, new_h, left, top = letterbox_params(w, h, target_w, target_h)
     resized = cv2.resize(image_bgr, (new_w, new_h), interpolation=cv2.INTER_AREA) \
@@ -89,7 +90,7 @@ def prepare_frame(image_bgr: np.ndarray, target_w: int, target_h: int) -> Prepar
 
 def letterbox_image(image_bgr: np.ndarray, target_w: int, target_h: int) -> tuple[np.ndarray, Letterbox]:
     """``[H, W, 3]`` BGR uint8 -> (``[3, target_h, target_w]`` float32 RGB in [0, 1], transform)."""
-    _check_bgr(image_bgr)
+    check_bgr(image_bgr)
     h, w = image_bgr.shape[:2]
     lb, new_w, new_h, left, top = letterbox_params(w, h, target_w, target_h)
     canvas = np.full((target_h, target_w, 3), PAD_VALUE, dtype=np.float32)

@@ -21,12 +21,13 @@ import msgpack
 import numpy as np
 import torch
 
+from gsdt_core.camera_motion import CameraMotion
 from gsdt_core.config import ModelConfig
 from gsdt_core.counting import CounterSpec, CounterTotals, Crossing, StreamCounters, check_counters
 from gsdt_core.decode import DecodedDetections
 from gsdt_core.fastpath import build_inference_net, detect, layer_features, letterbox_into
 from gsdt_core.input_sizer import DEFAULT_MAX_PERSON_HEIGHT, InputSizer, size_rungs
-from gsdt_core.letterbox import Letterbox, PreparedFrame, letterbox_image, prepare_frame
+from gsdt_core.letterbox import Letterbox, PreparedFrame, check_bgr, letterbox_image, prepare_frame
 from gsdt_core.models.checkpoint import load_checkpoint
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.fingerprint import state_fingerprint
@@ -41,6 +42,7 @@ from gsdt_core.quantization import (
 )
 from gsdt_core.sizes import AUTO_SIZE
 from gsdt_core.tracking import Tracker, TrackerConfig, TrackState
+from gsdt_core.tracking.boxes import warp_boxes
 from gsdt_core.transfer import to_device
 from gsdt_core.weights import default_weights_path
 
@@ -118,6 +120,10 @@ class StreamOptions:
             cameras (people above ~150 px) and runs ~1.5x faster than the default 768x576.
         counters: lines and zones to count the stream's tracks on (:mod:`gsdt_core.counting`; names unique, at
             most 16); each is a ``CounterSpec`` or its ``to_dict()`` mapping.
+        camera_motion: follow the camera's own motion (:mod:`gsdt_core.camera_motion`): each frame, how the
+            whole image moved since the previous one is estimated and the tracks and their graph windows moved
+            with it before matching; for a panning, shaking or carried camera (off: a fixed camera, ~3 ms a
+            frame saved).
 
     Unset thresholds are resolved against set ones (:meth:`resolve`): a stream that sets only ``det_thresh``
     above the model's ``high_thresh`` gets ``high_thresh = new_track_thresh = det_thresh``, and so on; set
@@ -138,6 +144,7 @@ class StreamOptions:
     part_similarity: float | None = None
     input_size: tuple[int, int] | str | None = None
     counters: tuple[CounterSpec, ...] = ()
+    camera_motion: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "counters", check_counters(
@@ -153,6 +160,8 @@ class StreamOptions:
                 raise ValueError(f"input_size must be (width, height), each a multiple of 32 in "
                                  f"{MIN_INPUT_SIDE}..{MAX_INPUT_SIDE}, got {self.input_size!r}")
             object.__setattr__(self, "input_size", size)  # a list (JSON, a snapshot) becomes the tuple
+        if not isinstance(self.camera_motion, bool):
+            raise ValueError(f"camera_motion must be true or false, got {self.camera_motion!r}")
         if not (0.0 < self.fps <= 1000.0):
             raise ValueError(f"fps must be in (0, 1000], got {self.fps}")
         if self.max_lost_seconds is not None and not 0 <= self.max_lost_seconds <= 3600:
@@ -229,6 +238,7 @@ class StreamState:
         counters: the stream's counters (``options.counters``), their totals and what they know of its tracks.
         model: the fingerprint (``Engine.model_fingerprint``) of the network whose embeddings and tracklet
             features the tracks carry; None: not recorded (a snapshot from before it was).
+        camera: the camera-motion estimate (``options.camera_motion``), else None.
     """
 
     def __init__(self, options: StreamOptions, tracker: Tracker, channels: int,
@@ -241,6 +251,7 @@ class StreamState:
         self.node_ids = np.zeros((0,), dtype=np.int64)
         self.node_boxes = np.zeros((0, 4), dtype=np.float32)
         self.node_features = torch.zeros((0, channels), dtype=torch.float32)
+        self.camera = CameraMotion() if options.camera_motion else None
 
     @property
     def frame_index(self) -> int:
@@ -274,6 +285,28 @@ class StreamState:
         self.counters.forget_tracks()
         if self.sizer is not None:
             self.sizer.reset()  # another camera, perhaps: its people decide again
+        if self.camera is not None:
+            self.camera.reset()
+
+    def follow_camera(self, image: np.ndarray | PreparedFrame) -> bool:
+        """Move the tracks and the next graph's tracklet boxes with the camera's motion from the previous frame
+        to ``image`` (this stream's next frame, BGR or as ``Engine.prepare`` made it), where ``camera_motion``
+        is on and the motion can be told. Returns whether they moved."""
+        if self.camera is None:
+            return False
+        # the frame itself where there is one, so that the estimate does not depend on the size it was prepared at
+        frame = image.original if isinstance(image, PreparedFrame) else image
+        if frame is not None:
+            affine = self.camera.update(frame, (frame.shape[1], frame.shape[0]))
+        else:  # only the resized copy (of all of the frame)
+            lb = cast(PreparedFrame, image).letterbox
+            affine = self.camera.update(cast(PreparedFrame, image).rgb, (lb.orig_width, lb.orig_height), rgb=True)
+        if affine is None:
+            return False
+        self.tracker.apply_camera_motion(affine)
+        if len(self.node_boxes):
+            self.node_boxes = warp_boxes(self.node_boxes, affine).astype(np.float32)
+        return True
 
     def to_bytes(self) -> bytes:
         def arr(a: np.ndarray) -> dict:
@@ -289,6 +322,7 @@ class StreamState:
             "sizer": self.sizer.to_dict() if self.sizer is not None else None,
             "model": self.model,
             "counters": self.counters.to_dict() if len(self.counters) else None,
+            "camera": self.camera.to_dict() if self.camera is not None else None,
         }, use_bin_type=True)
 
     @classmethod
@@ -315,6 +349,8 @@ class StreamState:
         state.node_boxes = arr(blob["node_boxes"])
         state.node_features = torch.from_numpy(features.astype(np.float32, copy=False))
         state.counters = StreamCounters.from_dict(options.counters, blob.get("counters"), options.fps)
+        if state.camera is not None and blob.get("camera"):
+            state.camera = CameraMotion.from_dict(blob["camera"])
         return state
 
 
@@ -540,6 +576,10 @@ class Engine:
         state.counters.reconfigure(resolved.counters)
         state.tracker.reconfigure(config)
         state.options = resolved
+        if not resolved.camera_motion:
+            state.camera = None
+        elif state.camera is None:  # from the next frame on: that one only records the image
+            state.camera = CameraMotion()
 
     def new_stream(self, options: StreamOptions | None = None) -> StreamState:
         options = self._resolved(options)
@@ -611,7 +651,11 @@ class Engine:
                 merged.update(zip(group, self.step_batch([states[i] for i in group], [images[i] for i in group]),
                                   strict=True))
             return [merged[i] for i in range(len(states))]
+        motion_ms = self._follow_cameras(states, images)
         per_layer, boxes_lb, features, timings = self._detect(states, images, sizes[0])
+        if motion_ms is not None:
+            timings["camera_motion"] = motion_ms
+            timings["total"] += motion_ms
         self._probe_sizes(states, images, timings)
 
         t4 = time.perf_counter()
@@ -645,6 +689,21 @@ class Engine:
         for r in results:
             r.timings_ms = dict(timings)
         return results
+
+    @staticmethod
+    def _follow_cameras(states: Sequence[StreamState], images: Sequence[np.ndarray | PreparedFrame]
+                        ) -> float | None:
+        """Each stream with ``camera_motion`` follows its camera to its frame (``StreamState.follow_camera``),
+        before the graph is built on its tracklets' boxes; the ms it took, None when no stream has it on."""
+        if all(s.camera is None for s in states):
+            return None
+        start = time.perf_counter()
+        for state, image in zip(states, images, strict=True):
+            if state.camera is not None:
+                if not isinstance(image, PreparedFrame):
+                    check_bgr(image)  # refused before the stream's state is touched
+                state.follow_camera(image)
+        return (time.perf_counter() - start) * 1e3
 
     def _probe_sizes(self, states: Sequence[StreamState], images: Sequence[np.ndarray | PreparedFrame],
                      timings: dict[str, float]) -> None:
