@@ -95,6 +95,13 @@ class SessionOptions(BaseModel):
         "(count_events)",
         examples=[[{"name": "door", "kind": "line", "points": [[320, 0], [320, 480]]}]],
     )
+    camera_motion: bool = Field(
+        default=False,
+        description="follow the camera's own motion: each frame, how the whole image moved since the previous one "
+        "is estimated (corners followed by optical flow, a similarity fitted with RANSAC, as BoT-SORT) and the "
+        "tracks moved with it before matching; for a panning, shaking or carried camera (about 3 ms of CPU a "
+        "frame; off for a fixed camera)",
+    )
 
     @model_validator(mode="after")
     def _input_size_fits_the_network(self) -> SessionOptions:
@@ -194,3 +201,4 @@ class SessionUpdate(BaseModel):
     iou_thresh: float = _option("iou_thresh")
     max_lost_seconds: float | None = _option("max_lost_seconds")
     counters: list[CounterIn] = _option("counters")
+    camera_motion: bool = _option("camera_motion")

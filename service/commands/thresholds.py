@@ -1,4 +1,5 @@
-"""The tracker-threshold flags that ``gsdt track`` and ``gsdt stream`` share (the per-stream options)."""
+"""The tracker flags that ``gsdt track`` and ``gsdt stream`` share (the per-stream options): thresholds and camera
+motion."""
 
 from __future__ import annotations
 
@@ -44,11 +45,17 @@ def _bounded(lo: float, hi: float) -> Callable[[str], float]:
 
 
 def add_threshold_flags(p: argparse.ArgumentParser) -> None:
-    """``--det-thresh``, ``--high-thresh``, ``--new-track-thresh``, ``--part-*`` (each default None: the model's)."""
+    """``--det-thresh``, ``--high-thresh``, ``--new-track-thresh``, ``--part-*`` (each default None: the model's)
+    and ``--camera-motion``."""
     for flag, (dest, lo, hi, text) in THRESHOLD_FLAGS.items():
         p.add_argument(f"--{flag}", dest=dest, type=_bounded(lo, hi), default=None, metavar="X", help=text)
+    p.add_argument("--camera-motion", action="store_true",
+                   help="follow the camera's own motion (a panning, shaking or carried camera): the tracks move with "
+                        "the image before each frame is matched (~3 ms a frame; off for a fixed camera)")
 
 
 def threshold_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The thresholds given on the command line, as ``StreamOptions`` / ``SessionOptions`` keywords."""
-    return {dest: getattr(args, dest) for dest, *_ in THRESHOLD_FLAGS.values() if getattr(args, dest) is not None}
+    """The thresholds given on the command line and ``--camera-motion``, as ``StreamOptions`` /
+    ``SessionOptions`` keywords."""
+    given = {dest: getattr(args, dest) for dest, *_ in THRESHOLD_FLAGS.values() if getattr(args, dest) is not None}
+    return {**given, "camera_motion": True} if args.camera_motion else given

@@ -91,6 +91,29 @@ def test_a_bad_change_is_refused_and_changes_nothing(server: LiveServer, tud_jpe
         http.delete(f"/v1/sessions/{sid}")
 
 
+def test_camera_motion_is_a_session_option_that_a_patch_turns_on_and_off(server: LiveServer,
+                                                                         tud_jpegs: list[bytes]) -> None:
+    def camera(sid: str) -> object:
+        (session,) = [s for s in server.app.state.runtime.sessions.list() if s.session_id == sid]
+        return session.state.camera
+
+    with httpx.Client(base_url=server.url, timeout=60) as http:
+        refused = http.post("/v1/sessions", json={"camera_motion": "sometimes"})
+        assert refused.status_code == 422 and "camera_motion" in refused.json()["detail"], refused.text
+        sid = http.post("/v1/sessions", json={"camera_motion": True}).json()["session_id"]
+        assert http.get(f"/v1/sessions/{sid}").json()["options"]["camera_motion"] is True
+        assert camera(sid) is not None
+        frames = [http.post(f"/v1/sessions/{sid}/frames", content=j, headers=JPEG) for j in tud_jpegs[:2]]
+        assert [f.status_code for f in frames] == [200, 200] and frames[1].json()["frame_index"] == 2
+        off = http.patch(f"/v1/sessions/{sid}", json={"camera_motion": False})
+        assert off.status_code == 200 and off.json()["options"]["camera_motion"] is False and camera(sid) is None
+        on = http.patch(f"/v1/sessions/{sid}", json={"camera_motion": True})
+        assert on.status_code == 200 and camera(sid) is not None
+        frame = http.post(f"/v1/sessions/{sid}/frames", content=tud_jpegs[2], headers=JPEG)
+        assert frame.status_code == 200 and frame.json()["frame_index"] == 3
+        http.delete(f"/v1/sessions/{sid}")
+
+
 def test_the_client_sends_only_what_it_sets(server: LiveServer) -> None:
     with TrackingClient(server.url, timeout_s=60) as client:
         info = client.create_session(SessionOptions(det_thresh=0.2, high_thresh=0.5, iou_thresh=0.3))
@@ -107,7 +130,8 @@ def _mutations(rng: random.Random, n: int) -> list[object]:
                             [[0, 0], [5, 5], [10, 10]], [["a", 1], [2, 3]], [[0, 0, 0], [1, 1]], "0,0,1,1",
                             [[1e7, 0], [0, 1]], [[0, 0]] * 65, None]
     fields = ["det_thresh", "high_thresh", "new_track_thresh", "part_height_ratio", "part_containment",
-              "part_similarity", "embedding_thresh", "iou_thresh", "max_lost_seconds", "fps", "layer", "unknown"]
+              "part_similarity", "embedding_thresh", "iou_thresh", "max_lost_seconds", "camera_motion", "fps",
+              "layer", "unknown"]
     bodies: list[object] = []
     for _ in range(n):
         body: dict[str, object] = {f: rng.choice(values) for f in rng.sample(fields, rng.randint(0, 3))}

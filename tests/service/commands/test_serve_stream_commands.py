@@ -252,6 +252,27 @@ def test_stream_at_its_own_input_size_is_byte_identical_to_track_at_it(
     assert stream_out.read_bytes() == track_out.read_bytes()
 
 
+def test_stream_with_camera_motion_is_byte_identical_to_track_with_it(
+    loaded_server: LiveServer, weights: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``--camera-motion`` on a panning view of the clip (``make_camera_view``): ``gsdt stream`` (the session's
+    ``camera_motion``) writes the very bytes of ``gsdt track --camera-motion``, and they are not the rows without
+    it (the flag reached the tracker)."""
+    from gsdt_core.training.subsequence import make_camera_view
+
+    pan = make_camera_view(SAMPLE, 1, 20, tmp_path, "pan")
+    outs = {name: tmp_path / f"{name}.txt" for name in ("track", "stream", "plain")}
+    assert main(["track", str(pan), "-o", str(outs["track"]), "--weights", str(weights), "--quiet",
+                 "--camera-motion"]) == 0
+    assert main(["track", str(pan), "-o", str(outs["plain"]), "--weights", str(weights), "--quiet"]) == 0
+    code = main(["stream", str(pan), "--url", loaded_server.url, "-o", str(outs["stream"]), "--no-progress",
+                 "--camera-motion"])
+    assert code == 0, capsys.readouterr().err
+    assert len(outs["track"].read_text().splitlines()) > 20
+    assert outs["stream"].read_bytes() == outs["track"].read_bytes()
+    assert outs["plain"].read_bytes() != outs["track"].read_bytes()
+
+
 def test_concurrent_streams_batched_together_write_the_rows_of_track(
     weights: Path, sample_tracked: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
