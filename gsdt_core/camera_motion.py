@@ -22,6 +22,10 @@ MAX_CORNERS = 200
 MIN_POINTS = 8  # corners followed (and RANSAC inliers) below which no motion is reported
 MAX_SCALE_CHANGE = 0.2  # a fitted zoom beyond 1 +- this between two frames is taken as a failed fit
 RANSAC_THRESHOLD = 1.0  # pixels of the grey copy
+# a fit that moves no corner of the grey copy this far is taken as no motion: a fixed camera's estimate is noise
+# (TUD-Stadtmitte's: 0.05-0.86 px, mostly a zoom or turn of a few thousandths), and moving its tracks by it only
+# adds that noise; a camera this slow (4 px a frame of a 640 px wide frame) stays inside the tracks' own windows
+MIN_MOTION = 1.0  # pixels of the grey copy
 
 
 def grey_copy(image: np.ndarray, rgb: bool, width: int, height: int) -> np.ndarray:
@@ -34,7 +38,8 @@ def grey_copy(image: np.ndarray, rgb: bool, width: int, height: int) -> np.ndarr
 
 def fit_motion(previous: np.ndarray, current: np.ndarray) -> np.ndarray | None:
     """The similarity ``[2, 3]`` mapping ``previous``'s pixels to ``current``'s (two grey images of one size), or
-    None where it cannot be told (a flat image, too few corners followed, a fit beyond ``MAX_SCALE_CHANGE``)."""
+    None where it cannot be told (a flat image, too few corners followed, a fit beyond ``MAX_SCALE_CHANGE``) or
+    where it moves no corner of the image by ``MIN_MOTION`` (a camera that did not move)."""
     corners = cv2.goodFeaturesToTrack(previous, maxCorners=MAX_CORNERS, qualityLevel=0.01, minDistance=6,
                                       blockSize=3)
     if corners is None or len(corners) < MIN_POINTS:
@@ -50,6 +55,10 @@ def fit_motion(previous: np.ndarray, current: np.ndarray) -> np.ndarray | None:
         return None
     scale = float(np.sqrt(abs(np.linalg.det(affine[:, :2]))))
     if abs(scale - 1.0) > MAX_SCALE_CHANGE:
+        return None
+    h, w = previous.shape
+    corners_xy = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], dtype=np.float64)
+    if float(np.abs(corners_xy @ affine.T - corners_xy[:, :2]).max()) < MIN_MOTION:
         return None
     return np.asarray(affine, dtype=np.float64)
 

@@ -62,7 +62,8 @@ class TrackingSummary:
 
 
 # the stages of Engine.step's timings that track_source averages, in the order they run, and their names
-STEP_STAGES = {"letterbox": "letterbox", "backbone": "backbone", "size_probe": "size probe",
+STEP_STAGES = {"camera_motion": "camera motion", "letterbox": "letterbox", "backbone": "backbone",
+               "size_probe": "size probe",
                "graph_gnn": "graph + GNN", "heads": "heads", "decode": "copy", "association": "association",
                "node_cache": "node cache"}
 

@@ -63,15 +63,22 @@ def test_the_resized_rgb_copy_gives_the_motion_of_the_frame(frame: np.ndarray) -
     np.testing.assert_allclose(rgb[:, 2], [-20, 8], atol=1.0)
 
 
+def test_a_fixed_camera_reports_no_motion() -> None:
+    """Consecutive frames of the bundled (fixed) camera: the fit's noise is under MIN_MOTION, so nothing moves."""
+    motion = CameraMotion()
+    frames = [cv2.imread(str(SAMPLE / f"{i:06d}.jpg")) for i in range(1, 11)]
+    assert [motion.update(f, (640, 480)) for f in frames] == [None] * 10
+
+
 def test_no_motion_where_it_cannot_be_told(frame: np.ndarray) -> None:
     motion = CameraMotion()
     flat = np.full((480, 640, 3), 128, dtype=np.uint8)
     motion.update(flat, (640, 480))
     assert motion.update(flat, (640, 480)) is None  # no corners to follow
     motion.update(frame, (640, 480))
-    small = np.ascontiguousarray(frame[:240, :320])
+    small, moved = np.ascontiguousarray(frame[:240, :320]), np.ascontiguousarray(frame[10:250, 20:340])
     assert motion.update(small, (320, 240)) is None  # another frame size: a new start
-    assert motion.update(small, (320, 240)) is not None
+    assert motion.update(moved, (320, 240)) is not None
     motion.reset()
     assert motion.update(small, (320, 240)) is None
 

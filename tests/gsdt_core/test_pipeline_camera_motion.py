@@ -54,6 +54,16 @@ def test_a_panning_camera_keeps_its_tracks_with_camera_motion(engine: Engine, vi
     assert pan_on["HOTA"] > still["HOTA"] - 5, (pan_on, still)  # most of what the motion cost comes back
 
 
+def test_a_fixed_camera_gets_the_rows_it_gets_without_camera_motion(engine: Engine,
+                                                                    views: dict[str, Path]) -> None:
+    def rows(on: bool) -> list[tuple]:
+        return [(f.frame_index, t.track_id, t.box, t.score)
+                for f in gsdt_core.track(views["still"], engine=engine, camera_motion=on) for t in f.tracks]
+
+    plain = rows(False)
+    assert len(plain) > 39 and rows(True) == plain
+
+
 def _results(engine: Engine, state: StreamState, frames: list[np.ndarray]) -> list[list[tuple]]:
     return [[(t.track_id, t.box, t.score) for t in engine.step(state, f).tracks] for f in frames]
 
