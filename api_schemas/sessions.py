@@ -185,7 +185,8 @@ class SessionUpdate(BaseModel):
     ids and frame count going on. A field left out keeps its value; ``null`` for a threshold is the model's own
     (as at creation). The session then has the options it would have had if created with them: thresholds are
     resolved again and must keep ``det_thresh <= high_thresh <= new_track_thresh``. ``counters`` replaces the
-    list: a counter given again unchanged keeps its totals, a new or changed one starts from zero. ``fps``,
+    list: a counter given again unchanged keeps its totals, a new or changed one starts from zero.
+    ``camera_motion`` turned on takes effect from the frame after the next (the next one is its first image). ``fps``,
     ``layer`` and ``input_size`` are the stream's for its life (open a new session to change them)."""
 
     model_config = ConfigDict(extra="forbid")
