@@ -698,11 +698,11 @@ class Engine:
         if all(s.camera is None for s in states):
             return None
         start = time.perf_counter()
+        for image in images:  # a frame to refuse is refused before any stream's state is touched
+            if not isinstance(image, PreparedFrame):
+                check_bgr(image)
         for state, image in zip(states, images, strict=True):
-            if state.camera is not None:
-                if not isinstance(image, PreparedFrame):
-                    check_bgr(image)  # refused before the stream's state is touched
-                state.follow_camera(image)
+            state.follow_camera(image)
         return (time.perf_counter() - start) * 1e3
 
     def _probe_sizes(self, states: Sequence[StreamState], images: Sequence[np.ndarray | PreparedFrame],

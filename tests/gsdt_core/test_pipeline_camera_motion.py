@@ -101,3 +101,15 @@ def test_camera_motion_is_timed_and_can_be_turned_on_and_off_mid_stream(engine: 
     assert state.camera is None and "camera_motion" not in engine.step(state, frames[2]).timings_ms
     with pytest.raises(ValueError, match="camera_motion must be true or false"):
         StreamOptions(camera_motion="yes")  # type: ignore[arg-type]
+
+
+def test_a_refused_frame_in_a_batch_leaves_every_stream_of_it_as_it_was(engine: Engine,
+                                                                        views: dict[str, Path]) -> None:
+    frames = _frames(views["pan"])[:3]
+    options = StreamOptions(fps=25.0, camera_motion=True)
+    a, b = engine.new_stream(options), engine.new_stream(options)
+    engine.step_batch([a, b], [frames[0], frames[0]])
+    before = a.to_bytes()
+    with pytest.raises(ValueError, match="expected a BGR uint8 image"):
+        engine.step_batch([a, b], [frames[1], frames[1][:, :, 0]])  # b's frame is grey: the batch is refused
+    assert a.to_bytes() == before
