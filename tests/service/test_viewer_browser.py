@@ -277,6 +277,16 @@ def test_threshold_changes_the_live_session_and_pause_stops_frames(
                                     for s in live_sessions(viewer_server)] == [(first["session_id"], None)],
                    "the session back at the model's threshold")
 
+        assert first["options"]["camera_motion"] is False
+        driver.find_element(By.ID, "camera-motion").click()  # a phone in the hand: the session follows the camera
+        wait_until(driver, lambda: [(s["session_id"], s["options"]["camera_motion"])
+                                    for s in live_sessions(viewer_server)] == [(first["session_id"], True)],
+                   "the live session to follow the camera")
+        moved_at = live_sessions(viewer_server)[0]["frames_processed"]
+        wait_until(driver, lambda: live_sessions(viewer_server)[0]["frames_processed"] >= moved_at + 3,
+                   "frames with camera motion on")
+        assert "moving camera" in driver.find_element(By.ID, "note").text
+
         driver.find_element(By.ID, "stop").click()
         wait_until(driver, lambda: not live_sessions(viewer_server), "stop to delete the session", 30)
         assert driver.find_element(By.TAG_NAME, "body").get_attribute("data-state") == "idle"

@@ -35,6 +35,7 @@
   const ui = {
     camera: $("camera"), file: $("file"), pause: $("pause"), stop: $("stop"),
     threshold: $("threshold"), thresholdValue: $("threshold-value"), thresholdReset: $("threshold-reset"),
+    cameraMotion: $("camera-motion"),
     key: $("key"), error: $("error"), video: $("video"), overlay: $("overlay"), state: $("state"),
     fps: $("fps"), rtt: $("rtt"), serverMs: $("server-ms"), tracks: $("tracks"), frameIndex: $("frame-index"),
     line: $("line"), lineClear: $("line-clear"), count: $("count"), frame: $("frame"),
@@ -59,6 +60,7 @@
     retry: null, // the timer of pump() waiting for the video's first picture
     inFlight: [], // {sentAt, width, height} of each frame sent and not answered, oldest first
     threshold: null, // null: the model's own threshold
+    cameraMotion: false, // the session's camera_motion
     counters: [], // the session's counting lines (SessionOptions.counters), in the sent frames' pixels
     drawing: null, // while a line is being drawn: {start: [x, y] | null}
     results: 0, boxesDrawn: 0, frameErrors: 0, tracksDrawn: 0, dropped: 0,
@@ -348,6 +350,7 @@
     setState("connecting");
     const options = viewer.threshold === null ? {} : { det_thresh: viewer.threshold };
     if (viewer.counters.length) options.counters = viewer.counters;
+    if (viewer.cameraMotion) options.camera_motion = true;
     let info;
     try {
       info = await api("POST", "v1/sessions", options);
@@ -639,6 +642,16 @@
     ui.note.textContent = `threshold ${label}: new session, ids restart`;
   }
 
+  async function applyCameraMotion(on) {
+    // camera_motion: the session follows the camera's own motion from its next frames on (PATCH); a session
+    // opened later is opened with it.
+    viewer.cameraMotion = on;
+    const outcome = await patchSession({ camera_motion: on });
+    if (outcome === "applied") ui.note.textContent = on ? "moving camera: the tracks follow the image's motion"
+      : "fixed camera: camera motion off";
+    else if (outcome instanceof Error) showError(outcome.message);
+  }
+
   ui.camera.addEventListener("click", () => { startCamera(); });
   ui.file.addEventListener("change", () => {
     const file = ui.file.files && ui.file.files[0];
@@ -671,6 +684,7 @@
   });
   ui.threshold.addEventListener("change", () => applyThreshold(Number(ui.threshold.value)));
   ui.thresholdReset.addEventListener("click", () => applyThreshold(null));
+  ui.cameraMotion.addEventListener("change", () => applyCameraMotion(ui.cameraMotion.checked));
   ui.video.addEventListener("loadedmetadata", fitOverlay);
   ui.video.addEventListener("playing", pump);
   ui.video.addEventListener("ended", pump);
