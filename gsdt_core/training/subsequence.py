@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import shutil
+from collections.abc import Callable
 from dataclasses import replace
 from enum import Enum
 from pathlib import Path
@@ -67,25 +68,46 @@ def make_subsequence(seq_dir: Path, first: int, last: int, out_root: Path, copy_
             shutil.copyfile(src, dst)
         else:
             dst.symlink_to(src)
-    gt_src = seq_dir / "gt" / "gt.txt"
-    if gt_src.is_file():
-        (out / "gt").mkdir(exist_ok=True)
-        rows = []
-        for line in gt_src.read_text().splitlines():
-            parts = line.strip().split(",")
-            if len(parts) < 6:
-                continue
-            frame = int(float(parts[0]))
-            if first <= frame <= last:
-                parts[0] = str(frame - first + 1)
-                if shrink is not None:
-                    x, y, w, h = (float(v) for v in parts[2:6])
-                    parts[2:6] = [f"{x * shrink + offset[0]:.2f}", f"{y * shrink + offset[1]:.2f}",
-                                  f"{w * shrink:.2f}", f"{h * shrink:.2f}"]
-                rows.append(",".join(parts))
-        (out / "gt" / "gt.txt").write_text("\n".join(rows) + ("\n" if rows else ""))
+    factor = shrink if shrink is not None else 1.0
+
+    def shrunk(k: int, box: Box) -> Box:  # every frame alike: scaled by the factor, centred (offset)
+        x, y, w, h = box
+        return x * factor + offset[0], y * factor + offset[1], w * factor, h * factor
+
+    _write_ground_truth(seq_dir, first, last, out, shrunk if shrink is not None else None)
     write_seqinfo(out / "seqinfo.ini", replace(info, name=name, seq_length=last - first + 1))
     return out
+
+
+Box = tuple[float, float, float, float]  # x, y, w, h pixels
+
+
+def _write_ground_truth(seq_dir: Path, first: int, last: int, out: Path,
+                        move: Callable[[int, Box], Box | None] | None) -> None:
+    """``seq_dir/gt/gt.txt``'s rows of frames ``first..last`` as ``out/gt/gt.txt``, renumbered from 1; with
+    ``move(frame - first, box)`` each box where the view shows it (2 decimals; None: no longer seen, dropped),
+    without it each row's text as it was. Nothing where the sequence has no ground truth."""
+    gt_src = seq_dir / "gt" / "gt.txt"
+    if not gt_src.is_file():
+        return
+    rows = []
+    for line in gt_src.read_text().splitlines():
+        parts = line.strip().split(",")
+        if len(parts) < 6:
+            continue
+        frame = int(float(parts[0]))
+        if not first <= frame <= last:
+            continue
+        parts[0] = str(frame - first + 1)
+        if move is not None:
+            x, y, w, h = (float(v) for v in parts[2:6])
+            moved = move(frame - first, (x, y, w, h))
+            if moved is None:
+                continue
+            parts[2:6] = [f"{v:.2f}" for v in moved]
+        rows.append(",".join(parts))
+    (out / "gt").mkdir(exist_ok=True)
+    (out / "gt" / "gt.txt").write_text("\n".join(rows) + ("\n" if rows else ""))
 
 
 def _write_shrunk(src: Path, dst: Path, factor: float) -> tuple[float, float]:
@@ -159,23 +181,16 @@ def make_camera_view(seq_dir: Path, first: int, last: int, out_root: Path, path:
         if not cv2.imwrite(str(out / "img1" / f"{k + 1:06d}.jpg"), image[y:y + height, x:x + width],
                            [cv2.IMWRITE_JPEG_QUALITY, 95]):
             raise OSError(f"cannot write frame {k + 1} of {out}")
-    gt_src = seq_dir / "gt" / "gt.txt"
-    if gt_src.is_file():
-        rows = []
-        for line in gt_src.read_text().splitlines():
-            parts = line.strip().split(",")
-            if len(parts) < 6 or not first <= int(float(parts[0])) <= last:
-                continue
-            x, y = offsets[int(float(parts[0])) - first]
-            left, top, w, h = (float(v) for v in parts[2:6])
-            x1, y1 = max(left - x, 0.0), max(top - y, 0.0)
-            x2, y2 = min(left - x + w, width), min(top - y + h, height)
-            if x2 <= x1 or y2 <= y1 or (x2 - x1) * (y2 - y1) < 0.5 * w * h:
-                continue
-            rows.append(",".join([str(int(float(parts[0])) - first + 1), parts[1], f"{x1:.2f}", f"{y1:.2f}",
-                                  f"{x2 - x1:.2f}", f"{y2 - y1:.2f}", *parts[6:]]))
-        (out / "gt").mkdir(exist_ok=True)
-        (out / "gt" / "gt.txt").write_text("\n".join(rows) + ("\n" if rows else ""))
+
+    def windowed(k: int, box: Box) -> Box | None:
+        (x, y), (left, top, w, h) = offsets[k], box
+        x1, y1 = max(left - x, 0.0), max(top - y, 0.0)
+        x2, y2 = min(left - x + w, width), min(top - y + h, height)
+        if x2 <= x1 or y2 <= y1 or (x2 - x1) * (y2 - y1) < 0.5 * w * h:
+            return None  # less than half of it inside the window
+        return x1, y1, x2 - x1, y2 - y1
+
+    _write_ground_truth(seq_dir, first, last, out, windowed)
     write_seqinfo(out / "seqinfo.ini", replace(info, name=name, seq_length=last - first + 1, im_width=width,
                                                 im_height=height, im_ext=".jpg"))
     return out
