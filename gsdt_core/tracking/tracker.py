@@ -236,12 +236,8 @@ class Tracker:
         frame's pixels to the next's (a similarity; ``gsdt_core.camera_motion``). Every track's Kalman state moves
         with it (:func:`kalman.warp`), before the next :meth:`update` predicts and matches, so that a panning or
         shaking camera does not carry its motion into the tracks'."""
-        if not self._tracks:
-            return
-        mean, cov = kalman.warp(np.array([t.mean for t in self._tracks]),
-                                np.array([t.covariance for t in self._tracks]), affine)
-        for i, t in enumerate(self._tracks):
-            t.set_prediction(mean[i], cov[i])
+        if self._tracks:
+            self._set_states(*kalman.warp(*self._states(), affine))
 
     def clear(self) -> None:
         """Forget every track. The frame count goes on and ids are never reused: a track after this gets an id
@@ -341,11 +337,16 @@ class Tracker:
     def _predict_all(self) -> None:
         if not self._tracks:
             return
-        mean = np.array([t.mean for t in self._tracks])
-        cov = np.array([t.covariance for t in self._tracks])
+        mean, cov = self._states()
         lost = np.array([t.state is TrackState.LOST for t in self._tracks])
         mean[lost, 7] = 0.0  # a lost track keeps its height (FairMOT multi_predict)
-        mean, cov = kalman.predict(mean, cov)
+        self._set_states(*kalman.predict(mean, cov))
+
+    def _states(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every track's Kalman mean ``[T, 8]`` and covariance ``[T, 8, 8]`` (new arrays)."""
+        return np.array([t.mean for t in self._tracks]), np.array([t.covariance for t in self._tracks])
+
+    def _set_states(self, mean: np.ndarray, cov: np.ndarray) -> None:
         for i, t in enumerate(self._tracks):
             t.set_prediction(mean[i], cov[i])
 
