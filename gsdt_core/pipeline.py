@@ -288,12 +288,12 @@ class StreamState:
         if self.camera is not None:
             self.camera.reset()
 
-    def follow_camera(self, image: np.ndarray | PreparedFrame) -> bool:
+    def follow_camera(self, image: np.ndarray | PreparedFrame) -> None:
         """Move the tracks and the next graph's tracklet boxes with the camera's motion from the previous frame
         to ``image`` (this stream's next frame, BGR or as ``Engine.prepare`` made it), where ``camera_motion``
-        is on and the motion can be told. Returns whether they moved."""
+        is on and the motion can be told."""
         if self.camera is None:
-            return False
+            return
         # the frame itself where there is one, so that the estimate does not depend on the size it was prepared at
         frame = image.original if isinstance(image, PreparedFrame) else image
         if frame is not None:
@@ -302,11 +302,10 @@ class StreamState:
             lb = cast(PreparedFrame, image).letterbox
             affine = self.camera.update(cast(PreparedFrame, image).rgb, (lb.orig_width, lb.orig_height), rgb=True)
         if affine is None:
-            return False
+            return
         self.tracker.apply_camera_motion(affine)
         if len(self.node_boxes):
-            self.node_boxes = warp_boxes(self.node_boxes, affine).astype(np.float32)
-        return True
+            self.node_boxes = warp_boxes(self.node_boxes, affine)  # float32 in, float32 out
 
     def to_bytes(self) -> bytes:
         def arr(a: np.ndarray) -> dict:
