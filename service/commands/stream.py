@@ -14,7 +14,7 @@ import numpy as np
 
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
 from service.commands.live import add_live_flags, check_live_flags, reconnected, say_on_stderr, sigterm_as_ctrl_c
-from service.commands.thresholds import add_threshold_flags, threshold_options
+from service.commands.thresholds import add_tracker_flags, tracker_options
 from service.commands.unreadable import UnreadableFrames
 
 if TYPE_CHECKING:
@@ -52,7 +52,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--input-size", default=None, metavar="WxH|auto",
                    help="the session's own network input, e.g. 512x384 for a near-field camera, or auto (default: "
                    "the server's); the rows equal `gsdt track --input-size WxH`'s")
-    add_threshold_flags(p)
+    add_tracker_flags(p)
     add_counter_flags(p)
     p.add_argument(
         "--encoding",
@@ -148,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     source = open_source(args.source, on_unreadable=unreadable, latest_only=args.realtime,
                          reconnect_s=args.reconnect, on_reconnect=say_on_stderr("gsdt stream"))
     fps = args.fps or source.fps or 30.0
-    options: dict[str, Any] = {"fps": fps, "layer": args.layer, **threshold_options(args), "counters": counters}
+    options: dict[str, Any] = {"fps": fps, "layer": args.layer, **tracker_options(args), "counters": counters}
     if args.input_size:
         from service.commands.info import parse_input_size
 

@@ -44,7 +44,7 @@ def _bounded(lo: float, hi: float) -> Callable[[str], float]:
     return parse
 
 
-def add_threshold_flags(p: argparse.ArgumentParser) -> None:
+def add_tracker_flags(p: argparse.ArgumentParser) -> None:
     """``--det-thresh``, ``--high-thresh``, ``--new-track-thresh``, ``--part-*`` (each default None: the model's)
     and ``--camera-motion``."""
     for flag, (dest, lo, hi, text) in THRESHOLD_FLAGS.items():
@@ -54,7 +54,7 @@ def add_threshold_flags(p: argparse.ArgumentParser) -> None:
                         "the image before each frame is matched (~3 ms a frame; off for a fixed camera)")
 
 
-def threshold_options(args: argparse.Namespace) -> dict[str, Any]:
+def tracker_options(args: argparse.Namespace) -> dict[str, Any]:
     """The thresholds given on the command line and ``--camera-motion``, as ``StreamOptions`` /
     ``SessionOptions`` keywords."""
     given = {dest: getattr(args, dest) for dest, *_ in THRESHOLD_FLAGS.values() if getattr(args, dest) is not None}

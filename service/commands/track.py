@@ -21,7 +21,7 @@ from gsdt_core.io.video import DEFAULT_VIDEO_EXTENSION
 from gsdt_core.precision import DEFAULT_PRECISION_MODE, PRECISION_MODES
 from service.commands.counters import add_counter_flags, counters_from_args, format_totals
 from service.commands.live import add_live_flags, check_live_flags, reconnected, say_on_stderr, sigterm_as_ctrl_c
-from service.commands.thresholds import add_threshold_flags, threshold_options
+from service.commands.thresholds import add_tracker_flags, tracker_options
 from service.commands.unreadable import UnreadableFrames
 
 if TYPE_CHECKING:
@@ -78,7 +78,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--calibration", default=None, metavar="W.int8.pt",
                    help="int8 and auto: the calibration artefact (default: W.int8.pt beside the weights W.pt)")
     p.add_argument("--layer", type=int, default=None, help="heads of this GNN layer (default: the last; 0: pre-GNN)")
-    add_threshold_flags(p)
+    add_tracker_flags(p)
     add_counter_flags(p)
     p.add_argument("--input-size", default=None, metavar="WxH|auto",
                    help="network input size (default auto: the model's, or smaller where the people are taller "
@@ -403,7 +403,7 @@ def _track(args: argparse.Namespace, source: FrameSource, output: Path, video: P
         described = f"{model}; {described}"
     print(f"gsdt track: {described}", file=sys.stderr)
     stride = args.vid_stride
-    options = StreamOptions(fps=tracked_fps(source, args.fps), layer=args.layer, **threshold_options(args),
+    options = StreamOptions(fps=tracked_fps(source, args.fps), layer=args.layer, **tracker_options(args),
                             counters=counters)
     with sigterm_as_ctrl_c():
         summary = track_source(engine, source, output, options, video, progress=not args.quiet,
