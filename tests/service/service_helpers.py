@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import re
+import signal
 import socket
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -204,3 +206,24 @@ def wait_for(predicate: Callable[[], bool], what: str, deadline_s: float = 60.0)
         if time.monotonic() > end:
             raise AssertionError(f"gave up waiting for {what}")
         time.sleep(0.02)
+
+
+def foreground_sigint() -> None:
+    """A ``preexec_fn`` giving the child SIGINT as a foreground job on a terminal has it: a shell that starts a run in
+    the background (``&``, no job control) passes SIGINT down ignored, and Python then installs no
+    KeyboardInterrupt for it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def stop_after_frames(process: subprocess.Popen[str], rows: Path, frames: int, stop: signal.Signals,
+                      deadline_s: float = 90.0) -> tuple[str, str]:
+    """Once the MOT rows that a running command writes to ``rows`` hold ``frames`` distinct frame numbers, send it
+    ``stop`` (SIGINT, SIGTERM); its ``(stdout, stderr)`` when it has ended. Fails where it ended before."""
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end and process.poll() is None:
+        if rows.is_file() and len({line.split(",")[0] for line in rows.read_text().splitlines()}) >= frames:
+            break
+        time.sleep(0.2)
+    assert process.poll() is None, process.communicate()[1]
+    process.send_signal(stop)
+    return process.communicate(timeout=60)

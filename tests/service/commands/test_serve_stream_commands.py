@@ -22,7 +22,7 @@ from service.cli import main
 from service.engine import load_engine
 from service.settings import Settings
 
-from service_helpers import TUD, LiveServer
+from service_helpers import TUD, LiveServer, foreground_sigint, stop_after_frames
 
 REPO = Path(__file__).resolve().parents[3]
 SAMPLE = REPO / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"  # the bundled clip: 39 frames, 640x480
@@ -219,16 +219,9 @@ def test_stream_of_a_live_camera_stops_on_ctrl_c_with_whole_rows_and_no_session_
             [sys.executable, "-m", "service.cli", "stream", camera.live_url, "--url", loaded_server.url, "-o",
              str(out), "--no-progress"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as a foreground job has it
+            preexec_fn=foreground_sigint,
         )
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and process.poll() is None:
-            if out.is_file() and len({line.split(",")[0] for line in out.read_text().splitlines()}) >= 8:
-                break
-            time.sleep(0.2)
-        assert process.poll() is None, process.communicate()[1]
-        process.send_signal(stop)
-        _, err = process.communicate(timeout=60)
+        _, err = stop_after_frames(process, out, 8, stop)
     assert process.returncode == 0, err
     assert "gsdt stream: stopped (Ctrl-C or SIGTERM) after" in err, err
     rows = [line.split(",") for line in out.read_text().splitlines()]

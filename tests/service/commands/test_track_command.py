@@ -26,7 +26,7 @@ from gsdt_core.io.mot import read_mot_results
 from gsdt_core.io.video import fourcc_text, probe_codec
 from service.cli import main
 
-from service_helpers import TUD, sequence_files
+from service_helpers import TUD, foreground_sigint, sequence_files, stop_after_frames
 
 REPO = Path(__file__).resolve().parents[3]
 SAMPLE = REPO / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179"
@@ -101,10 +101,6 @@ def test_reconnect_carries_a_live_run_across_a_camera_that_drops(weights: Path, 
     assert "--reconnect is for streams and cameras" in capsys.readouterr().err
 
 
-def _sigint_default() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 @pytest.mark.parametrize(
     ("protocol", "stop", "extra"),
     [
@@ -129,19 +125,10 @@ def test_live_stream_stops_on_ctrl_c_with_whole_files(weights: Path, jpegs: list
             [sys.executable, "-m", "service.cli", "track", url, "--weights", str(weights),
              "--project", str(runs), "--save-video", *extra],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-            # as a foreground job on a terminal has it: a shell that started this run in the background (`&`,
-            # no job control) passes SIGINT down ignored, and Python then installs no KeyboardInterrupt for it
-            preexec_fn=_sigint_default,
+            preexec_fn=foreground_sigint,
         )
         result = runs / "exp" / "live.txt"
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and process.poll() is None:
-            if result.is_file() and len(set(read_mot_results(result).frames.tolist())) >= 12:
-                break
-            time.sleep(0.2)
-        assert process.poll() is None, process.communicate()[1]
-        process.send_signal(stop)
-        out, err = process.communicate(timeout=60)
+        out, err = stop_after_frames(process, result, 12, stop)
     assert process.returncode == 0, err
     stopped = [line for line in err.splitlines() if line.startswith("gsdt track: stopped (Ctrl-C or SIGTERM) after")]
     assert len(stopped) == 1, err
