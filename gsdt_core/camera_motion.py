@@ -6,7 +6,9 @@ assume that people move on their own, slowly; a pan of 20 px a frame puts a pers
 their predicted box. So, as BoT-SORT does, the image's own motion is estimated and the tracks moved with it before
 the frame is matched: corners (Shi-Tomasi) of a small grey copy of the previous frame followed into this one by
 pyramidal Lucas-Kanade optical flow, and a similarity (rotation, uniform scale, translation) fitted to them with
-RANSAC, so that the people walking in the image, a minority of the corners, are left out as outliers.
+RANSAC. Corners are not taken inside the boxes of the people tracked in the previous frame (their own motion is
+not the camera's: a group walking one way across a fixed camera's view otherwise reads as a pan), unless too few
+are left outside them; RANSAC leaves out the people the tracker did not see as outliers.
 
 Per stream: :class:`CameraMotion` keeps the previous frame's grey copy (``MOTION_WIDTH`` pixels wide, ~19 kB for
 4:3) and nothing else; it goes into the stream's snapshot. OpenCV and numpy only.
@@ -26,6 +28,7 @@ RANSAC_THRESHOLD = 1.0  # pixels of the grey copy
 # (TUD-Stadtmitte's: 0.05-0.86 px, mostly a zoom or turn of a few thousandths), and moving its tracks by it only
 # adds that noise; a camera this slow (4 px a frame of a 640 px wide frame) stays inside the tracks' own windows
 MIN_MOTION = 1.0  # pixels of the grey copy
+EXCLUDE_MARGIN = 1  # pixels of the grey copy added around each excluded box (a person's outline is theirs too)
 
 
 def grey_copy(image: np.ndarray, rgb: bool, width: int, height: int) -> np.ndarray:
@@ -36,12 +39,39 @@ def grey_copy(image: np.ndarray, rgb: bool, width: int, height: int) -> np.ndarr
     return grey
 
 
-def fit_motion(previous: np.ndarray, current: np.ndarray) -> np.ndarray | None:
+def exclusion_mask(shape: tuple[int, int], boxes: np.ndarray, scale: float) -> np.ndarray | None:
+    """The corner mask of a ``shape`` (height, width) grey copy: 0 inside ``boxes`` ``[N, 4]`` (x1, y1, x2, y2 in
+    pixels ``scale`` times the copy's, widened by ``EXCLUDE_MARGIN``), 255 elsewhere; None for no boxes."""
+    if len(boxes) == 0:
+        return None
+    h, w = shape
+    mask = np.full((h, w), 255, dtype=np.uint8)
+    small = np.asarray(boxes, dtype=np.float64).reshape(-1, 4) / scale
+    x1 = np.clip(np.floor(small[:, 0]) - EXCLUDE_MARGIN, 0, w).astype(int)
+    y1 = np.clip(np.floor(small[:, 1]) - EXCLUDE_MARGIN, 0, h).astype(int)
+    x2 = np.clip(np.ceil(small[:, 2]) + EXCLUDE_MARGIN, 0, w).astype(int)
+    y2 = np.clip(np.ceil(small[:, 3]) + EXCLUDE_MARGIN, 0, h).astype(int)
+    for a, b, c, d in zip(x1, y1, x2, y2, strict=True):
+        mask[b:d, a:c] = 0
+    return mask
+
+
+def _corners(image: np.ndarray, mask: np.ndarray | None) -> np.ndarray | None:
+    return cv2.goodFeaturesToTrack(image, maxCorners=MAX_CORNERS, qualityLevel=0.01, minDistance=6, blockSize=3,
+                                   mask=mask)
+
+
+def fit_motion(previous: np.ndarray, current: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray | None:
     """The similarity ``[2, 3]`` mapping ``previous``'s pixels to ``current``'s (two grey images of one size), or
     None where it cannot be told (a flat image, too few corners followed, a fit beyond ``MAX_SCALE_CHANGE``) or
-    where it moves no corner of the image by ``MIN_MOTION`` (a camera that did not move)."""
-    corners = cv2.goodFeaturesToTrack(previous, maxCorners=MAX_CORNERS, qualityLevel=0.01, minDistance=6,
-                                      blockSize=3)
+    where it moves no corner of the image by ``MIN_MOTION`` (a camera that did not move).
+
+    ``mask``: ``previous``'s shape, uint8, 0 where no corner is to be taken (the people tracked there; see
+    :func:`exclusion_mask`); where fewer than ``MIN_POINTS`` corners lie outside it, all of the image's are taken.
+    """
+    corners = _corners(previous, mask)
+    if mask is not None and (corners is None or len(corners) < MIN_POINTS):
+        corners = _corners(previous, None)
     if corners is None or len(corners) < MIN_POINTS:
         return None
     moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, corners, None,  # type: ignore[call-overload]
@@ -84,12 +114,15 @@ class CameraMotion:
         self._previous = None
         self._frame_size = None
 
-    def update(self, image: np.ndarray, frame_size: tuple[int, int], rgb: bool = False) -> np.ndarray | None:
+    def update(self, image: np.ndarray, frame_size: tuple[int, int], rgb: bool = False,
+               exclude: np.ndarray | None = None) -> np.ndarray | None:
         """This frame's motion from the previous one, in original pixels.
 
         Args:
             image: ``[H, W, 3]`` uint8, the frame (BGR) or a resized copy of all of it (RGB when ``rgb``).
             frame_size: the original frame's ``(width, height)`` (the pixels of the tracks' boxes).
+            exclude: ``[N, 4]`` boxes (x1, y1, x2, y2, original pixels) of the people tracked in the previous
+                frame, where no corner is taken (see :func:`fit_motion`); None: none.
 
         Returns:
             ``[2, 3] float64``: ``[x', y'] = A [x, y, 1]`` from the previous frame's pixels to this one's, or None.
@@ -101,10 +134,12 @@ class CameraMotion:
         self._previous, self._frame_size = grey, (int(width), int(height))
         if previous is None or before != self._frame_size:
             return None
-        affine = fit_motion(previous, grey)
+        scale = width / self.width
+        mask = exclusion_mask(previous.shape, exclude, scale) if exclude is not None else None
+        affine = fit_motion(previous, grey, mask)
         if affine is None:
             return None
-        affine[:, 2] *= width / self.width  # the translation in original pixels (R is scale-free)
+        affine[:, 2] *= scale  # the translation in original pixels (R is scale-free)
         return affine
 
     def to_dict(self) -> dict[str, object]:

@@ -296,11 +296,14 @@ class StreamState:
             return
         # the frame itself where there is one, so that the estimate does not depend on the size it was prepared at
         frame = image.original if isinstance(image, PreparedFrame) else image
+        # no corners on the people tracked in the previous frame: their own motion is not the camera's
+        people = self.node_boxes
         if frame is not None:
-            affine = self.camera.update(frame, (frame.shape[1], frame.shape[0]))
+            affine = self.camera.update(frame, (frame.shape[1], frame.shape[0]), exclude=people)
         else:  # only the resized copy (of all of the frame)
             lb = cast(PreparedFrame, image).letterbox
-            affine = self.camera.update(cast(PreparedFrame, image).rgb, (lb.orig_width, lb.orig_height), rgb=True)
+            affine = self.camera.update(cast(PreparedFrame, image).rgb, (lb.orig_width, lb.orig_height), rgb=True,
+                                        exclude=people)
         if affine is None:
             return
         self.tracker.apply_camera_motion(affine)

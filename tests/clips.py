@@ -1,4 +1,5 @@
-"""Video files made here for source tests: a Motion-JPEG AVI of real frames, and a copy with one frame damaged."""
+"""Video files and frames made here for tests: a Motion-JPEG AVI of real frames, a copy with one frame damaged, and
+the bundled frame's people walking one way across a fixed camera's view."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import re
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 SAMPLE_FRAMES = Path(__file__).resolve().parents[1] / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179" / "img1"
 
@@ -30,3 +32,26 @@ def damage_frame(clip: Path, frame: int, out: Path) -> Path:
     data[at:at + 600] = bytes(600)
     out.write_bytes(bytes(data))
     return out
+
+
+def people_of(frame: np.ndarray) -> list[np.ndarray]:
+    """The people wholly inside ``frame``, the bundled clip's first, cut out at their ground-truth boxes (six of
+    them, 141-177 px tall)."""
+    gt = np.loadtxt(SAMPLE_FRAMES.parent / "gt" / "gt.txt", delimiter=",")
+    crops = []
+    for left, top, width, height in gt[gt[:, 0] == 1][:, 2:6].astype(int):
+        if left >= 0 and top >= 0 and left + width <= 640 and top + height <= 480:
+            crops.append(frame[top:top + height, left:left + width].copy())
+    return crops
+
+
+def walking_past(background: np.ndarray, people: list[np.ndarray], step: int) -> tuple[np.ndarray, np.ndarray]:
+    """``background`` with the six ``people`` pasted in a row, all ``step`` px to the right of where they start:
+    the image and their boxes ``[6, 4]`` (x1, y1, x2, y2)."""
+    image, boxes = background.copy(), []
+    for i, person in enumerate(people[:6]):
+        h, w = person.shape[:2]
+        x, y = 20 + 70 * i + step, 300 - h + 40 * (i % 3)
+        image[y:y + h, x:x + w] = person
+        boxes.append((x, y, x + w, y + h))
+    return image, np.array(boxes, dtype=np.float64)

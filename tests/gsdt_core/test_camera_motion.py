@@ -1,5 +1,6 @@
 """Camera-motion estimation on real frames moved by a known amount: a pan (crops of a bundled frame), a turn,
-the resized copy the service hands the step, a flat image, a change of frame size, and its snapshot."""
+the resized copy the service hands the step, a flat image, a change of frame size, its snapshot, and a group of
+people walking one way (crops of the bundled frame's people) with their boxes left out of the fit."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from clips import people_of, walking_past
 
-from gsdt_core.camera_motion import MOTION_WIDTH, CameraMotion
+from gsdt_core.camera_motion import EXCLUDE_MARGIN, MOTION_WIDTH, CameraMotion, exclusion_mask
 from gsdt_core.letterbox import prepare_frame
 
 SAMPLE = Path(__file__).resolve().parents[2] / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179" / "img1"
@@ -96,3 +98,55 @@ def test_the_snapshot_carries_the_previous_frame(frame: np.ndarray) -> None:
         CameraMotion.from_dict({**blob, "previous": {"shape": [3, 3], "data": b"12"}})
     with pytest.raises(ValueError, match="width must be in 32..1920"):
         CameraMotion(8)
+
+
+def test_people_walking_one_way_past_a_fixed_camera_are_not_a_pan(frame: np.ndarray) -> None:
+    """Six people walk right, 6 px a frame, across a fixed camera's view (frame 39 of the bundled clip). Their
+    corners are a large share of the image's, and without their boxes the fit follows them part of the way (a
+    pan of a few px that the tracks would be moved by); with the boxes of the previous frame's people left out,
+    nothing moves."""
+    people = people_of(frame)
+    assert len(people) == 6
+    background = cv2.imread(str(SAMPLE / "000039.jpg"))
+    scenes = [walking_past(background, people, 6 * k) for k in range(6)]
+    seen, blind = CameraMotion(), CameraMotion()
+    with_boxes, without = [], []
+    previous = None
+    for image, boxes in scenes:
+        with_boxes.append(seen.update(image, (640, 480), exclude=previous))
+        without.append(blind.update(image, (640, 480)))
+        previous = boxes
+    assert with_boxes == [None] * 6
+    assert any(affine is not None and abs(affine[0, 2]) > 1.0 for affine in without)
+
+
+def test_a_pan_is_measured_with_people_walking_against_it(frame: np.ndarray) -> None:
+    """The camera turns right 8 px a frame while the six people walk right 6 px a frame: their boxes left out,
+    the pan is what is measured; with every pixel left out, all of the image's corners are taken (the same)."""
+    people = people_of(frame)
+    wide = cv2.copyMakeBorder(cv2.imread(str(SAMPLE / "000039.jpg")), 0, 0, 0, 80, cv2.BORDER_REFLECT)
+    motion, everywhere = CameraMotion(), CameraMotion()
+    previous = None
+    for k in range(5):
+        view = np.ascontiguousarray(wide[:, 8 * k:8 * k + 640])
+        image, boxes = walking_past(view, people, 6 * k)
+        affine = motion.update(image, (640, 480), exclude=previous)
+        whole = everywhere.update(image, (640, 480), exclude=np.array([[0.0, 0.0, 640.0, 480.0]]))
+        previous = boxes
+        if k == 0:
+            assert affine is None and whole is None
+            continue
+        assert affine is not None and whole is not None
+        np.testing.assert_allclose(affine[:, 2], [-8, 0], atol=1.0)
+        np.testing.assert_allclose(whole[:, 2], [-8, 0], atol=1.0)
+
+
+def test_the_exclusion_mask_covers_the_boxes_at_the_grey_copys_scale() -> None:
+    assert exclusion_mask((120, 160), np.zeros((0, 4)), 4.0) is None
+    mask = exclusion_mask((120, 160), np.array([[40.0, 40.0, 80.0, 100.0], [600.0, -20.0, 700.0, 30.0]]), 4.0)
+    assert mask is not None and mask.shape == (120, 160) and mask.dtype == np.uint8
+    m = EXCLUDE_MARGIN
+    assert (mask[10 - m:25 + m, 10 - m:20 + m] == 0).all()  # the first box, / 4, widened by the margin
+    assert mask[10 - m - 1, 15] == 255 and mask[15, 20 + m] == 255
+    assert (mask[:8 + m, 150 - m:] == 0).all()  # the second, cut to the image
+    assert mask[60, 100] == 255 and int((mask == 0).sum()) == (15 + 2 * m) * (10 + 2 * m) + (8 + m) * (10 + m)

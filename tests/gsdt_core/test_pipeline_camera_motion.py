@@ -1,6 +1,7 @@
 """``StreamOptions.camera_motion`` through the bundled model's steps: a moving-camera view of the bundled clip
 (``make_camera_view``: a 512x384 window panning over its frames) scored against its moved ground truth with and
-without it; the snapshot, a refused frame and a change of options mid-stream."""
+without it; a group walking one way past a fixed camera; the snapshot, a refused frame and a change of options
+mid-stream."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from clips import people_of, walking_past
 
 import gsdt_core
 from gsdt_core.evaluation import evaluate
@@ -62,6 +64,22 @@ def test_a_fixed_camera_gets_the_rows_it_gets_without_camera_motion(engine: Engi
 
     plain = rows(False)
     assert len(plain) > 39 and rows(True) == plain
+
+
+def test_people_walking_one_way_past_a_fixed_camera_leave_its_rows_as_they_are(engine: Engine) -> None:
+    """Six of the bundled frame's people pasted walking right, 6 px a frame, across a fixed view: their corners,
+    if taken, read as a pan (measured when this was written: one more row, tracks moved); the stream leaves the
+    boxes of the people it tracked out of the fit, and its rows are those without camera motion."""
+    background = cv2.imread(str(SAMPLE / "img1" / "000039.jpg"))
+    people = people_of(cv2.imread(str(SAMPLE / "img1" / "000001.jpg")))
+    frames = [walking_past(background, people, 6 * k)[0] for k in range(12)]
+
+    def rows(on: bool) -> list[tuple]:
+        return [(f.frame_index, t.track_id, t.box, t.score)
+                for f in gsdt_core.track(frames, engine=engine, fps=25, camera_motion=on) for t in f.tracks]
+
+    plain = rows(False)
+    assert len(plain) > 6 * 12 and rows(True) == plain
 
 
 def _results(engine: Engine, state: StreamState, frames: list[np.ndarray]) -> list[list[tuple]]:
