@@ -6,8 +6,9 @@ replica holding its session is killed with SIGKILL while a frame is in flight; t
 and another replica answers it from the session's snapshot in Redis. The run's tracks must equal a run without the
 kill, frame for frame (ids included, and the session's line and zone counts), and the tracker must have applied
 each frame once. The same over a
-WebSocket that reconnects and resumes after its last acknowledged frame; and with Redis killed and restarted
-mid-stream (frames keep coming, /readyz says degraded, snapshots resume).
+WebSocket that reconnects and resumes after its last acknowledged frame; through a rolling restart, drained and with
+the drain timing out; and with Redis killed and restarted mid-stream (frames keep coming, /readyz says degraded,
+snapshots resume).
 """
 
 from __future__ import annotations
@@ -439,6 +440,71 @@ def test_stream_frames_async_carries_on_through_a_rolling_restart(cluster: Clust
     assert frames_processed(cluster, session_id) == 39
     assert stopped[0].wait_exit(30) == 0
     cluster.revive()
+
+
+def _session_held_by(cluster: Cluster, http: httpx.Client, name: str) -> str:
+    """A new session whose requests the proxy's hash sends to replica ``name`` (each new id: one in three)."""
+    for _ in range(60):
+        session_id = http.post("/v1/sessions", json=SESSION).json()["session_id"]
+        if http.get(f"/v1/sessions/{session_id}").headers.get("x-gsdt-replica") == name:
+            return session_id
+        http.delete(f"/v1/sessions/{session_id}")
+    raise AssertionError(f"60 new sessions and none routed to {name}")
+
+
+def test_a_stream_still_busy_when_the_drain_times_out_loses_nothing(
+    cluster: Cluster, reference: list[FrameResponse], request: pytest.FixtureRequest
+) -> None:
+    """The other way a drain ends: the replica holding a stream, restarted with ``GSDT_DRAIN_TIMEOUT_S=0``, is sent
+    SIGTERM with 4 frames unanswered. It does not wait for them: the stream is closed 1012 at once with the last
+    frame it has a result for, the frames after it are resent to another replica, and the one the worker was
+    busy with when the close came (written to Redis, its result never sent) may come back replayed. Every frame
+    comes once, in order, as in the run without the restart, and the tracker applied each once."""
+    impatient = cluster.replica("gsdt3")
+    impatient.terminate()
+    assert impatient.wait_exit(30) == 0
+    impatient.env["GSDT_DRAIN_TIMEOUT_S"] = "0"
+    try:
+        cluster.revive()
+        with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
+            session_id = _session_held_by(cluster, http, impatient.name)
+        closes: list[tuple[int | None, str]] = []
+        stopped = False
+
+        async def run() -> list[FrameResponse]:
+            nonlocal stopped
+            got: list[FrameResponse] = []
+            frames = enumerate(cluster.frames, start=1)
+            async for message in stream_frames_async(
+                    cluster.proxy.url, session_id, frames, window=4,
+                    on_reconnect=lambda closed, _: closes.append((closed.code, closed.reason))):
+                if isinstance(message, StreamEnd):
+                    break
+                assert isinstance(message, FrameResponse), message
+                got.append(message)
+                if len(got) == 5 and not stopped:  # at once: the frames sent after it are still unanswered
+                    impatient.terminate()
+                    stopped = True
+            return got
+
+        got = asyncio.run(run())
+        assert stopped and [code for code, _ in closes][:1] == [1012], closes
+        assert impatient.wait_exit(30) == 0
+        log = impatient.output()  # the stream it held was closed by the timeout, not after its frames
+        assert "1 stream(s) were still busy after 0 s and were closed" in log, log[-3000:]
+        last = json.loads(closes[0][1])["last_frame_index"]
+        assert 5 <= last < 39, closes
+        replayed = [r.frame_index for r in got if r.replayed]
+        _report(request, f"\nWebSocket drain timeout: {impatient.name} (GSDT_DRAIN_TIMEOUT_S=0) sent SIGTERM after 5 "
+                f"results; closed 1012 at once after frame {last}; frames replayed from the snapshot: {replayed}")
+        assert replayed in ([], [last + 1]), replayed
+        assert_same_as_reference(cluster, got)
+        assert frames_processed(cluster, session_id) == 39
+    finally:
+        impatient.env.pop("GSDT_DRAIN_TIMEOUT_S")
+        impatient.terminate()
+        impatient.wait_exit(30)
+        cluster.revive()
 
 
 def test_redis_killed_and_restarted_mid_stream(cluster: Cluster, reference: list[FrameResponse]) -> None:
