@@ -7,8 +7,8 @@ and another replica answers it from the session's snapshot in Redis. The run's t
 kill, frame for frame (ids included, and the session's line and zone counts), and the tracker must have applied
 each frame once. The same over a
 WebSocket that reconnects and resumes after its last acknowledged frame; through a rolling restart, drained and with
-the drain timing out; and with Redis killed and restarted mid-stream (frames keep coming, /readyz says degraded,
-snapshots resume).
+the drain timing out; a PATCH sent to a replica that does not hold the stream; and with Redis killed and restarted
+mid-stream (frames keep coming, /readyz says degraded, snapshots resume).
 """
 
 from __future__ import annotations
@@ -440,6 +440,55 @@ def test_stream_frames_async_carries_on_through_a_rolling_restart(cluster: Clust
     assert frames_processed(cluster, session_id) == 39
     assert stopped[0].wait_exit(30) == 0
     cluster.revive()
+
+
+PATCH_AT = 10  # the frame after which the session's thresholds are raised
+RAISED = {"det_thresh": 0.5, "high_thresh": 0.5, "new_track_thresh": 0.6}
+
+
+def _stream_patched_after(cluster: Cluster, http: httpx.Client, elsewhere: bool) -> tuple[list[FrameResponse],
+                                                                                            set[str], str]:
+    """The clip over REST through the proxy, the thresholds PATCHed after frame ``PATCH_AT`` through the proxy
+    (to the replica holding the session) or, ``elsewhere``, straight to another replica: (the results, the
+    replicas that answered frames, the session)."""
+    session_id = http.post("/v1/sessions", json=SESSION).json()["session_id"]
+    got, answered = [], set()
+    for index, jpeg in enumerate(cluster.frames, start=1):
+        body, replica, failures = post_frame(http, session_id, index, jpeg)
+        assert not failures, failures
+        got.append(FrameResponse.model_validate(body))
+        answered.add(replica)
+        if index == PATCH_AT:
+            base = cluster.proxy.url
+            if elsewhere:
+                base = next(r.url for r in cluster.replicas if r.name not in answered)
+            patched = httpx.patch(f"{base}/v1/sessions/{session_id}", json=RAISED, timeout=30)
+            assert patched.status_code == 200, patched.text
+            assert {k: patched.json()["options"][k] for k in RAISED} == RAISED
+            # through the proxy it names the replica that answered; straight to one, it does not
+            assert patched.headers.get("x-gsdt-replica") == (None if elsewhere else replica)
+    return got, answered, session_id
+
+
+def test_a_patch_sent_to_a_replica_not_holding_the_session_is_what_the_holder_goes_on_with(
+        cluster: Cluster, reference: list[FrameResponse]) -> None:
+    """A PATCH that reaches a replica other than the one streaming the session (a client that bypasses the
+    proxy, or a proxy that moved the id meanwhile): that replica loads the session from Redis, changes it and
+    writes it back; the holder sees the newer version before its next frame and goes on from it. The frames'
+    results are those of the same PATCH sent to the holder, and every frame is applied once."""
+    with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
+        expected, holders, _ = _stream_patched_after(cluster, http, elsewhere=False)
+        got, answered, session_id = _stream_patched_after(cluster, http, elsewhere=True)
+    assert len(holders) == 1 and len(answered) == 1  # the frames stayed with the session's replica
+    assert [r.frame_index for r in got] == list(range(1, 40))
+    for result, want in zip(got, expected, strict=True):
+        assert_same_tracks(result.tracks, want.tracks, atol=1e-3)
+        assert (result.counts, result.count_events) == (want.counts, want.count_events), result.frame_index
+    tracked = [len(r.tracks) for r in got]
+    unpatched = [len(r.tracks) for r in reference]
+    assert tracked[:PATCH_AT] == unpatched[:PATCH_AT] and sum(tracked) < sum(unpatched)  # raised after frame 10
+    info = httpx.get(f"{cluster.proxy.url}/v1/sessions/{session_id}", timeout=30).json()
+    assert {k: info["options"][k] for k in RAISED} == RAISED and info["frames_processed"] == 39
 
 
 def _session_held_by(cluster: Cluster, http: httpx.Client, name: str) -> str:
