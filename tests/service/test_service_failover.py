@@ -491,6 +491,44 @@ def test_a_patch_sent_to_a_replica_not_holding_the_session_is_what_the_holder_go
     assert {k: info["options"][k] for k in RAISED} == RAISED and info["frames_processed"] == 39
 
 
+def test_a_patch_elsewhere_costs_a_websocket_stream_one_reconnect_and_nothing_else(
+        cluster: Cluster, reference: list[FrameResponse]) -> None:
+    """The same PATCH after frame 10, straight to another replica, while the session streams over a WebSocket
+    (one frame unanswered at a time): the stream holds its session attached, so its next frame meets the newer
+    version only when it writes its snapshot, a 409: the stream is closed 4409 with that frame unanswered, the
+    SDK reconnects (the session's replica loads the patched one) and sends it again. The results are those of
+    the PATCH sent to the holder, every frame applied once."""
+    with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
+        expected, _, _ = _stream_patched_after(cluster, http, elsewhere=False)
+        session_id = http.post("/v1/sessions", json=SESSION).json()["session_id"]
+    closes: list[int | None] = []
+
+    async def run() -> list[FrameResponse]:
+        got: list[FrameResponse] = []
+        async for message in stream_frames_async(cluster.proxy.url, session_id, enumerate(cluster.frames, start=1),
+                                                 window=1, on_reconnect=lambda closed, _: closes.append(closed.code)):
+            if isinstance(message, StreamEnd):
+                break
+            assert isinstance(message, FrameResponse), message
+            got.append(message)
+            if message.frame_index == PATCH_AT:
+                holder = await asyncio.to_thread(cluster.holder, session_id)
+                other = next(r for r in cluster.replicas if r is not holder)
+                async with httpx.AsyncClient(timeout=30) as http:
+                    patched = await http.patch(f"{other.url}/v1/sessions/{session_id}", json=RAISED)
+                assert patched.status_code == 200, patched.text
+        return got
+
+    got = asyncio.run(run())
+    assert closes == [4409], closes
+    assert [r.frame_index for r in got] == list(range(1, 40)) and not any(r.replayed for r in got)
+    for result, want in zip(got, expected, strict=True):
+        assert_same_tracks(result.tracks, want.tracks, atol=1e-3)
+        assert (result.counts, result.count_events) == (want.counts, want.count_events), result.frame_index
+    assert sum(len(r.tracks) for r in got) < sum(len(r.tracks) for r in reference)
+    assert frames_processed(cluster, session_id) == 39
+
+
 def _session_held_by(cluster: Cluster, http: httpx.Client, name: str) -> str:
     """A new session whose requests the proxy's hash sends to replica ``name`` (each new id: one in three)."""
     for _ in range(60):
