@@ -145,11 +145,16 @@ def frames_processed(cluster: Cluster, session_id: str) -> int:
     return int(info.json()["frames_processed"])
 
 
-def assert_same_as_reference(cluster: Cluster, got: list[FrameResponse]) -> None:
+def assert_same_results(got: list[FrameResponse], expected: list[FrameResponse]) -> None:
+    """Frames 1..39 in order, each with ``expected``'s tracks (ids included) and counts."""
     assert [r.frame_index for r in got] == list(range(1, 40))
-    for result, expected in zip(got, cluster.reference, strict=True):
-        assert_same_tracks(result.tracks, expected.tracks, atol=1e-3)
-        assert (result.counts, result.count_events) == (expected.counts, expected.count_events), result.frame_index
+    for result, want in zip(got, expected, strict=True):
+        assert_same_tracks(result.tracks, want.tracks, atol=1e-3)
+        assert (result.counts, result.count_events) == (want.counts, want.count_events), result.frame_index
+
+
+def assert_same_as_reference(cluster: Cluster, got: list[FrameResponse]) -> None:
+    assert_same_results(got, cluster.reference)
     assert sum(len(r.tracks) for r in cluster.reference) > 0, "the reference tracked nothing: the test would be void"
     assert sum(len(r.count_events) for r in cluster.reference) >= 2, "the reference counted nothing"
 
@@ -470,20 +475,25 @@ def _stream_patched_after(cluster: Cluster, http: httpx.Client, elsewhere: bool)
     return got, answered, session_id
 
 
+@pytest.fixture(scope="module")
+def patched_at_holder(cluster: Cluster) -> list[FrameResponse]:
+    """The clip over REST with the thresholds PATCHed after frame ``PATCH_AT`` through the proxy (the holder)."""
+    with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
+        expected, holders, _ = _stream_patched_after(cluster, http, elsewhere=False)
+    assert len(holders) == 1
+    return expected
+
+
 def test_a_patch_sent_to_a_replica_not_holding_the_session_is_what_the_holder_goes_on_with(
-        cluster: Cluster, reference: list[FrameResponse]) -> None:
+        cluster: Cluster, reference: list[FrameResponse], patched_at_holder: list[FrameResponse]) -> None:
     """A PATCH that reaches a replica other than the one streaming the session (a client that bypasses the
     proxy, or a proxy that moved the id meanwhile): that replica loads the session from Redis, changes it and
     writes it back; the holder sees the newer version before its next frame and goes on from it. The frames'
     results are those of the same PATCH sent to the holder, and every frame is applied once."""
     with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
-        expected, holders, _ = _stream_patched_after(cluster, http, elsewhere=False)
         got, answered, session_id = _stream_patched_after(cluster, http, elsewhere=True)
-    assert len(holders) == 1 and len(answered) == 1  # the frames stayed with the session's replica
-    assert [r.frame_index for r in got] == list(range(1, 40))
-    for result, want in zip(got, expected, strict=True):
-        assert_same_tracks(result.tracks, want.tracks, atol=1e-3)
-        assert (result.counts, result.count_events) == (want.counts, want.count_events), result.frame_index
+    assert len(answered) == 1  # the frames stayed with the session's replica
+    assert_same_results(got, patched_at_holder)
     tracked = [len(r.tracks) for r in got]
     unpatched = [len(r.tracks) for r in reference]
     assert tracked[:PATCH_AT] == unpatched[:PATCH_AT] and sum(tracked) < sum(unpatched)  # raised after frame 10
@@ -492,14 +502,13 @@ def test_a_patch_sent_to_a_replica_not_holding_the_session_is_what_the_holder_go
 
 
 def test_a_patch_elsewhere_costs_a_websocket_stream_one_reconnect_and_nothing_else(
-        cluster: Cluster, reference: list[FrameResponse]) -> None:
+        cluster: Cluster, reference: list[FrameResponse], patched_at_holder: list[FrameResponse]) -> None:
     """The same PATCH after frame 10, straight to another replica, while the session streams over a WebSocket
     (one frame unanswered at a time): the stream holds its session attached, so its next frame meets the newer
     version only when it writes its snapshot, a 409: the stream is closed 4409 with that frame unanswered, the
     SDK reconnects (the session's replica loads the patched one) and sends it again. The results are those of
     the PATCH sent to the holder, every frame applied once."""
     with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
-        expected, _, _ = _stream_patched_after(cluster, http, elsewhere=False)
         session_id = http.post("/v1/sessions", json=SESSION).json()["session_id"]
     closes: list[int | None] = []
 
@@ -521,10 +530,8 @@ def test_a_patch_elsewhere_costs_a_websocket_stream_one_reconnect_and_nothing_el
 
     got = asyncio.run(run())
     assert closes == [4409], closes
-    assert [r.frame_index for r in got] == list(range(1, 40)) and not any(r.replayed for r in got)
-    for result, want in zip(got, expected, strict=True):
-        assert_same_tracks(result.tracks, want.tracks, atol=1e-3)
-        assert (result.counts, result.count_events) == (want.counts, want.count_events), result.frame_index
+    assert not any(r.replayed for r in got)
+    assert_same_results(got, patched_at_holder)
     assert sum(len(r.tracks) for r in got) < sum(len(r.tracks) for r in reference)
     assert frames_processed(cluster, session_id) == 39
 
