@@ -8,7 +8,8 @@ the frame is matched: corners (Shi-Tomasi) of a small grey copy of the previous 
 pyramidal Lucas-Kanade optical flow, and a similarity (rotation, uniform scale, translation) fitted to them with
 RANSAC. Corners are not taken inside the boxes of the people tracked in the previous frame (their own motion is
 not the camera's: a group walking one way across a fixed camera's view otherwise reads as a pan), unless too few
-are left outside them; RANSAC leaves out the people the tracker did not see as outliers.
+are left outside them; RANSAC leaves out the people the tracker did not see as outliers, and where a camera that
+did not move explains nearly as many corners as the fit does, no motion is reported.
 
 Per stream: :class:`CameraMotion` keeps the previous frame's grey copy (``MOTION_WIDTH`` pixels wide, ~19 kB for
 4:3) and nothing else; it goes into the stream's snapshot. OpenCV and numpy only.
@@ -28,7 +29,14 @@ RANSAC_THRESHOLD = 1.0  # pixels of the grey copy
 # (TUD-Stadtmitte's: 0.05-0.86 px, mostly a zoom or turn of a few thousandths), and moving its tracks by it only
 # adds that noise; a camera this slow (4 px a frame of a 640 px wide frame) stays inside the tracks' own windows
 MIN_MOTION = 1.0  # pixels of the grey copy
-EXCLUDE_MARGIN = 1  # pixels of the grey copy added around each excluded box (a person's outline is theirs too)
+# no motion is reported where the image left as it was explains this share of the corners the fit explains: six
+# people walking one way past a fixed camera, their boxes not left out, read as a pan on 7 of 7 frame pairs
+# without this check and on 1 with it
+STILL_SHARE = 0.8
+# grey-copy pixels added around each excluded box: a corner just beside a person is followed over a 21 px window
+# that takes in their motion (nine people walking one way in a row across a 640 px frame still read as a 2 px pan
+# with a margin of 1, not with 2, which also brought the estimate on TUD-Stadtmitte's moving views closer)
+EXCLUDE_MARGIN = 2
 
 
 def grey_copy(image: np.ndarray, rgb: bool, width: int, height: int) -> np.ndarray:
@@ -64,7 +72,8 @@ def _corners(image: np.ndarray, mask: np.ndarray | None) -> np.ndarray | None:
 def fit_motion(previous: np.ndarray, current: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray | None:
     """The similarity ``[2, 3]`` mapping ``previous``'s pixels to ``current``'s (two grey images of one size), or
     None where it cannot be told (a flat image, too few corners followed, a fit beyond ``MAX_SCALE_CHANGE``) or
-    where it moves no corner of the image by ``MIN_MOTION`` (a camera that did not move).
+    where it moves no corner of the image by ``MIN_MOTION`` or where no motion at all explains nearly as many
+    corners (``STILL_SHARE``) as the fit does (a camera that did not move).
 
     ``mask``: ``previous``'s shape, uint8, 0 where no corner is to be taken (the people tracked there; see
     :func:`exclusion_mask`); where fewer than ``MIN_POINTS`` corners lie outside it, all of the image's are taken.
@@ -89,6 +98,12 @@ def fit_motion(previous: np.ndarray, current: np.ndarray, mask: np.ndarray | Non
     h, w = previous.shape
     corners_xy = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], dtype=np.float64)
     if float(np.abs(corners_xy @ affine.T - corners_xy[:, :2]).max()) < MIN_MOTION:
+        return None
+    # a camera that did not move explains as many corners as the fit does (the background's, which stayed where
+    # they were): then the fit is the people who walked past, not the camera
+    flow = (moved[followed] - corners[followed]).reshape(-1, 2)
+    still = int((np.linalg.norm(flow, axis=1) <= RANSAC_THRESHOLD).sum())
+    if still >= STILL_SHARE * int(inliers.sum()):
         return None
     return np.asarray(affine, dtype=np.float64)
 

@@ -45,13 +45,18 @@ def people_of(frame: np.ndarray) -> list[np.ndarray]:
     return crops
 
 
-def walking_past(background: np.ndarray, people: list[np.ndarray], step: int) -> tuple[np.ndarray, np.ndarray]:
-    """``background`` with the six ``people`` pasted in a row, all ``step`` px to the right of where they start:
-    the image and their boxes ``[6, 4]`` (x1, y1, x2, y2)."""
+def walking_past(background: np.ndarray, people: list[np.ndarray], step: int,
+                 count: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """``background`` with ``count`` of ``people`` (in turn) pasted in a row 70 px apart, all ``step`` px to the
+    right of where they start (those past the right edge left out): the image and their boxes ``[N, 4]`` (x1, y1,
+    x2, y2)."""
     image, boxes = background.copy(), []
-    for i, person in enumerate(people[:6]):
+    for i in range(count):
+        person = people[i % len(people)]
         h, w = person.shape[:2]
         x, y = 20 + 70 * i + step, 300 - h + 40 * (i % 3)
+        if x + w > image.shape[1]:
+            continue
         image[y:y + h, x:x + w] = person
         boxes.append((x, y, x + w, y + h))
     return image, np.array(boxes, dtype=np.float64)

@@ -100,15 +100,17 @@ def test_the_snapshot_carries_the_previous_frame(frame: np.ndarray) -> None:
         CameraMotion(8)
 
 
-def test_people_walking_one_way_past_a_fixed_camera_are_not_a_pan(frame: np.ndarray) -> None:
-    """Six people walk right, 6 px a frame, across a fixed camera's view (frame 39 of the bundled clip). Their
-    corners are a large share of the image's, and without their boxes the fit follows them part of the way (a
-    pan of a few px that the tracks would be moved by); with the boxes of the previous frame's people left out,
-    nothing moves."""
+@pytest.mark.parametrize("count", [6, 9])
+def test_people_walking_one_way_past_a_fixed_camera_are_not_a_pan(frame: np.ndarray, count: int) -> None:
+    """Six (nine) people walk right, 6 px a frame, across a fixed camera's view (frame 39 of the bundled clip).
+    Their corners are a large share of the image's, and without their boxes the fit follows them part of the way
+    (a pan of a few px that the tracks would be moved by); with the boxes of the previous frame's people left out,
+    nothing moves. (Nine, packed in a row, still read as a 2 px pan once in 7 frame pairs with a 1 px margin
+    around the boxes: the corners just beside them.)"""
     people = people_of(frame)
     assert len(people) == 6
     background = cv2.imread(str(SAMPLE / "000039.jpg"))
-    scenes = [walking_past(background, people, 6 * k) for k in range(6)]
+    scenes = [walking_past(background, people, 6 * k, count) for k in range(8)]
     seen, blind = CameraMotion(), CameraMotion()
     with_boxes, without = [], []
     previous = None
@@ -116,8 +118,19 @@ def test_people_walking_one_way_past_a_fixed_camera_are_not_a_pan(frame: np.ndar
         with_boxes.append(seen.update(image, (640, 480), exclude=previous))
         without.append(blind.update(image, (640, 480)))
         previous = boxes
-    assert with_boxes == [None] * 6
+    assert with_boxes == [None] * 8
     assert any(affine is not None and abs(affine[0, 2]) > 1.0 for affine in without)
+
+
+def test_where_standing_still_explains_the_corners_no_motion_is_reported(frame: np.ndarray) -> None:
+    """The six walkers with no boxes to leave out: the background's corners did not move, and the fit that
+    follows the walkers part of the way explains hardly more of them than no motion does; measured when this was
+    written, a pan on 7 of 7 frame pairs without that check, on 1 with it."""
+    people = people_of(frame)
+    background = cv2.imread(str(SAMPLE / "000039.jpg"))
+    motion = CameraMotion()
+    reported = [motion.update(walking_past(background, people, 6 * k)[0], (640, 480)) for k in range(8)]
+    assert sum(affine is not None for affine in reported) <= 1
 
 
 def test_a_pan_is_measured_with_people_walking_against_it(frame: np.ndarray) -> None:
