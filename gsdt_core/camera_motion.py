@@ -20,6 +20,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from gsdt_core.tracking.boxes import similarity_parts
+
 MOTION_WIDTH = 160  # the grey copy's width, pixels; its height keeps the frame's aspect
 MAX_CORNERS = 200
 MIN_POINTS = 8  # corners followed (and RANSAC inliers) below which no motion is reported
@@ -92,12 +94,12 @@ def fit_motion(previous: np.ndarray, current: np.ndarray, mask: np.ndarray | Non
                                                   ransacReprojThreshold=RANSAC_THRESHOLD)
     if affine is None or inliers is None or int(inliers.sum()) < MIN_POINTS:
         return None
-    scale = float(np.sqrt(abs(np.linalg.det(affine[:, :2]))))
+    _, _, scale = similarity_parts(affine)
     if abs(scale - 1.0) > MAX_SCALE_CHANGE:
         return None
     h, w = previous.shape
-    corners_xy = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], dtype=np.float64)
-    if float(np.abs(corners_xy @ affine.T - corners_xy[:, :2]).max()) < MIN_MOTION:
+    image_corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], dtype=np.float64)
+    if float(np.abs(image_corners @ affine.T - image_corners[:, :2]).max()) < MIN_MOTION:
         return None
     # a camera that did not move explains as many corners as the fit does (the background's, which stayed where
     # they were): then the fit is the people who walked past, not the camera
