@@ -39,8 +39,9 @@ def people_of(frame: np.ndarray) -> list[np.ndarray]:
     them, 141-177 px tall)."""
     gt = np.loadtxt(SAMPLE_FRAMES.parent / "gt" / "gt.txt", delimiter=",")
     crops = []
+    rows, cols = frame.shape[:2]
     for left, top, width, height in gt[gt[:, 0] == 1][:, 2:6].astype(int):
-        if left >= 0 and top >= 0 and left + width <= 640 and top + height <= 480:
+        if left >= 0 and top >= 0 and left + width <= cols and top + height <= rows:
             crops.append(frame[top:top + height, left:left + width].copy())
     return crops
 

@@ -44,6 +44,12 @@ def _score(engine: Engine, seq: Path, out: Path, camera_motion: bool) -> dict[st
     return evaluate(seq, out).combined
 
 
+def _rows(engine: Engine, source: Path | list[np.ndarray], camera_motion: bool) -> list[tuple]:
+    """Every track of every frame of ``source`` at 25 frames/s, as (frame, id, box, score)."""
+    return [(f.frame_index, t.track_id, t.box, t.score)
+            for f in gsdt_core.track(source, engine=engine, fps=25, camera_motion=camera_motion) for t in f.tracks]
+
+
 def test_a_panning_camera_keeps_its_tracks_with_camera_motion(engine: Engine, views: dict[str, Path],
                                                               tmp_path: Path) -> None:
     """The pan moves every person up to ~20 px a frame: out of their graph windows and predicted boxes. Measured
@@ -58,12 +64,8 @@ def test_a_panning_camera_keeps_its_tracks_with_camera_motion(engine: Engine, vi
 
 def test_a_fixed_camera_gets_the_rows_it_gets_without_camera_motion(engine: Engine,
                                                                     views: dict[str, Path]) -> None:
-    def rows(on: bool) -> list[tuple]:
-        return [(f.frame_index, t.track_id, t.box, t.score)
-                for f in gsdt_core.track(views["still"], engine=engine, camera_motion=on) for t in f.tracks]
-
-    plain = rows(False)
-    assert len(plain) > 39 and rows(True) == plain
+    plain = _rows(engine, views["still"], camera_motion=False)
+    assert len(plain) > 39 and _rows(engine, views["still"], camera_motion=True) == plain
 
 
 def test_people_walking_one_way_past_a_fixed_camera_leave_its_rows_as_they_are(engine: Engine) -> None:
@@ -73,13 +75,8 @@ def test_people_walking_one_way_past_a_fixed_camera_leave_its_rows_as_they_are(e
     background = cv2.imread(str(SAMPLE / "img1" / "000039.jpg"))
     people = people_of(cv2.imread(str(SAMPLE / "img1" / "000001.jpg")))
     frames = [walking_past(background, people, 6 * k)[0] for k in range(12)]
-
-    def rows(on: bool) -> list[tuple]:
-        return [(f.frame_index, t.track_id, t.box, t.score)
-                for f in gsdt_core.track(frames, engine=engine, fps=25, camera_motion=on) for t in f.tracks]
-
-    plain = rows(False)
-    assert len(plain) > 6 * 12 and rows(True) == plain
+    plain = _rows(engine, frames, camera_motion=False)
+    assert len(plain) > 6 * 12 and _rows(engine, frames, camera_motion=True) == plain
 
 
 def _results(engine: Engine, state: StreamState, frames: list[np.ndarray]) -> list[list[tuple]]:

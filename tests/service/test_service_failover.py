@@ -536,7 +536,7 @@ def test_a_patch_elsewhere_costs_a_websocket_stream_one_reconnect_and_nothing_el
     assert frames_processed(cluster, session_id) == 39
 
 
-def _session_held_by(cluster: Cluster, http: httpx.Client, name: str) -> str:
+def _session_held_by(http: httpx.Client, name: str) -> str:
     """A new session whose requests the proxy's hash sends to replica ``name`` (each new id: one in three)."""
     for _ in range(60):
         session_id = http.post("/v1/sessions", json=SESSION).json()["session_id"]
@@ -561,7 +561,7 @@ def test_a_stream_still_busy_when_the_drain_times_out_loses_nothing(
     try:
         cluster.revive()
         with httpx.Client(base_url=cluster.proxy.url, timeout=60) as http:
-            session_id = _session_held_by(cluster, http, impatient.name)
+            session_id = _session_held_by(http, impatient.name)
         closes: list[tuple[int | None, str]] = []
         stopped = False
 
