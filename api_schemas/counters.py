@@ -69,6 +69,12 @@ class CounterCounts(BaseModel):
                          "the zone, since the session began")
     exited: int = Field(description="crossings the other way, or exits from the zone, since the session began")
     inside: int | None = Field(default=None, description="zone: tracked tracks inside it in this frame; line: null")
+    points: list[Point] | None = Field(
+        default=None,
+        description="with camera_motion, once the camera has moved since the counter was set: its line's or "
+        "zone's points in this frame's pixels, where it now stands in the image as it keeps its place in the "
+        "scene; null: where it was set",
+    )
 
 
 class CountEventOut(BaseModel):

@@ -69,12 +69,14 @@ class Trails:
 
 
 def draw_counters(out: np.ndarray, counters: Sequence[CounterSpec], result: FrameResult) -> None:
-    """Each counter's line or zone on ``out`` (BGR, drawn in place), its totals beside its first point."""
+    """Each counter's line or zone on ``out`` (BGR, drawn in place), its totals beside its first point; on a
+    moving camera where the result says it now stands in the image (``CounterTotals.points``)."""
     totals = {t.name: t for t in result.counts}
     for spec in counters:
-        pts = np.array([[int(round(x)), int(round(y))] for x, y in spec.points], dtype=np.int32)
-        cv2.polylines(out, [pts], spec.kind is CounterKind.ZONE, (0, 255, 255), 2)
         t = totals.get(spec.name)
+        where = spec.points if t is None or t.points is None else t.points
+        pts = np.array([[int(round(x)), int(round(y))] for x, y in where], dtype=np.int32)
+        cv2.polylines(out, [pts], spec.kind is CounterKind.ZONE, (0, 255, 255), 2)
         label = spec.name if t is None else f"{spec.name} in {t.entered} out {t.exited}" + (
             f" now {t.inside}" if t.inside is not None else "")
         x, y = int(pts[0][0]), int(pts[0][1])

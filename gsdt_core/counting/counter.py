@@ -12,8 +12,11 @@ import numpy as np
 from gsdt_core.counting.geometry import (
     Point,
     anchor_points,
+    apply_affine,
+    compose_affine,
     distances_to_boundary,
     inside_polygon,
+    invert_affine,
     move_crosses,
     signed_distances,
 )
@@ -47,18 +50,23 @@ class Crossing:
 @dataclass(frozen=True)
 class CounterTotals:
     """A counter's totals after a frame: ``entered`` / ``exited`` since the stream began; ``inside``: a zone's
-    tracks inside it in this frame (None for a line)."""
+    tracks inside it in this frame (None for a line); ``points``: where the camera has moved since the counter
+    was drawn (``Counter.follow_camera``), its line's or zone's points in this frame's pixels, as they follow the
+    scene (None: where they were drawn)."""
 
     name: str
     kind: CounterKind
     entered: int
     exited: int
     inside: int | None
+    points: tuple[Point, ...] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """``{"name", "kind", "entered", "exited", "inside"}`` in plain values: a result's ``counts`` entry."""
+        """``{"name", "kind", "entered", "exited", "inside", "points"}`` in plain values (``points`` ``[[x, y],
+        ...]`` to 0.1 px, or None): a result's ``counts`` entry."""
+        points = None if self.points is None else [[round(x, 1), round(y, 1)] for x, y in self.points]
         return {"name": self.name, "kind": self.kind.value, "entered": self.entered, "exited": self.exited,
-                "inside": self.inside}
+                "inside": self.inside, "points": points}
 
 
 class Counter:
@@ -66,15 +74,19 @@ class Counter:
     clear of the line or the zone's edge (by at least ``margin``): its side (+1 right-hand / inside, -1
     left-hand / outside) and its anchor there. A track's side changes only from such a place to another, so a
     crossing is counted once however its box jitters on the line, and a track lost while it crossed is counted
-    when it is seen again on the other side (the move from where it was last seen meets the line)."""
+    when it is seen again on the other side (the move from where it was last seen meets the line).
+
+    On a moving camera (:meth:`follow_camera`) the line or zone stays where it was drawn in the scene: the
+    anchors are carried back into the pixels of the frame it was drawn on and counted there."""
 
     def __init__(self, spec: CounterSpec) -> None:
         self.spec = spec
         self.entered = 0
         self.exited = 0
-        self._sides: dict[int, tuple[int, Point]] = {}
+        self._sides: dict[int, tuple[int, Point]] = {}  # sides and anchors in the pixels the counter was drawn in
         self._frames = 0  # frames this counter has seen
         self._since: dict[int, int] = {}  # zone: the frame each track inside it entered (or was first seen inside)
+        self._to_drawn: np.ndarray | None = None  # [2, 3] this frame's pixels -> those drawn in; None: the same
 
     def observe(self, track_ids: Sequence[int], boxes: np.ndarray) -> list[tuple[int, CountEvent, int | None]]:
         """A frame's tracked boxes (``[N, 4]`` x1, y1, x2, y2 pixels) of ``track_ids`` ``[N]``: the events they
@@ -82,6 +94,8 @@ class Counter:
         self._frames += 1
         zone = self.spec.kind is CounterKind.ZONE
         points = anchor_points(boxes, self.spec.anchor)  # [N, 2]
+        if self._to_drawn is not None:
+            points = apply_affine(self._to_drawn, points)  # where the counter was drawn
         events: list[tuple[int, CountEvent, int | None]] = []
         for track_id, side, p in zip(track_ids, self._sides_of(points), points.tolist(), strict=True):
             if side == 0:
@@ -110,7 +124,29 @@ class Counter:
 
     def totals(self, tracked: Collection[int]) -> CounterTotals:
         inside = self.inside(tracked) if self.spec.kind is CounterKind.ZONE else None
-        return CounterTotals(self.spec.name, self.spec.kind, self.entered, self.exited, inside)
+        return CounterTotals(self.spec.name, self.spec.kind, self.entered, self.exited, inside, self.points_here())
+
+    def follow_camera(self, affine: np.ndarray) -> None:
+        """The camera moved by ``affine`` ``[2, 3]`` (the previous frame's pixels -> this frame's): the counter
+        keeps its place in the scene, not in the image.
+
+        Raises:
+            ValueError: not a finite, invertible ``[2, 3]`` matrix (nothing changes).
+        """
+        back = invert_affine(affine)  # this frame's pixels -> the previous frame's
+        self._to_drawn = back if self._to_drawn is None else compose_affine(self._to_drawn, back)
+
+    def unfollow_camera(self) -> None:
+        """Read the line or zone as pixels of the coming frames again, as drawn (the frames changed size)."""
+        self._to_drawn = None
+
+    def points_here(self) -> tuple[Point, ...] | None:
+        """The line's or zone's points in this frame's pixels where the camera has moved since it was drawn,
+        else None."""
+        if self._to_drawn is None:
+            return None
+        here = apply_affine(invert_affine(self._to_drawn), np.asarray(self.spec.points, dtype=np.float64))
+        return tuple((float(x), float(y)) for x, y in here)
 
     def keep(self, live: Collection[int]) -> None:
         """Forget the tracks that are not in ``live`` (ended): what a counter remembers stays bounded by the
@@ -138,7 +174,8 @@ class Counter:
     def to_dict(self) -> dict[str, Any]:
         return {"entered": self.entered, "exited": self.exited, "frames": self._frames,
                 "sides": [[t, s, p[0], p[1]] for t, (s, p) in self._sides.items()],
-                "since": [[t, f] for t, f in self._since.items()]}
+                "since": [[t, f] for t, f in self._since.items()],
+                "to_drawn": None if self._to_drawn is None else self._to_drawn.ravel().tolist()}
 
     def load(self, data: Mapping[str, Any]) -> None:
         """Totals and track sides written by :meth:`to_dict`; raises ValueError on anything else."""
@@ -147,9 +184,14 @@ class Counter:
             sides = {int(t): (int(s), (float(x), float(y))) for t, s, x, y in data["sides"]}
             frames = int(data.get("frames", 0))
             since = {int(t): int(f) for t, f in data.get("since", [])}
+            moved = data.get("to_drawn")  # absent in a snapshot from before the counters followed the camera
+            to_drawn = None if moved is None else np.array([float(v) for v in moved], dtype=np.float64).reshape(2, 3)
+            if to_drawn is not None:
+                invert_affine(to_drawn)  # finite and invertible
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"counter {self.spec.name!r}: unreadable state ({exc})") from None
         if entered < 0 or exited < 0 or any(s not in (-1, 1) for s, _ in sides.values()) \
                 or any(not 0 < f <= frames for f in since.values()):
             raise ValueError(f"counter {self.spec.name!r}: state out of range")
         self.entered, self.exited, self._sides, self._frames, self._since = entered, exited, sides, frames, since
+        self._to_drawn = to_drawn

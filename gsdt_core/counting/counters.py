@@ -54,7 +54,8 @@ class StreamCounters:
 
     def reconfigure(self, specs: Sequence[CounterSpec]) -> None:
         """Count with ``specs`` from the next frame on: a counter given again unchanged (the same spec) keeps its
-        totals and what it knows of the tracks; a new or changed one starts from zero; one left out is gone."""
+        totals, what it knows of the tracks and, on a moving camera, its place in the scene; a new or changed one
+        starts from zero, drawn in the pixels of the last frame counted; one left out is gone."""
         kept = {c.spec: c for c in self._counters}
         self._counters = [kept.get(s) or Counter(s) for s in check_counters(specs)]
 
@@ -63,6 +64,19 @@ class StreamCounters:
         self._tracked = []
         for counter in self._counters:
             counter.forget_tracks()
+
+    def follow_camera(self, affine: np.ndarray) -> None:
+        """The camera moved by ``affine`` ``[2, 3]`` (a similarity, the previous frame's pixels -> this frame's),
+        before this frame's :meth:`update`: every line and zone keeps its place in the scene
+        (``Counter.follow_camera``)."""
+        for counter in self._counters:
+            counter.follow_camera(affine)
+
+    def unfollow_camera(self) -> None:
+        """Every line and zone is read again as pixels of the coming frames, as drawn (the frames changed size:
+        the scene they followed is another's)."""
+        for counter in self._counters:
+            counter.unfollow_camera()
 
     def to_dict(self) -> dict[str, Any]:
         return {"tracked": list(self._tracked), "counters": [c.to_dict() for c in self._counters]}

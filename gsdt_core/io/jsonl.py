@@ -23,7 +23,7 @@ def frame_record(frame_index: int, ids: Sequence[int], boxes_xyxy: Sequence[Sequ
                  count_events: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     """One frame's line as a dict: ``{"frame_index": ..., "tracks": [{"track_id", "box", "score", "state"}]}``
     (boxes ``[K, 4]`` x1, y1, x2, y2 rounded to 2 decimals, scores to 4); a stream with counters also has
-    ``"counts"`` (``{"name", "kind", "entered", "exited", "inside"}`` each) and ``"count_events"``
+    ``"counts"`` (``{"name", "kind", "entered", "exited", "inside", "points"}`` each) and ``"count_events"``
     (``{"counter", "track_id", "event", "dwell_s"}``), the fields of the service's result.
 
     Raises ValueError when the sequences differ in length."""

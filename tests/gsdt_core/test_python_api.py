@@ -185,7 +185,8 @@ def test_counters_count_and_plot_draws_them(engine: Engine) -> None:
         frames[-1].result.counts[0].entered
     record = frames[-1].to_dict()
     assert record["counts"] == [{"name": "west", "kind": "line", "entered": frames[-1].result.counts[0].entered,
-                                 "exited": frames[-1].result.counts[0].exited, "inside": None}]
+                                 "exited": frames[-1].result.counts[0].exited, "inside": None,
+                                 "points": None}]
     drawn, plain = frames[0].plot(), draw_tracks(frames[0].image, frames[0].result)
     column = drawn[:, 159:162]
     assert (column != plain[:, 159:162]).any(axis=2).mean() > 0.8  # the line, drawn down the frame

@@ -92,7 +92,8 @@ def test_rest_results_carry_the_counts(counting_server: LiveServer, bundled: Eng
         sid = created.json()["session_id"]
         assert [c["name"] for c in created.json()["options"]["counters"]] == [c["name"] for c in counters]
         assert created.json()["counts"] == [{"name": c["name"], "kind": c["kind"], "entered": 0, "exited": 0,
-                                             "inside": 0 if c["kind"] == "zone" else None} for c in counters]
+                                             "inside": 0 if c["kind"] == "zone" else None, "points": None}
+                                            for c in counters]
         got = []
         for jpeg in clip_jpegs:
             r = http.post(f"/v1/sessions/{sid}/frames", content=jpeg,

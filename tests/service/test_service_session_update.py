@@ -56,7 +56,7 @@ def test_counters_change_mid_session(server: LiveServer, tud_jpegs: list[bytes])
         patched = http.patch(f"/v1/sessions/{sid}", json={"counters": [line]})
         assert patched.status_code == 200, patched.text
         assert patched.json()["counts"] == [{"name": "door", "kind": "line", "entered": 0, "exited": 0,
-                                             "inside": None}]
+                                             "inside": None, "points": None}]
         result = http.post(f"/v1/sessions/{sid}/frames", content=tud_jpegs[1], headers=JPEG).json()
         assert [c["name"] for c in result["counts"]] == ["door"] and result["frame_index"] == 2
         http.delete(f"/v1/sessions/{sid}")

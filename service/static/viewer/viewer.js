@@ -221,10 +221,13 @@
   }
 
   function drawCounters(counts, sx, sy, line, font) {
-    // The session's counting lines, with their totals (this frame's result) beside their first point.
+    // The session's counting lines, with their totals (this frame's result) beside their first point; with the
+    // moving-camera switch on, where the result says the line now stands in the image (it keeps its place in the
+    // scene).
     const totals = new Map(counts.map((c) => [c.name, c]));
     for (const c of viewer.counters) {
-      const [[x1, y1], [x2, y2]] = c.points;
+      const t = totals.get(c.name);
+      const [[x1, y1], [x2, y2]] = t !== undefined && t.points ? t.points : c.points;
       overlay.strokeStyle = "rgba(255, 221, 0, 0.95)";
       overlay.lineWidth = line + 1;
       overlay.setLineDash([line * 4, line * 2]);
@@ -233,7 +236,6 @@
       overlay.lineTo(x2 * sx, y2 * sy);
       overlay.stroke();
       overlay.setLineDash([]);
-      const t = totals.get(c.name);
       if (t !== undefined) {
         const label = `in ${t.entered}  out ${t.exited}`;
         const tw = overlay.measureText(label).width + 8, th = font + 6;
