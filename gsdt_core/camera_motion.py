@@ -80,13 +80,39 @@ def fit_motion(previous: np.ndarray, current: np.ndarray, mask: np.ndarray | Non
     ``mask``: ``previous``'s shape, uint8, 0 where no corner is to be taken (the people tracked there; see
     :func:`exclusion_mask`); where fewer than ``MIN_POINTS`` corners lie outside it, all of the image's are taken.
     """
-    corners = _corners(previous, mask)
+    fit = register(previous, current, mask)
+    return None if fit is None or not fit[1] else fit[0]
+
+
+def corners_of(image: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray | None:
+    """The corners ``[N, 1, 2]`` float32 of a grey image that :func:`register` follows: outside ``mask`` (see
+    :func:`fit_motion`) unless fewer than ``MIN_POINTS`` lie there; None where there are fewer than that."""
+    corners = _corners(image, mask)
     if mask is not None and (corners is None or len(corners) < MIN_POINTS):
-        corners = _corners(previous, None)
-    if corners is None or len(corners) < MIN_POINTS:
+        corners = _corners(image, None)
+    return None if corners is None or len(corners) < MIN_POINTS else corners
+
+
+def register(previous: np.ndarray, current: np.ndarray, mask: np.ndarray | None = None,
+             corners: np.ndarray | None = None, guess: np.ndarray | None = None) -> tuple[np.ndarray, bool] | None:
+    """As :func:`fit_motion`, telling a camera that did not move apart from a motion that cannot be told (None):
+    ``(similarity [2, 3], True)`` for a motion, ``(the identity, False)`` where the image did not move (a fit
+    under ``MIN_MOTION``, or one that no motion explains nearly as well: ``STILL_SHARE``).
+
+    ``corners``: ``corners_of(previous, mask)`` where the caller has them already (a reference frame registered
+    again and again); ``guess``: ``[2, 3]`` where the motion is expected to be (grey pixels), the optical flow's
+    starting point, from which two pyramid levels follow it instead of four (a motion far from the identity is
+    followed in about a third of the time from near where it is)."""
+    if corners is None:
+        corners = corners_of(previous, mask)
+    if corners is None:
         return None
-    moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, corners, None,  # type: ignore[call-overload]
-                                                 winSize=(21, 21), maxLevel=3)  # None: no initial guess
+    start, flags = None, 0
+    if guess is not None:
+        start = (corners.reshape(-1, 2) @ guess[:, :2].T + guess[:, 2]).astype(np.float32).reshape(-1, 1, 2)
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, corners, start,  # type: ignore[arg-type]
+                                                 winSize=(21, 21), maxLevel=3 if guess is None else 1, flags=flags)
     followed = status.reshape(-1) == 1
     if int(followed.sum()) < MIN_POINTS:
         return None
@@ -100,14 +126,14 @@ def fit_motion(previous: np.ndarray, current: np.ndarray, mask: np.ndarray | Non
     h, w = previous.shape
     image_corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], dtype=np.float64)
     if float(np.abs(image_corners @ affine.T - image_corners[:, :2]).max()) < MIN_MOTION:
-        return None
+        return np.eye(2, 3), False
     # a camera that did not move explains as many corners as the fit does (the background's, which stayed where
     # they were): then the fit is the people who walked past, not the camera
     flow = (moved[followed] - corners[followed]).reshape(-1, 2)
     still = int((np.linalg.norm(flow, axis=1) <= RANSAC_THRESHOLD).sum())
     if still >= STILL_SHARE * int(inliers.sum()):
-        return None
-    return np.asarray(affine, dtype=np.float64)
+        return np.eye(2, 3), False
+    return np.asarray(affine, dtype=np.float64), True
 
 
 class CameraMotion:
@@ -125,6 +151,12 @@ class CameraMotion:
         self.width = int(width)
         self._previous: np.ndarray | None = None  # [h, width] uint8
         self._frame_size: tuple[int, int] | None = None  # the previous frame's original (width, height)
+
+    @property
+    def grey(self) -> np.ndarray | None:
+        """The latest frame's grey copy ``[h, width]`` uint8 (None before the first): what
+        ``gsdt_core.scene_anchor`` registers."""
+        return self._previous
 
     def reset(self) -> None:
         """Forget the previous frame (the next update reports no motion)."""

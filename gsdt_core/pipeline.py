@@ -40,6 +40,7 @@ from gsdt_core.quantization import (
     int8_backbone,
     load_calibration,
 )
+from gsdt_core.scene_anchor import SceneAnchor
 from gsdt_core.sizes import AUTO_SIZE
 from gsdt_core.tracking import Tracker, TrackerConfig, TrackState
 from gsdt_core.tracking.boxes import warp_boxes
@@ -239,6 +240,8 @@ class StreamState:
         model: the fingerprint (``Engine.model_fingerprint``) of the network whose embeddings and tracklet
             features the tracks carry; None: not recorded (a snapshot from before it was).
         camera: the camera-motion estimate (``options.camera_motion``), else None.
+        scene: with ``camera`` and counters, the reference frame that keeps the counters' lines and zones where
+            they were drawn in the scene (:mod:`gsdt_core.scene_anchor`), else None.
     """
 
     def __init__(self, options: StreamOptions, tracker: Tracker, channels: int,
@@ -252,6 +255,7 @@ class StreamState:
         self.node_boxes = np.zeros((0, 4), dtype=np.float32)
         self.node_features = torch.zeros((0, channels), dtype=torch.float32)
         self.camera = CameraMotion() if options.camera_motion else None
+        self.scene: SceneAnchor | None = None
 
     @property
     def frame_index(self) -> int:
@@ -283,15 +287,17 @@ class StreamState:
         self.node_boxes = np.zeros((0, 4), dtype=np.float32)
         self.node_features = self.node_features[:0]
         self.counters.forget_tracks()
+        self.counters.unfollow_camera()  # the lines and zones are pixels of the frames as they come again
         if self.sizer is not None:
             self.sizer.reset()  # another camera, perhaps: its people decide again
         if self.camera is not None:
             self.camera.reset()
+        self.scene = None
 
     def follow_camera(self, image: np.ndarray | PreparedFrame) -> None:
         """Move the tracks and the next graph's tracklet boxes with the camera's motion from the previous frame
         to ``image`` (this stream's next frame, BGR or as ``Engine.prepare`` made it), where ``camera_motion``
-        is on and the motion can be told."""
+        is on and the motion can be told; the counters' lines and zones keep their place in the scene."""
         if self.camera is None:
             return
         # the frame itself where there is one, so that the estimate does not depend on the size it was prepared at
@@ -299,16 +305,31 @@ class StreamState:
         # no corners on the people tracked in the previous frame: their own motion is not the camera's
         people = self.node_boxes
         if frame is not None:
-            affine = self.camera.update(frame, (frame.shape[1], frame.shape[0]), exclude=people)
+            width = frame.shape[1]
+            affine = self.camera.update(frame, (width, frame.shape[0]), exclude=people)
         else:  # only the resized copy (of all of the frame)
             lb = cast(PreparedFrame, image).letterbox
+            width = lb.orig_width
             affine = self.camera.update(cast(PreparedFrame, image).rgb, (lb.orig_width, lb.orig_height), rgb=True,
                                         exclude=people)
-        if affine is None:
+        if affine is not None:
+            self.tracker.apply_camera_motion(affine)
+            if len(self.node_boxes):
+                self.node_boxes = warp_boxes(self.node_boxes, affine)  # float32 in, float32 out
+        self._follow_scene(self.camera.grey, width, affine)
+
+    def _follow_scene(self, grey: np.ndarray | None, frame_width: int, affine: np.ndarray | None) -> None:
+        """The counters' lines and zones keep their place in the scene: ``grey`` (this frame's grey copy, of the
+        ``frame_width`` wide original) registered against a reference frame, so that they do not drift as the
+        frame-to-frame ``affine`` would carry them; no counters, no reference."""
+        if not len(self.counters) or grey is None:
+            self.scene = None
             return
-        self.tracker.apply_camera_motion(affine)
-        if len(self.node_boxes):
-            self.node_boxes = warp_boxes(self.node_boxes, affine)  # float32 in, float32 out
+        if self.scene is None:
+            self.scene = SceneAnchor()
+        motion = self.scene.update(grey, frame_width, affine, self.node_boxes)  # node_boxes: moved to this frame
+        if motion is not None:
+            self.counters.follow_camera(motion)
 
     def to_bytes(self) -> bytes:
         def arr(a: np.ndarray) -> dict:
@@ -325,6 +346,7 @@ class StreamState:
             "model": self.model,
             "counters": self.counters.to_dict() if len(self.counters) else None,
             "camera": self.camera.to_dict() if self.camera is not None else None,
+            "scene": self.scene.to_dict() if self.scene is not None else None,
         }, use_bin_type=True)
 
     @classmethod
@@ -353,6 +375,8 @@ class StreamState:
         state.counters = StreamCounters.from_dict(options.counters, blob.get("counters"), options.fps)
         if state.camera is not None and blob.get("camera"):
             state.camera = CameraMotion.from_dict(blob["camera"])
+        if state.camera is not None and blob.get("scene"):
+            state.scene = SceneAnchor.from_dict(blob["scene"])
         return state
 
 
@@ -580,6 +604,7 @@ class Engine:
         state.options = resolved
         if not resolved.camera_motion:
             state.camera = None
+            state.scene = None  # the counters stay where the camera last put them, in the image from then on
         elif state.camera is None:  # from the next frame on: that one only records the image
             state.camera = CameraMotion()
 

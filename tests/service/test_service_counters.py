@@ -19,6 +19,7 @@ from websockets.sync.client import connect
 from api_schemas import FrameResponse, SessionInfo, SessionOptions, StreamEnd
 from gsdt_core.pipeline import Engine, FrameResult, StreamOptions
 from gsdt_core.python_api import load_engine
+from gsdt_core.training.subsequence import make_camera_view
 from service.client import parse_stream_message
 from service.counts import counter_specs
 from service.settings import Settings
@@ -122,6 +123,28 @@ def test_websocket_results_carry_the_counts(counting_server: LiveServer, bundled
         while not isinstance(message := parse_stream_message(ws.recv(timeout=60)), StreamEnd):
             got.append(message)  # type: ignore[arg-type]
     _same_counts(got, expected)
+
+
+def test_on_a_moving_camera_results_say_where_the_lines_now_stand(counting_server: LiveServer, bundled: Engine,
+                                                                   tmp_path: Path) -> None:
+    """A session with ``camera_motion`` on a view panning over the clip: its counts and the lines' places in each
+    frame (``points``, moving with the street) are the engine's in process, over REST."""
+    view = make_camera_view(CLIP.parent, 1, 16, tmp_path, "pan")
+    jpegs = [p.read_bytes() for p in sorted((view / "img1").glob("*.jpg"))]
+    images = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in jpegs]
+    counters = [{"name": f"x{x}", "kind": "line", "points": [[x, -10], [x, 400]]} for x in (180, 240, 300)]
+    specs = counter_specs(SessionOptions.model_validate({"counters": counters}).counters)
+    expected = run_in_process(bundled, images, StreamOptions(fps=25, camera_motion=True, counters=specs))
+    with httpx.Client(base_url=counting_server.url, timeout=60) as http:
+        sid = http.post("/v1/sessions", json={"fps": 25, "camera_motion": True, "counters": counters}).json()[
+            "session_id"]
+        got = [FrameResponse.model_validate(http.post(f"/v1/sessions/{sid}/frames", content=j,
+                                                      headers={"Content-Type": "image/jpeg"}).json()) for j in jpegs]
+        http.delete(f"/v1/sessions/{sid}")
+    assert_same_run(got, expected)
+    assert [[c.model_dump(mode="json") for c in g.counts] for g in got] == \
+        [[c.to_dict() for c in e.counts] for e in expected]
+    assert all(c.points is not None for c in got[-1].counts)  # the pan moved them
 
 
 BAD = {
