@@ -35,10 +35,9 @@ class SceneAnchor:
 
     def __init__(self) -> None:
         self._reference: np.ndarray | None = None  # [h, w] uint8 grey copy
-        self._people = np.zeros((0, 4), dtype=np.float32)  # [N, 4] x1, y1, x2, y2 original pixels in it
+        self._people = np.zeros((0, 4))  # [N, 4] float64 x1, y1, x2, y2 of the people in it, its grey pixels
         self._to_reference = np.eye(2, 3)  # [2, 3] the latest frame's original pixels -> the reference's
         self._corners: np.ndarray | None = None  # the reference's corners, found once (not in the snapshot)
-        self._frame_width = 0  # the original's width the corners were found for
 
     def update(self, grey: np.ndarray, frame_width: int, step: np.ndarray | None,
                people: np.ndarray | None = None) -> np.ndarray | None:
@@ -55,29 +54,27 @@ class SceneAnchor:
             ``[2, 3]`` float64 from the previous frame's pixels to this one's, or None where that is the identity.
         """
         previous_to_reference = self._to_reference
+        scale = frame_width / grey.shape[1]  # original pixels per grey pixel
         fit = None
         if self._reference is not None and self._reference.shape == grey.shape:
-            if self._corners is None or self._frame_width != frame_width:
-                scale = frame_width / grey.shape[1]
-                self._corners = corners_of(self._reference, exclusion_mask(grey.shape, self._people, scale))
-                self._frame_width = frame_width
+            if self._corners is None:
+                self._corners = corners_of(self._reference, exclusion_mask(grey.shape, self._people, 1.0))
             if self._corners is not None:
                 # expected: where the previous frame was, moved by the frame-to-frame step (grey pixels)
                 guess = compose_affine(step if step is not None else np.eye(2, 3),
                                        invert_affine(previous_to_reference))
-                guess[:, 2] /= frame_width / grey.shape[1]
+                guess[:, 2] /= scale
                 fit = register(self._reference, grey, corners=self._corners, guess=guess)
         if fit is None:  # the first frame, another size, or a view the reference no longer shares: start again
             self._reference = grey.copy()
-            self._people = np.zeros((0, 4), dtype=np.float32) if people is None \
-                else np.asarray(people, dtype=np.float32).reshape(-1, 4)
+            self._people = np.zeros((0, 4)) if people is None \
+                else np.asarray(people, dtype=np.float64).reshape(-1, 4) / scale
             self._to_reference = np.eye(2, 3)
             self._corners = None
             return step
         reference_to_here, moved = fit
         if moved:
-            reference_to_here = reference_to_here.copy()
-            reference_to_here[:, 2] *= frame_width / grey.shape[1]  # the translation in original pixels
+            reference_to_here[:, 2] *= scale  # the translation in original pixels (a fresh array of register's)
             self._to_reference = invert_affine(reference_to_here)
         else:
             self._to_reference = np.eye(2, 3)
@@ -89,7 +86,7 @@ class SceneAnchor:
         reference = self._reference
         return {
             "reference": None if reference is None else {"shape": list(reference.shape), "data": reference.tobytes()},
-            "people": self._people.astype(np.float32).ravel().tolist(),
+            "people": self._people.ravel().tolist(),
             "to_reference": self._to_reference.ravel().tolist(),
         }
 
@@ -102,7 +99,7 @@ class SceneAnchor:
             if reference is not None:
                 shape = tuple(int(v) for v in reference["shape"])
                 anchor._reference = np.frombuffer(reference["data"], dtype=np.uint8).reshape(shape).copy()
-            anchor._people = np.array([float(v) for v in blob["people"]], dtype=np.float32).reshape(-1, 4)
+            anchor._people = np.array([float(v) for v in blob["people"]], dtype=np.float64).reshape(-1, 4)
             anchor._to_reference = np.array([float(v) for v in blob["to_reference"]], dtype=np.float64).reshape(2, 3)
             invert_affine(anchor._to_reference)  # finite and invertible
         except (KeyError, TypeError, ValueError) as exc:
