@@ -54,14 +54,13 @@ def _counters(engine: Engine, images: list[np.ndarray]) -> list[dict]:
     """Lines at the octiles of the tracks' feet x in a plain in-process run, and a zone over the right of the
     frame from halfway along the track that walks farthest to the left: where the model's tracks go is its own,
     so the counters are put where they cross (and that track leaves the zone)."""
-    plain = run_in_process(engine, images, StreamOptions(fps=25))
-    xs = sorted((t.box[0] + t.box[2]) / 2 for r in plain for t in r.tracks)
-    lines = [{"name": f"x{q}", "kind": "line", "points": [[xs[len(xs) * q // 8], -10], [xs[len(xs) * q // 8], 600]],
-              "margin": 0.5} for q in range(1, 8)]
-    path: dict[int, list[float]] = {}
-    for r in plain:
+    path: dict[int, list[float]] = {}  # each track's feet x, frame by frame
+    for r in run_in_process(engine, images, StreamOptions(fps=25)):
         for t in r.tracks:
             path.setdefault(t.track_id, []).append((t.box[0] + t.box[2]) / 2)
+    xs = sorted(x for p in path.values() for x in p)
+    lines = [{"name": f"x{q}", "kind": "line", "points": [[xs[len(xs) * q // 8], -10], [xs[len(xs) * q // 8], 600]],
+              "margin": 0.5} for q in range(1, 8)]
     first, last = min(((p[0], p[-1]) for p in path.values()), key=lambda ends: ends[1] - ends[0])
     x = (first + last) / 2
     zone = {"name": "right", "kind": "zone", "points": [[x, -10], [700, -10], [700, 600], [x, 600]],
