@@ -20,7 +20,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from gsdt_core.tracking.boxes import similarity_parts
+from gsdt_core.affine import apply_affine, similarity_parts
 
 MOTION_WIDTH = 160  # the grey copy's width, pixels; its height keeps the frame's aspect
 MAX_CORNERS = 200
@@ -109,7 +109,7 @@ def register(previous: np.ndarray, current: np.ndarray, mask: np.ndarray | None 
         return None
     start, flags = None, 0
     if guess is not None:
-        start = (corners.reshape(-1, 2) @ guess[:, :2].T + guess[:, 2]).astype(np.float32).reshape(-1, 1, 2)
+        start = apply_affine(guess, corners).astype(np.float32).reshape(-1, 1, 2)
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
     moved, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, corners, start,  # type: ignore[arg-type]
                                                  winSize=(21, 21), maxLevel=3 if guess is None else 1, flags=flags)
@@ -124,8 +124,8 @@ def register(previous: np.ndarray, current: np.ndarray, mask: np.ndarray | None 
     if abs(scale - 1.0) > MAX_SCALE_CHANGE:
         return None
     h, w = previous.shape
-    image_corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], dtype=np.float64)
-    if float(np.abs(image_corners @ affine.T - image_corners[:, :2]).max()) < MIN_MOTION:
+    image_corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], dtype=np.float64)
+    if float(np.abs(apply_affine(affine, image_corners) - image_corners).max()) < MIN_MOTION:
         return np.eye(2, 3), False
     # a camera that did not move explains as many corners as the fit does (the background's, which stayed where
     # they were): then the fit is the people who walked past, not the camera

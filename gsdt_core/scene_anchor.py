@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from gsdt_core.affine import compose_affine, invert_affine
 from gsdt_core.camera_motion import corners_of, exclusion_mask, register
-from gsdt_core.counting.geometry import compose_affine, invert_affine
 
 
 class SceneAnchor:

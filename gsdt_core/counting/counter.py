@@ -9,14 +9,12 @@ from typing import Any
 
 import numpy as np
 
+from gsdt_core.affine import apply_affine, compose_affine, invert_affine
 from gsdt_core.counting.geometry import (
     Point,
     anchor_points,
-    apply_affine,
-    compose_affine,
     distances_to_boundary,
     inside_polygon,
-    invert_affine,
     move_crosses,
     signed_distances,
 )

@@ -1,7 +1,7 @@
 """Plane geometry of counting, in original frame pixels (x right, y down), vectorised over a frame's tracks:
-their boxes' anchor points, a point's side of a directed line, whether a move crosses a segment, a point's
-place relative to a polygon, and the affine maps ``[2, 3]`` (``[x', y'] = A [x, y, 1]``) that carry points from
-one frame's pixels to another's on a moving camera."""
+their boxes' anchor points, a point's side of a directed line, whether a move crosses a segment and a point's
+place relative to a polygon. (The affine maps that carry points from one frame's pixels to another's on a moving
+camera are ``gsdt_core.affine``.)"""
 
 from __future__ import annotations
 
@@ -87,27 +87,3 @@ def distances_to_boundary(points: Sequence[Point], p: np.ndarray) -> np.ndarray:
     t = np.clip(((px - x1) * dx + (py - y1) * dy) / np.where(length2 == 0, 1.0, length2), 0.0, 1.0)  # [N, E]
     return np.asarray(np.hypot(px - (x1 + t * dx), py - (y1 + t * dy)).min(axis=1))
 
-
-def apply_affine(affine: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``points [N, 2]`` mapped by ``affine [2, 3]`` -> ``[N, 2]`` float64."""
-    a = np.asarray(affine, dtype=np.float64)
-    return np.asarray(points, dtype=np.float64).reshape(-1, 2) @ a[:, :2].T + a[:, 2]
-
-
-def compose_affine(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
-    """The ``[2, 3]`` map of ``inner`` then ``outer`` (``outer(inner(p))``)."""
-    o, i = np.asarray(outer, dtype=np.float64), np.asarray(inner, dtype=np.float64)
-    return np.concatenate([o[:, :2] @ i[:, :2], (o[:, :2] @ i[:, 2:3]) + o[:, 2:3]], axis=1)
-
-
-def invert_affine(affine: np.ndarray) -> np.ndarray:
-    """The ``[2, 3]`` inverse of ``affine``.
-
-    Raises:
-        ValueError: not a finite, invertible ``[2, 3]`` matrix.
-    """
-    a = np.asarray(affine, dtype=np.float64)
-    if a.shape != (2, 3) or not np.isfinite(a).all() or abs(np.linalg.det(a[:, :2])) < 1e-12:
-        raise ValueError(f"expected a finite, invertible [2, 3] affine matrix, got {a.tolist()!r}")
-    linear = np.linalg.inv(a[:, :2])
-    return np.concatenate([linear, -(linear @ a[:, 2:3])], axis=1)

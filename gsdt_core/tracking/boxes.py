@@ -1,8 +1,10 @@
-"""Box format conversions and IoU, vectorised over boxes."""
+"""Box format conversions, IoU and boxes moved with the camera, vectorised over boxes."""
 
 from __future__ import annotations
 
 import numpy as np
+
+from gsdt_core.affine import similarity_parts
 
 
 def xyxy_to_xyah(boxes: np.ndarray) -> np.ndarray:
@@ -64,18 +66,4 @@ def warp_boxes(boxes: np.ndarray, affine: np.ndarray) -> np.ndarray:
     centres = (b[:, 0:2] + b[:, 2:4]) / 2 @ rotation.T + shift
     half = (b[:, 2:4] - b[:, 0:2]) * (scale / 2)
     return np.concatenate([centres - half, centres + half], axis=1).astype(np.asarray(boxes).dtype, copy=False)
-
-
-def similarity_parts(affine: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """``affine [2, 3]`` (a similarity: rotation, uniform scale, translation, ``[x', y'] = R [x, y] + t``) ->
-    ``R [2, 2]``, ``t [2]`` and the scale ``sqrt(|det R|)``.
-
-    Raises:
-        ValueError: not a finite ``[2, 3]`` matrix.
-    """
-    a = np.asarray(affine, dtype=np.float64)
-    if a.shape != (2, 3) or not np.isfinite(a).all():
-        raise ValueError(f"camera motion: expected a finite [2, 3] affine matrix, got shape {list(a.shape)}")
-    rotation = a[:, :2]
-    return rotation, a[:, 2], float(np.sqrt(abs(np.linalg.det(rotation))))
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gsdt_core.tracking.boxes import similarity_parts
+from gsdt_core.affine import similarity_parts
 
 STD_WEIGHT_POSITION = 1.0 / 20.0
 STD_WEIGHT_VELOCITY = 1.0 / 160.0

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
+from gsdt_core.affine import apply_affine, compose_affine
 from gsdt_core.camera_motion import CameraMotion
-from gsdt_core.counting.geometry import apply_affine, compose_affine
 from gsdt_core.scene_anchor import SceneAnchor
 from gsdt_core.training.subsequence import CameraPath, camera_offsets
 

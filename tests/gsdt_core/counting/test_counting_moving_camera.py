@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from gsdt_core.counting import CounterKind, CounterSpec, StreamCounters
-from gsdt_core.counting.geometry import apply_affine, compose_affine, invert_affine
 
 # a vertical line drawn top to bottom at x = 300: its right-hand side (as seen on the image, y down) is x < 300
 LINE = CounterSpec("door", CounterKind.LINE, ((300.0, 0.0), (300.0, 480.0)))
@@ -111,10 +110,3 @@ def test_unfollow_reads_the_counters_as_drawn_again() -> None:
     counters.unfollow_camera()
     assert counters.totals()[0].points is None
 
-
-def test_affine_helpers_compose_and_invert() -> None:
-    a = np.array([[0.9, -0.2, 5.0], [0.2, 0.9, -3.0]])
-    b = np.array([[1.1, 0.1, -2.0], [-0.1, 1.1, 7.0]])
-    p = np.array([[10.0, 20.0], [-4.0, 3.5]])
-    assert apply_affine(compose_affine(a, b), p) == pytest.approx(apply_affine(a, apply_affine(b, p)))
-    assert apply_affine(invert_affine(a), apply_affine(a, p)) == pytest.approx(p)
