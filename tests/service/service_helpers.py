@@ -69,6 +69,13 @@ def read_bgr(path: Path) -> np.ndarray:
     return image
 
 
+def decode_images(blobs: Sequence[bytes]) -> list[np.ndarray]:
+    """Encoded images (JPEG, PNG, WebP...) -> ``[H, W, 3]`` uint8 BGR each, as the server decodes them."""
+    images = [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR) for b in blobs]
+    assert all(image is not None for image in images), "an image did not decode"
+    return images
+
+
 def run_in_process(
     engine: Engine, images: Sequence[np.ndarray], options: StreamOptions | None = None
 ) -> list[FrameResult]:

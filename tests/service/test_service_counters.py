@@ -9,7 +9,6 @@ import json
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import httpx
 import msgpack
 import numpy as np
@@ -24,7 +23,7 @@ from service.client import parse_stream_message
 from service.counts import counter_specs
 from service.settings import Settings
 
-from service_helpers import LiveServer, assert_same_run, run_in_process
+from service_helpers import LiveServer, assert_same_run, decode_images, run_in_process
 
 CLIP = Path(__file__).resolve().parents[2] / "gsdt_core" / "samples" / "TUD-Stadtmitte-141-179" / "img1"
 
@@ -41,7 +40,7 @@ def clip_jpegs() -> list[bytes]:
 
 @pytest.fixture(scope="module")
 def clip_images(clip_jpegs: list[bytes]) -> list[np.ndarray]:
-    return [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in clip_jpegs]
+    return decode_images(clip_jpegs)
 
 
 @pytest.fixture(scope="module")
@@ -136,10 +135,9 @@ def test_on_a_moving_camera_results_say_where_the_lines_now_stand(counting_serve
     frame (``points``, moving with the street) are the engine's in process, over REST."""
     view = make_camera_view(CLIP.parent, 1, 16, tmp_path, "pan")
     jpegs = [p.read_bytes() for p in sorted((view / "img1").glob("*.jpg"))]
-    images = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_COLOR) for j in jpegs]
     counters = [{"name": f"x{x}", "kind": "line", "points": [[x, -10], [x, 400]]} for x in (180, 240, 300)]
     specs = counter_specs(SessionOptions.model_validate({"counters": counters}).counters)
-    expected = run_in_process(bundled, images, StreamOptions(fps=25, camera_motion=True, counters=specs))
+    expected = run_in_process(bundled, decode_images(jpegs), StreamOptions(fps=25, camera_motion=True, counters=specs))
     with httpx.Client(base_url=counting_server.url, timeout=60) as http:
         sid = http.post("/v1/sessions", json={"fps": 25, "camera_motion": True, "counters": counters}).json()[
             "session_id"]

@@ -15,7 +15,7 @@ from api_schemas import FrameResponse, SessionInfo, SessionOptions, pack, unpack
 from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import TrackingClient
 
-from service_helpers import LiveServer, assert_same_run, assert_same_tracks, run_in_process
+from service_helpers import LiveServer, assert_same_run, assert_same_tracks, decode_images, run_in_process
 
 JPEG = {"Content-Type": "image/jpeg"}
 
@@ -317,8 +317,7 @@ def test_webp_frames_of_each_kind_track_as_their_pixels_do(
     bgra[:40, :40, 3] = 0  # an alpha that is not all opaque: the encoder writes VP8X
     frames = [_webp(tud_images[0], 90), _webp(tud_images[1], 101), _webp(bgra, 90)]
     assert [f[12:16] for f in frames] == [b"VP8 ", b"VP8L", b"VP8X"]
-    decoded = [cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR) for f in frames]
-    expected = run_in_process(engine, decoded)
+    expected = run_in_process(engine, decode_images(frames))
     sid = _session(server.url)
     with TrackingClient(server.url) as client:  # the client sends WebP bytes as image/webp
         got = [client.track(sid, frame) for frame in frames]

@@ -18,7 +18,15 @@ from gsdt_core.pipeline import Engine, StreamOptions
 from service.client import StreamClient, TrackingClient, parse_stream_message
 from service.settings import Settings
 
-from service_helpers import GatedEngine, LiveServer, assert_same_run, metrics, run_in_process, wait_for
+from service_helpers import (
+    GatedEngine,
+    LiveServer,
+    assert_same_run,
+    decode_images,
+    metrics,
+    run_in_process,
+    wait_for,
+)
 
 
 def _new_session(url: str, fps: float = 25.0) -> str:
@@ -158,8 +166,7 @@ def test_ws_webp_frames_are_told_by_their_bytes(
     server: LiveServer, engine: Engine, tud_images: list[np.ndarray]
 ) -> None:
     webps = [cv2.imencode(".webp", image, [cv2.IMWRITE_WEBP_QUALITY, 90])[1].tobytes() for image in tud_images[:2]]
-    expected = run_in_process(engine, [cv2.imdecode(np.frombuffer(w, np.uint8), cv2.IMREAD_COLOR) for w in webps],
-                              StreamOptions(fps=25))
+    expected = run_in_process(engine, decode_images(webps), StreamOptions(fps=25))
     sid = _new_session(server.url)
     with connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
         results = []
