@@ -40,7 +40,9 @@ def similarity_parts(affine: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]
         ValueError: not a finite ``[2, 3]`` matrix.
     """
     a = np.asarray(affine, dtype=np.float64)
-    if a.shape != (2, 3) or not np.isfinite(a).all():
-        raise ValueError(f"camera motion: expected a finite [2, 3] affine matrix, got shape {list(a.shape)}")
+    if a.shape != (2, 3):
+        raise ValueError(f"expected a finite [2, 3] affine matrix, got shape {list(a.shape)}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"expected a finite [2, 3] affine matrix, got {a.tolist()!r}")
     rotation = a[:, :2]
     return rotation, a[:, 2], float(np.sqrt(abs(np.linalg.det(rotation))))

@@ -31,5 +31,7 @@ def test_similarity_parts_reads_rotation_shift_and_scale() -> None:
     assert got == pytest.approx(scale)
     assert shift.tolist() == [4.0, -2.0]
     assert rotation == pytest.approx(np.array([[c, -s], [s, c]]))
-    with pytest.raises(ValueError, match=r"\[2, 3\]"):
+    with pytest.raises(ValueError, match=r"^expected a finite \[2, 3\] affine matrix, got shape \[3, 3\]$"):
         similarity_parts(np.eye(3))
+    with pytest.raises(ValueError, match=r"^expected a finite \[2, 3\] affine matrix, got \[\[nan"):
+        similarity_parts(np.full((2, 3), np.nan))
