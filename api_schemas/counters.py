@@ -46,7 +46,7 @@ class CounterIn(BaseModel):
     did not enter it.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # NaN and infinities refused as such
 
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
                       description="unique in the session: letters, digits, '_', '.', '-', 1-64 characters")

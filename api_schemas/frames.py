@@ -90,7 +90,7 @@ class FrameEnvelope(BaseModel):
     ``{"array": <bytes>, "shape": [480, 640, 3], "channel_order": "bgr"}``.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # NaN and infinities refused as such
 
     image: bytes | None = Field(default=None, description="an encoded JPEG, PNG or WebP image")
     array: bytes | None = Field(default=None, description="raw uint8 pixels, C-contiguous")

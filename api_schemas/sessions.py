@@ -18,7 +18,7 @@ MIN_INPUT_SIDE, MAX_INPUT_SIDE = 64, 1920
 class SessionOptions(BaseModel):
     """Optional body of ``POST /v1/sessions``: the stream's frame rate, model layer and thresholds."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # NaN and infinities refused as such
 
     fps: float = Field(default=30.0, gt=0.0, le=240.0, description="frame rate of the stream")
     layer: int | None = Field(
@@ -189,7 +189,7 @@ class SessionUpdate(BaseModel):
     ``camera_motion`` turned on takes effect from the frame after the next (the next one is its first image). ``fps``,
     ``layer`` and ``input_size`` are the stream's for its life (open a new session to change them)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # NaN and infinities refused as such
 
     # the fields of SessionOptions, with their bounds and descriptions
     det_thresh: float | None = _option("det_thresh")

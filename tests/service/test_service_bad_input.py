@@ -70,6 +70,10 @@ def _bad_inputs(jpeg: bytes, image: np.ndarray) -> list[tuple[str, bytes, str | 
          "invalid_envelope"),
         ("envelope image not an image", pack({"image": b"hello"}), MSGPACK, 400, "invalid_image"),
         ("envelope frame_index 0", pack({"image": jpeg, "frame_index": 0}), MSGPACK, 400, "invalid_envelope"),
+        # as the form's timestamp field: a NaN or infinite timestamp is refused, not echoed
+        ("envelope NaN timestamp", pack({"image": jpeg, "timestamp": float("nan")}), MSGPACK, 400, "invalid_envelope"),
+        ("envelope infinite timestamp", pack({"image": jpeg, "timestamp": float("inf")}), MSGPACK, 400,
+         "invalid_envelope"),
     ]
 
 
