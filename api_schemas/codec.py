@@ -52,8 +52,12 @@ def unpack(data: bytes, max_bytes: int | None = None) -> Any:
         )
     except msgpack.ExtraData as exc:
         raise MsgpackDecodeError("expected one msgpack object, found trailing bytes") from exc
+    except msgpack.FormatError as exc:  # raised without a message
+        raise MsgpackDecodeError("not valid msgpack: a byte that msgpack never uses (e.g. 0xc1)") from exc
+    except msgpack.StackError as exc:  # raised without a message
+        raise MsgpackDecodeError("not valid msgpack: nested too deeply") from exc
     except (ValueError, TypeError, msgpack.UnpackException) as exc:
-        raise MsgpackDecodeError(f"not valid msgpack: {exc}") from exc
+        raise MsgpackDecodeError(f"not valid msgpack: {exc or type(exc).__name__}") from exc
 
 
 def parse_json(data: bytes | str) -> Any:

@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
+from typing import Any
 
 import pytest
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from api_schemas import (
+    CounterIn,
     ErrorBody,
     FrameEnvelope,
     FrameResponse,
     MsgpackDecodeError,
     SessionOptions,
+    SessionUpdate,
     StreamError,
     TrackOut,
     pack,
@@ -40,6 +44,22 @@ def test_envelope_needs_exactly_one_payload_and_a_matching_shape() -> None:
     for message, data in cases.items():
         with pytest.raises(ValidationError, match=message):
             FrameEnvelope.model_validate(data)
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
+def test_non_finite_numbers_are_refused_as_such(value: float) -> None:
+    """NaN fails every bound (a NaN fps read 'less than or equal to 240'); each input model says what it is."""
+    cases: list[tuple[type[BaseModel], dict[str, Any], str]] = [
+        (FrameEnvelope, {"image": b"x", "timestamp": value}, "timestamp"),
+        (SessionOptions, {"fps": value}, "fps"),
+        (SessionOptions, {"det_thresh": value}, "det_thresh"),
+        (SessionUpdate, {"iou_thresh": value}, "iou_thresh"),
+        (CounterIn, {"name": "a", "kind": "line", "points": [[value, 0], [1, 1]]}, "points.0.0"),
+        (CounterIn, {"name": "a", "kind": "line", "points": [[0, 0], [1, 1]], "margin": value}, "margin"),
+    ]
+    for model, data, field in cases:
+        with pytest.raises(ValidationError, match=rf"{re.escape(field)}\n  Input should be a finite number"):
+            model.model_validate(data)
 
 
 def test_session_options_ranges() -> None:
@@ -71,9 +91,12 @@ def test_unpack_refuses_bad_msgpack_with_a_reason() -> None:
     assert unpack(pack({"image": b"\x00\x01"})) == {"image": b"\x00\x01"}
     with pytest.raises(MsgpackDecodeError, match="trailing"):
         unpack(pack(1) + pack(2))
-    with pytest.raises(MsgpackDecodeError, match="not valid msgpack"):
+    # each says why: msgpack raises the first two without a message
+    with pytest.raises(MsgpackDecodeError, match=r"^not valid msgpack: a byte that msgpack never uses"):
         unpack(b"\xc1")
-    with pytest.raises(MsgpackDecodeError, match="not valid msgpack"):
+    with pytest.raises(MsgpackDecodeError, match=r"^not valid msgpack: nested too deeply$"):
+        unpack(b"\x91" * 5000 + b"\xc0")
+    with pytest.raises(MsgpackDecodeError, match=r"^not valid msgpack: Unpack failed: incomplete input$"):
         unpack(pack({"image": bytes(100)})[:20])
 
 
