@@ -311,8 +311,14 @@ def _form_image(data: bytes, content_type: str, limits: ImageLimits) -> tuple[by
     )
 
 
+def _starts_msgpack_map(data: bytes) -> bool:
+    """Whether ``data`` begins as a msgpack map does (fixmap 0x80-0x8f, map 16 0xde, map 32 0xdf)."""
+    return 0x80 <= data[0] <= 0x8F or data[0] in (0xDE, 0xDF)
+
+
 def decode_frame(data: bytes, body: BodyType | None, limits: ImageLimits) -> DecodedFrame:
-    """Decode one frame. ``body`` None (WebSocket): encoded image if it has JPEG/PNG/WebP magic, else envelope."""
+    """Decode one frame. ``body`` None (WebSocket): encoded image if it has JPEG/PNG/WebP magic, else an envelope
+    (bytes that do not begin as a msgpack map are refused as neither)."""
     start = time.perf_counter()
     if not data:
         check_size(data, limits)
@@ -320,6 +326,14 @@ def decode_frame(data: bytes, body: BodyType | None, limits: ImageLimits) -> Dec
         check_size(data, limits)
     if body is None:
         body = BodyType(BodyKind.ENCODED_IMAGE if sniff(data) is not None else BodyKind.ENVELOPE)
+        if body.kind is BodyKind.ENVELOPE and not _starts_msgpack_map(data):
+            raise ApiError(
+                400,
+                ErrorKind.MALFORMED_MSGPACK,
+                "a binary message is one frame: a JPEG, PNG or WebP image or a msgpack map; these bytes are neither",
+                expected=[*IMAGE_MEDIA_TYPES, "a msgpack map"],
+                received=f"bytes starting {data[:8].hex()}",
+            )
     frame_index: int | None = None
     timestamp: float | None = None
     if body.kind is BodyKind.ENCODED_IMAGE:

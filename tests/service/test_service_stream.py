@@ -143,7 +143,8 @@ def test_ws_bad_frames_get_error_messages_and_the_stream_goes_on(
     with connect(f"{server.ws_url}/v1/sessions/{sid}/stream") as ws:
         ws.send(tud_jpegs[0])
         results.append(parse_stream_message(ws.recv(timeout=60)))
-        for bad in (b"\xc1\xc1 not msgpack", pack({"shape": [2, 2]}), tud_jpegs[1][: len(tud_jpegs[1]) // 2], b""):
+        for bad in (b"\xc1\xc1 not msgpack", b"\x00\x01\x02", b"\x81\xa5image", pack({"shape": [2, 2]}),
+                    tud_jpegs[1][: len(tud_jpegs[1]) // 2], b""):
             ws.send(bad)
             errors.append(parse_stream_message(ws.recv(timeout=60)))
         ws.send("hello")
@@ -152,12 +153,19 @@ def test_ws_bad_frames_get_error_messages_and_the_stream_goes_on(
         results.append(parse_stream_message(ws.recv(timeout=60)))
     assert [e.error.value for e in errors] == [  # type: ignore[union-attr]
         "malformed_msgpack",
+        "malformed_msgpack",
+        "malformed_msgpack",
         "invalid_envelope",
         "truncated_image",
         "empty_body",
         "bad_control_message",
     ]
     assert all(isinstance(e, StreamError) and e.detail for e in errors)
+    # bytes that are neither an image nor the start of a msgpack map say so (0x00 alone is a msgpack integer, and
+    # msgpack's own error, 'trailing bytes', would point the wrong way); a map that breaks off is msgpack's error
+    neither = "a binary message is one frame: a JPEG, PNG or WebP image or a msgpack map; these bytes are neither"
+    assert [e.detail for e in errors[:3]] == [neither, neither, "not valid msgpack: Unpack failed: incomplete input"]
+    assert [e.received for e in errors[:2]] == ["bytes starting c1c1206e6f74206d", "bytes starting 000102"]
     assert [r.frame_index for r in results] == [1, 2]  # type: ignore[union-attr]
     assert_same_run(results, expected)  # type: ignore[arg-type]
 
