@@ -24,7 +24,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import io
-import pickle
 import threading
 import warnings
 from collections import OrderedDict
@@ -567,7 +566,7 @@ def load_calibration(path: Path, backbone: nn.Module | None = None) -> Calibrati
         raise CalibrationError(f"int8 needs a calibration artefact; expected one at {path}, found no file: {remedy}")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, ValueError, EOFError, OSError, pickle.UnpicklingError) as exc:  # a damaged file
+    except Exception as exc:  # noqa: BLE001 -- a damaged file: torch.load raises what its unpickler meets first
         raise CalibrationError(f"{path} is not a readable int8 calibration artefact "
                                f"({type(exc).__name__}: {str(exc)[:200]}): {remedy}") from None
     if not isinstance(blob, dict) or blob.get("format") != CALIBRATION_FORMAT:

@@ -130,17 +130,34 @@ def load_state_strict(model: GSDT, state: dict[str, Tensor], describe: str,
     model.load_state_dict(state, strict=True)
 
 
+def read_torch_file(path: Path, map_location: str | torch.device = "cpu") -> Any:
+    """``torch.load(path, weights_only=True)``; a file it cannot read -> CheckpointError naming the file.
+
+    On bytes that are not a PyTorch file, ``torch.load`` raises whatever its unpickler meets first (a text file:
+    ``KeyError: 101``; others: UnpicklingError, RuntimeError, EOFError, ...), hence the broad catch.
+    """
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 -- see above
+        raise CheckpointError(f"{path}: expected a PyTorch checkpoint (a .pt / .pth file of tensors), could not "
+                              f"read it ({type(exc).__name__}: {str(exc)[:200]})") from None
+
+
 def load_checkpoint(path: str | Path, config: ModelConfig | None = None,
                     map_location: str | torch.device = "cpu") -> tuple[GSDT, LoadReport]:
     """Build the model a checkpoint describes and fill it strictly.
 
     Our checkpoints carry their configuration; a released GSDT checkpoint (no configuration inside) loads into
     ``config`` or, by default, the ``gsdt-official`` configuration (DLA-34 + DCN, one AGNNConv layer).
+
+    Raises:
+        FileNotFoundError: no such file. CheckpointError: not a PyTorch file, not a checkpoint, or one that does
+        not fit the model.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
-    blob: Any = torch.load(path, map_location=map_location, weights_only=True)
+    blob: Any = read_torch_file(path, map_location)
     if not isinstance(blob, dict):
         raise CheckpointError(f"{path}: expected a dict checkpoint, got {type(blob).__name__}")
     if blob.get("format") == FORMAT_TAG:
@@ -200,7 +217,7 @@ def write_tracker_extras(src: str | Path, dst: str | Path, thresholds: dict[str,
     if "det_thresh" not in thresholds:
         raise ValueError(f"tracker thresholds need det_thresh, got {sorted(thresholds)}")
     values = {k: float(v) for k, v in thresholds.items()}
-    blob: Any = torch.load(src, map_location="cpu", weights_only=True)
+    blob: Any = read_torch_file(src)
     if isinstance(blob, dict) and blob.get("format") == FORMAT_TAG:
         config = dict(blob["config"])
         extras = dict(config.get("extras") or {})

@@ -3,7 +3,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from gsdt_core.config import official_config
+from gsdt_core.config import light_config, official_config
 from gsdt_core.models.checkpoint import CheckpointError, load_checkpoint, ours_to_official, save_checkpoint
 from gsdt_core.models.factory import build_model
 
@@ -98,3 +98,20 @@ def test_checkpoint_that_does_not_fit_names_keys_as_the_checkpoint_spells_them(
     assert main(["info", "--weights", str(path)]) == 2  # the command line says the same, exit code 2
     err_text = capsys.readouterr().err
     assert f"{prefix}hm_0.2.bias (ours: heads.0.hm.2.bias)" in err_text and str(path) in err_text
+
+
+@pytest.mark.parametrize("content", [b"hello\n", b"\x00not a torch file" * 10, b""])
+def test_a_file_that_is_not_a_checkpoint_is_a_clear_error(tmp_path: Path, content: bytes) -> None:
+    """Text, random bytes or an empty file: torch.load raises KeyError / UnpicklingError / EOFError on them."""
+    from service.cli import main
+
+    path = tmp_path / "weights.pt"
+    path.write_bytes(content)
+    with pytest.raises(CheckpointError, match=r"weights\.pt: expected a PyTorch checkpoint .*could not read it"):
+        load_checkpoint(path)
+    truncated = tmp_path / "truncated.pt"
+    save_checkpoint(build_model(light_config()), truncated)
+    truncated.write_bytes(truncated.read_bytes()[:4096])
+    with pytest.raises(CheckpointError, match="could not read it"):
+        load_checkpoint(truncated)
+    assert main(["info", "--weights", str(path)]) == 2  # the command line: one line, exit code 2
