@@ -13,7 +13,7 @@ from fastapi import Depends, Header, Request
 from starlette.requests import HTTPConnection
 
 from api_schemas import ModelInfo, ResultFormat
-from api_schemas.codec import MSGPACK_MEDIA_TYPES, media_type
+from api_schemas.codec import JSON_MEDIA_TYPE, MSGPACK_MEDIA_TYPES, media_type
 from service.auth import authorization_error, presented_key, tenant_of
 from service.metrics import ServiceMetrics
 from service.processing import FrameProcessor
@@ -107,10 +107,42 @@ async def get_metrics(runtime: RuntimeDep) -> ServiceMetrics:
 MetricsDep = Annotated[ServiceMetrics, Depends(get_metrics)]
 
 
+def _quality(entry: str) -> float:
+    """An Accept entry's ``q`` (RFC 9110 12.4.2): ``'application/msgpack;q=0.5'`` -> 0.5; none, or one that is not
+    a number, -> 1."""
+    for param in entry.split(";")[1:]:
+        name, _, value = param.partition("=")
+        if name.strip().lower() == "q":
+            try:
+                q = float(value.strip())
+            except ValueError:
+                return 1.0
+            return min(max(q, 0.0), 1.0) if q == q else 1.0
+    return 1.0
+
+
 def wants_msgpack(accept: str | None) -> bool:
+    """Whether an ``Accept`` header asks for msgpack rather than JSON, by its q-values: a msgpack type named with
+    ``q`` > 0 and at least JSON's (``application/json``, else ``application/*``, else ``*/*``; a tie goes to
+    msgpack, which is named explicitly). ``'application/msgpack;q=0, application/json'`` -> False;
+    ``'application/json;q=0.5, application/msgpack'`` -> True; no header, or none naming msgpack -> False."""
     if not accept:
         return False
-    return any(media_type(part) in MSGPACK_MEDIA_TYPES for part in accept.split(","))
+    msgpack_q: float | None = None
+    json_q: dict[str, float] = {}
+    for entry in accept.split(","):
+        mtype = media_type(entry)
+        q = _quality(entry)
+        if mtype in MSGPACK_MEDIA_TYPES:
+            msgpack_q = max(q, msgpack_q or 0.0)
+        elif mtype in (JSON_MEDIA_TYPE, "application/*", "*/*"):
+            json_q[mtype] = max(q, json_q.get(mtype, 0.0))
+    if not msgpack_q:
+        return False
+    for mtype in (JSON_MEDIA_TYPE, "application/*", "*/*"):
+        if mtype in json_q:
+            return msgpack_q >= json_q[mtype]
+    return True
 
 
 async def get_result_format(accept: Annotated[str | None, Header()] = None) -> ResultFormat:

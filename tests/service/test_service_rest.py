@@ -366,6 +366,14 @@ def test_session_lifecycle_and_options(server: LiveServer) -> None:
         packed = http.get(f"/v1/sessions/{sid}", headers={"Accept": "application/msgpack"})
         assert packed.headers["content-type"] == "application/msgpack"
         assert unpack(packed.content)["session_id"] == sid
+        # Accept is read by its q-values: q=0 refuses msgpack, a higher q for JSON prefers it
+        for accept, ctype in (("application/msgpack;q=0, application/json", "application/json"),
+                              ("application/json;q=0.9, application/x-msgpack;q=0.5", "application/json"),
+                              ("application/msgpack;q=0.5, */*;q=0.1", "application/msgpack"),
+                              ("application/json;q=0.5, application/msgpack", "application/msgpack"),
+                              ("*/*", "application/json")):
+            negotiated = http.get(f"/v1/sessions/{sid}", headers={"Accept": accept})
+            assert negotiated.status_code == 200 and negotiated.headers["content-type"] == ctype, accept
         assert http.delete(f"/v1/sessions/{sid}").status_code == 204
         for response in (http.get(f"/v1/sessions/{sid}"), http.delete(f"/v1/sessions/{sid}")):
             assert response.status_code == 404 and response.json()["error"] == "session_not_found"
