@@ -7,7 +7,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from api_schemas import ErrorBody, ErrorKind
+from api_schemas import JSON_MEDIA_TYPE, ErrorBody, ErrorKind
 from api_schemas.errors import ErrorValue
 
 # WebSocket close codes (4000-4999 are free for applications; 4xxx mirrors the HTTP status).
@@ -81,9 +81,29 @@ def install_error_handlers(app: FastAPI) -> None:
 
     async def on_validation_error(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, RequestValidationError)
+        errors = exc.errors()
+        if any(tuple(err.get("loc", ())) == ("body",) and isinstance(err.get("input"), bytes) for err in errors):
+            # FastAPI reads a body as JSON only under a JSON Content-Type; any other gives the model raw bytes
+            # ("Input should be a valid dictionary"), which says nothing of the header that was wrong.
+            received = request.headers.get("content-type") or "(no Content-Type)"
+            error = ApiError(
+                415,
+                ErrorKind.UNSUPPORTED_MEDIA_TYPE,
+                f"the body is a JSON object and must be sent as {JSON_MEDIA_TYPE}, not {received}",
+                expected=JSON_MEDIA_TYPE,
+                received=received,
+            )
+            return await on_api_error(request, error)
         problems = []
-        for err in exc.errors():
-            where = ".".join(str(p) for p in err.get("loc", ()))
+        for err in errors:
+            loc = tuple(err.get("loc", ()))
+            if err.get("type") == "json_invalid":
+                # loc is ("body", character offset); msg only "JSON decode error", the reason is in ctx
+                reason = (err.get("ctx") or {}).get("error", "JSON decode error")
+                at = f" at character {loc[1]}" if len(loc) > 1 else ""
+                problems.append(f"body: not valid JSON: {reason}{at}")
+                continue
+            where = ".".join(str(p) for p in loc)
             problems.append(f"{where}: {err.get('msg', 'invalid')}")
         error = ApiError(422, ErrorKind.INVALID_REQUEST, "; ".join(problems) or "invalid request")
         return await on_api_error(request, error)

@@ -12,6 +12,7 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/healthz", response_model=Health, summary="The process is alive")
+@router.head("/healthz", include_in_schema=False)  # uptime monitors and some balancers probe with HEAD
 async def healthz() -> Health:
     return Health()
 
@@ -22,6 +23,7 @@ async def healthz() -> Health:
     summary="Can serve frames: model loaded, worker running (a full replica, or one whose store is down, is ready)",
     responses={503: {"model": Readiness, "description": "not ready: the model is loading or the worker stopped"}},
 )
+@router.head("/readyz", include_in_schema=False)  # the same status, no body
 async def readyz(request: Request) -> JSONResponse:
     runtime = getattr(request.app.state, "runtime", None)
     reasons: list[str] = []

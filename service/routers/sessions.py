@@ -28,6 +28,7 @@ router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Autho
     responses={
         201: negotiated_doc(SessionInfo, "the new session"),
         401: UNAUTHORIZED_DOC,
+        415: error_doc("a body sent under a Content-Type other than application/json (unsupported_media_type)"),
         422: error_doc("the options break a bound (see the SessionOptions schema), or name a layer the model lacks"),
         429: error_doc(
             "the server holds its maximum of live sessions, or this API key its quota (GSDT_MAX_SESSIONS_PER_KEY; "
@@ -89,6 +90,7 @@ async def get_session(session: SessionDep, sessions: SessionsDep, fmt: ResultFor
         404: SESSION_NOT_FOUND_DOC,
         409: error_doc("another replica wrote the session since this one read it (session_conflict): nothing was "
                        "changed here; send the update again"),
+        415: error_doc("a body sent under a Content-Type other than application/json (unsupported_media_type)"),
         422: error_doc("an option breaks a bound, is not one a session may change (fps, layer, input_size), or "
                        "the session's options with it do not fit together; nothing is changed"),
         503: STORE_UNAVAILABLE_DOC,

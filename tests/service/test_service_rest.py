@@ -383,3 +383,37 @@ def test_session_lifecycle_and_options(server: LiveServer) -> None:
             assert refused.status_code == 422, bad
             assert refused.json()["error"] == "invalid_request" and refused.json()["detail"]
         assert "the model has 1 GNN layers" in http.post("/v1/sessions", json={"layer": 2}).json()["detail"]
+
+
+def test_session_bodies_that_are_not_json_are_refused_as_such(server: LiveServer) -> None:
+    with httpx.Client(base_url=server.url) as http:
+        sid = _session(server.url, fps=10)
+        for method, path in (("POST", "/v1/sessions"), ("PATCH", f"/v1/sessions/{sid}")):
+            for ctype, body in (("text/plain", b'{"det_thresh": 0.5}'),
+                                ("application/x-www-form-urlencoded", b"det_thresh=0.5"),
+                                ("application/msgpack", pack({"det_thresh": 0.5}))):
+                refused = http.request(method, path, content=body, headers={"Content-Type": ctype})
+                assert refused.status_code == 415, (method, ctype, refused.text)
+                assert refused.json() == {
+                    "error": "unsupported_media_type",
+                    "detail": f"the body is a JSON object and must be sent as application/json, not {ctype}",
+                    "expected": "application/json", "received": ctype,
+                }
+            broken = http.request(method, path, content=b"{det_thresh: 0.5}",
+                                  headers={"Content-Type": "application/json"})
+            assert broken.status_code == 422 and broken.json()["error"] == "invalid_request"
+            assert broken.json()["detail"] == (
+                "body: not valid JSON: Expecting property name enclosed in double quotes at character 1"
+            )
+        # nothing was changed or opened by the refusals
+        assert http.get(f"/v1/sessions/{sid}").json()["options"]["det_thresh"] is None
+        assert [s["session_id"] for s in http.get("/v1/sessions").json()["sessions"]].count(sid) == 1
+        assert http.patch(f"/v1/sessions/{sid}", json={"det_thresh": 0.5}).json()["options"]["det_thresh"] == 0.5
+
+
+def test_health_probes_answer_head(server: LiveServer) -> None:
+    with httpx.Client(base_url=server.url) as http:
+        for path in ("/healthz", "/readyz"):
+            head = http.head(path)
+            assert head.status_code == 200 and head.content == b"", path
+            assert head.headers["content-type"] == "application/json"
