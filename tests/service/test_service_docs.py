@@ -67,10 +67,10 @@ def test_openapi_documents_the_status_codes_each_route_answers(server: LiveServe
         ("get", "/healthz"): ["200"],
         ("get", "/readyz"): ["200", "503"],
         ("get", "/v1/model"): ["200", "401"],
-        ("post", "/v1/sessions"): ["201", "401", "422", "429"],
+        ("post", "/v1/sessions"): ["201", "401", "415", "422", "429"],
         ("get", "/v1/sessions"): ["200", "401"],
         ("get", "/v1/sessions/{session_id}"): ["200", "401", "404", "503"],
-        ("patch", "/v1/sessions/{session_id}"): ["200", "401", "404", "409", "422", "503"],
+        ("patch", "/v1/sessions/{session_id}"): ["200", "401", "404", "409", "415", "422", "503"],
         ("delete", "/v1/sessions/{session_id}"): ["204", "401", "404", "503"],
         ("post", "/v1/sessions/{session_id}/frames"): [
             "200", "400", "401", "404", "409", "413", "415", "422", "500", "503"
