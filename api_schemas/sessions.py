@@ -175,6 +175,10 @@ class SessionList(BaseModel):
     )
 
 
+# options of SessionOptions that a SessionUpdate may not change
+FIXED_FOR_LIFE = ("fps", "layer", "input_size")
+
+
 def _option(name: str) -> Any:
     """A copy of ``SessionOptions``' field ``name`` (default, bounds, description) for another model."""
     return copy.copy(SessionOptions.model_fields[name])
@@ -203,3 +207,19 @@ class SessionUpdate(BaseModel):
     max_lost_seconds: float | None = _option("max_lost_seconds")
     counters: list[CounterIn] = _option("counters")
     camera_motion: bool = _option("camera_motion")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fixed_for_life(cls, data: Any) -> Any:
+        """``fps``, ``layer`` and ``input_size`` are refused by name, not as unknown fields: they are options of
+        the session, set when it was opened."""
+        if isinstance(data, dict):
+            fixed = [name for name in FIXED_FOR_LIFE if name in data]
+            if fixed:
+                them = "it" if len(fixed) == 1 else "them"
+                names = " and ".join([", ".join(fixed[:-1]), fixed[-1]] if len(fixed) > 1 else fixed)
+                raise ValueError(
+                    f"{names}: fixed for the session's life, set when it was opened (open a new "
+                    f"session to change {them}); a PATCH changes thresholds, camera_motion and counters"
+                )
+        return data

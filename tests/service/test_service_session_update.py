@@ -64,8 +64,10 @@ def test_counters_change_mid_session(server: LiveServer, tud_jpegs: list[bytes])
 
 def test_a_bad_change_is_refused_and_changes_nothing(server: LiveServer, tud_jpegs: list[bytes]) -> None:
     cases = {
-        "body.fps: Extra inputs are not permitted": {"fps": 10},
-        "body.input_size: Extra inputs are not permitted": {"input_size": [512, 384]},
+        "body: Value error, fps: fixed for the session's life, set when it was opened": {"fps": 10},
+        "body: Value error, layer and input_size: fixed for the session's life": {"layer": 0,
+                                                                                 "input_size": [512, 384]},
+        "body.unknown: Extra inputs are not permitted": {"unknown": 1},
         "body.det_thresh: Input should be less than 1": {"det_thresh": 1.5},
         # against the session's own high_thresh 0.5: out of order once merged
         "do not fit together: Value error, det_thresh (0.6) is above high_thresh (0.5)": {"det_thresh": 0.6},
