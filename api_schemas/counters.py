@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from enum import Enum
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat
 
 Point = tuple[float, float]
+# a point as sent: two numbers (ints or floats; not booleans or strings)
+PointIn = tuple[StrictFloat, StrictFloat]
 
 MAX_COUNTERS = 16
 MAX_ZONE_POINTS = 64
@@ -51,11 +53,11 @@ class CounterIn(BaseModel):
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
                       description="unique in the session: letters, digits, '_', '.', '-', 1-64 characters")
     kind: CounterKind
-    points: list[Point] = Field(min_length=2, max_length=MAX_ZONE_POINTS,
+    points: list[PointIn] = Field(min_length=2, max_length=MAX_ZONE_POINTS,
                                 description="[x, y] pixels of the frames: a line's two ends, or a zone's 3 to "
                                 f"{MAX_ZONE_POINTS} corners in order")
     anchor: Anchor = Anchor.BOTTOM
-    margin: float = Field(default=2.0, ge=0.0, le=1000.0,
+    margin: float = Field(default=2.0, strict=True, ge=0.0, le=1000.0,
                           description="pixels a track must stand clear of the line (or the zone's edge) for its "
                           "side to change")
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, model_validator
 
 from api_schemas.counters import CounterCounts, CountEventOut
 from api_schemas.enums import ChannelOrder, StreamMessageType, TrackState
@@ -94,13 +94,13 @@ class FrameEnvelope(BaseModel):
 
     image: bytes | None = Field(default=None, description="an encoded JPEG, PNG or WebP image")
     array: bytes | None = Field(default=None, description="raw uint8 pixels, C-contiguous")
-    shape: list[int] | None = Field(
+    shape: list[StrictInt] | None = Field(
         default=None, min_length=2, max_length=3, description="[H, W] or [H, W, C] with C in 1, 3, 4"
     )
     dtype: str = Field(default="uint8", description="only uint8 is accepted")
     channel_order: ChannelOrder = ChannelOrder.BGR
-    frame_index: int | None = Field(default=None, ge=1)
-    timestamp: float | None = None
+    frame_index: int | None = Field(default=None, strict=True, ge=1)
+    timestamp: float | None = Field(default=None, strict=True)
 
     @model_validator(mode="after")
     def _one_payload(self) -> "FrameEnvelope":

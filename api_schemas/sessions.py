@@ -6,7 +6,7 @@ import copy
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, model_validator
 
 from api_schemas.counters import MAX_COUNTERS, CounterCounts, CounterIn
 
@@ -20,14 +20,16 @@ class SessionOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # NaN and infinities refused as such
 
-    fps: float = Field(default=30.0, gt=0.0, le=240.0, description="frame rate of the stream")
+    fps: float = Field(default=30.0, strict=True, gt=0.0, le=240.0, description="frame rate of the stream")
     layer: int | None = Field(
         default=None,
+        strict=True,
         ge=0,
         description="GNN layer whose heads are used (0: before the GNN); null: the last layer",
     )
     det_thresh: float | None = Field(
         default=None,
+        strict=True,
         gt=0.0,
         lt=1.0,
         description="the low detection threshold: detections at or below it are dropped; those between it and "
@@ -36,6 +38,7 @@ class SessionOptions(BaseModel):
     )
     high_thresh: float | None = Field(
         default=None,
+        strict=True,
         gt=0.0,
         lt=1.0,
         description="detections scoring at least this take part in the embedding + motion matching and may start "
@@ -43,6 +46,7 @@ class SessionOptions(BaseModel):
     )
     new_track_thresh: float | None = Field(
         default=None,
+        strict=True,
         gt=0.0,
         lt=1.0,
         description="a new track needs a detection scoring at least this; at least high_thresh; null: the "
@@ -50,6 +54,7 @@ class SessionOptions(BaseModel):
     )
     part_height_ratio: float | None = Field(
         default=None,
+        strict=True,
         ge=0.0,
         le=1.0,
         description="part-box suppression: a detection lying mostly (part_containment) inside a higher-scoring "
@@ -58,6 +63,7 @@ class SessionOptions(BaseModel):
     )
     part_containment: float | None = Field(
         default=None,
+        strict=True,
         gt=0.0,
         le=1.0,
         description="part-box suppression: the fraction of the part's own area inside the larger box; null: the "
@@ -65,19 +71,20 @@ class SessionOptions(BaseModel):
     )
     part_similarity: float | None = Field(
         default=None,
+        strict=True,
         ge=-1.0,
         le=1.0,
         description="part-box suppression: the least cosine similarity of the two boxes' identity embeddings "
         "(-1: any); null: the model's own (-1)",
     )
     embedding_thresh: float = Field(
-        default=0.7, gt=0.0, le=1.0, description="embedding association threshold"
+        default=0.7, strict=True, gt=0.0, le=1.0, description="embedding association threshold"
     )
-    iou_thresh: float = Field(default=0.5, gt=0.0, le=1.0, description="IoU association threshold")
+    iou_thresh: float = Field(default=0.5, strict=True, gt=0.0, le=1.0, description="IoU association threshold")
     max_lost_seconds: float | None = Field(
-        default=None, gt=0.0, le=600.0, description="how long a lost track is kept; null: the default"
+        default=None, strict=True, gt=0.0, le=600.0, description="how long a lost track is kept; null: the default"
     )
-    input_size: tuple[int, int] | Literal["auto"] | None = Field(
+    input_size: tuple[StrictInt, StrictInt] | Literal["auto"] | None = Field(
         default=None,
         description="the network input [width, height] this stream's frames are letterboxed to, each a multiple "
         f"of 32 in {MIN_INPUT_SIDE}..{MAX_INPUT_SIDE}, or \"auto\": the model's (768x576 for the bundled one), "
@@ -97,6 +104,7 @@ class SessionOptions(BaseModel):
     )
     camera_motion: bool = Field(
         default=False,
+        strict=True,
         description="follow the camera's own motion: each frame, how the whole image moved since the previous one "
         "is estimated (corners followed by optical flow, a similarity fitted with RANSAC, as BoT-SORT) and the "
         "tracks moved with it before matching; for a panning, shaking or carried camera (about 3 ms of CPU a "

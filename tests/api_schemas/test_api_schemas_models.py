@@ -62,6 +62,34 @@ def test_non_finite_numbers_are_refused_as_such(value: float) -> None:
             model.model_validate(data)
 
 
+def test_numbers_booleans_and_strings_are_not_taken_for_one_another() -> None:
+    """The input models take JSON's (and msgpack's) types as the schema gives them: pydantic's lax mode read
+    ``{"fps": true}`` as fps 1, ``{"frame_index": true}`` as frame 1 and ``{"camera_motion": "yes"}`` as on."""
+    cases: list[tuple[type[BaseModel], dict[str, Any], str, str]] = [
+        (SessionOptions, {"fps": True}, "fps", "a valid number"),
+        (SessionOptions, {"fps": "25"}, "fps", "a valid number"),
+        (SessionOptions, {"layer": True}, "layer", "a valid integer"),
+        (SessionOptions, {"input_size": [True, 384]}, "input_size.tuple[int, int].0", "a valid integer"),
+        (SessionOptions, {"camera_motion": "yes"}, "camera_motion", "a valid boolean"),
+        (SessionOptions, {"camera_motion": 1}, "camera_motion", "a valid boolean"),
+        (SessionUpdate, {"det_thresh": True}, "det_thresh", "a valid number"),
+        (SessionUpdate, {"max_lost_seconds": "3"}, "max_lost_seconds", "a valid number"),
+        (CounterIn, {"name": "a", "kind": "line", "points": [[0, True], [1, 1]]}, "points.0.1", "a valid number"),
+        (CounterIn, {"name": "a", "kind": "line", "points": [[0, 0], [1, 1]], "margin": False}, "margin",
+         "a valid number"),
+        (FrameEnvelope, {"image": b"x", "frame_index": True}, "frame_index", "a valid integer"),
+        (FrameEnvelope, {"image": b"x", "timestamp": "1.5"}, "timestamp", "a valid number"),
+        (FrameEnvelope, {"array": bytes(4), "shape": [2, True]}, "shape.1", "a valid integer"),
+    ]
+    for model, data, field, expected in cases:
+        with pytest.raises(ValidationError, match=rf"{re.escape(field)}\n  Input should be {expected}"):
+            model.model_validate(data)
+    # an int is a number: JSON does not tell 25 from 25.0
+    assert SessionOptions.model_validate({"fps": 25, "det_thresh": 0.3, "input_size": [512, 384]}).fps == 25.0
+    assert CounterIn.model_validate({"name": "a", "kind": "line", "points": [[0, 0], [1, 1]]}).points[1] == (1.0, 1.0)
+    assert FrameEnvelope.model_validate({"image": b"x", "timestamp": 3}).timestamp == 3.0
+
+
 def test_session_options_ranges() -> None:
     assert SessionOptions().fps == 30.0 and SessionOptions().layer is None
     for bad in ({"fps": 0}, {"fps": 1000}, {"det_thresh": 0}, {"iou_thresh": 1.5}, {"layer": -1},

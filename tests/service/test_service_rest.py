@@ -378,7 +378,8 @@ def test_session_lifecycle_and_options(server: LiveServer) -> None:
         for response in (http.get(f"/v1/sessions/{sid}"), http.delete(f"/v1/sessions/{sid}")):
             assert response.status_code == 404 and response.json()["error"] == "session_not_found"
 
-        for bad in ({"fps": 0}, {"det_thresh": 1.5}, {"layer": -1}, {"unknown": 1}, {"layer": 2}):
+        for bad in ({"fps": 0}, {"det_thresh": 1.5}, {"layer": -1}, {"unknown": 1}, {"layer": 2}, {"fps": True},
+                    {"camera_motion": "yes"}):
             refused = http.post("/v1/sessions", json=bad)
             assert refused.status_code == 422, bad
             assert refused.json()["error"] == "invalid_request" and refused.json()["detail"]
