@@ -351,10 +351,23 @@ class StreamState:
 
     @classmethod
     def from_bytes(cls, data: bytes) -> "StreamState":
-        blob = msgpack.unpackb(data, raw=False)
+        """Restore a state written by :meth:`to_bytes` (a session store's snapshot); ``ValueError`` saying what
+        does not fit when the bytes are damaged or were written by a version with other fields."""
+        try:
+            blob = msgpack.unpackb(data, raw=False)
+        except (ValueError, msgpack.UnpackException) as exc:  # ExtraData, FormatError, StackError, truncated
+            raise ValueError(f"not a serialised stream state: not one msgpack map ({type(exc).__name__})") from exc
         if not isinstance(blob, dict) or blob.get("format") != STATE_FORMAT:
             raise ValueError(f"not a serialised stream state (expected format {STATE_FORMAT!r})")
+        try:
+            return cls._from_blob(blob)
+        except KeyError as exc:
+            raise ValueError(f"stream state (format {STATE_FORMAT!r}): no {exc} in it") from exc
+        except (TypeError, AttributeError, IndexError) as exc:  # a field of another shape or version
+            raise ValueError(f"stream state (format {STATE_FORMAT!r}): {type(exc).__name__}: {exc}") from exc
 
+    @classmethod
+    def _from_blob(cls, blob: dict) -> "StreamState":
         def arr(d: dict) -> np.ndarray:
             return np.frombuffer(d["data"], dtype=np.dtype(d["dtype"])).reshape(d["shape"]).copy()
 

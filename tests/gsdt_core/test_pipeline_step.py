@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import cv2
+import msgpack
 import numpy as np
 import pytest
 import torch
@@ -97,6 +98,28 @@ def test_batched_streams_equal_sequential_and_state_round_trips(engine: Engine, 
     _run(engine, s, images[:2])
     restored = StreamState.from_bytes(s.to_bytes())
     assert _run(engine, restored, images[2:]) == _run(engine, s, images[2:])
+
+
+def test_a_state_that_does_not_fit_is_a_value_error_saying_what(engine: Engine, images: list[np.ndarray]) -> None:
+    """A session store's snapshot may be damaged, or written by another version (a rolling upgrade or roll-back):
+    restoring it says so as a ValueError, which the service answers as 'the stored session cannot be read',
+    rather than a KeyError or TypeError from deep inside."""
+    s = engine.new_stream(_options())
+    _run(engine, s, images[:2])
+    good = s.to_bytes()
+    blob = msgpack.unpackb(good, raw=False)
+    newer_options = {**blob, "options": {**blob["options"], "option_of_a_newer_version": 1}}
+    cases = {
+        "not one msgpack map": good[:-7],
+        "not a serialised stream state": msgpack.packb([1, 2]),
+        "no 'node_features' in it": msgpack.packb({k: v for k, v in blob.items() if k != "node_features"}),
+        "TypeError: .*option_of_a_newer_version": msgpack.packb(newer_options),
+        "tracker state": msgpack.packb({**blob, "tracker": b"\x80"}),
+    }
+    for message, data in cases.items():
+        with pytest.raises(ValueError, match=message):
+            StreamState.from_bytes(data)
+    assert StreamState.from_bytes(good).frame_index == 2
 
 
 def test_pre_gnn_layer_and_bad_inputs(engine: Engine, images: list[np.ndarray]) -> None:
