@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import copy
+import operator
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator, model_validator
 
 from api_schemas.counters import MAX_COUNTERS, CounterCounts, CounterIn
 
@@ -21,9 +22,8 @@ class SessionOptions(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # NaN and infinities refused as such
 
     fps: float = Field(default=30.0, strict=True, gt=0.0, le=240.0, description="frame rate of the stream")
-    layer: int | None = Field(
+    layer: StrictInt | None = Field(
         default=None,
-        strict=True,
         ge=0,
         description="GNN layer whose heads are used (0: before the GNN); null: the last layer",
     )
@@ -110,6 +110,20 @@ class SessionOptions(BaseModel):
         "tracks moved with it before matching; for a panning, shaking or carried camera (about 3 ms of CPU a "
         "frame; off for a fixed camera)",
     )
+
+    @field_validator("layer", "input_size", mode="before")
+    @classmethod
+    def _plain_ints(cls, value: Any) -> Any:
+        """An in-process caller's numpy integers (``layer=np.int64(2)``, a size computed with numpy) as ints,
+        which the strict integer fields would refuse; booleans and strings are left for them to refuse."""
+        def plain(v: Any) -> Any:
+            if isinstance(v, (bool, int, float, str, bytes)) or not hasattr(v, "__index__"):
+                return v
+            return operator.index(v)
+
+        if isinstance(value, (tuple, list)):
+            return type(value)(plain(v) for v in value)
+        return plain(value)
 
     @model_validator(mode="after")
     def _input_size_fits_the_network(self) -> SessionOptions:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from typing import Any
 
+import numpy as np
 import pytest
 from pydantic import BaseModel, ValidationError
 
@@ -88,6 +89,10 @@ def test_numbers_booleans_and_strings_are_not_taken_for_one_another() -> None:
     assert SessionOptions.model_validate({"fps": 25, "det_thresh": 0.3, "input_size": [512, 384]}).fps == 25.0
     assert CounterIn.model_validate({"name": "a", "kind": "line", "points": [[0, 0], [1, 1]]}).points[1] == (1.0, 1.0)
     assert FrameEnvelope.model_validate({"image": b"x", "timestamp": 3}).timestamp == 3.0
+    # an in-process caller's numpy numbers are numbers
+    numpy_options = SessionOptions(fps=np.float32(12.5), layer=np.int64(0), input_size=(np.int64(512), np.int32(384)))
+    assert (numpy_options.fps, numpy_options.layer, numpy_options.input_size) == (12.5, 0, (512, 384))
+    assert type(numpy_options.layer) is int and all(type(v) is int for v in numpy_options.input_size)
 
 
 def test_session_options_ranges() -> None:
