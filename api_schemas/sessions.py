@@ -117,7 +117,7 @@ class SessionOptions(BaseModel):
         """An in-process caller's numpy integers (``layer=np.int64(2)``, a size computed with numpy) as ints,
         which the strict integer fields would refuse; booleans and strings are left for them to refuse."""
         def plain(v: Any) -> Any:
-            if isinstance(v, (bool, int, float, str, bytes)) or not hasattr(v, "__index__"):
+            if isinstance(v, (bool, int)) or not hasattr(v, "__index__"):  # floats, strings: no __index__
                 return v
             return operator.index(v)
 
