@@ -24,7 +24,7 @@ from gsdt_core.bench.engines import (
 )
 from gsdt_core.bench.frames import SAMPLE_FRAMES, compare_decoders, decode_jpeg, sample_jpegs
 from gsdt_core.bench.model import STAGES, ModelBench, bench_engines, median
-from gsdt_core.bench.peak import matmul_peak_gflops
+from gsdt_core.bench.peak import matmul_peak_gflops, matmul_peaks
 from gsdt_core.bench.report import format_model_report
 from gsdt_core.bench.run import BenchPlan, run_model_bench
 from gsdt_core.bench.track import TrackRun, track_fps
@@ -45,6 +45,7 @@ __all__ = [
     "format_model_report",
     "make_engines",
     "matmul_peak_gflops",
+    "matmul_peaks",
     "median",
     "parse_variant",
     "peak_rss_mb",

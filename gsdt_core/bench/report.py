@@ -16,7 +16,8 @@ def format_model_report(report: dict[str, Any]) -> list[str]:
     lines = [
         f"{report.get('peak_dtype', 'bf16')} matmul peak (2048x2048, {report.get('device', 'cpu')}, "
         f"{report['threads']} threads): {report['peak_gflops']:.0f} GFLOP/s "
-        f"(best of the measurements before/after the model runs: "
+        f"(the faster of torch.mm and oneDNN's packed product, the best of the measurements before/after the "
+        f"model runs: "
         f"{', '.join(f'{x:.0f}' for x in report.get('peak_gflops_start_end', [report['peak_gflops']]))}); "
         f"fp32: {report['peak_fp32_gflops']:.0f} GFLOP/s; fast bf16 CPU: {report['cpu_fast_bf16']}; "
         f"torch {report['torch']}",

@@ -15,7 +15,7 @@ import torch
 from gsdt_core.bench.engines import fixed_load_options, make_engines, parse_variant, unavailable_variant
 from gsdt_core.bench.frames import compare_decoders, decode_jpeg, sample_jpegs
 from gsdt_core.bench.model import bench_engines
-from gsdt_core.bench.peak import matmul_peak_gflops
+from gsdt_core.bench.peak import matmul_peak_gflops, matmul_peaks
 from gsdt_core.config import ModelConfig, light_config, paper_config
 from gsdt_core.flops import count_flops
 from gsdt_core.pipeline import StreamOptions
@@ -116,6 +116,7 @@ class _Peak:
     seconds: float
     device: str
     measured: list[float] = field(default_factory=list)
+    by_kernel: list[dict[str, float]] = field(default_factory=list)  # each measurement per kernel (matmul_peaks)
 
     @classmethod
     def of(cls, device: torch.device, seconds: float) -> _Peak:
@@ -126,7 +127,8 @@ class _Peak:
         return cls(torch.float32, "fp32", seconds, str(device))
 
     def measure(self) -> float:
-        self.measured.append(matmul_peak_gflops(self.dtype, seconds=self.seconds, device=self.device))
+        self.by_kernel.append(matmul_peaks(self.dtype, seconds=self.seconds, device=self.device))
+        self.measured.append(max(self.by_kernel[-1].values()))
         return self.measured[-1]
 
 
@@ -214,6 +216,7 @@ def run_model_bench(plan: BenchPlan, log: Callable[[str], None] = _no_log) -> di
     report["model_peak_rss_mb"] = peak_rss_mb()
     peak.measure()
     report["peak_gflops_start_end"] = list(peak.measured)
+    report["peak_gflops_by_kernel"] = list(peak.by_kernel)  # torch.mm and oneDNN's packed product, start and end
     if peak.measured[1] > peak.measured[0]:
         _refraction(report, peak.measured[1])
     return report

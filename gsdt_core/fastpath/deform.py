@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gsdt_core.fastpath.fused import FusedConv2d, folded, no_autocast
+from gsdt_core.fastpath.linear import PackedWeight, affine
 from gsdt_core.models.deform_conv import ModulatedDeformConv2d
 
 
@@ -18,8 +19,9 @@ class FastDeformConv(nn.Module):
     On CPU the bilinear sampling is one ``embedding_bag`` over the rows of a zero-bordered NHWC copy of the map:
     every (pixel, tap) is a bag of its four corner rows, weighted by bilinear weight x modulation mask (corners
     outside the map land on the zero border), summed in one fused kernel into ``cols [N*H*W, K*C]`` (compute
-    dtype), then one matrix product with the weight; the output is channels-last. That is about 2.5x faster than
-    ``grid_sample`` on NCHW (whose per-channel gathers miss the cache) followed by the mask multiply. Elsewhere
+    dtype), then one matrix product with the weight (oneDNN's, its ReLU fused: ``fastpath.linear``); the output is
+    channels-last. That is about 2.5x faster than ``grid_sample`` on NCHW (whose per-channel gathers miss the
+    cache) followed by the mask multiply. Elsewhere
     (CUDA) ``grid_sample`` with the mask multiply and one batched product, as the plain implementation.
 
     The offset conv's output channels are reordered (once, here) from DCNv2's (dy, dx) pairs per tap to planes
@@ -55,6 +57,7 @@ class FastDeformConv(nn.Module):
                 planar.bias.copy_(src.bias[order])
         self.offset_conv = FusedConv2d(planar, None, None, dtype, channels_last)
         self.sample_dtype = sample_dtype
+        self._packed = PackedWeight(self._band(c_in, dtype))  # weight_k in oneDNN's layout for a band's product
         self._bases: dict[tuple[int, int, torch.device], tuple[Tensor, Tensor]] = {}
         self._offsets: dict[torch.device, Tensor] = {}
         self.relu = act is not None
@@ -131,20 +134,24 @@ class FastDeformConv(nn.Module):
         torch.mul(bottom, fx, out=weights[..., 3])
         index, weights = index.view(-1), weights.view(-1)
         rows = table.view(-1, c)
-        out = torch.empty((n * hw, self.weight_k.shape[1]), dtype=dtype, device=x.device)
         # In bands of output pixels: a band's columns (up to BAND_BYTES) are allocated from memory already mapped
         # and stay in cache between the gather that writes them and the product that reads them; the whole
         # [N*H'*W', K*C] at once (47 MiB per stride-4 DCN of the paper config) is a fresh mmap on every call.
-        band = max(1, self.BAND_BYTES // (k * c * dtype.itemsize))  # output pixels per band
+        band = self._band(c, dtype)  # output pixels per band
         bags = self._bag_offsets(min(band, n * hw) * k, x.device)  # every bag is 4 corners: offsets 0, 4, 8, ...
-        for start in range(0, out.shape[0], band):
-            stop = min(start + band, out.shape[0])
+        parts = []
+        for start in range(0, n * hw, band):
+            stop = min(start + band, n * hw)
             cols = F.embedding_bag(index[start * k * 4:stop * k * 4], rows, bags[:(stop - start) * k],
                                    per_sample_weights=weights[start * k * 4:stop * k * 4], mode="sum")  # [band*K, C]
-            torch.addmm(self.bias, cols.view(stop - start, k * c), self.weight_k, out=out[start:stop])
-        if self.relu:
-            out = F.relu_(out)
+            parts.append(affine(cols.view(stop - start, k * c), self.weight_k, self.bias, self.relu,
+                                self._packed))  # [band, Cout], the ReLU fused
+        out = parts[0] if len(parts) == 1 else torch.cat(parts)  # [N*H'*W', Cout]
         return out.view(n, h_out, w_out, -1).permute(0, 3, 1, 2)
+
+    def _band(self, channels: int, dtype: torch.dtype) -> int:
+        """Output pixels per band: as many as fill BAND_BYTES with their ``[K * C]`` columns."""
+        return max(1, self.BAND_BYTES // (self.kh * self.kw * channels * dtype.itemsize))
 
     def _bag_offsets(self, bags: int, device: torch.device) -> Tensor:
         """``[0, 4, 8, ...]`` int32 of at least ``bags`` bags (cached per device, grown as needed)."""

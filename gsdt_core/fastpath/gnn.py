@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gsdt_core.config import ModelConfig
+from gsdt_core.fastpath.linear import affine
 from gsdt_core.models.gnn_layers import GraphConv
 from gsdt_core.models.graph import BipartiteGraph
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
@@ -127,7 +128,7 @@ class AffineMap:
 
     def rows(self, cells: Tensor) -> Tensor:
         """The rows ``[K, C]`` of the pixels ``cells [K]`` (int64, 0..P-1)."""
-        out = torch.addmm(self.bias, self.pixels[cells], self.weight)  # [K, C]
+        out = affine(self.pixels[cells], self.weight, self.bias)  # [K, C]
         if not self.window.numel():
             return out
         at = torch.searchsorted(self.window, cells).clamp_(max=self.window.numel() - 1)  # [K]
@@ -137,7 +138,7 @@ class AffineMap:
     def dense(self) -> Tensor:
         """The map ``[B, C, h, w]`` (channels-last strides)."""
         b, c, h, w = self.shape
-        out = torch.addmm(self.bias, self.pixels, self.weight)  # [P, C]
+        out = affine(self.pixels, self.weight, self.bias)  # [P, C]
         out[self.window] = self.window_rows
         return out.view(b, h, w, c).permute(0, 3, 1, 2)
 
@@ -204,8 +205,8 @@ class CollapsedGNN(GSDT):
             if mean:
                 agg_pix, agg_trk = agg_pix / sub.per_pixel.to(dtype), agg_trk / sub.per_tracklet.to(dtype)
             wl, bl = layer_weight.to(dtype), layer_bias.to(dtype)
-            x_pix = torch.addmm(bl, torch.cat([x_pix, agg_pix], dim=1), wl)
-            x_trk = torch.addmm(bl, torch.cat([x_trk, agg_trk], dim=1), wl)
+            x_pix = affine(torch.cat([x_pix, agg_pix], dim=1), wl, bl)
+            x_trk = affine(torch.cat([x_trk, agg_trk], dim=1), wl, bl)
         return AffineMap(pixels, weight, bias, sub.window, x_pix, (b, c, h, w))
 
     def layer_maps(self, features: Tensor, tracklets: TrackletBatch | None,

@@ -7,12 +7,12 @@ from __future__ import annotations
 from typing import cast
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gsdt_core.decode import DecodedDetections, assemble, decode, gather_cells, top_peaks
 from gsdt_core.fastpath.fused import FusedConv2d, no_autocast
 from gsdt_core.fastpath.gnn import AffineMap
+from gsdt_core.fastpath.linear import affine
 from gsdt_core.models.heads import HEAD_NAMES, HeadSet, conv_bias
 
 
@@ -91,14 +91,14 @@ class FusedHeadSet(nn.Module):
         hid = self.hm_first(feat)  # [N, hidden, h, w], channels-last
         rows = hid.permute(0, 2, 3, 1).reshape(n * h * w, -1)  # a view when channels-last
         with no_autocast(feat.device):
-            logits = torch.addmm(self.b_hm, rows, self.w_hm)  # [N*h*w, 1]
+            logits = affine(rows, self.w_hm, self.b_hm)  # [N*h*w, 1]
         return logits.float().view(n, 1, h, w)
 
     def _outputs(self, hid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``wh [R, 2]``, ``reg [R, 2]`` float32 and ``id [R, D]`` (compute dtype) from hidden rows ``[R, 3h]``."""
         with no_autocast(hid.device):
-            small = torch.addmm(self.b_small, hid[:, :2 * self.hidden], self.w_small).float()
-            ident = torch.addmm(self.b_id, hid[:, 2 * self.hidden:], self.w_id)
+            small = affine(hid[:, :2 * self.hidden], self.w_small, self.b_small).float()
+            ident = affine(hid[:, 2 * self.hidden:], self.w_id, self.b_id)
         return small[:, :self.wh_size], small[:, self.wh_size:], ident
 
     def _at_peaks(self, patch: Tensor, scores: Tensor, inds: Tensor, width: int, down_ratio: int
@@ -107,7 +107,7 @@ class FusedHeadSet(nn.Module):
         neighbourhoods' rows ``patch [N*K, k*k*C]`` (in ``w_rest``'s dtype): the wh, reg and id heads there."""
         n, kk = inds.shape
         with no_autocast(patch.device):
-            hid = F.relu_(torch.addmm(self.b_rest, patch, self.w_rest))  # [N*K, 3h]
+            hid = affine(patch, self.w_rest, self.b_rest, relu=True)  # [N*K, 3h]
         wh, reg, ident = self._outputs(hid)
         return assemble(scores, inds, width, reg.view(n, kk, -1), wh.view(n, kk, -1), ident.view(n, kk, -1),
                         down_ratio)
@@ -143,9 +143,9 @@ class FusedHeadSet(nn.Module):
         with no_autocast(fmap.pixels.device):
             weight = fmap.weight.to(self.w_first.dtype) @ self.w_first  # [C, hidden]
             bias = fmap.bias.to(self.w_first.dtype) @ self.w_first + self.b_first  # [hidden]
-            hid = torch.addmm(bias, fmap.pixels.to(self.w_first.dtype), weight)  # [P, hidden]
-            hid[fmap.window] = torch.addmm(self.b_first, fmap.window_rows.to(self.w_first.dtype), self.w_first)
-            logits = torch.addmm(self.b_hm, hid.relu_(), self.w_hm)  # [P, 1]
+            hid = affine(fmap.pixels.to(self.w_first.dtype), weight, bias, relu=True)  # [P, hidden]
+            hid[fmap.window] = affine(fmap.window_rows.to(self.w_first.dtype), self.w_first, self.b_first, relu=True)
+            logits = affine(hid, self.w_hm, self.b_hm)  # [P, 1]
         scores, inds = top_peaks(logits.float().view(n, 1, h, w), k)  # [N, K]
         cells = inds + torch.arange(n, device=inds.device).unsqueeze(1) * (h * w)  # [N, K] rows of fmap.pixels
         rows = fmap.rows(cells.reshape(-1)).to(self.w_rest.dtype)  # [N*K, C]

@@ -1,0 +1,80 @@
+"""Affine products ``x @ weight + bias`` (+ ReLU) of the inference fast path through oneDNN's matmul on CPU
+(``affine``; ``PackedWeight`` for a fixed weight).
+
+``torch.addmm`` hands float32 products on a CPU to the BLAS PyTorch was built with (MKL in the x86 wheels), and on
+the AMD EPYC hosts measured here MKL takes a slower path: a ``[27648, 64] x [64, 64]`` product (the light model's
+frame at 768x576 through the collapsed GNN) 2.03 ms against 0.72 ms through oneDNN's inner product
+(``torch.ops.mkldnn._linear_pointwise``), ``[7281, 576] x [576, 64]`` (a band of a stride-4 deformable
+convolution) 4.4 against 1.7 ms; in bf16, which ``addmm`` already runs through oneDNN, the packed weight and the
+fused ReLU still gain 15-20% (0.82 -> 0.68 ms). Elsewhere (CUDA, a build without oneDNN, autograd) the same
+arithmetic with ``addmm``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+_ONEDNN_DTYPES = (torch.float32, torch.bfloat16)
+
+
+@functools.cache
+def _onednn_linear_available() -> bool:
+    """True when this PyTorch build has oneDNN's fused inner product (CPU builds with mkldnn); asked once."""
+    try:
+        return bool(torch.backends.mkldnn.is_available()) and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def _onednn(x: Tensor, weight: Tensor, bias: Tensor | None) -> bool:
+    """Whether ``x @ weight + bias`` may run through oneDNN: CPU, inference, one dtype that oneDNN takes."""
+    return (x.device.type == "cpu" and x.dim() == 2 and x.dtype in _ONEDNN_DTYPES and weight.dtype == x.dtype
+            and (bias is None or bias.dtype == x.dtype) and not torch.is_grad_enabled()
+            and _onednn_linear_available())
+
+
+def _addmm(x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool) -> Tensor:
+    y = x @ weight if bias is None else torch.addmm(bias, x, weight)
+    return F.relu_(y) if relu else y
+
+
+class PackedWeight:
+    """The oneDNN-blocked copy of a fixed weight ``[K, N]``, for ``affine(..., packed=...)``: reordered on first
+    use for products of about ``rows`` rows (any number of rows is computed; the layout is tuned for that many),
+    and again only when the weight tensor it was made from is another one or was changed in place (outside
+    ``inference_mode``).
+
+    A cache, not state: like ``FusedConv2d``'s packed copies it is made at inference and never saved.
+    """
+
+    def __init__(self, rows: int) -> None:
+        self.rows = max(1, int(rows))
+        self._copy: Tensor | None = None
+        self._of: tuple[int, int, torch.dtype] | None = None
+
+    def of(self, weight: Tensor) -> Tensor:
+        """The packed copy of ``weight [K, N]`` (an opaque oneDNN tensor of ``weight.t()``)."""
+        # an inference tensor (made under inference_mode) has no version counter: its in-place changes go unseen
+        key = (weight.data_ptr(), -1 if weight.is_inference() else weight._version, weight.dtype)
+        if self._copy is None or self._of != key:
+            self._copy = torch.ops.mkldnn._reorder_linear_weight(weight.t().contiguous(), self.rows)
+            self._of = key
+        return self._copy
+
+
+def affine(x: Tensor, weight: Tensor, bias: Tensor | None = None, relu: bool = False,
+           packed: PackedWeight | None = None) -> Tensor:
+    """``x [M, K] @ weight [K, N] + bias [N]``, then ReLU if ``relu``: ``[M, N]`` in ``x``'s dtype.
+
+    The values of ``torch.addmm`` up to the order of the float sums (oneDNN accumulates in fp32 in both dtypes);
+    ``x`` and ``weight`` may be strided views. ``packed``: the weight's cached oneDNN layout, for a weight that
+    stays the same from call to call.
+    """
+    if _onednn(x, weight, bias):
+        w = weight.t() if packed is None else packed.of(weight)
+        return torch.ops.mkldnn._linear_pointwise(x, w, bias, "relu" if relu else "none", [], "")
+    return _addmm(x, weight, bias, relu)

@@ -1,0 +1,76 @@
+"""The fast path's affine products (gsdt_core.fastpath.linear) give torch.addmm's values, through oneDNN on a
+CPU at inference and through addmm where gradients are wanted; a packed weight follows its tensor."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gsdt_core.bench.peak import matmul_peaks
+from gsdt_core.fastpath import linear
+from gsdt_core.fastpath.linear import PackedWeight, affine
+
+TOLERANCE = {torch.float32: 1e-5, torch.bfloat16: 2e-2}  # relative to the largest value
+
+
+def _close(got: torch.Tensor, want: torch.Tensor, dtype: torch.dtype) -> None:
+    assert got.shape == want.shape and got.dtype == want.dtype
+    if not want.numel():
+        return
+    scale = want.float().abs().max().clamp(min=1.0)
+    assert ((got.float() - want.float()).abs().max() / scale).item() <= TOLERANCE[dtype]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("relu", [False, True])
+def test_affine_gives_addmm_values(dtype: torch.dtype, relu: bool) -> None:
+    """Strided views as they come in the heads (a slice of the hidden rows, a transposed weight), with and
+    without a bias and the fused ReLU; rows from none to a band's."""
+    torch.manual_seed(0)
+    hidden = torch.randn(700, 192).to(dtype)
+    x = hidden[:, 64:]  # [700, 128], a strided view
+    weight = torch.randn(5, 128).to(dtype).t()  # [128, 5], a transposed view
+    bias = torch.randn(5).to(dtype)
+    with torch.inference_mode():
+        assert linear._onednn(x, weight, bias) == linear._onednn_linear_available()
+        for rows in (0, 1, 17, 700):
+            want = torch.addmm(bias, x[:rows], weight)
+            want = want.relu() if relu else want
+            _close(affine(x[:rows], weight, bias, relu=relu), want, dtype)
+            want = x[:rows] @ weight
+            _close(affine(x[:rows], weight, relu=relu), want.relu() if relu else want, dtype)
+    assert (affine(x, weight, bias, relu=True) >= 0).all()
+
+
+def test_affine_keeps_autograd() -> None:
+    """With gradients enabled it is addmm (oneDNN's inference kernel has no backward): the gradients flow."""
+    x = torch.randn(8, 4, requires_grad=True)
+    weight = torch.randn(4, 3, requires_grad=True)
+    bias = torch.randn(3)
+    assert not linear._onednn(x, weight, bias)
+    y = affine(x, weight, bias, relu=True)
+    y.sum().backward()
+    assert x.grad is not None and weight.grad is not None
+    assert torch.allclose(y, torch.addmm(bias, x, weight).relu())
+
+
+def test_packed_weight_follows_its_tensor() -> None:
+    """The packed copy is made once and again when the weight is changed in place or is another tensor."""
+    torch.manual_seed(1)
+    x = torch.randn(300, 64)
+    weight, bias = torch.randn(64, 32), torch.randn(32)
+    packed = PackedWeight(rows=256)
+    with torch.inference_mode():
+        _close(affine(x, weight, bias, packed=packed), torch.addmm(bias, x, weight), torch.float32)
+        first = packed._copy
+        affine(x[:7], weight, bias, packed=packed)
+        assert packed._copy is first  # the same weight: not reordered again
+        weight.mul_(-2.0)
+        _close(affine(x, weight, bias, packed=packed), torch.addmm(bias, x, weight), torch.float32)
+        other = torch.randn(64, 32)
+        _close(affine(x, other, bias, packed=packed), torch.addmm(bias, x, other), torch.float32)
+
+
+def test_matmul_peaks_name_each_kernel() -> None:
+    peaks = matmul_peaks(torch.float32, size=256, seconds=0.05)
+    assert set(peaks) == {"torch.mm", "onednn"} and all(v > 0 for v in peaks.values())
