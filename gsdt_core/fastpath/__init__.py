@@ -17,15 +17,18 @@
   when only the last layer is read, runs on the tracklet windows' subgraph alone, the rest of the frame through
   the layers' composed affine map (``CollapsedGNN``), which the heatmap head's 1 x 1 first conv folds into its
   own product (``layer_features`` gives the factored map, ``detect`` reads it);
-- MobileNetV2's stride-4 output stays channels-last (no copy back to NCHW; the GNN reads it as NHWC rows).
+- MobileNetV2's stride-4 output stays channels-last (no copy back to NCHW; the GNN reads it as NHWC rows);
+- the matrix products (the deformable convolutions', the sparse heads', the collapsed GNN's) run through
+  oneDNN's inner product on CPU (``affine``), not ``torch.addmm``, whose fp32 BLAS is 2-3x slower on AMD CPUs.
 
 Decoding's arithmetic, association and the Kalman filter are untouched (fp32). The copy is a snapshot: changes
 made to the original backbone, heads or GraphConv weights afterwards are not seen (``Engine.refresh()``
 rebuilds it).
 
-The package, a module per concern: ``fused`` (BatchNorm folding, fused convolutions), ``deform`` (the deformable
-convolution), ``backbone`` (the rewritten DLA / MobileNetV2 blocks), ``heads`` (sparse heads), ``gnn`` (the
-collapsed GNN) and ``build`` (the inference copy and its input buffer); what callers use is re-exported here.
+The package, a module per concern: ``fused`` (BatchNorm folding, fused convolutions), ``linear`` (the affine
+products), ``deform`` (the deformable convolution), ``backbone`` (the rewritten DLA / MobileNetV2 blocks),
+``heads`` (sparse heads), ``gnn`` (the collapsed GNN) and ``build`` (the inference copy and its input buffer); what
+callers use is re-exported here.
 """
 
 from gsdt_core.fastpath.backbone import (
@@ -41,6 +44,7 @@ from gsdt_core.fastpath.deform import FastDeformConv
 from gsdt_core.fastpath.fused import Fp32ConvTranspose2d, FusedConv2d
 from gsdt_core.fastpath.gnn import AffineMap, CollapsedGNN, ResidualGraphConv, layer_features
 from gsdt_core.fastpath.heads import FusedHeadSet, detect
+from gsdt_core.fastpath.linear import PackedWeight, affine
 
 __all__ = [
     "AffineMap",
@@ -54,7 +58,9 @@ __all__ = [
     "Fp32ConvTranspose2d",
     "FusedConv2d",
     "FusedHeadSet",
+    "PackedWeight",
     "ResidualGraphConv",
+    "affine",
     "build_inference_net",
     "compiled_backbone",
     "detect",
