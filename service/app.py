@@ -28,6 +28,7 @@ from service.sessions import SessionManager
 from service.settings import Settings
 from service.startup import log_startup, model_info
 from service.store import RedisStore
+from service.telemetry import telemetry_config
 from service.threads import run_in_passing_thread
 from service.worker import InferenceWorker
 
@@ -194,6 +195,7 @@ def create_app(
         docs_url=None,
         redoc_url=None,
         openapi_url=None,
+        telemetry=telemetry_config(),  # FastAPI's OpenTelemetry only where a provider is set up: service.telemetry
     )
     app.openapi = lambda: service_openapi(app)  # type: ignore[method-assign]
     app.state.settings = settings
