@@ -13,12 +13,15 @@ arithmetic with ``addmm``.
 from __future__ import annotations
 
 import functools
+import warnings
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 _ONEDNN_DTYPES = (torch.float32, torch.bfloat16)
+# dtypes whose oneDNN product failed in this process (a CPU build whose oneDNN has no such kernel): addmm for them
+_REFUSED: set[torch.dtype] = set()
 
 
 @functools.cache
@@ -34,7 +37,12 @@ def _onednn(x: Tensor, weight: Tensor, bias: Tensor | None) -> bool:
     """Whether ``x @ weight + bias`` may run through oneDNN: CPU, inference, one dtype that oneDNN takes."""
     return (x.device.type == "cpu" and x.dim() == 2 and x.dtype in _ONEDNN_DTYPES and weight.dtype == x.dtype
             and (bias is None or bias.dtype == x.dtype) and not torch.is_grad_enabled()
-            and _onednn_linear_available())
+            and x.dtype not in _REFUSED and _onednn_linear_available())
+
+
+def _pointwise(x: Tensor, weight_t: Tensor, bias: Tensor | None, attr: str) -> Tensor:
+    """oneDNN's inner product ``x @ weight_t.T + bias`` then ``attr`` (``"none"``, ``"relu"``)."""
+    return torch.ops.mkldnn._linear_pointwise(x, weight_t, bias, attr, [], "")
 
 
 def _addmm(x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool) -> Tensor:
@@ -75,6 +83,10 @@ def affine(x: Tensor, weight: Tensor, bias: Tensor | None = None, relu: bool = F
     stays the same from call to call.
     """
     if _onednn(x, weight, bias):
-        w = weight.t() if packed is None else packed.of(weight)
-        return torch.ops.mkldnn._linear_pointwise(x, w, bias, "relu" if relu else "none", [], "")
+        try:
+            return _pointwise(x, weight.t() if packed is None else packed.of(weight), bias, "relu" if relu else "none")
+        except RuntimeError as exc:  # no kernel for it in this build's oneDNN: torch.addmm from now on, said once
+            _REFUSED.add(x.dtype)
+            warnings.warn(f"oneDNN's inner product refused {x.dtype} ({exc}); using torch.addmm for it",
+                          RuntimeWarning, stacklevel=2)
     return _addmm(x, weight, bias, relu)

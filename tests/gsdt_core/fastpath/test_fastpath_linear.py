@@ -74,3 +74,24 @@ def test_packed_weight_follows_its_tensor() -> None:
 def test_matmul_peaks_name_each_kernel() -> None:
     peaks = matmul_peaks(torch.float32, size=256, seconds=0.05)
     assert set(peaks) == {"torch.mm", "onednn"} and all(v > 0 for v in peaks.values())
+
+
+def test_a_refused_dtype_falls_back_to_addmm(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A CPU build whose oneDNN refuses a product (no kernel for its dtype) gets addmm's values, a warning once,
+    and addmm for that dtype from then on."""
+    calls = []
+
+    def refuse(*args: object) -> torch.Tensor:
+        calls.append(args)
+        raise RuntimeError("could not create a primitive descriptor")
+
+    monkeypatch.setattr(linear, "_pointwise", refuse)
+    monkeypatch.setattr(linear, "_REFUSED", set())
+    monkeypatch.setattr(linear, "_onednn_linear_available", lambda: True)
+    x, weight, bias = torch.randn(9, 6), torch.randn(6, 4), torch.randn(4)
+    with torch.inference_mode():
+        with pytest.warns(RuntimeWarning, match="refused torch.float32"):
+            got = affine(x, weight, bias, relu=True)
+        _close(got, torch.addmm(bias, x, weight).relu(), torch.float32)
+        _close(affine(x, weight, bias), torch.addmm(bias, x, weight), torch.float32)
+    assert len(calls) == 1 and linear._REFUSED == {torch.float32}
