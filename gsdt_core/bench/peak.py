@@ -27,7 +27,7 @@ def matmul_peaks(dtype: torch.dtype = torch.bfloat16, size: int = 2048, seconds:
     kernels: dict[str, Callable[[], object]] = {"torch.mm": lambda: torch.mm(a, b, out=out)}
     if dev.type == "cpu":
         packed = PackedWeight(size)
-        kernels["onednn"] = lambda: affine(a, b, packed=packed)
+        kernels["onednn"] = lambda: affine(a, b, packed=packed, min_rows=0)
     with torch.inference_mode():
         return {name: _best_gflops(run, size, seconds, dev) for name, run in kernels.items()}
 

@@ -144,8 +144,10 @@ class FastDeformConv(nn.Module):
             stop = min(start + band, n * hw)
             cols = F.embedding_bag(index[start * k * 4:stop * k * 4], rows, bags[:(stop - start) * k],
                                    per_sample_weights=weights[start * k * 4:stop * k * 4], mode="sum")  # [band*K, C]
+            # [band, Cout], the ReLU fused; through oneDNN at any row count: the bands' shapes come back at every
+            # frame of an input size (fastpath.linear)
             parts.append(affine(cols.view(stop - start, k * c), self.weight_k, self.bias, self.relu,
-                                self._packed))  # [band, Cout], the ReLU fused
+                                self._packed, min_rows=0))
         out = parts[0] if len(parts) == 1 else torch.cat(parts)  # [N*H'*W', Cout]
         return out.view(n, h_out, w_out, -1).permute(0, 3, 1, 2)
 

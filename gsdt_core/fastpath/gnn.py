@@ -205,8 +205,9 @@ class CollapsedGNN(GSDT):
             if mean:
                 agg_pix, agg_trk = agg_pix / sub.per_pixel.to(dtype), agg_trk / sub.per_tracklet.to(dtype)
             wl, bl = layer_weight.to(dtype), layer_bias.to(dtype)
-            x_pix = affine(torch.cat([x_pix, agg_pix], dim=1), wl, bl)
-            x_trk = affine(torch.cat([x_trk, agg_trk], dim=1), wl, bl)
+            # addmm, not fastpath.linear: the subgraph's rows change every frame (oneDNN would prepare each shape)
+            x_pix = torch.addmm(bl, torch.cat([x_pix, agg_pix], dim=1), wl)
+            x_trk = torch.addmm(bl, torch.cat([x_trk, agg_trk], dim=1), wl)
         return AffineMap(pixels, weight, bias, sub.window, x_pix, (b, c, h, w))
 
     def layer_maps(self, features: Tensor, tracklets: TrackletBatch | None,

@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import cast
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gsdt_core.decode import DecodedDetections, assemble, decode, gather_cells, top_peaks
@@ -144,7 +145,9 @@ class FusedHeadSet(nn.Module):
             weight = fmap.weight.to(self.w_first.dtype) @ self.w_first  # [C, hidden]
             bias = fmap.bias.to(self.w_first.dtype) @ self.w_first + self.b_first  # [hidden]
             hid = affine(fmap.pixels.to(self.w_first.dtype), weight, bias, relu=True)  # [P, hidden]
-            hid[fmap.window] = affine(fmap.window_rows.to(self.w_first.dtype), self.w_first, self.b_first, relu=True)
+            # the window pixels: their number changes every frame, so addmm (see fastpath.linear)
+            hid[fmap.window] = F.relu_(torch.addmm(self.b_first, fmap.window_rows.to(self.w_first.dtype),
+                                                   self.w_first))
             logits = affine(hid, self.w_hm, self.b_hm)  # [P, 1]
         scores, inds = top_peaks(logits.float().view(n, 1, h, w), k)  # [N, K]
         cells = inds + torch.arange(n, device=inds.device).unsqueeze(1) * (h * w)  # [N, K] rows of fmap.pixels

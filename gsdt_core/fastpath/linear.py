@@ -6,8 +6,13 @@ the AMD EPYC hosts measured here MKL takes a slower path: a ``[27648, 64] x [64,
 frame at 768x576 through the collapsed GNN) 2.03 ms against 0.72 ms through oneDNN's inner product
 (``torch.ops.mkldnn._linear_pointwise``), ``[7281, 576] x [576, 64]`` (a band of a stride-4 deformable
 convolution) 4.4 against 1.7 ms; in bf16, which ``addmm`` already runs through oneDNN, the packed weight and the
-fused ReLU still gain 15-20% (0.82 -> 0.68 ms). Elsewhere (CUDA, a build without oneDNN, autograd) the same
-arithmetic with ``addmm``.
+fused ReLU still gain 15-20% (0.82 -> 0.68 ms). But oneDNN prepares a primitive for every new shape, 100-300 us,
+which only a shape that comes back pays off: ``[~1300, 128] x [128, 64]`` with the rows changing from call to call
+(the GNN's window subgraph) took 273 us against addmm's 169, while at a fixed 1300 rows it took 93 against 162. So
+the products of a frame's pixels (``ONEDNN_MIN_ROWS`` rows or more, the same shape frame after frame at an input
+size) and a DCN's bands (any rows: their shapes come back too) go through oneDNN, the small ones through
+``addmm``; the GNN's subgraph, whose rows change every frame, calls ``addmm`` itself. Elsewhere (CUDA, a build
+without oneDNN, autograd) the same arithmetic with ``addmm``.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 _ONEDNN_DTYPES = (torch.float32, torch.bfloat16)
+# Fewer rows: addmm (a small product gains less than oneDNN's per-call and per-shape overhead costs; see above).
+ONEDNN_MIN_ROWS = 4096
 # dtypes whose oneDNN product failed in this process (a CPU build whose oneDNN has no such kernel): addmm for them
 _REFUSED: set[torch.dtype] = set()
 
@@ -33,9 +40,11 @@ def _onednn_linear_available() -> bool:
         return False
 
 
-def _onednn(x: Tensor, weight: Tensor, bias: Tensor | None) -> bool:
-    """Whether ``x @ weight + bias`` may run through oneDNN: CPU, inference, one dtype that oneDNN takes."""
-    return (x.device.type == "cpu" and x.dim() == 2 and x.dtype in _ONEDNN_DTYPES and weight.dtype == x.dtype
+def _onednn(x: Tensor, weight: Tensor, bias: Tensor | None, min_rows: int = ONEDNN_MIN_ROWS) -> bool:
+    """Whether ``x @ weight + bias`` may run through oneDNN: CPU, inference, one dtype that oneDNN takes, at least
+    ``min_rows`` rows."""
+    return (x.device.type == "cpu" and x.dim() == 2 and x.shape[0] >= min_rows and x.dtype in _ONEDNN_DTYPES
+            and weight.dtype == x.dtype
             and (bias is None or bias.dtype == x.dtype) and not torch.is_grad_enabled()
             and x.dtype not in _REFUSED and _onednn_linear_available())
 
@@ -75,14 +84,15 @@ class PackedWeight:
 
 
 def affine(x: Tensor, weight: Tensor, bias: Tensor | None = None, relu: bool = False,
-           packed: PackedWeight | None = None) -> Tensor:
+           packed: PackedWeight | None = None, min_rows: int = ONEDNN_MIN_ROWS) -> Tensor:
     """``x [M, K] @ weight [K, N] + bias [N]``, then ReLU if ``relu``: ``[M, N]`` in ``x``'s dtype.
 
     The values of ``torch.addmm`` up to the order of the float sums (oneDNN accumulates in fp32 in both dtypes);
     ``x`` and ``weight`` may be strided views. ``packed``: the weight's cached oneDNN layout, for a weight that
-    stays the same from call to call.
+    stays the same from call to call. Through oneDNN from ``min_rows`` rows, for a product whose shape comes back
+    (see the module's note); below, ``addmm``.
     """
-    if _onednn(x, weight, bias):
+    if _onednn(x, weight, bias, min_rows):
         try:
             return _pointwise(x, weight.t() if packed is None else packed.of(weight), bias, "relu" if relu else "none")
         except RuntimeError as exc:  # no kernel for it in this build's oneDNN: torch.addmm from now on, said once

@@ -32,14 +32,25 @@ def test_affine_gives_addmm_values(dtype: torch.dtype, relu: bool) -> None:
     weight = torch.randn(5, 128).to(dtype).t()  # [128, 5], a transposed view
     bias = torch.randn(5).to(dtype)
     with torch.inference_mode():
-        assert linear._onednn(x, weight, bias) == linear._onednn_linear_available()
+        assert linear._onednn(x, weight, bias, min_rows=0) == linear._onednn_linear_available()
+        assert not linear._onednn(x, weight, bias)  # 700 rows: fewer than ONEDNN_MIN_ROWS, addmm
         for rows in (0, 1, 17, 700):
-            want = torch.addmm(bias, x[:rows], weight)
-            want = want.relu() if relu else want
-            _close(affine(x[:rows], weight, bias, relu=relu), want, dtype)
-            want = x[:rows] @ weight
-            _close(affine(x[:rows], weight, relu=relu), want.relu() if relu else want, dtype)
-    assert (affine(x, weight, bias, relu=True) >= 0).all()
+            for min_rows in (0, linear.ONEDNN_MIN_ROWS):  # through oneDNN, through addmm
+                want = torch.addmm(bias, x[:rows], weight)
+                want = want.relu() if relu else want
+                _close(affine(x[:rows], weight, bias, relu=relu, min_rows=min_rows), want, dtype)
+                want = x[:rows] @ weight
+                _close(affine(x[:rows], weight, relu=relu, min_rows=min_rows), want.relu() if relu else want, dtype)
+    assert (affine(x, weight, bias, relu=True, min_rows=0) >= 0).all()
+
+
+def test_a_frame_sized_product_goes_through_onednn() -> None:
+    """From ONEDNN_MIN_ROWS rows (a frame's pixels, a DCN band) the product is oneDNN's, below it addmm's."""
+    x, weight = torch.randn(linear.ONEDNN_MIN_ROWS, 8), torch.randn(8, 4)
+    with torch.inference_mode():
+        assert linear._onednn(x, weight, None) == linear._onednn_linear_available()
+        assert not linear._onednn(x[:-1], weight, None)
+        _close(affine(x, weight), x @ weight, torch.float32)
 
 
 def test_affine_keeps_autograd() -> None:
@@ -61,14 +72,14 @@ def test_packed_weight_follows_its_tensor() -> None:
     weight, bias = torch.randn(64, 32), torch.randn(32)
     packed = PackedWeight(rows=256)
     with torch.inference_mode():
-        _close(affine(x, weight, bias, packed=packed), torch.addmm(bias, x, weight), torch.float32)
+        _close(affine(x, weight, bias, packed=packed, min_rows=0), torch.addmm(bias, x, weight), torch.float32)
         first = packed._copy
-        affine(x[:7], weight, bias, packed=packed)
+        affine(x[:7], weight, bias, packed=packed, min_rows=0)
         assert packed._copy is first  # the same weight: not reordered again
         weight.mul_(-2.0)
-        _close(affine(x, weight, bias, packed=packed), torch.addmm(bias, x, weight), torch.float32)
+        _close(affine(x, weight, bias, packed=packed, min_rows=0), torch.addmm(bias, x, weight), torch.float32)
         other = torch.randn(64, 32)
-        _close(affine(x, other, bias, packed=packed), torch.addmm(bias, x, other), torch.float32)
+        _close(affine(x, other, bias, packed=packed, min_rows=0), torch.addmm(bias, x, other), torch.float32)
 
 
 def test_matmul_peaks_name_each_kernel() -> None:
@@ -91,7 +102,7 @@ def test_a_refused_dtype_falls_back_to_addmm(monkeypatch: pytest.MonkeyPatch) ->
     x, weight, bias = torch.randn(9, 6), torch.randn(6, 4), torch.randn(4)
     with torch.inference_mode():
         with pytest.warns(RuntimeWarning, match="refused torch.float32"):
-            got = affine(x, weight, bias, relu=True)
+            got = affine(x, weight, bias, relu=True, min_rows=0)
         _close(got, torch.addmm(bias, x, weight).relu(), torch.float32)
-        _close(affine(x, weight, bias), torch.addmm(bias, x, weight), torch.float32)
+        _close(affine(x, weight, bias, min_rows=0), torch.addmm(bias, x, weight), torch.float32)
     assert len(calls) == 1 and linear._REFUSED == {torch.float32}
