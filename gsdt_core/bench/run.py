@@ -197,7 +197,9 @@ def run_model_bench(plan: BenchPlan, log: Callable[[str], None] = _no_log) -> di
     peak = _Peak.of(device, plan.peak_seconds)
     log(f"measuring the {peak.name} matmul peak on {device} ({torch.get_num_threads()} threads)")
     peak.measure()
-    peak_fp32 = matmul_peak_gflops(torch.float32, seconds=max(0.5, plan.peak_seconds / 2), device=str(device))
+    # the fp32 figure: the peak just measured where that is fp32 (an AVX2-only CPU), else a shorter measurement
+    peak_fp32 = peak.measured[0] if peak.dtype == torch.float32 else matmul_peak_gflops(
+        torch.float32, seconds=max(0.5, plan.peak_seconds / 2), device=str(device))
     report: dict[str, Any] = {
         "device": str(device),
         "batch": plan.batch,
