@@ -21,8 +21,8 @@ class FastDeformConv(nn.Module):
     outside the map land on the zero border), summed in one fused kernel into ``cols [N*H*W, K*C]`` (compute
     dtype), then one matrix product with the weight (oneDNN's, its ReLU fused: ``fastpath.linear``); the output is
     channels-last. That is about 2.5x faster than ``grid_sample`` on NCHW (whose per-channel gathers miss the
-    cache) followed by the mask multiply. Elsewhere
-    (CUDA) ``grid_sample`` with the mask multiply and one batched product, as the plain implementation.
+    cache) followed by the mask multiply. Elsewhere (CUDA) ``grid_sample`` with the mask multiply and one batched
+    product, as the plain implementation.
 
     The offset conv's output channels are reordered (once, here) from DCNv2's (dy, dx) pairs per tap to planes
     ``[dy x K, dx x K, mask logit x K]``, so that the indices and weights are computed by a dozen operations over
