@@ -839,9 +839,16 @@ class Engine:
                          ) -> tuple[torch.Tensor, list[Letterbox]]:
         """Letterbox every frame straight into one ``[B, H, W, 3]`` float32 host buffer (pinned on CUDA, reused
         across steps of the same batch size and input ``size`` (width, height)) and hand it over as the
-        channels-last ``[B, 3, H, W]`` input. ``size``: None is the engine's."""
+        channels-last ``[B, 3, H, W]`` input. ``size``: None is the engine's. An int8 backbone with an
+        ``input_quantizer`` gets its quint8 input instead, looked up from the frames' bytes (``QuantizedInput``:
+        the values its own quantization makes of the float input, to the bit)."""
         size = size or self.config.input_size
         key = (len(images), size[1], size[0])
+        quantizer = getattr(self.network().backbone, "input_quantizer", None)
+        if quantizer is not None and self.device.type == "cpu":  # int8: the quint8 input straight from the bytes
+            raw = np.empty((*key, 3), dtype=np.uint8)
+            boxes_lb = [quantizer.letterbox_into(img, raw[b]) for b, img in enumerate(images)]
+            return quantizer.tensor(raw), boxes_lb
         if self.device.type == "cuda":
             host = self._host_buffers.get(key)
             if host is None:

@@ -8,7 +8,9 @@ tensor, uint8, ranges from a histogram observer), a ReLU / ReLU6 after it and a 
 convolution are fused into it. ReLU6 is a ReLU whose output range is capped at 6: the capped observer never lets
 the uint8 range reach past 6, so the saturating requantisation *is* the clamp (no separate quantized hardtanh,
 which took a quarter of the int8 time). The graph, the GNN layers, the heads and decoding stay fp32, as in
-``bf16-mixed``: the backbone hands them its stride-4 map dequantized to float32 (channels-last).
+``bf16-mixed``: the backbone hands them its stride-4 map dequantized to float32 (channels-last). Its input comes
+quantized straight from the frame's bytes (``Int8MobileNetV2.input_quantizer``, a table of the normalisation and
+quantization of each byte value: ``gsdt_core.fastpath.quantized_input``), the same values as the float path's.
 
 Calibration results are a small artefact, made once by ``gsdt quantize`` (``calibrate`` + ``save_calibration``)
 from training frames and loaded with the weights (``load_calibration``): the histogram observers' statistics, the
@@ -37,6 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gsdt_core.fastpath.fused import folded
+from gsdt_core.fastpath.quantized_input import QuantizedInput
 from gsdt_core.models.backbones.mobilenet import (
     _TAPS,
     InvertedResidual,
@@ -377,9 +380,39 @@ def _normalize(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
     return out.view(n, h, w, c).permute(0, 3, 1, 2)
 
 
+def _without_input_quantize(quantized: torch.fx.GraphModule) -> tuple[torch.fx.GraphModule, float, int]:
+    """The converted graph after its input's ``quantize_per_tensor`` (it takes the quint8 input), sharing the
+    submodules, and that quantization's scale and zero point.
+
+    Raises:
+        CalibrationError: the graph does not begin by quantizing its one input to quint8 per tensor.
+    """
+    graph = copy.deepcopy(quantized.graph)
+    inputs = [n for n in graph.nodes if n.op == "placeholder"]
+    users = list(inputs[0].users) if len(inputs) == 1 else []
+    if len(users) != 1 or users[0].target is not torch.quantize_per_tensor or users[0].args[3] is not torch.quint8:
+        raise CalibrationError("the converted backbone does not begin by quantizing its input to quint8 per tensor")
+    node = users[0]
+    attrs = node.args[1:3]  # the scale and zero point: get_attr nodes of the converted graph
+    if not all(isinstance(a, torch.fx.Node) and a.op == "get_attr" for a in attrs):
+        raise CalibrationError("the converted backbone's input quantization does not read a stored scale")
+    scale, zero_point = (getattr(quantized, str(a.target)) for a in attrs)
+    node.replace_all_uses_with(inputs[0])
+    graph.erase_node(node)
+    for attr in attrs:
+        if not attr.users:
+            graph.erase_node(attr)
+    return torch.fx.GraphModule(quantized, graph), float(scale), int(zero_point)
+
+
 class Int8MobileNetV2(nn.Module):
     """The int8 light backbone: ``[N, 3, H, W]`` RGB in [0, 1] (H, W multiples of 32) -> ``[N, C, H/4, W/4]``
-    float32, channels-last. Normalisation in float32, then the converted oneDNN int8 graph, then dequantize."""
+    float32, channels-last. Normalisation in float32, then the converted oneDNN int8 graph, then dequantize.
+
+    It also takes its input already quantized (``[N, 3, H, W]`` quint8 at its ``input_quantizer()``'s scale and
+    zero point, as ``QuantizedInput`` makes it from a frame's bytes): the same graph after its first
+    ``quantize_per_tensor``, the same values to the bit as from the float input those bytes make.
+    """
 
     mean: Tensor  # buffers
     std: Tensor
@@ -390,14 +423,31 @@ class Int8MobileNetV2(nn.Module):
         self.out_channels = out_channels
         self.register_buffer("mean", mean.detach().float().clone(), persistent=False)
         self.register_buffer("std", std.detach().float().clone(), persistent=False)
+        body, self.input_scale, self.input_zero_point = _without_input_quantize(
+            cast(torch.fx.GraphModule, quantized))
+        self._body = [body]  # not a submodule: it shares quantized's
+
+    def quantize_input(self, x: Tensor) -> Tensor:
+        """``x [N, 3, H, W]`` float32 RGB in [0, 1] -> the graph's quint8 input (normalised, then quantized as its
+        first node quantizes)."""
+        return torch.quantize_per_tensor(_normalize(x.float(), self.mean, self.std), self.input_scale,
+                                         self.input_zero_point, torch.quint8)
+
+    def input_quantizer(self) -> QuantizedInput:
+        """The table from a frame's bytes to this backbone's quint8 input (``QuantizedInput``)."""
+        return QuantizedInput.from_float_path(self.quantize_input, self.input_scale, self.input_zero_point)
 
     def forward(self, x: Tensor) -> Tensor:
         if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
             raise ValueError(f"expected [N, 3, H, W] with H, W multiples of 32, got {tuple(x.shape)}")
         if x.device.type != "cpu":
             raise ValueError(f"int8 runs on the CPU, got an input on {x.device}")
+        if x.is_quantized and (x.dtype, x.q_scale(), x.q_zero_point()) != (
+                torch.quint8, self.input_scale, self.input_zero_point):
+            raise ValueError(f"expected a quint8 input at scale {self.input_scale}, zero point "
+                             f"{self.input_zero_point}; got {x.dtype} at {x.q_scale()}, {x.q_zero_point()}")
         with _onednn_engine():  # the quantized operators dispatch on the engine set when they run
-            y = self.quantized(_normalize(x.float(), self.mean, self.std))
+            y = self._body[0](x) if x.is_quantized else self.quantized(_normalize(x.float(), self.mean, self.std))
         return y.contiguous(memory_format=torch.channels_last)
 
 
@@ -427,6 +477,9 @@ class Int8BackboneByShape(nn.Module):
         self._copies: OrderedDict[tuple[int, ...], nn.Module] = OrderedDict()
         self._lock = threading.Lock()
         self.out_channels = int(getattr(first, "out_channels", 0))
+        # every copy has the same calibration, so one table serves them all (None: a backbone without one)
+        table = getattr(first, "input_quantizer", None)
+        self.input_quantizer: QuantizedInput | None = table() if callable(table) else None
 
     @property
     def shapes(self) -> list[tuple[int, ...]]:

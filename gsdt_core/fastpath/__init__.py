@@ -27,8 +27,9 @@ rebuilds it).
 
 The package, a module per concern: ``fused`` (BatchNorm folding, fused convolutions), ``linear`` (the affine
 products), ``deform`` (the deformable convolution), ``backbone`` (the rewritten DLA / MobileNetV2 blocks),
-``heads`` (sparse heads), ``gnn`` (the collapsed GNN) and ``build`` (the inference copy and its input buffer); what
-callers use is re-exported here.
+``heads`` (sparse heads), ``gnn`` (the collapsed GNN), ``build`` (the inference copy and its input buffer) and
+``quantized_input`` (the int8 backbone's input looked up from a frame's bytes); what callers use is re-exported
+here.
 """
 
 from gsdt_core.fastpath.backbone import (
@@ -45,6 +46,7 @@ from gsdt_core.fastpath.fused import Fp32ConvTranspose2d, FusedConv2d
 from gsdt_core.fastpath.gnn import AffineMap, CollapsedGNN, ResidualGraphConv, layer_features
 from gsdt_core.fastpath.heads import FusedHeadSet, detect
 from gsdt_core.fastpath.linear import PackedWeight, affine
+from gsdt_core.fastpath.quantized_input import QuantizedInput
 
 __all__ = [
     "AffineMap",
@@ -59,6 +61,7 @@ __all__ = [
     "FusedConv2d",
     "FusedHeadSet",
     "PackedWeight",
+    "QuantizedInput",
     "ResidualGraphConv",
     "affine",
     "build_inference_net",

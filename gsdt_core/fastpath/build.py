@@ -72,6 +72,22 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
         return GSDT(backbone, gnn, heads, config).to(device).eval()
 
 
+def prepared_for(frame: np.ndarray | PreparedFrame, width: int, height: int) -> PreparedFrame:
+    """``frame`` resized for a ``width`` x ``height`` input: a ``PreparedFrame`` made for that size as it is, one
+    made for another size again from its original (the stream moved to another input size), a BGR uint8 frame
+    through ``prepare_frame``.
+
+    Raises:
+        ValueError: not a BGR uint8 image, or a frame prepared for another input size without its original.
+    """
+    if isinstance(frame, PreparedFrame) and (frame.width, frame.height) != (width, height):
+        if frame.original is None:
+            raise ValueError(f"frame prepared for a {frame.width}x{frame.height} input, the network takes "
+                             f"{width}x{height}")
+        frame = frame.original  # from the frame itself, not the resized copy
+    return frame if isinstance(frame, PreparedFrame) else prepare_frame(frame, width, height)
+
+
 def letterbox_into(frame: np.ndarray | PreparedFrame, out: np.ndarray) -> Letterbox:
     """Letterbox ``frame`` ([H, W, 3] BGR uint8, or one already resized by ``prepare_frame``) into ``out``
     ([th, tw, 3] float32, RGB in [0, 1], written).
@@ -84,13 +100,7 @@ def letterbox_into(frame: np.ndarray | PreparedFrame, out: np.ndarray) -> Letter
         ValueError: not a BGR uint8 image, or a frame prepared for another input size without its original.
     """
     th, tw = out.shape[:2]
-    if isinstance(frame, PreparedFrame) and (frame.width, frame.height) != (tw, th):
-        if frame.original is None:
-            raise ValueError(f"frame prepared for a {frame.width}x{frame.height} input, the network takes "
-                             f"{tw}x{th}")
-        frame = frame.original  # the stream moved to another input size: from the frame itself, not the copy
-    if not isinstance(frame, PreparedFrame):
-        frame = prepare_frame(frame, tw, th)
+    frame = prepared_for(frame, tw, th)
     new_h, new_w = frame.rgb.shape[:2]
     left, top = frame.left, frame.top
     pad = np.float32(PAD_VALUE) * np.float32(1 / 255.0)
