@@ -17,7 +17,7 @@ x-gsdt: &gsdt
     GSDT_REDIS_URL: redis://redis:6379/0                # every frame's snapshot; unset: in memory, one replica
     GSDT_MAX_SESSIONS: "64"
     GSDT_SESSION_TTL_S: "300"                           # also the snapshots' TTL in Redis
-    GSDT_MAX_BATCH: "1"
+    GSDT_MAX_BATCH: "2"
     # GSDT_TORCH_THREADS: "2"                          # match the CPU limit of each replica
     # GSDT_API_KEYS: ${GSDT_API_KEYS:-}                # the same keys on every replica
     GSDT_LOG_LEVEL: info

@@ -28,7 +28,7 @@ services:
       # GSDT_INPUT_SIZE: 768x576                       # unset: the checkpoint's
       GSDT_MAX_SESSIONS: "64"
       GSDT_SESSION_TTL_S: "300"
-      GSDT_MAX_BATCH: "1"                               # 1 on a CPU, 8 on a GPU
+      GSDT_MAX_BATCH: "2"                               # 2 on a CPU, 8 on a GPU
       GSDT_MAX_BATCH_WAIT_MS: "5"
       GSDT_MAX_IMAGE_BYTES: "16777216"
       GSDT_WS_QUEUE_SIZE: "4"

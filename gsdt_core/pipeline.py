@@ -552,8 +552,8 @@ class Engine:
 
     def warmup(self, batch_sizes: Sequence[int] = (1,), frames: int = 2) -> float:
         """Build the inference copy and run ``frames`` steps per batch size on grey frames, on throwaway streams,
-        so that first requests do not pay for it (oneDNN primitive creation). With ``auto_input_size`` also one
-        stream at each smaller size a stream may move to (``size_rungs``; int8 builds its copy for each shape,
+        so that first requests do not pay for it (oneDNN primitive creation). With ``auto_input_size`` also each
+        batch size at each smaller size a stream may move to (``size_rungs``; int8 builds its copy for each shape,
         ``Int8BackboneByShape``). Returns the seconds it took."""
         start = time.perf_counter()
         cfg = self.config
@@ -564,9 +564,10 @@ class Engine:
                 self.step_batch(states, [grey] * len(states))
         if self.auto_input_size:
             for size in size_rungs(cfg.input_size)[1:]:
-                state = self.new_stream(StreamOptions(input_size=size))
-                for _ in range(frames):
-                    self.step(state, grey)
+                for b in batch_sizes:
+                    states = [self.new_stream(StreamOptions(input_size=size)) for _ in range(int(b))]
+                    for _ in range(frames):
+                        self.step_batch(states, [grey] * len(states))
         return time.perf_counter() - start
 
     @property

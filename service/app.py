@@ -127,7 +127,7 @@ def create_app(
             model,
             settings.max_batch,
             settings.max_batch_wait_ms / 1000.0,
-            live_streams=session_manager.live_count,
+            live_streams=session_manager.active_count,
             on_batch=on_batch,
         )
         decode_pool = ThreadPoolExecutor(decode_threads(settings), thread_name_prefix="gsdt-decode")

@@ -40,6 +40,9 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 TRANSIENT = "gsdt.transient"
+# A session counts as active (``SessionManager.active_count``: the streams the inference worker may wait for to
+# fill a batch) for this long after its last frame, or while one of its REST requests is in flight.
+ACTIVE_WINDOW_S = 1.0
 
 
 class StateFactory(Protocol):
@@ -371,6 +374,14 @@ class SessionManager:
 
     def live_count(self) -> int:
         return len(self._sessions)
+
+    def active_count(self, within_s: float = ACTIVE_WINDOW_S) -> int:
+        """Sessions sending frames now: a frame processed (or the session made) within ``within_s`` seconds, or a
+        REST request of it in flight. What the inference worker waits for to fill a batch: an idle session
+        (a paused camera, a client gone without deleting) must not hold every other stream's frames back."""
+        cutoff = self._clock() - within_s
+        with self._lock:
+            return sum(1 for s in self._sessions.values() if s.last_activity >= cutoff or s.requests > 0)
 
     def live_tracks(self) -> int:
         return sum(int(s.state.num_live_tracks) for s in self.list())

@@ -48,7 +48,7 @@ class Settings(BaseSettings):
     sweep_interval_s: float = Field(default=5.0, gt=0.0, description="how often idle sessions are looked for")
     max_batch: int = Field(
         default=8, ge=1, le=256,
-        description="frames (distinct sessions) per forward pass; unset: 1 on a CPU, 8 on a GPU",
+        description="frames (distinct sessions) per forward pass; unset: 2 on a CPU, 8 on a GPU",
     )
     max_batch_wait_ms: float = Field(
         default=5.0, ge=0.0, le=1000.0, description="how long the worker waits to fill a batch"
@@ -167,11 +167,13 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _cpu_batch_default(self) -> "Settings":
-        # Measured (gsdt bench, light model, 2 cores): batching frames of several streams into one forward pass
-        # is slower on a CPU, whose activations then leave the caches (16 streams: 4.7 f/s at 8 vs 7.8 at 1,
-        # peak memory 1205 vs 717 MiB); a GPU needs the batch.
+        # Measured on a CPU (light model, int8, 2 cores of a Zen 5, the servers side by side, loads alternating:
+        # /work/runs/s42/ab_srv.py): two frames a forward pass cost 0.74x one's per frame model-only, and the
+        # service gave 1.15-1.33x the frames/s of batch 1 with 4 and 16 streams (REST, REST 2 ahead, WebSocket 2
+        # ahead), less server CPU a frame; four a pass gained nothing over two and cost latency. Eight (an older
+        # fp32 model) had been slower than one: the activations leave the caches. A GPU needs the larger batch.
         if "max_batch" not in self.model_fields_set and not self.device.startswith("cuda"):
-            self.max_batch = 1
+            self.max_batch = 2
         return self
 
     @property

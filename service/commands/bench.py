@@ -85,7 +85,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    "waiting for its result, and with 2 frames sent ahead, as gsdt stream sends a file; rest-wN / "
                    "ws-wN for N); with --soak the streams take them in turn (default rest)")
     p.add_argument("--max-batch", type=int, default=None,
-                   help="the server's GSDT_MAX_BATCH (default: the service's, 1 on a CPU and 8 on a GPU)")
+                   help="the server's GSDT_MAX_BATCH (default: the service's, 2 on a CPU and 8 on a GPU)")
     p.add_argument("--service-frames", type=int, default=None,
                    help="timed frames per stream (default 4; one stream: at least 36, in 3 rounds the transports "
                    "take turns in)")

@@ -49,10 +49,10 @@ def test_precision_is_read_and_checked(monkeypatch: pytest.MonkeyPatch) -> None:
         Settings()
 
 
-def test_batching_defaults_to_one_frame_on_a_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_batching_defaults_to_two_frames_on_a_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("GSDT_MAX_BATCH", raising=False)
     monkeypatch.delenv("GSDT_DEVICE", raising=False)
-    assert Settings().max_batch == 1
+    assert Settings().max_batch == 2
     assert Settings(device="cuda:0").max_batch == 8
     monkeypatch.setenv("GSDT_MAX_BATCH", "4")
     assert Settings().max_batch == 4  # an explicit value always wins

@@ -80,7 +80,7 @@ def test_serve_logs_the_model_configuration_precision_device_and_settings(weight
     assert settings["min_image_side"] == 32 and settings["warmup"] is False and settings["precision"] == "fp32"
     assert settings["api_keys"] == ["<redacted>", "<redacted>"]
     assert "secret-key" not in log
-    ready = "gsdt service ready: max_batch=1, max_sessions=7, authentication on (2 keys), at most 3 sessions per key"
+    ready = "gsdt service ready: max_batch=2, max_sessions=7, authentication on (2 keys), at most 3 sessions per key"
     assert ready in log
     # the order an operator reads: what was loaded, then ready, then uvicorn's own lines
     assert log.index("model weights:") < log.index("gsdt service ready") < log.index("Uvicorn running on")
