@@ -373,7 +373,14 @@ def test_stream_says_clearly_when_the_server_goes_away(
 ) -> None:
     live: LiveServer = make_server()  # type: ignore[operator]
     out = tmp_path / "x.txt"
-    args = ["stream", str(TUD), "--url", live.url, "-o", str(out), "--no-progress", "--ws", "--timeout", "30"]
+    # 200 frames (the clip's 8 over and over): the small test model tracks 8 in about the time the server takes to
+    # stop, so that with the clip alone the stream could end normally before the server went away
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    clip = sorted((TUD / "img1").glob("*.jpg"))
+    for i in range(200):
+        (frames / f"{i + 1:06d}.jpg").symlink_to(clip[i % len(clip)])
+    args = ["stream", str(frames), "--url", live.url, "-o", str(out), "--no-progress", "--ws", "--timeout", "30"]
     import threading
 
     from service_helpers import metrics, wait_for
