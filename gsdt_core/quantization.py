@@ -478,8 +478,7 @@ class Int8BackboneByShape(nn.Module):
         self._lock = threading.Lock()
         self.out_channels = int(getattr(first, "out_channels", 0))
         # every copy has the same calibration, so one table serves them all (None: a backbone without one)
-        table = getattr(first, "input_quantizer", None)
-        self.input_quantizer: QuantizedInput | None = table() if callable(table) else None
+        self.input_quantizer = first.input_quantizer() if isinstance(first, Int8MobileNetV2) else None
 
     @property
     def shapes(self) -> list[tuple[int, ...]]:

@@ -168,10 +168,11 @@ class Settings(BaseSettings):
     @model_validator(mode="after")
     def _cpu_batch_default(self) -> "Settings":
         # Measured on a CPU (light model, int8, 2 cores of a Zen 5, the servers side by side, loads alternating:
-        # /work/runs/s42/ab_srv.py): two frames a forward pass cost 0.74x one's per frame model-only, and the
-        # service gave 1.15-1.33x the frames/s of batch 1 with 4 and 16 streams (REST, REST 2 ahead, WebSocket 2
-        # ahead), less server CPU a frame; four a pass gained nothing over two and cost latency. Eight (an older
-        # fp32 model) had been slower than one: the activations leave the caches. A GPU needs the larger batch.
+        # README "Performance", "Two frames a forward pass"): two frames a forward pass cost 0.74x one's per frame
+        # model-only, and the service gave 1.15-1.33x the frames/s of batch 1 with 4 and 16 streams (REST, REST 2
+        # ahead, WebSocket 2 ahead), less server CPU a frame; four a pass gained nothing over two and cost latency.
+        # Eight (an older fp32 model) had been slower than one: the activations leave the caches. A GPU needs the
+        # larger batch.
         if "max_batch" not in self.model_fields_set and not self.device.startswith("cuda"):
             self.max_batch = 2
         return self

@@ -72,20 +72,32 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
         return GSDT(backbone, gnn, heads, config).to(device).eval()
 
 
-def prepared_for(frame: np.ndarray | PreparedFrame, width: int, height: int) -> PreparedFrame:
-    """``frame`` resized for a ``width`` x ``height`` input: a ``PreparedFrame`` made for that size as it is, one
-    made for another size again from its original (the stream moved to another input size), a BGR uint8 frame
-    through ``prepare_frame``.
+def letterbox_area(frame: np.ndarray | PreparedFrame, out: np.ndarray,
+                   pad: np.ndarray | np.floating) -> tuple[PreparedFrame, np.ndarray]:
+    """The letterbox's frame and bands in ``out`` ([th, tw, 3], any dtype): ``frame`` resized for a ``tw`` x ``th``
+    input (a ``PreparedFrame`` made for that size as it is, one made for another size again from its original, the
+    stream having moved to another input size; a BGR uint8 frame through ``prepare_frame``), ``pad`` (a value, or
+    one a channel) written into the padding bands, and the view of ``out`` the resized frame goes into
+    (``[new_h, new_w, 3]``, left for the caller to write).
 
     Raises:
         ValueError: not a BGR uint8 image, or a frame prepared for another input size without its original.
     """
-    if isinstance(frame, PreparedFrame) and (frame.width, frame.height) != (width, height):
+    th, tw = out.shape[:2]
+    if isinstance(frame, PreparedFrame) and (frame.width, frame.height) != (tw, th):
         if frame.original is None:
             raise ValueError(f"frame prepared for a {frame.width}x{frame.height} input, the network takes "
-                             f"{width}x{height}")
+                             f"{tw}x{th}")
         frame = frame.original  # from the frame itself, not the resized copy
-    return frame if isinstance(frame, PreparedFrame) else prepare_frame(frame, width, height)
+    if not isinstance(frame, PreparedFrame):
+        frame = prepare_frame(frame, tw, th)
+    new_h, new_w = frame.rgb.shape[:2]
+    left, top = frame.left, frame.top
+    out[:top] = pad
+    out[top + new_h:] = pad
+    out[top:top + new_h, :left] = pad
+    out[top:top + new_h, left + new_w:] = pad
+    return frame, out[top:top + new_h, left:left + new_w]
 
 
 def letterbox_into(frame: np.ndarray | PreparedFrame, out: np.ndarray) -> Letterbox:
@@ -99,14 +111,6 @@ def letterbox_into(frame: np.ndarray | PreparedFrame, out: np.ndarray) -> Letter
     Raises:
         ValueError: not a BGR uint8 image, or a frame prepared for another input size without its original.
     """
-    th, tw = out.shape[:2]
-    frame = prepared_for(frame, tw, th)
-    new_h, new_w = frame.rgb.shape[:2]
-    left, top = frame.left, frame.top
-    pad = np.float32(PAD_VALUE) * np.float32(1 / 255.0)
-    out[:top] = pad
-    out[top + new_h:] = pad
-    out[top:top + new_h, :left] = pad
-    out[top:top + new_h, left + new_w:] = pad
-    np.multiply(frame.rgb, np.float32(1 / 255.0), out=out[top:top + new_h, left:left + new_w], casting="unsafe")
+    frame, area = letterbox_area(frame, out, np.float32(PAD_VALUE) * np.float32(1 / 255.0))
+    np.multiply(frame.rgb, np.float32(1 / 255.0), out=area, casting="unsafe")
     return frame.letterbox

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gsdt_core.fastpath.build import letterbox_into, prepared_for
+from gsdt_core.fastpath.build import letterbox_area, letterbox_into
 from gsdt_core.letterbox import Letterbox, PreparedFrame
 
 ByteQuantizer = Callable[[Tensor], Tensor]
@@ -66,15 +66,7 @@ class QuantizedInput:
         (RGB, the same resize and padding)."""
         if out.dtype != np.uint8 or out.ndim != 3 or out.shape[2] != 3:
             raise ValueError(f"expected a [th, tw, 3] uint8 buffer, got {out.dtype} {out.shape}")
-        th, tw = out.shape[:2]
-        frame = prepared_for(frame, tw, th)
-        new_h, new_w = frame.rgb.shape[:2]
-        left, top = frame.left, frame.top
-        out[:top] = self.pad
-        out[top + new_h:] = self.pad
-        out[top:top + new_h, :left] = self.pad
-        out[top:top + new_h, left + new_w:] = self.pad
-        area = out[top:top + new_h, left:left + new_w]
+        frame, area = letterbox_area(frame, out, self.pad)
         if area.flags.c_contiguous:  # no side bands: OpenCV writes the rows in place
             cv2.LUT(frame.rgb, self.table, dst=area)
         else:
