@@ -77,6 +77,16 @@ class SessionOptions(BaseModel):
         description="part-box suppression: the least cosine similarity of the two boxes' identity embeddings "
         "(-1: any); null: the model's own (-1)",
     )
+    prior_thresh: float | None = Field(
+        default=None,
+        strict=True,
+        ge=0.0,
+        le=1.0,
+        description="person prior: a detection that the model's person prior (the person score of the SSDLite "
+        "detector its encoder came from, at the box's centre) puts below this is dropped before tracking, against "
+        "false positives on background; 0: off; null: the model's own (off for a model without a prior, which "
+        "refuses a value above 0)",
+    )
     embedding_thresh: float = Field(
         default=0.7, strict=True, gt=0.0, le=1.0, description="embedding association threshold"
     )
@@ -224,6 +234,7 @@ class SessionUpdate(BaseModel):
     part_height_ratio: float | None = _option("part_height_ratio")
     part_containment: float | None = _option("part_containment")
     part_similarity: float | None = _option("part_similarity")
+    prior_thresh: float | None = _option("prior_thresh")
     embedding_thresh: float = _option("embedding_thresh")
     iou_thresh: float = _option("iou_thresh")
     max_lost_seconds: float | None = _option("max_lost_seconds")

@@ -53,6 +53,8 @@ class ModelConfig:
         down_ratio: stride of the feature map with respect to the network input.
         input_width, input_height: network input size (letterbox target), multiples of 32.
         gatconv_heads: attention heads of GATConv (output channels feat_channels // heads each).
+        person_prior: the model carries ``PersonPrior`` (the SSDLite source's person classifier on the MobileNetV2
+            encoder's strides 16 and 32), whose score a detection needs to pass ``StreamOptions.prior_thresh``.
     """
 
     backbone: BackboneType = BackboneType.DLA34
@@ -72,6 +74,7 @@ class ModelConfig:
     input_width: int = 1088
     input_height: int = 608
     gatconv_heads: int = 4
+    person_prior: bool = False
     name: str = "custom"
     extras: dict[str, Any] = field(default_factory=dict)
 
@@ -91,6 +94,9 @@ class ModelConfig:
             raise ValueError(
                 f"input size must be a multiple of 32, got {self.input_width}x{self.input_height}"
             )
+        if self.person_prior and self.backbone is not BackboneType.MOBILENET_V2:
+            raise ValueError(f"person_prior reads the MobileNetV2 encoder (the SSDLite source's); this configuration's "
+                             f"backbone is {self.backbone.value}")
         if self.down_ratio != 4:
             raise ValueError(f"only stride 4 feature maps are supported, got down_ratio={self.down_ratio}")
 

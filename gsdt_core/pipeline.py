@@ -28,10 +28,12 @@ from gsdt_core.decode import DecodedDetections
 from gsdt_core.fastpath import build_inference_net, detect, layer_features, letterbox_into
 from gsdt_core.input_sizer import DEFAULT_MAX_PERSON_HEIGHT, InputSizer, size_rungs
 from gsdt_core.letterbox import Letterbox, PreparedFrame, check_bgr, letterbox_image, prepare_frame
+from gsdt_core.models.backbones.base import TappedBackbone
 from gsdt_core.models.checkpoint import load_checkpoint
 from gsdt_core.models.factory import build_model
 from gsdt_core.models.fingerprint import state_fingerprint
 from gsdt_core.models.gsdt import GSDT, TrackletBatch
+from gsdt_core.models.person_prior import box_prior
 from gsdt_core.precision import Precision, autocast_context, resolve_precision
 from gsdt_core.quantization import (
     Calibration,
@@ -56,6 +58,8 @@ PAPER_DET_THRESH = 0.4  # the paper: a new track from a detection scoring above 
 TRACKER_KEYS: tuple[str, ...] = ("det_thresh", "high_thresh", "new_track_thresh", "part_height_ratio",
                                  "part_containment", "part_similarity")
 _THRESHOLD_ORDER = ("det_thresh", "high_thresh", "new_track_thresh")
+# The person prior's threshold (a model with ``PersonPrior``): stored beside the tracker's, not a tracker setting.
+PRIOR_KEY = "prior_thresh"
 MIN_INPUT_SIDE, MAX_INPUT_SIDE = 64, 2048  # a stream's network input, pixels a side (multiples of 32)
 
 
@@ -73,10 +77,10 @@ def model_tracker_defaults(extras: dict) -> dict[str, float]:
     stored = extras.get("tracker", {})
     if not isinstance(stored, dict):
         raise ValueError(f"checkpoint extras: expected 'tracker' as a map, got {type(stored).__name__}")
-    unknown = sorted(set(stored) - set(TRACKER_KEYS))
+    unknown = sorted(set(stored) - set(TRACKER_KEYS) - {PRIOR_KEY})
     if unknown:
         raise ValueError(f"checkpoint extras['tracker']: unknown settings {unknown}; expected a subset of "
-                         f"{list(TRACKER_KEYS)}")
+                         f"{[*TRACKER_KEYS, PRIOR_KEY]}")
     for key, value in stored.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"checkpoint extras['tracker'][{key!r}]: expected a number, got {value!r}")
@@ -93,6 +97,19 @@ def model_tracker_defaults(extras: dict) -> dict[str, float]:
     checked: dict[str, Any] = dict(values)
     TrackerConfig(**checked)  # the same checks as a stream's: ordered, in range
     return values
+
+
+def model_prior_thresh(extras: dict) -> float:
+    """The person-prior threshold a checkpoint's ``extras["tracker"]`` chose (``prior_thresh``), else 0 (off).
+
+    Raises:
+        ValueError: not a number in [0, 1].
+    """
+    stored = extras.get("tracker", {})
+    value = stored.get(PRIOR_KEY, 0.0) if isinstance(stored, dict) else 0.0
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"checkpoint extras['tracker'][{PRIOR_KEY!r}]: expected a number in [0, 1], got {value!r}")
+    return float(value)
 
 
 @dataclass(frozen=True)
@@ -113,6 +130,9 @@ class StreamOptions:
         iou_thresh: stage-2 IoU-distance match threshold (high and low detections).
         max_lost_seconds: how long a lost track is kept (default: 30 frames at 30 fps = 1 s).
         top_k: peaks decoded per frame.
+        prior_thresh: a detection whose person prior (the model's ``PersonPrior``, :func:`box_prior` at its box)
+            is below this is dropped before the tracker; 0: off. None: the model's (0 for a model without one,
+            which refuses a value above 0).
         input_size: the network input ``(width, height)`` this stream's frames are letterboxed to, multiples of
             32; ``"auto"``: start at the engine's and move once to a smaller one if the stream's people are
             taller than the model was trained on (:mod:`gsdt_core.input_sizer`); None: the engine's policy
@@ -143,6 +163,7 @@ class StreamOptions:
     part_height_ratio: float | None = None
     part_containment: float | None = None
     part_similarity: float | None = None
+    prior_thresh: float | None = None
     input_size: tuple[int, int] | str | None = None
     counters: tuple[CounterSpec, ...] = ()
     camera_motion: bool = False
@@ -169,6 +190,8 @@ class StreamOptions:
             raise ValueError(f"max_lost_seconds must be in [0, 3600], got {self.max_lost_seconds}")
         if not 1 <= self.top_k <= 1024:
             raise ValueError(f"top_k must be in 1..1024, got {self.top_k}")
+        if self.prior_thresh is not None and not 0.0 <= self.prior_thresh <= 1.0:
+            raise ValueError(f"prior_thresh must be in [0, 1], got {self.prior_thresh}")
         given = [(name, getattr(self, name)) for name in _THRESHOLD_ORDER if getattr(self, name) is not None]
         for (a, va), (b, vb) in zip(given, given[1:], strict=False):
             if va > vb:
@@ -178,7 +201,8 @@ class StreamOptions:
     def resolve(self, defaults: dict[str, float]) -> StreamOptions:
         """Every unset threshold from ``defaults`` (:func:`model_tracker_defaults`), moved to fit the set ones:
         ``det_thresh`` no higher than a set ``high_thresh``/``new_track_thresh``, ``high_thresh`` between
-        ``det_thresh`` and a set ``new_track_thresh``, ``new_track_thresh`` no lower than ``high_thresh``."""
+        ``det_thresh`` and a set ``new_track_thresh``, ``new_track_thresh`` no lower than ``high_thresh``;
+        ``prior_thresh`` from ``defaults["prior_thresh"]`` (0 where it has none)."""
         det, high, new = self.det_thresh, self.high_thresh, self.new_track_thresh
         if det is None:
             det = min([defaults["det_thresh"]] + [v for v in (high, new) if v is not None])
@@ -188,7 +212,8 @@ class StreamOptions:
             new = max(defaults["new_track_thresh"], high)
         parts: dict[str, Any] = {k: defaults[k] if getattr(self, k) is None else getattr(self, k)
                                  for k in ("part_height_ratio", "part_containment", "part_similarity")}
-        return replace(self, det_thresh=det, high_thresh=high, new_track_thresh=new, **parts)
+        prior = defaults.get(PRIOR_KEY, 0.0) if self.prior_thresh is None else self.prior_thresh
+        return replace(self, det_thresh=det, high_thresh=high, new_track_thresh=new, prior_thresh=prior, **parts)
 
     def tracker_config(self) -> TrackerConfig:
         unset = [k for k in TRACKER_KEYS if getattr(self, k) is None]
@@ -582,6 +607,11 @@ class Engine:
         return model_tracker_defaults(self.config.extras)
 
     @property
+    def prior_default(self) -> float:
+        """The streams' default ``prior_thresh`` (:func:`model_prior_thresh` of the model's extras; 0: off)."""
+        return model_prior_thresh(self.config.extras)
+
+    @property
     def max_person_height(self) -> float:
         """The tallest median person height (network-input pixels) the model was trained on: its checkpoint's
         ``extras.person_height`` upper bound, else the training recipe's default."""
@@ -590,7 +620,10 @@ class Engine:
 
     def _resolved(self, options: StreamOptions | None) -> StreamOptions:
         """``options`` as a stream of this engine runs them: thresholds resolved, the engine's input size policy."""
-        options = (options or StreamOptions()).resolve(self.tracker_defaults)
+        options = (options or StreamOptions()).resolve({**self.tracker_defaults, PRIOR_KEY: self.prior_default})
+        if options.prior_thresh and self.model.person_prior is None:
+            raise ValueError(f"prior_thresh {options.prior_thresh}: this model has no person prior (add one with "
+                             "`gsdt prior`), expected 0 or none")
         if options.input_size is None and self.auto_input_size:
             options = replace(options, input_size=AUTO_SIZE)
         if options.layer is not None and not 0 <= options.layer <= self.model.num_layers:
@@ -635,7 +668,9 @@ class Engine:
         that model's feature space, so they end here; the frame count and the id counter go on, so the tracks
         that follow get ids no earlier track had. ``options``: the stream's settings as first given (None: the
         state's, whose unset thresholds were filled in with the other model's defaults)."""
-        fresh = self.new_stream(options if options is not None else state.options)
+        if options is None:  # the other model's defaults filled in its prior threshold: this one's instead
+            options = replace(state.options, prior_thresh=None)
+        fresh = self.new_stream(options)
         fresh.tracker.continue_numbering(state.tracker)
         if fresh.options.counters == state.options.counters:  # the counts so far go on, without the old tracks
             fresh.counters = state.counters
@@ -810,8 +845,13 @@ class Engine:
         graph_nodes = self._tracklets(states, boxes_lb) if tracklets \
             else TrackletBatch.empty(self.model.channels, self.device)
         layers = sorted({self._layer_of(s) for s in states})
+        prior_thresholds = [s.options.prior_thresh or 0.0 for s in states]
+        prior = net.person_prior if any(prior_thresholds) else None
         with autocast_context(self.precision, self.device):
-            features = net.backbone(batch)  # [B, C, h, w]
+            if prior is not None:
+                features, tap16, tap32 = cast(TappedBackbone, net.backbone).forward_with_taps(batch)
+            else:
+                features = net.backbone(batch)  # [B, C, h, w]
             t2 = self._sync_time()
         # mixed: the graph, the GNN layers and the heads run in fp32 on the encoder's output (a few % of the
         # FLOPs; under bf16 they moved near-threshold scores enough to change tracks)
@@ -825,6 +865,15 @@ class Engine:
             t4 = self._sync_time()
         per_layer = {layer: _to_host(d) for layer, d in decoded.items()}
         t5 = time.perf_counter()
+        if prior is not None:  # a detection the prior does not support scores 0: below every det_thresh
+            p16, p32 = prior(tap16, tap32)  # [B, H/16, W/16], [B, H/32, W/32] fp32
+            for layer, d in decoded.items():
+                support = box_prior(p16, p32, d.boxes).cpu().numpy()  # [B, K]
+                scores = per_layer[layer][0]
+                for b, thresh in enumerate(prior_thresholds):
+                    if thresh:
+                        scores[b][support[b] < thresh] = 0.0
+        t6 = time.perf_counter()
         timings = {
             "letterbox": (t1 - t0) * 1e3,
             "backbone": (t2 - t1) * 1e3,
@@ -832,8 +881,10 @@ class Engine:
             "graph_gnn": (t3 - t2) * 1e3,
             "heads": (t4 - t3) * 1e3,  # heads and peak finding (on a GPU without stage_sync: up to the copy)
             "decode": (t5 - t4) * 1e3,  # the detections' copy to the host
-            "total": (t5 - t0) * 1e3,
+            "total": (t6 - t0) * 1e3,
         }
+        if prior is not None:
+            timings["person_prior"] = (t6 - t5) * 1e3
         return per_layer, boxes_lb, features, timings
 
     def _letterbox_batch(self, images: Sequence[np.ndarray | PreparedFrame], size: tuple[int, int] | None = None

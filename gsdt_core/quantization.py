@@ -180,7 +180,8 @@ class _Block(nn.Module):
 class QuantizableMobileNetV2(nn.Module):
     """``MobileNetV2Backbone`` on normalised input, BN folded, ReLU6 written as ReLU, FX-traceable.
 
-    ``forward(x [N, 3, H, W] normalised RGB) -> [N, C, H/4, W/4]``. ``relu6_names`` lists the ReLU modules
+    ``forward(x [N, 3, H, W] normalised RGB) -> ([N, C, H/4, W/4], the encoder's outputs at strides 16 and 32)``
+    (``MobileNetV2Backbone.forward_with_taps``'s three). ``relu6_names`` lists the ReLU modules
     that stand for a ReLU6 (their observers are capped at 6, which makes them one: see ``_qconfig_mapping``).
     """
 
@@ -216,8 +217,9 @@ class QuantizableMobileNetV2(nn.Module):
         self.smooth = nn.ModuleList(smooth)
         self.taps = tuple(_TAPS)
 
-    def forward(self, x: Tensor) -> Tensor:
-        return encoder_fpn(x, self.features, self.taps, self.lateral, self.smooth)
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        out, taps = encoder_fpn(x, self.features, self.taps, self.lateral, self.smooth)
+        return out, taps[2], taps[3]
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -437,7 +439,9 @@ class Int8MobileNetV2(nn.Module):
         """The table from a frame's bytes to this backbone's quint8 input (``QuantizedInput``)."""
         return QuantizedInput.from_float_path(self.quantize_input, self.input_scale, self.input_zero_point)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward_with_taps(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The map and the encoder's outputs at strides 16 and 32 (float32, dequantized), as
+        ``MobileNetV2Backbone.forward_with_taps``."""
         if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
             raise ValueError(f"expected [N, 3, H, W] with H, W multiples of 32, got {tuple(x.shape)}")
         if x.device.type != "cpu":
@@ -447,8 +451,12 @@ class Int8MobileNetV2(nn.Module):
             raise ValueError(f"expected a quint8 input at scale {self.input_scale}, zero point "
                              f"{self.input_zero_point}; got {x.dtype} at {x.q_scale()}, {x.q_zero_point()}")
         with _onednn_engine():  # the quantized operators dispatch on the engine set when they run
-            y = self._body[0](x) if x.is_quantized else self.quantized(_normalize(x.float(), self.mean, self.std))
-        return y.contiguous(memory_format=torch.channels_last)
+            y, tap16, tap32 = self._body[0](x) if x.is_quantized \
+                else self.quantized(_normalize(x.float(), self.mean, self.std))
+        return y.contiguous(memory_format=torch.channels_last), tap16, tap32
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.forward_with_taps(x)[0]
 
 
 class Int8BackboneByShape(nn.Module):
@@ -504,6 +512,10 @@ class Int8BackboneByShape(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return cast(Tensor, self.copy_for(tuple(x.shape))(x))
+
+    def forward_with_taps(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``Int8MobileNetV2.forward_with_taps`` of the copy for ``x``'s shape."""
+        return cast(Int8MobileNetV2, self.copy_for(tuple(x.shape))).forward_with_taps(x)
 
 
 def normalized_input(backbone: nn.Module, batch: Tensor) -> Tensor:

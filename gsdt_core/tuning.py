@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from gsdt_core.pipeline import TRACKER_KEYS, Engine, StreamOptions
+from gsdt_core.pipeline import PRIOR_KEY, TRACKER_KEYS, Engine, StreamOptions, model_prior_thresh
 
 # Per-sequence figures kept for each grid point (TrackEval names), and the distinct ids of the output.
 REPORTED = ("HOTA", "MOTA", "IDF1", "DetA", "AssA", "FP", "FN", "IDSW", "IDs")
@@ -30,7 +30,8 @@ SCORED = ("HOTA", "MOTA", "IDF1")
 def parse_grid(specs: Sequence[str]) -> dict[str, list[float]]:
     """``["det_thresh=0.1,0.2", "high_thresh=0.5"]`` -> ``{"det_thresh": [0.1, 0.2], "high_thresh": [0.5]}``.
 
-    Names are :data:`~gsdt_core.pipeline.TRACKER_KEYS`; each at most once; values are numbers.
+    Names are :data:`~gsdt_core.pipeline.TRACKER_KEYS` and ``prior_thresh`` (a model with a person prior); each
+    at most once; values are numbers.
 
     Raises:
         ValueError: a malformed item, an unknown or repeated name, a value that is not a number.
@@ -41,8 +42,9 @@ def parse_grid(specs: Sequence[str]) -> dict[str, list[float]]:
         name = name.strip()
         if not sep or not name or not values.strip():
             raise ValueError(f"--grid: expected NAME=V1,V2,... (e.g. det_thresh=0.2,0.3), got {spec!r}")
-        if name not in TRACKER_KEYS:
-            raise ValueError(f"--grid: unknown threshold {name!r}; expected one of {', '.join(TRACKER_KEYS)}")
+        if name not in (*TRACKER_KEYS, PRIOR_KEY):
+            raise ValueError(f"--grid: unknown threshold {name!r}; expected one of "
+                             f"{', '.join((*TRACKER_KEYS, PRIOR_KEY))}")
         if name in grid:
             raise ValueError(f"--grid: {name} given twice")
         parsed = []
@@ -174,7 +176,8 @@ def tune(engine: Engine, sequences: Sequence[Path], grid: dict[str, list[float]]
     names = [seq.name for seq in seqs]
     if len(set(names)) != len(names):
         raise ValueError(f"validation sequences need distinct folder names, got {names}")
-    defaults = engine.tracker_defaults
+    defaults = {**engine.tracker_defaults, PRIOR_KEY: model_prior_thresh(engine.config.extras)}
+    stored = (*TRACKER_KEYS, PRIOR_KEY) if engine.model.person_prior is not None else TRACKER_KEYS
 
     def run(values: dict[str, float]) -> PointResult:
         result = PointResult(values=dict(values))
@@ -185,7 +188,7 @@ def tune(engine: Engine, sequences: Sequence[Path], grid: dict[str, list[float]]
         except ValueError as exc:
             result.error = str(exc)
             return result
-        result.thresholds = {k: float(getattr(options, k)) for k in TRACKER_KEYS}
+        result.thresholds = {k: float(getattr(options, k)) for k in stored}
         with tempfile.TemporaryDirectory(prefix="gsdt-tune-") as tmp:
             for seq in seqs:
                 out = Path(tmp) / f"{seq.name}.txt"

@@ -11,7 +11,7 @@ from gsdt_core import __version__
 from service.memory import keep_freed_memory
 
 # Sub-command modules, each with ``add_parser(subparsers)`` and ``run(args) -> int``.
-COMMANDS = ("info", "track", "eval", "train", "tune", "serve", "stream", "bench", "quantize")
+COMMANDS = ("info", "track", "eval", "train", "tune", "serve", "stream", "bench", "quantize", "prior")
 
 
 def build_parser() -> argparse.ArgumentParser:

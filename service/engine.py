@@ -48,7 +48,8 @@ def _options_refused(options: SessionOptions, exc: ValueError) -> ApiError:
         422,
         ErrorKind.INVALID_REQUEST,
         f"the stream's options do not fit together: {exc}",
-        expected="det_thresh <= high_thresh <= new_track_thresh",
+        expected="det_thresh <= high_thresh <= new_track_thresh, and prior_thresh 0 or null on a model without a "
+        "person prior",
         received=", ".join(f"{k}={v}" for k, v in options.model_dump(exclude_defaults=True).items()
                            if k != "counters"),
     )

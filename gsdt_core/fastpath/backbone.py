@@ -110,10 +110,16 @@ class FastMobileNetV2(nn.Module):
         return out.view(n, h, w, c).permute(0, 3, 1, 2)
 
     def forward(self, x: Tensor) -> Tensor:
+        return self.forward_with_taps(x)[0]
+
+    def forward_with_taps(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The map and the encoder's outputs at strides 16 and 32, as ``MobileNetV2Backbone.forward_with_taps``
+        (in this copy's dtype)."""
         if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
             raise ValueError(f"expected [N, 3, H, W] with H, W multiples of 32, got {tuple(x.shape)}")
         x = self._normalize(x)
-        return encoder_fpn(x, self.features, self.taps, self.lateral, self.smooth)
+        out, taps = encoder_fpn(x, self.features, self.taps, self.lateral, self.smooth)
+        return out, taps[2], taps[3]
 
 
 def _fuse_sequential(seq: nn.Sequential, dtype: torch.dtype, channels_last: bool) -> nn.Sequential:

@@ -19,7 +19,7 @@ from gsdt_core.models.backbones.mobilenet import MobileNetV2Backbone
 from gsdt_core.models.gnn_layers import GraphConv
 from gsdt_core.models.gsdt import GSDT
 from gsdt_core.models.heads import HeadSet
-from gsdt_core.precision import Precision
+from gsdt_core.precision import Precision, cpu_has_fast_bf16
 
 
 def build_inference_net(model: GSDT, precision: Precision, compile: bool = False,
@@ -61,6 +61,11 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
         if left:
             raise ValueError(f"{len(left)} BatchNorm layers could not be folded: {left[:3]}")
         head_dtype = torch.float32 if mixed else dtype
+        # the person prior (its 1x1 and depthwise layers with BN folded) in bf16 where the CPU computes bf16 at
+        # twice fp32's rate, else fp32: ~0.6 GFLOP at 768x576, 3.2 ms of a 21.7 ms int8 step in fp32
+        prior_dtype = torch.bfloat16 if device.type == "cpu" and cpu_has_fast_bf16() else torch.float32
+        prior = None if model.person_prior is None \
+            else rewrite(copy.deepcopy(model.person_prior), prior_dtype, channels_last, False)
         heads = nn.ModuleList(FusedHeadSet(cast(HeadSet, h), head_dtype, channels_last) for h in model.heads)
         gnn, config = model.gnn, model.config
         fp32_gnn = dtype == torch.float32 or mixed
@@ -68,8 +73,8 @@ def build_inference_net(model: GSDT, precision: Precision, compile: bool = False
             if config.gnn_residual:
                 gnn = nn.ModuleList(ResidualGraphConv(cast(GraphConv, layer)) for layer in gnn)  # checked above
                 config = config.replace(gnn_residual=False)  # the residual is inside the layers now
-            return CollapsedGNN(backbone, gnn, heads, config).to(device).eval()
-        return GSDT(backbone, gnn, heads, config).to(device).eval()
+            return CollapsedGNN(backbone, gnn, heads, config, prior).to(device).eval()
+        return GSDT(backbone, gnn, heads, config, prior).to(device).eval()
 
 
 def letterbox_area(frame: np.ndarray | PreparedFrame, out: np.ndarray,

@@ -164,8 +164,9 @@ class CollapsedGNN(GSDT):
     window_weight: Tensor
     window_bias: Tensor
 
-    def __init__(self, backbone: nn.Module, gnn: nn.ModuleList, heads: nn.ModuleList, config: ModelConfig) -> None:
-        super().__init__(backbone, gnn, heads, config)
+    def __init__(self, backbone: nn.Module, gnn: nn.ModuleList, heads: nn.ModuleList, config: ModelConfig,
+                 person_prior: nn.Module | None = None) -> None:
+        super().__init__(backbone, gnn, heads, config, person_prior)
         if config.gnn_residual or not len(gnn) \
                 or not all(isinstance(layer, (GraphConv, ResidualGraphConv)) for layer in gnn):
             raise ValueError("CollapsedGNN needs GraphConv layers (a residual folded in: ResidualGraphConv)")

@@ -8,6 +8,7 @@ from gsdt_core.config import BackboneType, ModelConfig, NeckType
 from gsdt_core.models.gnn_layers import build_gnn_layer
 from gsdt_core.models.gsdt import GSDT
 from gsdt_core.models.heads import HeadSet
+from gsdt_core.models.person_prior import PersonPrior
 
 
 def build_backbone(config: ModelConfig) -> nn.Module:
@@ -40,4 +41,4 @@ def build_model(config: ModelConfig) -> GSDT:
     heads = nn.ModuleList(
         HeadSet(c, config.head_conv, config.emb_dim, config.head_kernel) for _ in range(config.num_gnn_layers + 1)
     )
-    return GSDT(backbone, gnn, heads, config)
+    return GSDT(backbone, gnn, heads, config, person_prior=PersonPrior() if config.person_prior else None)

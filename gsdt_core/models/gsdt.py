@@ -70,16 +70,23 @@ class GSDT(nn.Module):
         gnn: the L layers, each ``(x [N, C], src [E], dst [E]) -> [N, C]``.
         heads: L + 1 head sets, ``heads[l]`` reads the node features after layer l (``heads[0]``: the backbone map).
         config: the configuration these parts were built from (window, RoIAlign, residual, sizes).
+        person_prior: ``PersonPrior`` on the backbone's strides 16 and 32 (``config.person_prior``), or None;
+            read at inference (``Engine``), not by ``forward`` nor by training.
     """
 
-    def __init__(self, backbone: nn.Module, gnn: nn.ModuleList, heads: nn.ModuleList, config: ModelConfig) -> None:
+    def __init__(self, backbone: nn.Module, gnn: nn.ModuleList, heads: nn.ModuleList, config: ModelConfig,
+                 person_prior: nn.Module | None = None) -> None:
         super().__init__()
         if len(heads) != len(gnn) + 1:
             raise ValueError(f"need one head set per GNN layer plus one: {len(gnn)} layers, {len(heads)} head sets")
+        if (person_prior is not None) != config.person_prior:
+            raise ValueError(f"config.person_prior is {config.person_prior} but a person prior was "
+                             f"{'given' if person_prior is not None else 'not given'}")
         self.backbone = backbone
         self.gnn = gnn
         self.heads = heads
         self.config = config
+        self.person_prior = person_prior
 
     @property
     def num_layers(self) -> int:

@@ -24,8 +24,9 @@ so the model and its checkpoints stay as they are. Two differences remain, both 
 pads stride-2 convolutions on the bottom/right only (torch pads all sides), and the stem's zero padding is zero
 in the normalised input here rather than in the source's.
 
-``person_score_maps`` rebuilds the source's first two SSD class predictors on top of the imported encoder, to check
-that the imported network responds like the detector it came from.
+``load_person_prior`` copies the source's first two SSD class predictors (and the layers in front of them) into
+``PersonPrior``; ``person_score_maps`` runs them on a backbone's taps, to check that the imported network responds
+like the detector it came from, and what a model's prior says of a frame.
 """
 
 from __future__ import annotations
@@ -37,10 +38,10 @@ from typing import cast
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gsdt_core.models.backbones.mobilenet import InvertedResidual, MobileNetV2Backbone
+from gsdt_core.models.person_prior import PRIOR_TAPS, ClassPredictor, PersonPrior
 from gsdt_core.training.tf_graphdef import FrozenGraph
 from gsdt_core.weights import installed_package_file
 
@@ -203,55 +204,115 @@ def _load_bn(bn: nn.BatchNorm2d, graph: FrozenGraph, scope: str) -> None:
             getattr(bn, ours).copy_(_to_torch(graph.constant(f"{scope}/BatchNorm/{theirs}"), "vector"))
 
 
-class _SSDClassPredictor(nn.Module):
-    """SSDLite class predictor: 3x3 depthwise -> BN -> ReLU6 -> 1x1 conv (+bias) to ``anchors * 2`` logits."""
+def _load_conv_bn(seq: nn.Sequential, graph: FrozenGraph, conv: str, bn_scope: str, layout: str) -> None:
+    """``seq`` = (Conv2d, BatchNorm2d, ReLU6) from the source's ``conv`` kernel and ``bn_scope``'s BatchNorm."""
+    conv_module, bn = cast(nn.Conv2d, seq[0]), cast(nn.BatchNorm2d, seq[1])
+    with torch.no_grad():
+        conv_module.weight.copy_(_to_torch(graph.constant(conv), layout))
+    bn.eps = _bn_eps(graph, bn_scope)
+    _load_bn(bn, graph, bn_scope)
 
-    def __init__(self, graph: FrozenGraph, scope: str, channels: int) -> None:
-        super().__init__()
-        self.dw = nn.Conv2d(channels, channels, 3, 1, 1, groups=channels, bias=False)
-        self.bn = nn.BatchNorm2d(channels, eps=_bn_eps(graph, f"{scope}_depthwise"))
-        weight = _to_torch(graph.constant(f"{scope}/weights"), "hwio")
-        self.pw = nn.Conv2d(channels, weight.shape[0], 1)
-        with torch.no_grad():
-            self.dw.weight.copy_(_to_torch(graph.constant(f"{scope}_depthwise/depthwise_weights"), "depthwise"))
-            self.pw.weight.copy_(weight)
-            cast(Tensor, self.pw.bias).copy_(_to_torch(graph.constant(f"{scope}/biases"), "vector"))
-        _load_bn(self.bn, graph, f"{scope}_depthwise")
 
-    def forward(self, x: Tensor) -> Tensor:
-        """``[N, C, H, W]`` -> person probability ``[N, anchors, H, W]`` (sigmoid of the person logit)."""
-        logits = self.pw(F.relu6(self.bn(self.dw(x))))  # [N, anchors * 2, H, W], (background, person) per anchor
-        n, _, h, w = logits.shape
-        return torch.sigmoid(logits.view(n, -1, 2, h, w)[:, :, 1])
+def _load_predictor(predictor: ClassPredictor, graph: FrozenGraph, scope: str) -> None:
+    _load_conv_bn(predictor.depthwise, graph, f"{scope}_depthwise/depthwise_weights", f"{scope}_depthwise",
+                  "depthwise")
+    with torch.no_grad():
+        predictor.logits.weight.copy_(_to_torch(graph.constant(f"{scope}/weights"), "hwio"))
+        cast(Tensor, predictor.logits.bias).copy_(_to_torch(graph.constant(f"{scope}/biases"), "vector"))
+
+
+def load_person_prior(prior: PersonPrior, path: Path | None = None) -> dict[str, str | int]:
+    """Fill ``prior`` with the source detector's person classifier: ``expanded_conv_13``'s expansion and
+    ``BoxPredictor_0/ClassPredictor`` (stride 16), ``Conv_1`` and ``BoxPredictor_1/ClassPredictor`` (stride 32).
+
+    Returns:
+        Provenance (file, SHA-256, package), as ``ImportReport.provenance``.
+
+    Raises:
+        FileNotFoundError: no graph file. GraphDefError: not a GraphDef. KeyError / RuntimeError: a source
+        tensor missing or of another shape.
+    """
+    src = Path(path) if path is not None else default_graph_path()
+    if not src.is_file():
+        raise FileNotFoundError(f"SSDLite person detector: expected a frozen graph at {src}, found no file")
+    data = src.read_bytes()
+    graph = FrozenGraph.parse(data, str(src))
+    _load_conv_bn(prior.expand16, graph, f"{SCOPE}/expanded_conv_13/expand/weights",
+                  f"{SCOPE}/expanded_conv_13/expand", "hwio")
+    _load_predictor(prior.predict16, graph, "BoxPredictor_0/ClassPredictor")
+    _load_conv_bn(prior.conv32, graph, f"{SCOPE}/Conv_1/weights", f"{SCOPE}/Conv_1", "hwio")
+    _load_predictor(prior.predict32, graph, "BoxPredictor_1/ClassPredictor")
+    prior.eval()
+    return {"file": src.name, "sha256": hashlib.sha256(data).hexdigest(), "package": DISTRIBUTION,
+            "tensors": len(prior.state_dict())}
 
 
 @torch.no_grad()
-def person_score_maps(backbone: MobileNetV2Backbone, graph: FrozenGraph, image: Tensor) -> tuple[Tensor, Tensor]:
-    """The source detector's person scores, computed from the imported encoder plus the source's predictors.
+def person_score_maps(backbone: MobileNetV2Backbone, prior: PersonPrior, image: Tensor) -> tuple[Tensor, Tensor]:
+    """The source detector's person scores of ``image``: ``prior`` (``load_person_prior``) on ``backbone``'s taps.
 
     Args:
-        backbone: a backbone after ``load_ssdlite_encoder`` (eval mode is set here).
-        graph: the same frozen graph (its ``Conv_1`` layer and ``BoxPredictor_0/1`` class predictors are used).
+        backbone: a backbone after ``load_ssdlite_encoder`` (eval mode is set here), or a trained one.
+        prior: a ``PersonPrior`` after ``load_person_prior``.
         image: ``[1, 3, H, W]`` RGB in [0, 1], H and W multiples of 32 (the source ran at 300x300).
 
     Returns:
         ``(stride16, stride32)``: ``[H/16, W/16]`` and ``[H/32, W/32]`` maps, each the best anchor's person
-        probability per cell (predictor 0 on block 14's expansion output, predictor 1 on ``Conv_1``).
+        probability per cell.
     """
     backbone.eval()
-    x = (image - backbone.mean) / backbone.std
-    blocks = list(backbone.features)
-    for block in blocks[:14]:
-        x = block(x)
-    expand = cast(InvertedResidual, blocks[14]).conv[:3]  # 1x1 expand -> BN -> ReLU6 of TF's expanded_conv_13
-    expansion = expand(x)  # [1, 576, H/16, W/16]: its expansion_output, where BoxPredictor_0 reads
-    for block in blocks[14:]:
-        x = block(x)
-    conv1 = nn.Conv2d(320, 1280, 1, bias=False)
-    bn1 = nn.BatchNorm2d(1280, eps=_bn_eps(graph, f"{SCOPE}/Conv_1"))
-    conv1.weight.copy_(_to_torch(graph.constant(f"{SCOPE}/Conv_1/weights"), "hwio"))
-    _load_bn(bn1, graph, f"{SCOPE}/Conv_1")
-    layer19 = F.relu6(bn1.eval()(conv1(x)))  # [1, 1280, H/32, W/32]
-    p0 = _SSDClassPredictor(graph, "BoxPredictor_0/ClassPredictor", 576).eval()(expansion)
-    p1 = _SSDClassPredictor(graph, "BoxPredictor_1/ClassPredictor", 1280).eval()(layer19)
-    return p0[0].amax(dim=0), p1[0].amax(dim=0)
+    _, tap16, tap32 = backbone.forward_with_taps(image)
+    p16, p32 = prior(tap16, tap32)
+    return p16[0], p32[0]
+
+
+def add_person_prior(src: Path, dst: Path, prior_thresh: float, path: Path | None = None) -> dict[str, str | int]:
+    """Copy checkpoint ``src`` (a light model, MobileNetV2) to ``dst`` with the source detector's person prior
+    (``load_person_prior``; its stride-16 expansion this model's own block 14's, which the source's predictor read
+    inside the encoder): ``config.person_prior`` set, the prior's tensors added to the weights, its
+    threshold stored as the streams' default (``extras["tracker"]["prior_thresh"]``; 0: carried, off by default)
+    and its provenance as ``extras["person_prior"]``. Every other tensor and key stays as it is, so the int8
+    calibration made for ``src``'s backbone fits ``dst``'s too.
+
+    Returns:
+        The provenance recorded.
+
+    Raises:
+        FileNotFoundError: no ``src`` or no graph file. ValueError: ``dst`` is ``src``, a threshold outside
+        [0, 1], a checkpoint of another backbone or one that has a prior already. CheckpointError: not a checkpoint.
+    """
+    from gsdt_core.models.checkpoint import load_checkpoint, read_torch_file, save_checkpoint
+    from gsdt_core.models.factory import build_model
+
+    src, dst = Path(src), Path(dst)
+    if not src.is_file():
+        raise FileNotFoundError(f"checkpoint {src} does not exist")
+    if dst.exists() and dst.resolve() == src.resolve():
+        raise ValueError(f"the checkpoint with a prior must be a new file, not the input {src}")
+    if not 0.0 <= prior_thresh <= 1.0:
+        raise ValueError(f"prior threshold must be in [0, 1], got {prior_thresh}")
+    model, _ = load_checkpoint(src)
+    if model.config.person_prior:
+        raise ValueError(f"{src} has a person prior already")
+    extras = dict(model.config.extras)
+    tracker = dict(extras.get("tracker") or {})
+    tracker["prior_thresh"] = float(prior_thresh)
+    extras["tracker"] = tracker
+    out = build_model(model.config.replace(person_prior=True, extras={}))  # extras set below, as they were
+    out.config = model.config.replace(person_prior=True, extras=extras)
+    missing = out.load_state_dict(model.state_dict(), strict=False)
+    if missing.unexpected_keys or any(not k.startswith("person_prior.") for k in missing.missing_keys):
+        raise ValueError(f"{src}: its weights do not fit the same model with a prior: {missing}")
+    prior = cast(PersonPrior, out.person_prior)
+    provenance = load_person_prior(prior, path)
+    # The stride-16 predictor read the expansion inside the encoder's block 14 (TF's expanded_conv_13): this
+    # model's own, trained with the encoder, as the taps it reads are (on MOT17's cameras with a model trained on
+    # TUD-Stadtmitte only, 1 HOTA better than the source's copy of it).
+    expand = cast(InvertedResidual, cast(MobileNetV2Backbone, out.backbone).features[PRIOR_TAPS[0] + 1]).conv[:3]
+    prior.expand16.load_state_dict(expand.state_dict())
+    out.config.extras["person_prior"] = dict(provenance)
+    blob = read_torch_file(src)
+    kept = {k: v for k, v in blob.items() if k not in ("format", "config", "state_dict")} \
+        if isinstance(blob, dict) else {}
+    save_checkpoint(out, dst, kept)
+    return provenance

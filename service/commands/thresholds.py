@@ -28,6 +28,9 @@ THRESHOLD_FLAGS: dict[str, tuple[str, float, float, str]] = {
     "part-similarity": ("part_similarity", -1.0, 1.0,
                         "part-box suppression: least cosine similarity of the two embeddings, -1: any (default: "
                         "the model's; else -1)"),
+    "prior-thresh": ("prior_thresh", 0.0, 1.0,
+                     "person prior: drop a detection the model's person prior (the SSDLite source detector's "
+                     "person score at its centre) puts below this; 0: off (default: the model's; else off)"),
 }
 
 

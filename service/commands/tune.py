@@ -25,7 +25,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--grid", nargs="+", required=True, metavar="NAME=V1,V2",
                    help="values to try, e.g. det_thresh=0.1,0.2,0.3 high_thresh=0.4,0.5 part_height_ratio=0,0.6 "
                    "(names: det_thresh, high_thresh, new_track_thresh, part_height_ratio, part_containment, "
-                   "part_similarity)")
+                   "part_similarity, prior_thresh)")
     p.add_argument("-o", "--output", type=Path, default=None,
                    help="the tuned checkpoint to write (a new file; the input is never changed)")
     p.add_argument("--json", type=Path, default=None, help="also write the whole report as JSON here")

@@ -25,7 +25,8 @@ def test_the_model_this_replica_runs(server: LiveServer, engine: Engine) -> None
         assert body["config"] == "service-test" and body["backbone"] == "mobilenetv2"
         assert body["gnn_layers"] == 1 and body["emb_dim"] == 32 and body["input_size"] == [256, 192]
         assert body["precision"] == engine.precision_mode and body["device"] == "cpu"
-        assert body["tracker_defaults"] == {k: float(v) for k, v in engine.tracker_defaults.items()}
+        assert body["tracker_defaults"] == {**{k: float(v) for k, v in engine.tracker_defaults.items()},
+                                            "prior_thresh": engine.prior_default}
         assert set(body["tracker_defaults"]) >= {"det_thresh", "high_thresh", "new_track_thresh"}
         packed = http.get("/v1/model", headers={"Accept": "application/msgpack"})
         assert packed.headers["content-type"].startswith("application/msgpack")

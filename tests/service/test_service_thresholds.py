@@ -62,6 +62,8 @@ def test_bad_thresholds_are_refused_with_a_clear_422(server: LiveServer) -> None
         "body.part_containment: Input should be greater than 0": {"part_containment": 0},
         "body.part_similarity: Input should be greater than or equal to -1": {"part_similarity": -2},
         "body.high_thresh: Input should be a valid number": {"high_thresh": "high"},
+        "body.prior_thresh: Input should be less than or equal to 1": {"prior_thresh": 1.5},
+        "prior_thresh 0.3: this model has no person prior": {"prior_thresh": 0.3},
         "det_thresh (0.5) is above high_thresh (0.3): expected det_thresh <= high_thresh <= new_track_thresh":
             {"det_thresh": 0.5, "high_thresh": 0.3},
         "high_thresh (0.6) is above new_track_thresh (0.5)": {"high_thresh": 0.6, "new_track_thresh": 0.5},

@@ -26,3 +26,11 @@ class Backbone(Protocol):
 def is_backbone(module: nn.Module) -> bool:
     """True when ``module`` declares the backbone interface (an ``out_channels`` attribute)."""
     return isinstance(getattr(module, "out_channels", None), int)
+
+
+class TappedBackbone(Backbone, Protocol):
+    """A backbone that also hands back its encoder's outputs at strides 16 and 32 (the MobileNetV2 backbone and
+    its fused and int8 copies), which ``PersonPrior`` reads: ``forward_with_taps(x) -> (map [N, C, H/4, W/4],
+    [N, 96, H/16, W/16], [N, 320, H/32, W/32])``."""
+
+    def forward_with_taps(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]: ...

@@ -108,8 +108,9 @@ class _SeparableBlock(nn.Module):
 
 
 def encoder_fpn(x: Tensor, features: nn.Sequential, taps: Sequence[int], lateral: nn.ModuleList,
-                smooth: nn.ModuleList) -> Tensor:
-    """The encoder blocks, then the top-down FPN: ``[N, 3, H, W]`` normalised input -> ``[N, C, H/4, W/4]``.
+                smooth: nn.ModuleList) -> tuple[Tensor, list[Tensor]]:
+    """The encoder blocks, then the top-down FPN: ``[N, 3, H, W]`` normalised input -> ``[N, C, H/4, W/4]``,
+    and the tapped blocks' outputs (strides 4, 8, 16, 32).
 
     ``taps`` are the indices of the blocks whose outputs feed ``lateral`` (strides 4, 8, 16, 32); each level is
     the lateral projection plus the bilinearly upsampled coarser level, through its ``smooth`` block. Shared by
@@ -125,7 +126,7 @@ def encoder_fpn(x: Tensor, features: nn.Sequential, taps: Sequence[int], lateral
         lat = lateral[level](outs[level])
         up = F.interpolate(out, size=lat.shape[-2:], mode="bilinear", align_corners=False)
         out = smooth[level](lat + up)
-    return out
+    return out, outs
 
 
 def default_imagenet_weights_path() -> Path:
@@ -192,6 +193,11 @@ class MobileNetV2Backbone(nn.Module):
         Returns:
             ``[N, out_channels, H/4, W/4]`` feature map.
         """
+        return self.forward_with_taps(x)[0]
+
+    def forward_with_taps(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``forward``'s map and the encoder's outputs at strides 16 and 32 (``[N, 96, H/16, W/16]``, ``[N, 320,
+        H/32, W/32]``: what ``PersonPrior`` reads)."""
         if x.dim() != 4 or x.shape[1] != 3:
             raise ValueError(f"MobileNetV2Backbone expects [N, 3, H, W], got {tuple(x.shape)}")
         if x.shape[2] % 32 or x.shape[3] % 32:
@@ -199,20 +205,8 @@ class MobileNetV2Backbone(nn.Module):
         # Channels-last activations take oneDNN's fast depthwise/pointwise paths on CPU (about 1.4x in fp32,
         # 2.5x under bf16 autocast at 768x576); the output is handed back in the usual contiguous layout.
         x = ((x - self.mean.to(x.dtype)) / self.std.to(x.dtype)).contiguous(memory_format=torch.channels_last)
-        taps: list[Tensor] = []
-        tap_iter = iter(_TAPS)
-        next_tap = next(tap_iter)
-        for i, block in enumerate(self.features):
-            x = block(x)
-            if i == next_tap:
-                taps.append(x)
-                next_tap = next(tap_iter, -1)
-        out = self.lateral[-1](taps[-1])
-        for level in range(len(taps) - 2, -1, -1):
-            lat = self.lateral[level](taps[level])
-            up = F.interpolate(out, size=lat.shape[-2:], mode="bilinear", align_corners=False)
-            out = self.smooth[level](lat + up)
-        return out.contiguous()
+        out, taps = encoder_fpn(x, self.features, _TAPS, self.lateral, self.smooth)
+        return out.contiguous(), taps[2], taps[3]
 
     def load_imagenet_weights(self, path: Path | None = None) -> list[str]:
         """Load ImageNet MobileNetV2 weights into ``features`` (the neck keeps its initialisation).
