@@ -49,7 +49,8 @@ def test_tune_picks_the_best_point_and_writes_it_into_a_copy(clip: Path, tmp_pat
         assert p["score"] == pytest.approx((m["HOTA"] + m["MOTA"] + m["IDF1"]) / 3)
     # the point's figures are those of a stream run with its thresholds, tracked and scored again here
     engine = Engine.load(out, precision="fp32")
-    assert engine.tracker_defaults == best["thresholds"]
+    # the bundled model has a person prior: its threshold is tuned and stored with the tracker's
+    assert {**engine.tracker_defaults, "prior_thresh": engine.prior_default} == best["thresholds"]
     with open_source(clip) as source:
         summary = track_source(engine, source, tmp_path / "again.txt", StreamOptions(fps=source.fps or 25.0),
                                progress=False)
