@@ -814,7 +814,8 @@ class Engine:
                            dict[str, float]]:
         """The network part of a step: letterbox, backbone, graph + GNN with the states' cached tracklets
         (``tracklets`` False: none, as on a stream's first frame), heads and peaks of every layer the states
-        read; every frame is letterboxed to ``size`` (width, height; None: the engine's).
+        read; every frame is letterboxed to ``size`` (width, height; None: the engine's). A state with a
+        ``prior_thresh`` gets the score 0 for each peak whose person prior (``box_prior``) is below it.
 
         Returns:
             layer -> (scores ``[B, K]``, boxes ``[B, K, 4]`` network-input pixels, embeddings ``[B, K, D]``) on

@@ -298,19 +298,18 @@ def add_person_prior(src: Path, dst: Path, prior_thresh: float, path: Path | Non
     tracker = dict(extras.get("tracker") or {})
     tracker["prior_thresh"] = float(prior_thresh)
     extras["tracker"] = tracker
-    out = build_model(model.config.replace(person_prior=True, extras={}))  # extras set below, as they were
-    out.config = model.config.replace(person_prior=True, extras=extras)
+    out = build_model(model.config.replace(person_prior=True, extras=extras))
     missing = out.load_state_dict(model.state_dict(), strict=False)
     if missing.unexpected_keys or any(not k.startswith("person_prior.") for k in missing.missing_keys):
         raise ValueError(f"{src}: its weights do not fit the same model with a prior: {missing}")
     prior = cast(PersonPrior, out.person_prior)
     provenance = load_person_prior(prior, path)
     # The stride-16 predictor read the expansion inside the encoder's block 14 (TF's expanded_conv_13): this
-    # model's own, trained with the encoder, as the taps it reads are (on MOT17's cameras with a model trained on
-    # TUD-Stadtmitte only, 1 HOTA better than the source's copy of it).
+    # model's own, trained with the encoder as the taps it reads are (on MOT17's cameras, models trained on
+    # TUD-Stadtmitte only, prior 0.3: as good as the source's copy or a little better, +0.0-0.1 HOTA, +0.1-0.5 MOTA).
     expand = cast(InvertedResidual, cast(MobileNetV2Backbone, out.backbone).features[PRIOR_TAPS[0] + 1]).conv[:3]
     prior.expand16.load_state_dict(expand.state_dict())
-    out.config.extras["person_prior"] = dict(provenance)
+    out.config = out.config.replace(extras={**extras, "person_prior": dict(provenance)})
     blob = read_torch_file(src)
     kept = {k: v for k, v in blob.items() if k not in ("format", "config", "state_dict")} \
         if isinstance(blob, dict) else {}

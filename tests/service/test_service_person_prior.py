@@ -4,11 +4,10 @@ model's when set to null."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import httpx
 import pytest
-from conftest import ServerFactory
 
 from gsdt_core.pipeline import Engine
 
@@ -21,7 +20,7 @@ def bundled() -> Engine:
 
 
 @pytest.fixture
-def server(make_server: ServerFactory, bundled: Engine) -> Iterator[LiveServer]:
+def server(make_server: Callable[..., LiveServer], bundled: Engine) -> Iterator[LiveServer]:
     yield make_server(bundled)
 
 
