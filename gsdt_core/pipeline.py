@@ -612,6 +612,11 @@ class Engine:
         return model_prior_thresh(self.config.extras)
 
     @property
+    def stream_defaults(self) -> dict[str, float]:
+        """What a stream gets for the thresholds it does not set: :attr:`tracker_defaults` and ``prior_thresh``."""
+        return {**self.tracker_defaults, PRIOR_KEY: self.prior_default}
+
+    @property
     def max_person_height(self) -> float:
         """The tallest median person height (network-input pixels) the model was trained on: its checkpoint's
         ``extras.person_height`` upper bound, else the training recipe's default."""
@@ -620,7 +625,7 @@ class Engine:
 
     def _resolved(self, options: StreamOptions | None) -> StreamOptions:
         """``options`` as a stream of this engine runs them: thresholds resolved, the engine's input size policy."""
-        options = (options or StreamOptions()).resolve({**self.tracker_defaults, PRIOR_KEY: self.prior_default})
+        options = (options or StreamOptions()).resolve(self.stream_defaults)
         if options.prior_thresh and self.model.person_prior is None:
             raise ValueError(f"prior_thresh {options.prior_thresh}: this model has no person prior (add one with "
                              "`gsdt prior`), expected 0 or none")

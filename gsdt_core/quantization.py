@@ -218,8 +218,7 @@ class QuantizableMobileNetV2(nn.Module):
         self.taps = tuple(_TAPS)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        out, taps = encoder_fpn(x, self.features, self.taps, self.lateral, self.smooth)
-        return out, taps[2], taps[3]
+        return encoder_fpn(x, self.features, self.taps, self.lateral, self.smooth)
 
 
 # ----------------------------------------------------------------------------------------------------------

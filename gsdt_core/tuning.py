@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from gsdt_core.pipeline import PRIOR_KEY, TRACKER_KEYS, Engine, StreamOptions, model_prior_thresh
+from gsdt_core.pipeline import PRIOR_KEY, TRACKER_KEYS, Engine, StreamOptions
 
 # Per-sequence figures kept for each grid point (TrackEval names), and the distinct ids of the output.
 REPORTED = ("HOTA", "MOTA", "IDF1", "DetA", "AssA", "FP", "FN", "IDSW", "IDs")
@@ -176,7 +176,7 @@ def tune(engine: Engine, sequences: Sequence[Path], grid: dict[str, list[float]]
     names = [seq.name for seq in seqs]
     if len(set(names)) != len(names):
         raise ValueError(f"validation sequences need distinct folder names, got {names}")
-    defaults = {**engine.tracker_defaults, PRIOR_KEY: model_prior_thresh(engine.config.extras)}
+    defaults = engine.stream_defaults
     stored = (*TRACKER_KEYS, PRIOR_KEY) if engine.model.person_prior is not None else TRACKER_KEYS
 
     def run(values: dict[str, float]) -> PointResult:

@@ -59,9 +59,7 @@ def model_info(engine: Engine) -> ModelInfo:
     summary = model_summary(engine)
     summary.pop("input_size", None)  # "WxH" for the log; (width, height) here
     config = getattr(engine, "config", None)
-    defaults = dict(getattr(engine, "tracker_defaults", {}))
-    if hasattr(engine, "prior_default"):
-        defaults["prior_thresh"] = engine.prior_default
+    defaults = getattr(engine, "stream_defaults", {})
     return ModelInfo(
         fingerprint=getattr(engine, "model_fingerprint", None),
         input_size=(int(config.input_width), int(config.input_height)) if config is not None else None,

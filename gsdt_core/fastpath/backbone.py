@@ -118,8 +118,7 @@ class FastMobileNetV2(nn.Module):
         if x.dim() != 4 or x.shape[1] != 3 or x.shape[2] % 32 or x.shape[3] % 32:
             raise ValueError(f"expected [N, 3, H, W] with H, W multiples of 32, got {tuple(x.shape)}")
         x = self._normalize(x)
-        out, taps = encoder_fpn(x, self.features, self.taps, self.lateral, self.smooth)
-        return out, taps[2], taps[3]
+        return encoder_fpn(x, self.features, self.taps, self.lateral, self.smooth)
 
 
 def _fuse_sequential(seq: nn.Sequential, dtype: torch.dtype, channels_last: bool) -> nn.Sequential:

@@ -24,9 +24,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-# Index in MobileNetV2Backbone.features of the blocks whose outputs the prior reads, their channels and strides.
-PRIOR_TAPS: tuple[int, int] = (13, 17)
-PRIOR_TAP_CHANNELS: tuple[int, int] = (96, 320)
+from gsdt_core.models.backbones.mobilenet import _TAP_CHANNELS, _TAPS
+
+# Index in MobileNetV2Backbone.features of the blocks whose outputs the prior reads (the FPN's last two taps),
+# their channels and strides.
+PRIOR_TAPS: tuple[int, ...] = _TAPS[-2:]
+PRIOR_TAP_CHANNELS: tuple[int, ...] = _TAP_CHANNELS[-2:]
 PRIOR_STRIDES: tuple[int, int] = (16, 32)
 ANCHORS: tuple[int, int] = (3, 6)  # the source's anchors per cell at its first and second predictor
 

@@ -108,9 +108,9 @@ class _SeparableBlock(nn.Module):
 
 
 def encoder_fpn(x: Tensor, features: nn.Sequential, taps: Sequence[int], lateral: nn.ModuleList,
-                smooth: nn.ModuleList) -> tuple[Tensor, list[Tensor]]:
+                smooth: nn.ModuleList) -> tuple[Tensor, Tensor, Tensor]:
     """The encoder blocks, then the top-down FPN: ``[N, 3, H, W]`` normalised input -> ``[N, C, H/4, W/4]``,
-    and the tapped blocks' outputs (strides 4, 8, 16, 32).
+    and the last two tapped blocks' outputs (strides 16 and 32: what ``PersonPrior`` reads).
 
     ``taps`` are the indices of the blocks whose outputs feed ``lateral`` (strides 4, 8, 16, 32); each level is
     the lateral projection plus the bilinearly upsampled coarser level, through its ``smooth`` block. Shared by
@@ -126,7 +126,7 @@ def encoder_fpn(x: Tensor, features: nn.Sequential, taps: Sequence[int], lateral
         lat = lateral[level](outs[level])
         up = F.interpolate(out, size=lat.shape[-2:], mode="bilinear", align_corners=False)
         out = smooth[level](lat + up)
-    return out, outs
+    return out, outs[-2], outs[-1]
 
 
 def default_imagenet_weights_path() -> Path:
@@ -205,8 +205,8 @@ class MobileNetV2Backbone(nn.Module):
         # Channels-last activations take oneDNN's fast depthwise/pointwise paths on CPU (about 1.4x in fp32,
         # 2.5x under bf16 autocast at 768x576); the output is handed back in the usual contiguous layout.
         x = ((x - self.mean.to(x.dtype)) / self.std.to(x.dtype)).contiguous(memory_format=torch.channels_last)
-        out, taps = encoder_fpn(x, self.features, _TAPS, self.lateral, self.smooth)
-        return out.contiguous(), taps[2], taps[3]
+        out, tap16, tap32 = encoder_fpn(x, self.features, _TAPS, self.lateral, self.smooth)
+        return out.contiguous(), tap16, tap32
 
     def load_imagenet_weights(self, path: Path | None = None) -> list[str]:
         """Load ImageNet MobileNetV2 weights into ``features`` (the neck keeps its initialisation).
