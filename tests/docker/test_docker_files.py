@@ -17,6 +17,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from packaging.requirements import Requirement
 
 from service.settings import Settings
 
@@ -88,9 +89,11 @@ def test_every_install_takes_the_lock_without_resolving():
 def test_lock_agrees_with_pyproject_pins():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     lock = _pins((DOCKER / "requirements.txt").read_text().splitlines())
-    for dep in project["dependencies"]:
-        name, version = dep.split("==")
-        name = re.sub(r"[-_.]+", "-", name).lower()
+    for dep in project["dependencies"]:  # exact pins, some with an environment marker (uvloop: not on Windows)
+        req = Requirement(dep)
+        (pin,) = req.specifier
+        assert pin.operator == "==", f"{dep}: expected an exact pin"
+        name, version = re.sub(r"[-_.]+", "-", req.name).lower(), pin.version
         assert name in lock, f"{name} (pyproject) is missing from docker/requirements.txt"
         assert lock[name].split("+")[0] == version, f"{name}: pyproject {version}, image {lock[name]}"
     assert lock["torch"].endswith("+cpu"), "the CPU image must take torch's CPU build"
