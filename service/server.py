@@ -17,21 +17,12 @@ def uvicorn_config(app: FastAPI, settings: Settings, **overrides: object) -> uvi
 
     No permessage-deflate on WebSockets: frames are JPEG/PNG (compressed already) and results are a few hundred
     bytes, so deflating them only costs CPU -- measured on 2 cores, one stream of 95 KB JPEG frames: 8.0-9.4 ms a
-    round trip beyond the step with it, 1.9-2.6 ms without (REST: 6.5-7.7).
-
-    HTTP/1.1 through httptools (the C parser; uvicorn's default pure-Python h11 is the fallback it takes when
-    httptools is not installed): one stream over REST, two bench servers up at once with the loads alternating,
-    1.03-1.09x the frames/s of h11 + asyncio, measured with uvloop's loop beside it (paired medians of 8-12 rounds;
-    the WebSocket 1.01x). The loop is asyncio's, named so that an environment with uvloop installed runs what was
-    tested: with uvloop a replica once did not exit after SIGTERM in the failover tests (a drain timing out with a
-    stream busy), which never happened on asyncio's loop; its own share of the gain was not told apart."""
+    round trip beyond the step with it, 1.9-2.6 ms without (REST: 6.5-7.7)."""
     log_level = str(overrides.get("log_level", settings.log_level))
     options: dict[str, Any] = {  # uvicorn.Config's keyword arguments
         "host": settings.host,
         "port": settings.port,
         "workers": 1,
-        "http": "httptools",
-        "loop": "asyncio",
         "log_level": settings.log_level,
         "ws_max_size": settings.max_message_bytes * 2,
         "ws_ping_interval": 20.0,

@@ -89,7 +89,7 @@ def test_every_install_takes_the_lock_without_resolving():
 def test_lock_agrees_with_pyproject_pins():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     lock = _pins((DOCKER / "requirements.txt").read_text().splitlines())
-    for dep in project["dependencies"]:  # exact pins, some with an environment marker (uvloop: not on Windows)
+    for dep in project["dependencies"]:  # exact pins (a pin may carry an environment marker)
         req = Requirement(dep)
         (pin,) = req.specifier
         assert pin.operator == "==", f"{dep}: expected an exact pin"
