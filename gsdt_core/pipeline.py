@@ -60,6 +60,8 @@ TRACKER_KEYS: tuple[str, ...] = ("det_thresh", "high_thresh", "new_track_thresh"
 _THRESHOLD_ORDER = ("det_thresh", "high_thresh", "new_track_thresh")
 # The person prior's threshold (a model with ``PersonPrior``): stored beside the tracker's, not a tracker setting.
 PRIOR_KEY = "prior_thresh"
+# Every threshold a checkpoint's extras["tracker"] may store, and a grid (gsdt tune) may name.
+STORED_THRESHOLD_KEYS: tuple[str, ...] = (*TRACKER_KEYS, PRIOR_KEY)
 MIN_INPUT_SIDE, MAX_INPUT_SIDE = 64, 2048  # a stream's network input, pixels a side (multiples of 32)
 
 
@@ -77,10 +79,10 @@ def model_tracker_defaults(extras: dict) -> dict[str, float]:
     stored = extras.get("tracker", {})
     if not isinstance(stored, dict):
         raise ValueError(f"checkpoint extras: expected 'tracker' as a map, got {type(stored).__name__}")
-    unknown = sorted(set(stored) - set(TRACKER_KEYS) - {PRIOR_KEY})
+    unknown = sorted(set(stored) - set(STORED_THRESHOLD_KEYS))
     if unknown:
         raise ValueError(f"checkpoint extras['tracker']: unknown settings {unknown}; expected a subset of "
-                         f"{[*TRACKER_KEYS, PRIOR_KEY]}")
+                         f"{list(STORED_THRESHOLD_KEYS)}")
     for key, value in stored.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"checkpoint extras['tracker'][{key!r}]: expected a number, got {value!r}")

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from gsdt_core.pipeline import PRIOR_KEY, TRACKER_KEYS, Engine, StreamOptions
+from gsdt_core.pipeline import STORED_THRESHOLD_KEYS, TRACKER_KEYS, Engine, StreamOptions
 
 # Per-sequence figures kept for each grid point (TrackEval names), and the distinct ids of the output.
 REPORTED = ("HOTA", "MOTA", "IDF1", "DetA", "AssA", "FP", "FN", "IDSW", "IDs")
@@ -42,9 +42,8 @@ def parse_grid(specs: Sequence[str]) -> dict[str, list[float]]:
         name = name.strip()
         if not sep or not name or not values.strip():
             raise ValueError(f"--grid: expected NAME=V1,V2,... (e.g. det_thresh=0.2,0.3), got {spec!r}")
-        if name not in (*TRACKER_KEYS, PRIOR_KEY):
-            raise ValueError(f"--grid: unknown threshold {name!r}; expected one of "
-                             f"{', '.join((*TRACKER_KEYS, PRIOR_KEY))}")
+        if name not in STORED_THRESHOLD_KEYS:
+            raise ValueError(f"--grid: unknown threshold {name!r}; expected one of {', '.join(STORED_THRESHOLD_KEYS)}")
         if name in grid:
             raise ValueError(f"--grid: {name} given twice")
         parsed = []
@@ -177,7 +176,7 @@ def tune(engine: Engine, sequences: Sequence[Path], grid: dict[str, list[float]]
     if len(set(names)) != len(names):
         raise ValueError(f"validation sequences need distinct folder names, got {names}")
     defaults = engine.stream_defaults
-    stored = (*TRACKER_KEYS, PRIOR_KEY) if engine.model.person_prior is not None else TRACKER_KEYS
+    stored = STORED_THRESHOLD_KEYS if engine.model.person_prior is not None else TRACKER_KEYS
 
     def run(values: dict[str, float]) -> PointResult:
         result = PointResult(values=dict(values))
