@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import signal
 import sys
 from types import FrameType
@@ -14,6 +15,16 @@ class _Terminated(Exception):
 
 def _on_sigterm(signum: int, frame: FrameType | None) -> None:
     raise _Terminated()
+
+
+def _stack_dumps_on_sigusr1() -> bool:
+    """``kill -USR1 PID`` (``docker kill -s USR1``) writes every thread's Python stack to stderr and the server
+    carries on: what a replica that seems stuck (a request that never answers, a stop that never ends) is doing.
+    False where the platform has no SIGUSR1."""
+    if not hasattr(signal, "SIGUSR1"):
+        return False
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    return True
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -78,10 +89,13 @@ def run(args: argparse.Namespace) -> int:
     app = create_app(settings)
     server = draining_server(app, uvicorn_config(app, settings))
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    dumps = _stack_dumps_on_sigusr1()
     try:
         server.run()
     except (KeyboardInterrupt, _Terminated):
         pass  # uvicorn has shut down gracefully, then re-raised the signal it caught
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if dumps:
+            faulthandler.unregister(signal.SIGUSR1)
     return 0 if server.started else 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -455,6 +456,30 @@ def test_sigterm_drains_a_websocket_stream_before_gsdt_serve_exits(weights: Path
     assert [m["frame_index"] for m in answered] == list(range(1, len(answered) + 1))
     assert len(answered) == 6, answered
     assert code == 0
+
+
+def test_sigusr1_writes_every_threads_stack_and_gsdt_serve_carries_on(weights: Path, tud_jpegs: list[bytes]) -> None:
+    """``kill -USR1`` on a replica that seems stuck: every thread's Python stack on stderr, nothing else changes."""
+    proc, port = _serve(weights, GSDT_WARMUP="false", GSDT_LOG_LEVEL="warning")
+    try:
+        url = _wait_ready(proc, port)
+        sid = httpx.post(f"{url}/v1/sessions").json()["session_id"]
+        frames = f"{url}/v1/sessions/{sid}/frames"
+        assert httpx.post(frames, content=tud_jpegs[0], headers={"Content-Type": "image/jpeg"}).status_code == 200
+        proc.send_signal(signal.SIGUSR1)
+        second = httpx.post(frames, content=tud_jpegs[1], headers={"Content-Type": "image/jpeg"}, timeout=60)
+        assert second.status_code == 200 and second.json()["frame_index"] == 2  # the same session, carried on
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = proc.stdout.read() if proc.stdout else ""
+    assert code == 0, out
+    # faulthandler's dump: the main thread (uvicorn's loop) and the others (the inference worker among them)
+    stacks = re.findall(r"^(?:Current thread|Thread) 0x[0-9a-f]+ \(most recent call first\):$", out, re.MULTILINE)
+    assert len(stacks) >= 2, out
+    assert re.search(r'File ".*uvicorn.*", line \d+ in ', out), out
 
 
 def test_serve_refuses_more_than_one_worker(capsys: pytest.CaptureFixture[str]) -> None:
