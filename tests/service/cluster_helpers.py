@@ -89,12 +89,24 @@ class _Process:
             self.terminated = True
 
     def wait_exit(self, timeout_s: float) -> int | None:
-        """Its exit code once it has exited (None: it was never started)."""
+        """Its exit code once it has exited (None: it was never started). Not exited within ``timeout_s``: fails
+        with the end of its log, and for a ``gsdt serve`` process every thread's stack (SIGUSR1) in it."""
         if self.process is None:
             return None
-        code = self.process.wait(timeout_s)
+        try:
+            code = self.process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.dump_stacks()
+            raise AssertionError(f"{self} (pid {self.process.pid}) did not exit within {timeout_s} s; the end of "
+                                 f"its log:\n{self.output()[-8000:]}") from None
         self.terminated = False
         return code
+
+    def dump_stacks(self) -> None:
+        """Have the process write what its threads are doing into its log, where it can (here: nothing)."""
+
+    def __str__(self) -> str:
+        return type(self).__name__
 
     def stop(self) -> None:
         if self.process is not None and self.process.poll() is None:
@@ -182,6 +194,15 @@ class Replica(_Process):
 
     def wait_ready(self, deadline_s: float = 180) -> None:
         _wait(self._ready, f"replica {self.name} ready on port {self.port}", deadline_s, self)
+
+    def dump_stacks(self) -> None:
+        """SIGUSR1: gsdt serve writes every thread's Python stack to its stderr, this log (faulthandler)."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGUSR1)
+            time.sleep(2)
+
+    def __str__(self) -> str:
+        return f"replica {self.name} on port {self.port}"
 
     def _ready(self) -> bool:
         try:
