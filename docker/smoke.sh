@@ -12,7 +12,8 @@
 # 3. streams real frames (tests/data/MOT17-05-FRCNN/img1) over REST and over the WebSocket with the project's
 #    python (httpx, websockets): the result structure always, the same results on both, ids when the bundled
 #    model is inside (docker/smoke_client.py); --bench N adds the latency of one frame;
-# 4. runs the image's HEALTHCHECK command;
+# 4. runs the image's HEALTHCHECK command; sends SIGUSR1 (every thread's stack in the container's log) and checks
+#    that it still answers /readyz;
 # 5. stops the container (SIGTERM) while a frame is in flight: the frame is answered, the container exits 0
 #    within 10 s;
 # 6. prints the image size.
@@ -144,6 +145,17 @@ else
     [ "$health" = healthy ] || logs_and_fail "HEALTHCHECK: $health"
 fi
 say "HEALTHCHECK: $health"
+"${ENGINE_CMD[@]}" kill -s USR1 "$NAME" >/dev/null
+dumped=0
+for _ in $(seq 20); do
+    dumps=$("${ENGINE_CMD[@]}" logs "$NAME" 2>&1 | grep -c 'most recent call first' || true)
+    [ "$dumps" -ge 2 ] && { dumped=1; break; }
+    sleep 0.5
+done
+[ "$dumped" = 1 ] || logs_and_fail "SIGUSR1: no thread stacks in the container's log"
+"$PY" -c "import httpx, sys; sys.exit(httpx.get('http://127.0.0.1:$PORT/readyz', timeout=10).status_code != 200)" \
+    || logs_and_fail "not ready after SIGUSR1"
+say "SIGUSR1: $dumps thread stacks in the log, still ready"
 
 # 5. SIGTERM with a frame in flight.
 set +e
