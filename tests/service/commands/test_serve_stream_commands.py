@@ -465,7 +465,8 @@ def test_sigusr1_writes_every_threads_stack_and_gsdt_serve_carries_on(weights: P
         url = _wait_ready(proc, port)
         sid = httpx.post(f"{url}/v1/sessions").json()["session_id"]
         frames = f"{url}/v1/sessions/{sid}/frames"
-        assert httpx.post(frames, content=tud_jpegs[0], headers={"Content-Type": "image/jpeg"}).status_code == 200
+        first = httpx.post(frames, content=tud_jpegs[0], headers={"Content-Type": "image/jpeg"}, timeout=60)
+        assert first.status_code == 200  # the first frame also builds the network's fast copy (no warm-up)
         proc.send_signal(signal.SIGUSR1)
         second = httpx.post(frames, content=tud_jpegs[1], headers={"Content-Type": "image/jpeg"}, timeout=60)
         assert second.status_code == 200 and second.json()["frame_index"] == 2  # the same session, carried on
