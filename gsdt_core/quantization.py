@@ -468,20 +468,32 @@ class Int8BackboneByShape(nn.Module):
     the shared backbone took 13.7 ms against 10.5 for a copy of its own (this repository's Zen 4, 2 threads).
 
     ``make`` builds a copy (``int8_backbone``, ~0.3 s): once here, so that a calibration that does not fit fails
-    at once (that copy goes to the first shape seen), then for each new shape. At most ``max_shapes`` copies (each
-    ~3 MB of packed weights) are kept, the least recently used dropped. Thread-safe: steps on two threads may ask
-    for copies at once.
+    at once (that copy goes to the first shape seen), then for each new shape. At most ``max_shapes`` copies are
+    kept (each ~20 MiB of resident memory with its buffers, at the light model's sizes). A new shape when they are
+    all taken replaces the least recently used copy only if that one has not run for ``idle_calls`` calls;
+    otherwise it runs on one shared overflow copy, which prepares its primitives again at each call of a shape
+    other than its first (~1.3x the backbone's time) but is never rebuilt. Evicting on every miss instead made
+    a workload of more shapes than copies (ten streams at ten input sizes, or four sizes at four batch sizes)
+    rebuild a copy at nearly every step: 359 ms a step against 27 with eight streams at eight sizes (the bundled
+    model, 2 cores). Thread-safe: steps on two threads may ask for copies at once.
     """
 
-    def __init__(self, make: Callable[[], nn.Module], max_shapes: int = 8) -> None:
+    def __init__(self, make: Callable[[], nn.Module], max_shapes: int = 8, idle_calls: int = 256) -> None:
         super().__init__()
         if max_shapes < 1:
             raise ValueError(f"max_shapes must be at least 1, got {max_shapes}")
+        if idle_calls < 1:
+            raise ValueError(f"idle_calls must be at least 1, got {idle_calls}")
         first = make()
         self._spare: nn.Module | None = first
         self._make = make
         self.max_shapes = max_shapes
+        self.idle_calls = idle_calls
         self._copies: OrderedDict[tuple[int, ...], nn.Module] = OrderedDict()
+        self._last_call: dict[tuple[int, ...], int] = {}  # the call counter at each copy's last use
+        self._calls = 0
+        self._overflow: nn.Module | None = None
+        self.overflow_shapes: set[tuple[int, ...]] = set()  # the shapes that have run on the overflow copy
         self._lock = threading.Lock()
         self.out_channels = int(getattr(first, "out_channels", 0))
         # every copy has the same calibration, so one table serves them all (None: a backbone without one)
@@ -494,20 +506,41 @@ class Int8BackboneByShape(nn.Module):
             return list(self._copies)
 
     def copy_for(self, shape: tuple[int, ...]) -> nn.Module:
-        """The copy of ``shape`` (built on first use)."""
+        """The copy of ``shape`` (built on first use), or the overflow copy while every copy is in use."""
         with self._lock:
+            self._calls += 1
             module = self._copies.get(shape)
             if module is not None:
                 self._copies.move_to_end(shape)
+                self._last_call[shape] = self._calls
                 return module
-            module, self._spare = self._spare, None
-            if module is None:
-                with torch.inference_mode(False), torch.no_grad():  # built as at load time, not as inference tensors
-                    module = self._make()
+            if len(self._copies) >= self.max_shapes:
+                oldest = next(iter(self._copies))
+                if self._calls - self._last_call[oldest] <= self.idle_calls:
+                    return self._overflow_for(shape)
+                del self._copies[oldest], self._last_call[oldest]
+            module = self._build()
             self._copies[shape] = module
-            while len(self._copies) > self.max_shapes:
-                self._copies.popitem(last=False)
+            self._last_call[shape] = self._calls
             return module
+
+    def _build(self) -> nn.Module:
+        module, self._spare = self._spare, None
+        if module is None:
+            with torch.inference_mode(False), torch.no_grad():  # built as at load time, not as inference tensors
+                module = self._make()
+        return module
+
+    def _overflow_for(self, shape: tuple[int, ...]) -> nn.Module:
+        """The shared copy for shapes beyond ``max_shapes`` (the lock held); said once, at its first use."""
+        if self._overflow is None:
+            self._overflow = self._build()
+            warnings.warn(f"int8 backbone: more than {self.max_shapes} input shapes [N, 3, H, W] in use at once; "
+                          f"the others (first {list(shape)}) share one copy, whose convolutions are prepared "
+                          "again at each call (~1.3x the backbone's time): fewer distinct input sizes or batch "
+                          "sizes avoid it", RuntimeWarning, stacklevel=4)
+        self.overflow_shapes.add(shape)
+        return self._overflow
 
     def forward(self, x: Tensor) -> Tensor:
         return cast(Tensor, self.copy_for(tuple(x.shape))(x))

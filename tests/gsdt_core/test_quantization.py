@@ -293,7 +293,8 @@ def test_int8_backbone_keeps_one_copy_per_input_shape_with_the_same_values(engin
     """PyTorch's oneDNN int8 convolution keeps the primitive of its first call's shape and prepares it again on every
     call of another shape (a stream that moved from 768x576 to 512x384 paid that on all 61 convolutions), so each
     input shape gets a converted copy of its own, first called at that shape: the values of a fresh
-    ``int8_backbone`` there to the bit; at most ``max_shapes`` copies, the least recently used dropped."""
+    ``int8_backbone`` there to the bit; at most ``max_shapes`` copies, the least recently used dropped when it has
+    been idle for ``idle_calls`` calls (here 1: at every miss)."""
     fp32, int8 = engines
     model = int8.model
     qparams = int8.calibration.state  # type: ignore[union-attr]
@@ -303,7 +304,7 @@ def test_int8_backbone_keeps_one_copy_per_input_shape_with_the_same_values(engin
         built.append(int8_backbone(model.backbone, qparams))
         return built[-1]
 
-    by_shape = Int8BackboneByShape(make, max_shapes=2)  # builds the first copy at once
+    by_shape = Int8BackboneByShape(make, max_shapes=2, idle_calls=1)  # builds the first copy at once
     sizes = [(768, 576), (512, 384), (768, 576), (384, 288)]
     with torch.inference_mode():
         for w, h in sizes:
@@ -315,6 +316,42 @@ def test_int8_backbone_keeps_one_copy_per_input_shape_with_the_same_values(engin
     assert by_shape.copy_for((1, 3, 576, 768)) is built[0]
     with pytest.raises(ValueError, match="max_shapes must be at least 1"):
         Int8BackboneByShape(make, max_shapes=0)
+    with pytest.raises(ValueError, match="idle_calls must be at least 1"):
+        Int8BackboneByShape(make, idle_calls=0)
+
+
+def test_int8_backbone_runs_more_shapes_than_copies_on_one_overflow_copy_without_rebuilding(
+        engines: tuple[Engine, Engine], frames: list[np.ndarray]) -> None:
+    """More shapes in use than copies (ten streams at ten input sizes; four sizes at four batch sizes): evicting at
+    every miss rebuilt a copy (~0.3 s) at nearly every step. A shape that finds every copy in use runs on one
+    shared overflow copy instead, with the same values to the bit, and nothing is built again; a copy idle for
+    ``idle_calls`` calls gives its place to the next new shape."""
+    fp32, int8 = engines
+    model = int8.model
+    qparams = int8.calibration.state  # type: ignore[union-attr]
+    built: list[torch.nn.Module] = []
+
+    def make() -> torch.nn.Module:
+        built.append(int8_backbone(model.backbone, qparams))
+        return built[-1]
+
+    by_shape = Int8BackboneByShape(make, max_shapes=2, idle_calls=6)
+    sizes = [(384, 288), (512, 384), (640, 480)]
+    batches = {size: fp32._letterbox_batch([frames[0]], size)[0] for size in [*sizes, (448, 320)]}
+    with torch.inference_mode():
+        expected = {size: int8_backbone(model.backbone, qparams)(batch) for size, batch in batches.items()}
+        with pytest.warns(RuntimeWarning, match="more than 2 input shapes"):
+            for _ in range(3):  # round robin over three shapes with two copies
+                for size in sizes:
+                    assert torch.equal(by_shape(batches[size]), expected[size]), size
+        assert len(built) == 3  # the two copies and the overflow copy, each built once
+        assert by_shape.shapes == [(1, 3, 288, 384), (1, 3, 384, 512)]
+        assert by_shape.overflow_shapes == {(1, 3, 480, 640)}
+        for _ in range(6):  # 384x288 idle for 6 calls: a new shape takes its place
+            assert torch.equal(by_shape(batches[(512, 384)]), expected[(512, 384)])
+        assert torch.equal(by_shape(batches[(448, 320)]), expected[(448, 320)])
+    assert len(built) == 4
+    assert by_shape.shapes == [(1, 3, 384, 512), (1, 3, 320, 448)]
 
 
 def test_int8_engine_warms_up_a_copy_for_each_size_an_auto_stream_may_move_to(engines: tuple[Engine, Engine]) -> None:
