@@ -4,6 +4,7 @@ from the blind benchmark, and ``gsdt track --precision int8`` / the service sett
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -288,6 +289,19 @@ def test_int8_backbones_on_two_threads_at_once_keep_the_engine_set(engines: tupl
     assert torch.backends.quantized.engine == before
 
 
+def _counted_builds(int8: Engine) -> tuple[list[torch.nn.Module], Callable[[], torch.nn.Module]]:
+    """A ``make`` for ``Int8BackboneByShape`` (``int8_backbone`` of the engine's model and calibration) and the list
+    of the copies it has built, in order."""
+    built: list[torch.nn.Module] = []
+    qparams = int8.calibration.state  # type: ignore[union-attr]
+
+    def make() -> torch.nn.Module:
+        built.append(int8_backbone(int8.model.backbone, qparams))
+        return built[-1]
+
+    return built, make
+
+
 def test_int8_backbone_keeps_one_copy_per_input_shape_with_the_same_values(engines: tuple[Engine, Engine],
                                                                           frames: list[np.ndarray]) -> None:
     """PyTorch's oneDNN int8 convolution keeps the primitive of its first call's shape and prepares it again on every
@@ -298,12 +312,7 @@ def test_int8_backbone_keeps_one_copy_per_input_shape_with_the_same_values(engin
     fp32, int8 = engines
     model = int8.model
     qparams = int8.calibration.state  # type: ignore[union-attr]
-    built: list[torch.nn.Module] = []
-
-    def make() -> torch.nn.Module:
-        built.append(int8_backbone(model.backbone, qparams))
-        return built[-1]
-
+    built, make = _counted_builds(int8)
     by_shape = Int8BackboneByShape(make, max_shapes=2, idle_calls=1)  # builds the first copy at once
     sizes = [(768, 576), (512, 384), (768, 576), (384, 288)]
     with torch.inference_mode():
@@ -329,12 +338,7 @@ def test_int8_backbone_runs_more_shapes_than_copies_on_one_overflow_copy_without
     fp32, int8 = engines
     model = int8.model
     qparams = int8.calibration.state  # type: ignore[union-attr]
-    built: list[torch.nn.Module] = []
-
-    def make() -> torch.nn.Module:
-        built.append(int8_backbone(model.backbone, qparams))
-        return built[-1]
-
+    built, make = _counted_builds(int8)
     by_shape = Int8BackboneByShape(make, max_shapes=2, idle_calls=6)
     sizes = [(384, 288), (512, 384), (640, 480)]
     batches = {size: fp32._letterbox_batch([frames[0]], size)[0] for size in [*sizes, (448, 320)]}
