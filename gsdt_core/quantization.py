@@ -489,8 +489,8 @@ class Int8BackboneByShape(nn.Module):
         self._make = make
         self.max_shapes = max_shapes
         self.idle_calls = idle_calls
-        self._copies: OrderedDict[tuple[int, ...], nn.Module] = OrderedDict()
-        self._last_call: dict[tuple[int, ...], int] = {}  # the call counter at each copy's last use
+        # shape -> (its copy, the call counter at the copy's last use), least recently used first
+        self._copies: OrderedDict[tuple[int, ...], tuple[nn.Module, int]] = OrderedDict()
         self._calls = 0
         self._overflow: nn.Module | None = None
         self.overflow_shapes: set[tuple[int, ...]] = set()  # the shapes that have run on the overflow copy
@@ -509,19 +509,18 @@ class Int8BackboneByShape(nn.Module):
         """The copy of ``shape`` (built on first use), or the overflow copy while every copy is in use."""
         with self._lock:
             self._calls += 1
-            module = self._copies.get(shape)
-            if module is not None:
+            held = self._copies.get(shape)
+            if held is not None:
+                module = held[0]
                 self._copies.move_to_end(shape)
-                self._last_call[shape] = self._calls
-                return module
-            if len(self._copies) >= self.max_shapes:
-                oldest = next(iter(self._copies))
-                if self._calls - self._last_call[oldest] <= self.idle_calls:
-                    return self._overflow_for(shape)
-                del self._copies[oldest], self._last_call[oldest]
-            module = self._build()
-            self._copies[shape] = module
-            self._last_call[shape] = self._calls
+            else:
+                if len(self._copies) >= self.max_shapes:
+                    oldest, (_, last_call) = next(iter(self._copies.items()))
+                    if self._calls - last_call <= self.idle_calls:
+                        return self._overflow_for(shape)
+                    del self._copies[oldest]
+                module = self._build()
+            self._copies[shape] = (module, self._calls)
             return module
 
     def _build(self) -> nn.Module:
