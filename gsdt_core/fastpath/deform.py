@@ -47,14 +47,20 @@ class FastDeformConv(nn.Module):
         self.bias = nn.Parameter((b if b is not None else torch.zeros(c_out)).to(dtype), requires_grad=False)
         # The offset conv's outputs reordered from DCNv2's (dy, dx) pairs per tap to planes: dy of the K taps, dx of
         # the K taps, then the K mask logits (so that the sampling reads contiguous runs of K, not strided pairs).
+        # Zero output channels pad them to a multiple of 16 (27 -> 32 for 3x3), which oneDNN's blocked kernels run
+        # ~20% faster than 27 (64 -> 27 at 152x272 in bf16: 3.1 against 2.3 ms); the padding is never read.
         k = kh * kw
         order = torch.cat([torch.arange(0, 2 * k, 2), torch.arange(1, 2 * k, 2), torch.arange(2 * k, 3 * k)])
         src = dcn.conv_offset_mask
+        padded = -(-3 * k // 16) * 16
+        weight = src.weight.detach().new_zeros((padded, *src.weight.shape[1:]))
+        weight[:3 * k] = src.weight.detach()[order]
+        bias = weight.new_zeros(padded)
+        if src.bias is not None:  # always: DCNv2's offset conv has a bias
+            bias[:3 * k] = src.bias.detach()[order]
         planar = copy.deepcopy(src)
-        with torch.no_grad():
-            planar.weight.copy_(src.weight[order])
-            if src.bias is not None and planar.bias is not None:  # always: DCNv2's offset conv has a bias
-                planar.bias.copy_(src.bias[order])
+        planar.weight, planar.bias = nn.Parameter(weight), nn.Parameter(bias)
+        planar.out_channels = padded
         self.offset_conv = FusedConv2d(planar, None, None, dtype, channels_last)
         self.sample_dtype = sample_dtype
         self._packed = PackedWeight(self._band(c_in, dtype))  # weight_k in oneDNN's layout for a band's product
@@ -66,7 +72,7 @@ class FastDeformConv(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """``[N, Cin, H, W] -> [N, Cout, H', W']`` (stride 1; the same size for 3x3 with padding 1)."""
-        om = self.offset_conv(x)  # [N, 3K, H', W']
+        om = self.offset_conv(x)  # [N, 3K + padding, H', W']
         with no_autocast(x.device):
             if x.device.type == "cpu":
                 return self._deform_bags(x, om)
@@ -107,13 +113,17 @@ class FastDeformConv(nn.Module):
         # Every operation below runs over whole planes [N, H'W', K] laid out alike (no broadcasting over a short
         # innermost dimension, which runs element by element: 25-250x slower), and there are few of them.
         table = F.pad(x.permute(0, 2, 3, 1).to(dtype), (0, 0, 1, 2, 1, 2))  # [N, hp, wp, C], NHWC zero-bordered
-        om_rows = om.permute(0, 2, 3, 1).reshape(n, hw, -1)  # [N, H'W', 3K]: dy (K), dx (K), mask logits (K)
+        om_rows = om.permute(0, 2, 3, 1).reshape(n, hw, -1)  # [N, H'W', 3K + padding]
+        # One strided read of the offset conv's output into three contiguous float32 planes [N, H'W', K]: dy, dx
+        # and the mask logits, which every operation below then reads as whole planes.
+        planes = torch.empty((3, n, hw, k), dtype=torch.float32, device=x.device)
+        planes.copy_(om_rows[..., :3 * k].view(n, hw, 3, k).permute(2, 0, 1, 3))
         base_y, base_x = self._positions(h_out, w_out, x.device)
         # Positions in the bordered table, clamped to its rows/cols 0 .. h+1: a corner more than a pixel outside
         # the map contributes nothing, so clamping puts the whole sample on the zero border (bilinear weight 0
         # on the inner corner). Non-negative, so truncation is the floor.
-        py = torch.add(base_y, om_rows[..., :k]).clamp_(0.0, float(h + 1))  # [N, H'W', K] float32
-        px = torch.add(base_x, om_rows[..., k:2 * k]).clamp_(0.0, float(w + 1))
+        py = planes[0].add_(base_y).clamp_(0.0, float(h + 1))  # [N, H'W', K] float32
+        px = planes[1].add_(base_x).clamp_(0.0, float(w + 1))
         y0, x0 = py.to(torch.int32), px.to(torch.int32)
         fy, fx = py.sub_(y0), px.sub_(x0)  # in [0, 1)
         first = torch.add(x0, y0, alpha=wp)  # [N, H'W', K] table row of the top-left corner
@@ -124,15 +134,17 @@ class FastDeformConv(nn.Module):
         for corner, shift in enumerate((0, 1, wp, wp + 1)):
             torch.add(first, shift, out=index[..., corner])
         # Bilinear weight x modulation mask: (1 - fy, fy) * mask of the rows times (1 - fx, fx) of the columns.
-        mask = torch.sigmoid(om_rows[..., 2 * k:3 * k].float())  # [N, H'W', K]
+        mask = planes[2].sigmoid_()  # [N, H'W', K]
         bottom = fy.mul_(mask)
         top = mask.sub_(bottom)
-        weights = torch.empty((n, hw, k, 4), dtype=dtype, device=x.device)
+        # Written in float32, then one conversion to the compute dtype: the same values as writing the compute
+        # dtype corner by corner, in about half the time.
+        weights = torch.empty((n, hw, k, 4), dtype=torch.float32, device=x.device)
         torch.addcmul(top, top, fx, value=-1.0, out=weights[..., 0])
         torch.mul(top, fx, out=weights[..., 1])
         torch.addcmul(bottom, bottom, fx, value=-1.0, out=weights[..., 2])
         torch.mul(bottom, fx, out=weights[..., 3])
-        index, weights = index.view(-1), weights.view(-1)
+        index, weights = index.view(-1), weights.view(-1).to(dtype)
         rows = table.view(-1, c)
         # In bands of output pixels: a band's columns (up to BAND_BYTES) are allocated from memory already mapped
         # and stay in cache between the gather that writes them and the product that reads them; the whole
@@ -176,7 +188,7 @@ class FastDeformConv(nn.Module):
         src = x.to(self.sample_dtype).contiguous()
         sampled = F.grid_sample(src, grid.to(self.sample_dtype), mode="bilinear", padding_mode="zeros",
                                 align_corners=True)  # [N, C, K*H', W']
-        mask = torch.sigmoid(om[:, 2 * k:].float()).to(self.sample_dtype)  # [N, K, H', W']
+        mask = torch.sigmoid(om[:, 2 * k:3 * k].float()).to(self.sample_dtype)  # [N, K, H', W']
         cols = torch.empty((n, c, k, h_out, w_out), device=x.device, dtype=dtype)
         torch.mul(sampled.view(n, c, k, h_out, w_out), mask.unsqueeze(1), out=cols)
         # out^T [N, H'W', Cout] = cols^T [N, H'W', C*K] @ W^T [C*K, Cout]: channels-last output directly.

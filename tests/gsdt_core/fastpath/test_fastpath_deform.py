@@ -25,4 +25,6 @@ def test_fast_deformable_conv_matches_the_plain_one(offset_scale: float) -> None
         fast.BAND_BYTES = 7 * 9 * 8 * 4  # bands of 7 output pixels: 286 = 40 x 7 + 6, across rows and images
         torch.testing.assert_close(fast(x), expected, atol=1e-4, rtol=1e-4)
         om = fast.offset_conv(x)
+        assert om.shape[1] == 32  # 27 offset and mask channels padded to a multiple of 16, the padding zero
+        assert not om[:, 27:].any()
         torch.testing.assert_close(fast._deform_grid(x, om), expected, atol=1e-4, rtol=1e-4)  # the CUDA path
