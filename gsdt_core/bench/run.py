@@ -56,7 +56,7 @@ class BenchPlan:
     batch: int = 1
     quick: bool = False
     light_frames: int = 30
-    paper_frames: int = 4
+    paper_frames: int = 8
     rounds: int = 10
     variants: tuple[str, ...] = DEFAULT_VARIANTS
     configs: tuple[str, ...] = CONFIGS
@@ -83,7 +83,7 @@ class BenchPlan:
                rounds: int | None = None, **options: Any) -> BenchPlan:
         """A plan with the frame and round counts of a full run, or of a quick one (``quick``), unless given."""
         return cls(quick=quick, light_frames=light_frames or (4 if quick else 30),
-                   paper_frames=paper_frames or (1 if quick else 4), rounds=rounds or (2 if quick else 10),
+                   paper_frames=paper_frames or (1 if quick else 8), rounds=rounds or (2 if quick else 10),
                    **options)
 
     def config(self, name: str) -> ModelConfig:

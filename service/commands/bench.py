@@ -52,7 +52,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="rounds the variants take turns in (default 10; each variant's frames split among them, "
                         "figures the median round)")
     p.add_argument("--paper-frames", type=int, default=None,
-                   help="timed frames of the paper config (default 4, one a round: the median of 4)")
+                   help="timed frames of the paper config (default 8, one a round: the median of 8)")
     p.add_argument("--configs", default="paper,light", help="comma-separated: paper, light (default both)")
     p.add_argument("--variants", default="fp32-eager,fp32,bf16,int8,auto",
                    help="engines to compare; fp32-eager is the unoptimised reference, the precision modes (fp32, "

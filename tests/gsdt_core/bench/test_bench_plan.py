@@ -10,7 +10,7 @@ from gsdt_core.bench import BenchPlan
 
 def test_a_full_and_a_quick_plan_take_their_counts_unless_given() -> None:
     full, quick = BenchPlan.create(), BenchPlan.create(quick=True)
-    assert (full.light_frames, full.paper_frames, full.rounds) == (30, 4, 10)
+    assert (full.light_frames, full.paper_frames, full.rounds) == (30, 8, 10)
     assert (quick.light_frames, quick.paper_frames, quick.rounds) == (4, 1, 2)
     given = BenchPlan.create(quick=True, light_frames=7, rounds=3)
     assert (given.light_frames, given.paper_frames, given.rounds) == (7, 1, 3)
