@@ -35,6 +35,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "(GSDT_WEIGHTS, GSDT_DEVICE, GSDT_INPUT_SIZE, GSDT_MAX_SESSIONS, GSDT_SESSION_TTL_S, GSDT_MAX_BATCH, "
         "GSDT_MAX_BATCH_WAIT_MS, GSDT_MAX_IMAGE_BYTES, GSDT_MAX_IMAGE_PIXELS, GSDT_API_KEYS, GSDT_HOST, "
         "GSDT_PORT, ...); flags given here win.",
+        epilog="Signals: SIGTERM (docker stop) drains it: /readyz answers 503, every stream's received frames are "
+        "answered and its WebSocket closed 1012 (at most GSDT_DRAIN_TIMEOUT_S), then it exits 0. SIGUSR1 (docker "
+        "kill -s USR1) writes every thread's Python stack to stderr and it carries on.",
     )
     p.add_argument("--host", default=None, help="address to bind (default: GSDT_HOST or 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="port to bind (default: GSDT_PORT or 8000)")
