@@ -478,6 +478,8 @@ class Int8BackboneByShape(nn.Module):
     model, 2 cores). Thread-safe: steps on two threads may ask for copies at once.
     """
 
+    OVERFLOW_SHAPES_KEPT = 64
+
     def __init__(self, make: Callable[[], nn.Module], max_shapes: int = 8, idle_calls: int = 256) -> None:
         super().__init__()
         if max_shapes < 1:
@@ -493,7 +495,9 @@ class Int8BackboneByShape(nn.Module):
         self._copies: OrderedDict[tuple[int, ...], tuple[nn.Module, int]] = OrderedDict()
         self._calls = 0
         self._overflow: nn.Module | None = None
-        self.overflow_shapes: set[tuple[int, ...]] = set()  # the shapes that have run on the overflow copy
+        # the shapes that have run on the overflow copy: the first OVERFLOW_SHAPES_KEPT of them (a long-lived
+        # engine may see any number of input sizes)
+        self.overflow_shapes: set[tuple[int, ...]] = set()
         self._lock = threading.Lock()
         self.out_channels = int(getattr(first, "out_channels", 0))
         # every copy has the same calibration, so one table serves them all (None: a backbone without one)
@@ -538,7 +542,8 @@ class Int8BackboneByShape(nn.Module):
                           f"the others (first {list(shape)}) share one copy, whose convolutions are prepared "
                           "again at each call (~1.3x the backbone's time): fewer distinct input sizes or batch "
                           "sizes avoid it", RuntimeWarning, stacklevel=4)
-        self.overflow_shapes.add(shape)
+        if len(self.overflow_shapes) < self.OVERFLOW_SHAPES_KEPT:
+            self.overflow_shapes.add(shape)
         return self._overflow
 
     def forward(self, x: Tensor) -> Tensor:

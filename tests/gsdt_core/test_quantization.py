@@ -351,6 +351,9 @@ def test_int8_backbone_runs_more_shapes_than_copies_on_one_overflow_copy_without
         assert len(built) == 3  # the two copies and the overflow copy, each built once
         assert by_shape.shapes == [(1, 3, 288, 384), (1, 3, 384, 512)]
         assert by_shape.overflow_shapes == {(1, 3, 480, 640)}
+        by_shape.OVERFLOW_SHAPES_KEPT = 1  # the record is bounded: another overflow shape runs, unrecorded
+        assert torch.equal(by_shape(batches[(448, 320)]), expected[(448, 320)])
+        assert by_shape.overflow_shapes == {(1, 3, 480, 640)}
         for _ in range(6):  # 384x288 idle for 6 calls: a new shape takes its place
             assert torch.equal(by_shape(batches[(512, 384)]), expected[(512, 384)])
         assert torch.equal(by_shape(batches[(448, 320)]), expected[(448, 320)])
